@@ -1,0 +1,13 @@
+//! `tether`: a hardware-in-the-loop controller for tethered-insect flight
+//! rigs, and the offline tools that build and analyse the models it flies.
+//!
+//! Each stage of the data flow has its own module: [`model`] holds the
+//! physics (force model, equations of motion, equilibria), [`ode`] the
+//! integrators, [`offline`] the `tether sim` scenarios, [`plot`] the
+//! figures and [`cli`] the command line.
+
+pub mod cli;
+pub mod model;
+pub mod ode;
+pub mod offline;
+pub mod plot;
