@@ -6,6 +6,9 @@
 //! integrators, [`offline`] the `tether sim` scenarios, [`plot`] the
 //! figures and [`cli`] the command line.
 
+// Index loops over small fixed arrays read like the equations they code.
+#![allow(clippy::needless_range_loop)]
+
 pub mod cli;
 pub mod model;
 pub mod ode;

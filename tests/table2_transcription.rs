@@ -13,30 +13,46 @@ fn seed_path() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("TETHER_SEED") {
         return Some(PathBuf::from(p));
     }
-    let beside = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/seed/000_239e79b5197cc6e5.txt");
+    let beside =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/seed/000_239e79b5197cc6e5.txt");
     beside.exists().then_some(beside)
 }
 
+/// One printed row: `(c_n, phi_n)` for each of the nine series.
+type PrintedRow = Vec<(f64, Option<f64>)>;
+
 /// Table 2's rows for each locust, split on the seed's tabs: `(c, phi)`
 /// per series, with `None` for the printed dash.
-fn seed_table_2(text: &str) -> Vec<(String, Vec<Vec<(f64, Option<f64>)>>)> {
-    let start = text.find("Table 2. Fourier series coefficients").expect("Table 2 caption in the seed");
-    let mut locusts: Vec<(String, Vec<Vec<(f64, Option<f64>)>>)> = Vec::new();
+fn seed_table_2(text: &str) -> Vec<(String, Vec<PrintedRow>)> {
+    let start = text
+        .find("Table 2. Fourier series coefficients")
+        .expect("Table 2 caption in the seed");
+    let mut locusts: Vec<(String, Vec<PrintedRow>)> = Vec::new();
     for line in text[start..].lines() {
         let trimmed = line.trim();
         if ["R", "G", "B"].contains(&trimmed) {
             locusts.push((trimmed.to_string(), Vec::new()));
             continue;
         }
-        let Some((_, rows)) = locusts.last_mut() else { continue };
-        let cells: Vec<&str> = line.split('\t').map(str::trim).filter(|c| !c.is_empty()).collect();
+        let Some((_, rows)) = locusts.last_mut() else {
+            continue;
+        };
+        let cells: Vec<&str> = line
+            .split('\t')
+            .map(str::trim)
+            .filter(|c| !c.is_empty())
+            .collect();
         if cells.len() != 19 || cells[0].parse::<usize>().ok() != Some(rows.len()) {
             if rows.len() == 9 && locusts.len() == 3 {
                 break;
             }
             continue;
         }
-        let number = |s: &str| s.replace('−', "-").parse::<f64>().unwrap_or_else(|_| panic!("bad cell {s:?}"));
+        let number = |s: &str| {
+            s.replace('−', "-")
+                .parse::<f64>()
+                .unwrap_or_else(|_| panic!("bad cell {s:?}"))
+        };
         rows.push(
             (0..9)
                 .map(|s| {
@@ -52,7 +68,10 @@ fn seed_table_2(text: &str) -> Vec<(String, Vec<Vec<(f64, Option<f64>)>>)> {
 #[test]
 fn model_files_hold_table_2_exactly_as_printed() {
     let Some(path) = seed_path() else {
-        assert!(std::env::var_os("CI").is_none(), "CI must have the seed beside the checkout");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must have the seed beside the checkout"
+        );
         eprintln!("seed paper not found beside the checkout; set TETHER_SEED to check Table 2");
         return;
     };
@@ -69,7 +88,10 @@ fn model_files_hold_table_2_exactly_as_printed() {
             for (s, (c_printed, phi_printed)) in row.iter().enumerate() {
                 let where_ = format!("locust {name}, {} n = {n}", SERIES_NAMES[s]);
                 let c = model.table.c[s][n] / scale[s];
-                assert!((c - c_printed).abs() < 1e-9, "{where_}: c = {c}, seed prints {c_printed}");
+                assert!(
+                    (c - c_printed).abs() < 1e-9,
+                    "{where_}: c = {c}, seed prints {c_printed}"
+                );
                 checked += 1;
                 match phi_printed {
                     None => assert_eq!(n, 0, "{where_}: only phi_0 is a dash"),

@@ -1,3 +1,121 @@
-pub fn main() -> std::process::ExitCode {
-    std::process::ExitCode::SUCCESS
+//! The command line. Clap types live here; each subcommand has its own
+//! file under `commands/`; only [`main`] turns results into exit codes.
+//! Arguments are validated before any file or port is touched.
+
+mod commands;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "tether",
+    version,
+    about = "Hardware-in-the-loop controller for tethered-insect flight rigs"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Offline simulation of the seed's NLTP, NLTI and LTI models (§5.2, Figs 8–12).
+    Sim(SimArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DynamicsArg {
+    Nltp,
+    Nlti,
+    Lti,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EnvelopeArg {
+    /// 2.0–5.5 m/s, 0–14°: where the forces were measured (Figs 8–9).
+    Fitted,
+    /// 2.0–5.5 m/s, −5–30°: free-flying locusts (Figs 10–12).
+    Free,
+    /// Run for the full duration.
+    None,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    Dopri5,
+    Extrapolation,
+}
+
+#[derive(Args, Debug)]
+pub struct SimArgs {
+    /// Reproduce one of the seed's figures (8, 9, 10, 11 or 12).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(8..=12),
+          conflicts_with_all = ["locust", "model", "dynamics", "du", "dw", "dq", "dtheta_deg", "t0", "envelope"])]
+    pub figure: Option<u32>,
+    /// Built-in locust(s) from Table 2: R, G or B. Repeat or comma-separate.
+    #[arg(long, value_delimiter = ',')]
+    pub locust: Vec<String>,
+    /// Model file(s) in the `rig-config/models` format.
+    #[arg(long)]
+    pub model: Vec<PathBuf>,
+    /// Model(s) to integrate.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub dynamics: Vec<DynamicsArg>,
+    /// Perturbation(s) of u from equilibrium, m/s.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub du: Vec<f64>,
+    /// Perturbation of w from equilibrium, m/s.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub dw: f64,
+    /// Initial pitch rate, rad/s.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub dq: f64,
+    /// Perturbation of theta from equilibrium, degrees.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub dtheta_deg: f64,
+    /// Release time(s) t0, s: the wing-beat phase is 2 pi f t0.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub t0: Vec<f64>,
+    /// Longest run, s.
+    #[arg(long, default_value_t = 5.0)]
+    pub duration: f64,
+    /// Envelope that ends a run.
+    #[arg(long, value_enum)]
+    pub envelope: Option<EnvelopeArg>,
+    #[arg(long, value_enum, default_value_t = MethodArg::Dopri5)]
+    pub method: MethodArg,
+    #[arg(long, default_value_t = 1e-10)]
+    pub rtol: f64,
+    #[arg(long, default_value_t = 1e-12)]
+    pub atol: f64,
+    /// Spacing of the written states, s.
+    #[arg(long, default_value_t = 2e-4)]
+    pub output_step: f64,
+    /// Instead of single runs, report time inside the envelope for N
+    /// release times spread over one wing beat.
+    #[arg(long, value_name = "N")]
+    pub sweep_t0: Option<usize>,
+    /// Directory for CSV and PNG output.
+    #[arg(long, default_value = "logs")]
+    pub out_dir: PathBuf,
+    /// File stem for the outputs (default: from the figure or "sim").
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim(args) => commands::sim::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("tether: error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -24,7 +24,12 @@ impl Envelope {
         Self::from_degrees(2.0, 5.5, -5.0, 30.0)
     }
 
-    pub fn from_degrees(speed_min: f64, speed_max: f64, alpha_min_deg: f64, alpha_max_deg: f64) -> Self {
+    pub fn from_degrees(
+        speed_min: f64,
+        speed_max: f64,
+        alpha_min_deg: f64,
+        alpha_max_deg: f64,
+    ) -> Self {
         Self {
             speed_min,
             speed_max,

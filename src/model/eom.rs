@@ -99,11 +99,17 @@ pub struct FlightModel {
 
 impl FlightModel {
     pub fn nltp(model: &LocustModel) -> Self {
-        Self { body: RigidBody::of(model), forces: ForceModel::periodic(model) }
+        Self {
+            body: RigidBody::of(model),
+            forces: ForceModel::periodic(model),
+        }
     }
 
     pub fn nlti(model: &LocustModel) -> Self {
-        Self { body: RigidBody::of(model), forces: ForceModel::time_averaged(model) }
+        Self {
+            body: RigidBody::of(model),
+            forces: ForceModel::time_averaged(model),
+        }
     }
 
     #[inline]
@@ -126,17 +132,39 @@ impl FlightModel {
         let extra = self.forces.extra_derivatives();
         // Dimensional derivatives X_u, X_w, ... of eq (2.5a).
         let partials = |per_alpha: f64, per_speed: f64| {
-            (per_alpha * alpha_u + per_speed * speed_u, per_alpha * alpha_w + per_speed * speed_w)
+            (
+                per_alpha * alpha_u + per_speed * speed_u,
+                per_alpha * alpha_w + per_speed * speed_w,
+            )
         };
         let (x_u, x_w) = partials(v[3], v[6]);
         let (z_u, z_w) = partials(v[4], v[7]);
         let (m_u, m_w) = partials(v[5], v[8]);
-        let RigidBody { mass, pitch_inertia, gravity } = self.body;
+        let RigidBody {
+            mass,
+            pitch_inertia,
+            gravity,
+        } = self.body;
         let (sin_theta, cos_theta) = theta.sin_cos();
         [
-            [x_u / mass, -q + x_w / mass, -w + extra.x_q / mass, -gravity * cos_theta],
-            [q + z_u / mass, z_w / mass, u + extra.z_q / mass, -gravity * sin_theta],
-            [m_u / pitch_inertia, m_w / pitch_inertia, extra.m_q / pitch_inertia, 0.0],
+            [
+                x_u / mass,
+                -q + x_w / mass,
+                -w + extra.x_q / mass,
+                -gravity * cos_theta,
+            ],
+            [
+                q + z_u / mass,
+                z_w / mass,
+                u + extra.z_q / mass,
+                -gravity * sin_theta,
+            ],
+            [
+                m_u / pitch_inertia,
+                m_w / pitch_inertia,
+                extra.m_q / pitch_inertia,
+                0.0,
+            ],
             [0.0, 0.0, 1.0, 0.0],
         ]
     }
@@ -160,13 +188,19 @@ pub struct LinearModel {
 impl LinearModel {
     /// Linearises the NLTI model of `flight` at `equilibrium`.
     pub fn about(flight: &FlightModel, equilibrium: BodyState) -> Self {
-        Self { equilibrium, a: flight.jacobian(0.0, &equilibrium) }
+        Self {
+            equilibrium,
+            a: flight.jacobian(0.0, &equilibrium),
+        }
     }
 
     /// Eigenvalues of A as `(re, im)` pairs.
     pub fn eigenvalues(&self) -> Vec<(f64, f64)> {
         let m = nalgebra::Matrix4::from_fn(|i, j| self.a[i][j]);
-        m.complex_eigenvalues().iter().map(|z| (z.re, z.im)).collect()
+        m.complex_eigenvalues()
+            .iter()
+            .map(|z| (z.re, z.im))
+            .collect()
     }
 }
 
@@ -174,7 +208,9 @@ impl OdeSystem<4> for LinearModel {
     #[inline]
     fn derivative(&self, _t: f64, y: &BodyState, dydt: &mut BodyState) {
         for i in 0..4 {
-            dydt[i] = (0..4).map(|j| self.a[i][j] * (y[j] - self.equilibrium[j])).sum();
+            dydt[i] = (0..4)
+                .map(|j| self.a[i][j] * (y[j] - self.equilibrium[j]))
+                .sum();
         }
     }
 }
@@ -238,13 +274,21 @@ mod tests {
         let nltp = FlightModel::nltp(&model);
         let x = [2.7, 0.9, 3.0, 0.4];
         for t in [0.0, 0.013, 0.031] {
-            assert_jacobians_agree(&nltp.jacobian(t, &x), &finite_difference_jacobian(&nltp, t, &x), "G");
+            assert_jacobians_agree(
+                &nltp.jacobian(t, &x),
+                &finite_difference_jacobian(&nltp, t, &x),
+                "G",
+            );
         }
     }
 
     #[test]
     fn zero_forces_give_free_fall_and_kinematic_coupling() {
-        let body = RigidBody { mass: 1e-3, pitch_inertia: 1e-7, gravity: 9.8066 };
+        let body = RigidBody {
+            mass: 1e-3,
+            pitch_inertia: 1e-7,
+            gravity: 9.8066,
+        };
         let d = body.derivative(&[3.0, 0.5, 2.0, 0.3], &LongitudinalForces::default());
         assert!((d[0] - (-0.5 * 2.0 - 9.8066 * 0.3f64.sin())).abs() < 1e-15);
         assert!((d[1] - (3.0 * 2.0 + 9.8066 * 0.3f64.cos())).abs() < 1e-15);

@@ -43,7 +43,11 @@ pub enum EquilibriumError {
         "model {model}: no quasi-static equilibrium: along the zero-moment line the aerodynamic \
          force never reaches the weight m g = {weight:.4e} N (closest {closest:.4e} N)"
     )]
-    NoSolution { model: String, weight: f64, closest: f64 },
+    NoSolution {
+        model: String,
+        weight: f64,
+        closest: f64,
+    },
     #[error("model {model}: neither equilibrium is upright forward flight (cos theta > 0, U > 0)")]
     NoForwardFlight { model: String },
 }
@@ -54,7 +58,9 @@ pub fn equilibria(model: &LocustModel) -> Result<[Equilibrium; 2], EquilibriumEr
     let (m0, m_alpha, m_speed) = (c0(Series::MRef), c0(Series::MAlpha), c0(Series::MU));
     let norm_sq = m_alpha * m_alpha + m_speed * m_speed;
     if norm_sq == 0.0 {
-        return Err(EquilibriumError::DegenerateMoment { model: model.name.clone() });
+        return Err(EquilibriumError::DegenerateMoment {
+            model: model.name.clone(),
+        });
     }
     // Zero-moment line: (dα, dU) = P + s·D with D ⟂ (M_α, M_U).
     let (p_alpha, p_speed) = (-m0 * m_alpha / norm_sq, -m0 * m_speed / norm_sq);
@@ -74,11 +80,22 @@ pub fn equilibria(model: &LocustModel) -> Result<[Equilibrium; 2], EquilibriumEr
     if qa == 0.0 || discriminant < 0.0 {
         let s_closest = if qa == 0.0 { 0.0 } else { -qb / (2.0 * qa) };
         let closest = (x0 + x1 * s_closest).hypot(z0 + z1 * s_closest);
-        return Err(EquilibriumError::NoSolution { model: model.name.clone(), weight, closest });
+        return Err(EquilibriumError::NoSolution {
+            model: model.name.clone(),
+            weight,
+            closest,
+        });
     }
     // Cancellation-free pair of roots.
     let q = -0.5 * (qb + qb.signum() * discriminant.sqrt());
-    let roots = [q / qa, if q != 0.0 { qc / q } else { -qb / (2.0 * qa) - q / qa }];
+    let roots = [
+        q / qa,
+        if q != 0.0 {
+            qc / q
+        } else {
+            -qb / (2.0 * qa) - q / qa
+        },
+    ];
     let mut solutions = roots.map(|s| {
         let x = x0 + x1 * s;
         let z = z0 + z1 * s;
@@ -97,7 +114,9 @@ pub fn equilibria(model: &LocustModel) -> Result<[Equilibrium; 2], EquilibriumEr
         (false, true) => 1,
         (true, true) => usize::from(distance(&solutions[1]) < distance(&solutions[0])),
         (false, false) => {
-            return Err(EquilibriumError::NoForwardFlight { model: model.name.clone() });
+            return Err(EquilibriumError::NoForwardFlight {
+                model: model.name.clone(),
+            });
         }
     };
     solutions[forward].forward_flight = true;
@@ -128,7 +147,10 @@ mod tests {
                 nlti.derivative(0.0, &e.state(), &mut d);
                 // q' is M / I_yy, with terms of order |M_ref| / I_yy.
                 let moment_scale = model.table.c(Series::MRef, 0).abs() / model.pitch_inertia.value;
-                assert!(d[0].abs() < 1e-12 && d[1].abs() < 1e-12 && d[3] == 0.0, "{name}: {d:?}");
+                assert!(
+                    d[0].abs() < 1e-12 && d[1].abs() < 1e-12 && d[3] == 0.0,
+                    "{name}: {d:?}"
+                );
                 assert!(d[2].abs() < 1e-14 * moment_scale, "{name}: {d:?}");
             }
         }
@@ -140,10 +162,16 @@ mod tests {
         // Linear forces grow without bound along the zero-moment line, so
         // only a weight below their minimum there has no balance.
         model.mass.value = 1e-8;
-        assert!(matches!(equilibria(&model), Err(EquilibriumError::NoSolution { .. })));
+        assert!(matches!(
+            equilibria(&model),
+            Err(EquilibriumError::NoSolution { .. })
+        ));
         let mut model = load_builtin("G").unwrap();
         model.table.c[Series::MAlpha as usize][0] = 0.0;
         model.table.c[Series::MU as usize][0] = 0.0;
-        assert!(matches!(equilibria(&model), Err(EquilibriumError::DegenerateMoment { .. })));
+        assert!(matches!(
+            equilibria(&model),
+            Err(EquilibriumError::DegenerateMoment { .. })
+        ));
     }
 }

@@ -12,22 +12,41 @@ use serde::Deserialize;
 use super::force::{MAX_HARMONICS, Series};
 
 /// Column order of Table 2 and of every model file.
-pub const SERIES_NAMES: [&str; 9] =
-    ["X_ref", "Z_ref", "M_ref", "X_alpha", "Z_alpha", "M_alpha", "X_U", "Z_U", "M_U"];
+pub const SERIES_NAMES: [&str; 9] = [
+    "X_ref", "Z_ref", "M_ref", "X_alpha", "Z_alpha", "M_alpha", "X_U", "Z_U", "M_U",
+];
 
 /// The SI dimension each column's `c_n` must be given in, after its scale.
 const SERIES_DIMENSIONS: [&str; 9] = [
-    "N", "N", "N m", "N/rad", "N/rad", "N m/rad", "N/(m/s)", "N/(m/s)", "N m/(m/s)",
+    "N",
+    "N",
+    "N m",
+    "N/rad",
+    "N/rad",
+    "N m/rad",
+    "N/(m/s)",
+    "N/(m/s)",
+    "N m/(m/s)",
 ];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelFileError {
     #[error("{}: cannot read model file: {source}", path.display())]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: {source}", path.display())]
-    Syntax { path: PathBuf, source: Box<toml::de::Error> },
+    Syntax {
+        path: PathBuf,
+        source: Box<toml::de::Error>,
+    },
     #[error("{}: key `{key}`: {problem}", path.display())]
-    Invalid { path: PathBuf, key: String, problem: String },
+    Invalid {
+        path: PathBuf,
+        key: String,
+        problem: String,
+    },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
@@ -95,8 +114,10 @@ pub struct LocustModel {
 
 impl LocustModel {
     pub fn load(path: &Path) -> Result<Self, ModelFileError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ModelFileError::Read { path: path.to_owned(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ModelFileError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
         let mut model = Self::parse(&text, path)?;
         model.source = Some(path.to_owned());
         Ok(model)
@@ -104,8 +125,10 @@ impl LocustModel {
 
     /// Parses model-file text; `path` only names the file in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ModelFileError> {
-        let raw: RawModel = toml::from_str(text)
-            .map_err(|e| ModelFileError::Syntax { path: path.to_owned(), source: Box::new(e) })?;
+        let raw: RawModel = toml::from_str(text).map_err(|e| ModelFileError::Syntax {
+            path: path.to_owned(),
+            source: Box::new(e),
+        })?;
         Validator { path }.model(raw)
     }
 
@@ -136,7 +159,10 @@ pub fn builtin_model_path(name: &str) -> PathBuf {
 /// Loads one of the seed's locusts (`"R"`, `"G"` or `"B"`).
 pub fn load_builtin(name: &str) -> Result<LocustModel, ModelFileError> {
     let path = builtin_model_path(name);
-    let Some((_, text)) = BUILTIN_MODELS.iter().find(|(n, _)| n.eq_ignore_ascii_case(name)) else {
+    let Some((_, text)) = BUILTIN_MODELS
+        .iter()
+        .find(|(n, _)| n.eq_ignore_ascii_case(name))
+    else {
         return Err(ModelFileError::Invalid {
             path,
             key: "name".into(),
@@ -245,9 +271,16 @@ impl Validator<'_> {
     fn parameter(&self, key: &str, raw: RawParameter) -> Result<Parameter, ModelFileError> {
         let value = self.positive(&format!("{key}.value"), raw.value)?;
         if raw.method.trim().is_empty() {
-            return Err(self.invalid(format!("{key}.method"), "must say how the value was obtained"));
+            return Err(self.invalid(
+                format!("{key}.method"),
+                "must say how the value was obtained",
+            ));
         }
-        Ok(Parameter { value, provenance: raw.provenance, method: raw.method })
+        Ok(Parameter {
+            value,
+            provenance: raw.provenance,
+            method: raw.method,
+        })
     }
 
     fn model(&self, raw: RawModel) -> Result<LocustModel, ModelFileError> {
@@ -266,7 +299,8 @@ impl Validator<'_> {
             z_q: self.finite("extra_derivatives.Z_q", raw.extra_derivatives.Z_q)?,
             m_q: self.finite("extra_derivatives.M_q", raw.extra_derivatives.M_q)?,
         };
-        let wingbeat_frequency = self.parameter("wingbeat.frequency_hz", raw.wingbeat.frequency_hz)?;
+        let wingbeat_frequency =
+            self.parameter("wingbeat.frequency_hz", raw.wingbeat.frequency_hz)?;
         Ok(LocustModel {
             name: raw.name,
             source: None,
@@ -274,7 +308,8 @@ impl Validator<'_> {
             speed_ref: self.positive("reference.U_ref_m_per_s", raw.reference.U_ref_m_per_s)?,
             gravity: self.positive("reference.g_m_per_s2", raw.reference.g_m_per_s2)?,
             mass: self.parameter("body.mass_kg", raw.body.mass_kg)?,
-            pitch_inertia: self.parameter("body.pitch_inertia_kg_m2", raw.body.pitch_inertia_kg_m2)?,
+            pitch_inertia: self
+                .parameter("body.pitch_inertia_kg_m2", raw.body.pitch_inertia_kg_m2)?,
             wingbeat_frequency,
             extra,
             table: self.table(raw.table2)?,
@@ -285,7 +320,10 @@ impl Validator<'_> {
         if raw.columns != SERIES_NAMES {
             return Err(self.invalid(
                 "table2.columns",
-                format!("must be exactly {SERIES_NAMES:?} in this order, found {:?}", raw.columns),
+                format!(
+                    "must be exactly {SERIES_NAMES:?} in this order, found {:?}",
+                    raw.columns
+                ),
             ));
         }
         if raw.c_units.len() != 9 {
@@ -299,7 +337,10 @@ impl Validator<'_> {
             scale[s] = self.unit_scale(s, unit)?;
         }
         if raw.phi_unit != "rad" {
-            return Err(self.invalid("table2.phi_unit", format!("must be \"rad\", found {:?}", raw.phi_unit)));
+            return Err(self.invalid(
+                "table2.phi_unit",
+                format!("must be \"rad\", found {:?}", raw.phi_unit),
+            ));
         }
         let harmonics = raw.rows.len().saturating_sub(1);
         if raw.rows.is_empty() || harmonics > MAX_HARMONICS {
@@ -321,17 +362,26 @@ impl Validator<'_> {
             if row.len() != 19 {
                 return Err(self.invalid(
                     format!("table2.rows[{n}]"),
-                    format!("needs n followed by 9 (c, phi) pairs = 19 numbers, found {}", row.len()),
+                    format!(
+                        "needs n followed by 9 (c, phi) pairs = 19 numbers, found {}",
+                        row.len()
+                    ),
                 ));
             }
             if row[0] != n as f64 {
-                return Err(self.invalid(key(0), format!("row {n} must start with n = {n}, found {}", row[0])));
+                return Err(self.invalid(
+                    key(0),
+                    format!("row {n} must start with n = {n}, found {}", row[0]),
+                ));
             }
             for s in 0..9 {
                 let (c, phi) = (row[1 + 2 * s], row[2 + 2 * s]);
                 let name = SERIES_NAMES[s];
                 if !c.is_finite() {
-                    return Err(self.invalid(key(1 + 2 * s), format!("c_{n} of {name} must be finite, found {c}")));
+                    return Err(self.invalid(
+                        key(1 + 2 * s),
+                        format!("c_{n} of {name} must be finite, found {c}"),
+                    ));
                 }
                 if n == 0 {
                     if !phi.is_nan() {
@@ -369,12 +419,18 @@ impl Validator<'_> {
         let expected = SERIES_DIMENSIONS[column];
         let (scale_text, dimension) = unit.trim().split_once(' ').unwrap_or((unit, ""));
         let scale: f64 = scale_text.parse().map_err(|_| {
-            self.invalid(&key, format!("unit {unit:?} must start with a numeric scale, e.g. \"1e-3 {expected}\""))
+            self.invalid(
+                &key,
+                format!("unit {unit:?} must start with a numeric scale, e.g. \"1e-3 {expected}\""),
+            )
         })?;
         if dimension.trim() != expected {
             return Err(self.invalid(
                 &key,
-                format!("{} is in {expected}, found unit {unit:?}", SERIES_NAMES[column]),
+                format!(
+                    "{} is in {expected}, found unit {unit:?}",
+                    SERIES_NAMES[column]
+                ),
             ));
         }
         self.positive(&key, scale)
@@ -390,7 +446,9 @@ mod tests {
     }
 
     fn error_for(text: &str) -> String {
-        LocustModel::parse(text, Path::new("bad.toml")).unwrap_err().to_string()
+        LocustModel::parse(text, Path::new("bad.toml"))
+            .unwrap_err()
+            .to_string()
     }
 
     #[test]
@@ -414,13 +472,22 @@ mod tests {
     fn errors_name_the_file_and_key() {
         let text = builtin_text();
         let e = error_for(&text.replace("value = 1.432e-03", "value = -1.0"));
-        assert!(e.contains("bad.toml") && e.contains("body.mass_kg.value"), "{e}");
+        assert!(
+            e.contains("bad.toml") && e.contains("body.mass_kg.value"),
+            "{e}"
+        );
 
         let e = error_for(&text.replace("\"1e-6 N m/rad\"", "\"1e-6 N/rad\""));
-        assert!(e.contains("table2.c_units[5]") && e.contains("M_alpha"), "{e}");
+        assert!(
+            e.contains("table2.c_units[5]") && e.contains("M_alpha"),
+            "{e}"
+        );
 
         let e = error_for(&text.replace("[3,     1.77, -0.57,", "[3,     1.77, -9.57,"));
-        assert!(e.contains("table2.rows[3][2]") && e.contains("phi_3 of X_ref"), "{e}");
+        assert!(
+            e.contains("table2.rows[3][2]") && e.contains("phi_3 of X_ref"),
+            "{e}"
+        );
 
         let e = error_for(&text.replace("[0,    -1.85,   nan,", "[0,    -1.85,   0.0,"));
         assert!(e.contains("table2.rows[0][2]"), "{e}");
@@ -432,7 +499,10 @@ mod tests {
         assert!(e.contains("N_r"), "{e}");
 
         let e = error_for(&text.replace("[5,     0.20,  2.26,", "[5,     0.20,"));
-        assert!(e.contains("table2.rows[5]") && e.contains("19 numbers"), "{e}");
+        assert!(
+            e.contains("table2.rows[5]") && e.contains("19 numbers"),
+            "{e}"
+        );
 
         let missing = LocustModel::load(Path::new("/nonexistent/model.toml")).unwrap_err();
         assert!(missing.to_string().contains("/nonexistent/model.toml"));

@@ -79,7 +79,10 @@ impl ForceModel {
     /// The zeroth harmonics only: the time-averaged forces of the NLTI
     /// model (§5.1).
     pub fn time_averaged(model: &LocustModel) -> Self {
-        Self { harmonics: 0, ..Self::periodic(model) }
+        Self {
+            harmonics: 0,
+            ..Self::periodic(model)
+        }
     }
 
     pub fn harmonics(&self) -> usize {
@@ -173,7 +176,10 @@ mod tests {
                 let v = forces.series_at(t);
                 for s in 0..9 {
                     let direct = direct_sum(&model, s, t);
-                    assert!((v[s] - direct).abs() < 1e-12 * direct.abs().max(1e-3), "{name} s{s} t{t}");
+                    assert!(
+                        (v[s] - direct).abs() < 1e-12 * direct.abs().max(1e-3),
+                        "{name} s{s} t{t}"
+                    );
                 }
             }
         }
@@ -195,7 +201,12 @@ mod tests {
         }
         let nlti = averaged.series_at(12.345);
         for s in 0..9 {
-            assert!((mean[s] - nlti[s]).abs() < 1e-12, "series {s}: {} vs {}", mean[s], nlti[s]);
+            assert!(
+                (mean[s] - nlti[s]).abs() < 1e-12,
+                "series {s}: {} vs {}",
+                mean[s],
+                nlti[s]
+            );
         }
     }
 

@@ -12,10 +12,12 @@ mod file;
 mod force;
 
 pub use envelope::Envelope;
-pub use eom::{BodyState, Dynamics, FlightModel, HeldForces, LinearModel, RigidBody, flow_angle_and_speed};
+pub use eom::{
+    BodyState, Dynamics, FlightModel, HeldForces, LinearModel, RigidBody, flow_angle_and_speed,
+};
 pub use equilibrium::{Equilibrium, EquilibriumError, equilibria, forward_flight};
 pub use file::{
     ExtraDerivatives, LocustModel, ModelFileError, Parameter, Provenance, SERIES_NAMES,
-    SeriesTable, load_builtin, builtin_model_path,
+    SeriesTable, builtin_model_path, load_builtin,
 };
 pub use force::{ForceModel, LongitudinalForces, MAX_HARMONICS, Series};

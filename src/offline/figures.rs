@@ -56,7 +56,14 @@ fn seed_locusts() -> Result<Vec<LocustModel>, SimError> {
 /// The most persistent release time of locust G's NLTP model within one
 /// wing beat, from equilibrium, in the free-flight envelope.
 pub fn most_persistent_t0(model: &LocustModel) -> Result<f64, SimError> {
-    let base = scenario(model, Dynamics::Nltp, [0.0; 4], 0.0, Envelope::free_flight(), "sweep".into());
+    let base = scenario(
+        model,
+        Dynamics::Nltp,
+        [0.0; 4],
+        0.0,
+        Envelope::free_flight(),
+        "sweep".into(),
+    );
     let sweep = sweep_t0(&base, T0_SWEEP_POINTS)?;
     Ok(most_persistent(&sweep).map_or(0.0, |p| p.t0))
 }
@@ -89,10 +96,19 @@ pub fn seed_figure(number: u32) -> Result<FigureSpec, SimError> {
             } else {
                 (Envelope::free_flight(), "free-flight")
             };
-            title = format!("Fig. {number}: NLTP from equilibrium, t0 = 0 and pi/omega, {which} envelope");
+            title = format!(
+                "Fig. {number}: NLTP from equilibrium, t0 = 0 and pi/omega, {which} envelope"
+            );
             for m in &locusts {
                 for (t0, tag) in [(0.0, "t0=0"), (0.5 * m.wingbeat_period(), "t0=T/2")] {
-                    scenarios.push(scenario(m, Dynamics::Nltp, [0.0; 4], t0, envelope, format!("{} NLTP {tag}", m.name)));
+                    scenarios.push(scenario(
+                        m,
+                        Dynamics::Nltp,
+                        [0.0; 4],
+                        t0,
+                        envelope,
+                        format!("{} NLTP {tag}", m.name),
+                    ));
                 }
             }
         }
@@ -116,7 +132,8 @@ pub fn seed_figure(number: u32) -> Result<FigureSpec, SimError> {
         }
         12 => {
             let t0 = most_persistent_t0(g)?;
-            title = "Fig. 12: locust G NLTP at the most persistent t0, u0 = u_e and u_e ± 0.01".to_string();
+            title = "Fig. 12: locust G NLTP at the most persistent t0, u0 = u_e and u_e ± 0.01"
+                .to_string();
             note = Some(format!(
                 "t0 = {t0:.5} s, the most persistent release phase at f = {} Hz (the seed's -0.003 s was tuned to its own f)",
                 g.wingbeat_frequency.value
@@ -134,5 +151,10 @@ pub fn seed_figure(number: u32) -> Result<FigureSpec, SimError> {
         }
         other => return Err(SimError::UnknownFigure(other)),
     }
-    Ok(FigureSpec { number, title, scenarios, note })
+    Ok(FigureSpec {
+        number,
+        title,
+        scenarios,
+        note,
+    })
 }

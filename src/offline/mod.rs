@@ -47,17 +47,24 @@ pub enum SimError {
     Model(#[from] ModelFileError),
     #[error(transparent)]
     Equilibrium(#[from] EquilibriumError),
-    #[error("there is no seed figure {0} to simulate; the simulation figures are 8, 9, 10, 11 and 12")]
+    #[error(
+        "there is no seed figure {0} to simulate; the simulation figures are 8, 9, 10, 11 and 12"
+    )]
     UnknownFigure(u32),
     #[error("{label}: {source}")]
     Integration { label: String, source: OdeError },
     #[error("{label}: the initial state is already outside the envelope")]
     StartsOutside { label: String },
     #[error("cannot write {path}: {source}")]
-    Write { path: String, source: std::io::Error },
+    Write {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
-/// NLTP, NLTI or LTI behind one [`OdeSystem`].
+/// NLTP, NLTI or LTI behind one [`OdeSystem`]. Built once per run, so
+/// the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum FlightSystem {
     Nonlinear(FlightModel),
     Linear(LinearModel),
@@ -96,7 +103,9 @@ pub fn simulate(scenario: &Scenario) -> Result<SimulationRun, SimError> {
     let envelope = scenario.envelope;
     let margin = move |_t: f64, y: &BodyState| envelope.map_or(1.0, |e| e.margin(y));
     if margin(scenario.t0, &y0) <= 0.0 {
-        return Err(SimError::StartsOutside { label: scenario.label.clone() });
+        return Err(SimError::StartsOutside {
+            label: scenario.label.clone(),
+        });
     }
     let trajectory = integrate(
         &system,
@@ -105,12 +114,23 @@ pub fn simulate(scenario: &Scenario) -> Result<SimulationRun, SimError> {
         scenario.t0 + scenario.duration,
         &scenario.integrator,
         scenario.output,
-        envelope.is_some().then_some(&margin as &dyn Fn(f64, &BodyState) -> f64),
+        envelope
+            .is_some()
+            .then_some(&margin as &dyn Fn(f64, &BodyState) -> f64),
     )
-    .map_err(|source| SimError::Integration { label: scenario.label.clone(), source })?;
+    .map_err(|source| SimError::Integration {
+        label: scenario.label.clone(),
+        source,
+    })?;
     let exit_after =
         (trajectory.stop == StopReason::Event).then(|| trajectory.final_time() - scenario.t0);
-    Ok(SimulationRun { label: scenario.label.clone(), t0: scenario.t0, equilibrium, trajectory, exit_after })
+    Ok(SimulationRun {
+        label: scenario.label.clone(),
+        t0: scenario.t0,
+        equilibrium,
+        trajectory,
+        exit_after,
+    })
 }
 
 /// Persistence against release phase: for `points` values of t0 spread
@@ -142,15 +162,24 @@ pub fn sweep_t0(base: &Scenario, points: usize) -> Result<Vec<SweepPoint>, SimEr
 
 /// The sweep point that stays inside longest.
 pub fn most_persistent(sweep: &[SweepPoint]) -> Option<SweepPoint> {
-    sweep.iter().copied().max_by(|a, b| a.time_inside.total_cmp(&b.time_inside))
+    sweep
+        .iter()
+        .copied()
+        .max_by(|a, b| a.time_inside.total_cmp(&b.time_inside))
 }
 
 /// Writes a run as CSV in SI units, one row per output time.
 pub fn write_csv(path: &Path, run: &SimulationRun) -> Result<(), SimError> {
-    let write_error = |source| SimError::Write { path: path.display().to_string(), source };
+    let write_error = |source| SimError::Write {
+        path: path.display().to_string(),
+        source,
+    };
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(write_error)?);
     let mut body = || -> std::io::Result<()> {
-        writeln!(out, "t_s,time_since_release_s,u_m_per_s,w_m_per_s,q_rad_per_s,theta_rad,alpha_rad,U_m_per_s")?;
+        writeln!(
+            out,
+            "t_s,time_since_release_s,u_m_per_s,w_m_per_s,q_rad_per_s,theta_rad,alpha_rad,U_m_per_s"
+        )?;
         for (t, y) in run.trajectory.times.iter().zip(&run.trajectory.states) {
             let (alpha, speed) = flow_angle_and_speed(y);
             writeln!(
