@@ -283,6 +283,62 @@ mod tests {
     }
 
     #[test]
+    fn rk4_on_held_forces_matches_the_adaptive_solution_at_fourth_order() {
+        use crate::ode::{AdaptiveOptions, Method, Output, integrate, rk4_step};
+        // The loop's system: the wrench measured at a sample, held.
+        let model = load_builtin("G").unwrap();
+        let flight = FlightModel::nltp(&model);
+        let x0 = forward_flight(&model).unwrap().state();
+        let held = HeldForces {
+            body: flight.body,
+            forces: flight.forces_at(0.0, &x0),
+        };
+        let horizon = 0.2;
+        let opts = AdaptiveOptions::new(Method::Extrapolation, 1e-13, 1e-15);
+        let exact = integrate(&held, 0.0, x0, horizon, &opts, Output::EndOnly, None)
+            .unwrap()
+            .final_state();
+        let error = |steps: usize| {
+            let mut y = x0;
+            let h = horizon / steps as f64;
+            for i in 0..steps {
+                rk4_step(&held, i as f64 * h, &mut y, h);
+            }
+            (0..4).map(|i| (y[i] - exact[i]).abs()).fold(0.0, f64::max)
+        };
+        // Steps long enough (5 and 2.5 ms) that truncation, not round-off,
+        // dominates the error.
+        let order = (error(40) / error(80)).log2();
+        assert!((order - 4.0).abs() < 0.3, "RK4 order {order}");
+    }
+
+    #[test]
+    fn pitch_rate_damping_damps_the_short_period() {
+        let model = load_builtin("G").unwrap();
+        let eq = forward_flight(&model).unwrap().state();
+        let short_period_decay = |m_q: f64| {
+            let mut m = model.clone();
+            m.extra.m_q = m_q;
+            let lti = LinearModel::about(&FlightModel::nlti(&m), eq);
+            lti.eigenvalues()
+                .into_iter()
+                .filter(|(_, im)| im.abs() > 1e-9)
+                .map(|(re, _)| re)
+                .fold(f64::NAN, f64::max)
+        };
+        // M_q adds M_q / I_yy to A[2][2]: the trace, the sum of the
+        // eigenvalues, moves by exactly that much.
+        let m_q = -1e-6;
+        let base = LinearModel::about(&FlightModel::nlti(&model), eq);
+        let mut damped_model = model.clone();
+        damped_model.extra.m_q = m_q;
+        let damped = LinearModel::about(&FlightModel::nlti(&damped_model), eq);
+        let trace = |l: &LinearModel| l.eigenvalues().iter().map(|(re, _)| re).sum::<f64>();
+        assert!((trace(&damped) - trace(&base) - m_q / model.pitch_inertia.value).abs() < 1e-9);
+        assert!(short_period_decay(m_q) < short_period_decay(0.0));
+    }
+
+    #[test]
     fn zero_forces_give_free_fall_and_kinematic_coupling() {
         let body = RigidBody {
             mass: 1e-3,
