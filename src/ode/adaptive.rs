@@ -290,9 +290,54 @@ fn locate_root(
     b
 }
 
+/// The derivative at the start and the first step to try, counting the
+/// evaluations both cost.
+pub(super) fn start<const N: usize, S: OdeSystem<N>>(
+    system: &S,
+    t0: f64,
+    y0: &[f64; N],
+    order: f64,
+    options: &AdaptiveOptions,
+    stats: &mut IntegrationStats,
+) -> ([f64; N], f64) {
+    let mut f0 = [0.0; N];
+    system.derivative(t0, y0, &mut f0);
+    stats.evaluations += 1;
+    let h = match options.initial_step {
+        Some(h) => h,
+        None => {
+            stats.evaluations += 1;
+            initial_step(system, t0, y0, &f0, order, options)
+        }
+    };
+    (f0, h.min(options.max_step))
+}
+
+/// Checks the step budget and step underflow, and stretches or trims the
+/// step to land exactly on `t_end`.
+pub(super) fn bounded_step(
+    t: f64,
+    h: f64,
+    t_end: f64,
+    options: &AdaptiveOptions,
+    stats: &IntegrationStats,
+) -> Result<f64, OdeError> {
+    if stats.accepted_steps + stats.rejected_steps >= options.max_steps {
+        return Err(OdeError::TooManySteps {
+            t,
+            steps: options.max_steps,
+        });
+    }
+    let h = if t + 1.01 * h >= t_end { t_end - t } else { h };
+    if h <= 16.0 * f64::EPSILON * t.abs().max(1e-3) {
+        return Err(OdeError::StepTooSmall { t, h });
+    }
+    Ok(h)
+}
+
 /// Hairer's starting step (Solving ODEs I, II.4): a step whose explicit
 /// Euler error estimate is about 1% of the tolerance.
-pub(super) fn initial_step<const N: usize, S: OdeSystem<N>>(
+fn initial_step<const N: usize, S: OdeSystem<N>>(
     system: &S,
     t0: f64,
     y0: &[f64; N],

@@ -2,7 +2,7 @@
 //! `ode45` that the seed used, with Hairer's PI step control and the
 //! 4th-order continuous extension for dense output and event location.
 
-use super::adaptive::{AdaptiveOptions, IntegrationStats, OdeError, Recorder, initial_step};
+use super::adaptive::{AdaptiveOptions, IntegrationStats, OdeError, Recorder, bounded_step, start};
 use super::{OdeSystem, combine, error_norm};
 
 const C2: f64 = 1.0 / 5.0;
@@ -151,32 +151,11 @@ pub(super) fn drive<const N: usize, S: OdeSystem<N>>(
     let tol = &options.tolerances;
     let mut t = t0;
     let mut y = y0;
-    let mut k1 = [0.0; N];
-    system.derivative(t, &y, &mut k1);
-    stats.evaluations += 1;
-    let mut h = match options.initial_step {
-        Some(h) => h,
-        None => {
-            stats.evaluations += 1;
-            initial_step(system, t, &y, &k1, 5.0, options)
-        }
-    }
-    .min(options.max_step);
+    let (mut k1, mut h) = start(system, t, &y, 5.0, options, &mut stats);
     let mut err_old: f64 = 1e-4;
     let mut last_rejected = false;
     while t < t_end {
-        if stats.accepted_steps + stats.rejected_steps >= options.max_steps {
-            return Err(OdeError::TooManySteps {
-                t,
-                steps: options.max_steps,
-            });
-        }
-        if t + 1.01 * h >= t_end {
-            h = t_end - t;
-        }
-        if h <= 16.0 * f64::EPSILON * t.abs().max(1e-3) {
-            return Err(OdeError::StepTooSmall { t, h });
-        }
+        h = bounded_step(t, h, t_end, options, &stats)?;
         let stages = attempt(system, t, &y, &k1, h);
         stats.evaluations += 6;
         let err = error_norm(&stages.error, &y, &stages.y_new, tol);

@@ -9,7 +9,7 @@
 //! step from the start of the accepted step, so event times and grid
 //! output carry the full accuracy of the method.
 
-use super::adaptive::{AdaptiveOptions, IntegrationStats, OdeError, Recorder, initial_step};
+use super::adaptive::{AdaptiveOptions, IntegrationStats, OdeError, Recorder, bounded_step, start};
 use super::{OdeSystem, error_norm};
 
 /// Largest number of tableau columns; column j (1-based) has order 2j.
@@ -146,32 +146,11 @@ pub(super) fn drive<const N: usize, S: OdeSystem<N>>(
     let mut k = ((0.6 * digits + 0.5).floor() as usize).clamp(2, MAX_COLUMNS - 2);
     let mut t = t0;
     let mut y = y0;
-    let mut f0 = [0.0; N];
-    system.derivative(t, &y, &mut f0);
-    stats.evaluations += 1;
-    let mut h = match options.initial_step {
-        Some(h) => h,
-        None => {
-            stats.evaluations += 1;
-            initial_step(system, t, &y, &f0, (2 * k + 1) as f64, options)
-        }
-    }
-    .min(options.max_step);
+    let (mut f0, mut h) = start(system, t, &y, (2 * k + 1) as f64, options, &mut stats);
     let mut tableau = Tableau::new();
     let mut last_rejected = false;
     while t < t_end {
-        if stats.accepted_steps + stats.rejected_steps >= options.max_steps {
-            return Err(OdeError::TooManySteps {
-                t,
-                steps: options.max_steps,
-            });
-        }
-        if t + 1.01 * h >= t_end {
-            h = t_end - t;
-        }
-        if h <= 16.0 * f64::EPSILON * t.abs().max(1e-3) {
-            return Err(OdeError::StepTooSmall { t, h });
-        }
+        h = bounded_step(t, h, t_end, options, &stats)?;
         let mut errors = [f64::INFINITY; MAX_COLUMNS];
         let mut accepted_column = None;
         for j in 0..=k {
