@@ -2,13 +2,20 @@
 //! balance and platform firmware.
 //!
 //! It is `no_std` and allocation-free so that the same crate compiles
-//! unchanged into microcontroller firmware. The message types, framing and
-//! CAN ID map arrive with the wire-protocol work; for now the crate only
-//! pins the protocol version both sides must agree on.
+//! unchanged into microcontroller firmware: every buffer is the caller's.
+//! Messages are serde types encoded with postcard; on serial links each
+//! message travels in a versioned, CRC-checked COBS frame ([`serial`]).
+//! The byte-level format is written down in `WIRE-FORMAT.md` and pinned by
+//! `test-vectors.txt`, so firmware in any language can be checked.
 #![no_std]
 #![forbid(unsafe_code)]
 
-/// Version of the wire protocol. Bumped on any incompatible change, and
-/// exchanged in the identity message so mismatched builds are caught at
-/// connection time rather than by garbled samples.
-pub const PROTOCOL_VERSION: u16 = 0;
+pub mod messages;
+pub mod serial;
+
+pub use messages::*;
+
+/// Version of the wire protocol: the first byte of every serial frame, and
+/// a field of the identity message. A frame of another version is
+/// rejected as such, not misread.
+pub const PROTOCOL_VERSION: u8 = 1;
