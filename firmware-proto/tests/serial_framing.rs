@@ -165,7 +165,7 @@ fn sample(sequence: u32) -> BalanceSample {
             c << 8,
             -(c * 65_537) % 8_388_608,
         ],
-        status: SampleStatus((sequence % 7 == 0) as u8),
+        status: SampleStatus(sequence.is_multiple_of(7) as u8),
     }
 }
 
