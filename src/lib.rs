@@ -9,6 +9,7 @@
 // Index loops over small fixed arrays read like the equations they code.
 #![allow(clippy::needless_range_loop)]
 
+pub mod balance;
 pub mod cli;
 pub mod model;
 pub mod ode;

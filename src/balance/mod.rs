@@ -1,0 +1,7 @@
+//! Everything between the balance's wire and the samples the loop uses:
+//! stream decoding with full loss accounting, and (next) the serial and
+//! CAN drivers and calibration.
+
+mod stream;
+
+pub use stream::{ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamStats};
