@@ -1,0 +1,139 @@
+//! The serial balance driver: a blocking port read in the caller's thread
+//! (the loop thread owns its input; no executor between the wire and the
+//! physics), decoded by [`SerialSampleDecoder`].
+
+use std::io::{ErrorKind, Read, Write};
+use std::time::{Duration, Instant};
+
+use firmware_proto::Message;
+use firmware_proto::serial::{MAX_FRAME_LEN, encode_frame};
+
+use super::stream::{ReceivedSample, SampleOrder, SerialSampleDecoder, StreamStats};
+
+#[derive(Debug, thiserror::Error)]
+pub enum BalanceError {
+    #[error("cannot open balance port {path}: {source}")]
+    Open {
+        path: String,
+        source: serialport::Error,
+    },
+    #[error("balance port {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("balance port {path} disconnected (the device went away)")]
+    Disconnected { path: String },
+}
+
+/// A source of balance samples, whatever the transport.
+pub trait BalanceSource {
+    /// Waits up to `timeout` for input and delivers every new sample it
+    /// completed; returns how many. `Ok(0)` means no sample in time.
+    fn poll(
+        &mut self,
+        timeout: Duration,
+        deliver: &mut dyn FnMut(ReceivedSample, SampleOrder),
+    ) -> Result<usize, BalanceError>;
+    fn stats(&self) -> &StreamStats;
+}
+
+pub struct SerialBalance {
+    path: String,
+    port: Box<dyn serialport::SerialPort>,
+    decoder: SerialSampleDecoder,
+    epoch: Instant,
+    buffer: Box<[u8; 4096]>,
+}
+
+impl SerialBalance {
+    /// Opens `path` (a tty or pty) at `baud`; `epoch` is the instant host
+    /// receive times count from.
+    pub fn open(path: &str, baud: u32, epoch: Instant) -> Result<Self, BalanceError> {
+        let port = serialport::new(path, baud)
+            .timeout(Duration::from_millis(10))
+            .open()
+            .map_err(|source| BalanceError::Open {
+                path: path.to_owned(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_owned(),
+            port,
+            decoder: SerialSampleDecoder::new(),
+            epoch,
+            buffer: Box::new([0; 4096]),
+        })
+    }
+
+    pub fn send(&mut self, message: &Message) -> Result<(), BalanceError> {
+        let mut frame = [0u8; MAX_FRAME_LEN];
+        // Host-built messages always fit; a failure is a protocol bug.
+        let len = encode_frame(message, &mut frame).map_err(|e| BalanceError::Io {
+            path: self.path.clone(),
+            source: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
+        })?;
+        self.port
+            .write_all(&frame[..len])
+            .map_err(|source| BalanceError::Io {
+                path: self.path.clone(),
+                source,
+            })
+    }
+}
+
+impl BalanceSource for SerialBalance {
+    fn poll(
+        &mut self,
+        timeout: Duration,
+        deliver: &mut dyn FnMut(ReceivedSample, SampleOrder),
+    ) -> Result<usize, BalanceError> {
+        let io = |path: &str, source| BalanceError::Io {
+            path: path.to_owned(),
+            source,
+        };
+        self.port
+            .set_timeout(timeout)
+            .map_err(|e| io(&self.path, e.into()))?;
+        let n = match self.port.read(&mut self.buffer[..]) {
+            Ok(0) => {
+                return Err(BalanceError::Disconnected {
+                    path: self.path.clone(),
+                });
+            }
+            Ok(n) => n,
+            Err(e) if e.kind() == ErrorKind::TimedOut || e.kind() == ErrorKind::WouldBlock => {
+                return Ok(0);
+            }
+            Err(e) if e.kind() == ErrorKind::Interrupted => return Ok(0),
+            // Hang-up (the port layer reports POLLHUP as a broken pipe), a
+            // pty whose other end closed (EIO), a USB device that vanished
+            // (ENXIO, ENODEV): the device is gone.
+            Err(e)
+                if e.kind() == ErrorKind::BrokenPipe
+                    || matches!(e.raw_os_error(), Some(5 | 6 | 19)) =>
+            {
+                return Err(BalanceError::Disconnected {
+                    path: self.path.clone(),
+                });
+            }
+            Err(e) => return Err(io(&self.path, e)),
+        };
+        let received_ns = self.epoch.elapsed().as_nanos() as u64;
+        let mut delivered = 0;
+        self.decoder.feed(
+            &self.buffer[..n],
+            received_ns,
+            |s, o| {
+                delivered += 1;
+                deliver(s, o)
+            },
+            |_| {},
+        );
+        Ok(delivered)
+    }
+
+    fn stats(&self) -> &StreamStats {
+        self.decoder.stats()
+    }
+}
