@@ -10,6 +10,7 @@
 #![no_std]
 #![forbid(unsafe_code)]
 
+pub mod can;
 pub mod messages;
 pub mod serial;
 
