@@ -1,10 +1,11 @@
-//! Everything between the balance's wire and the samples the loop uses:
-//! stream decoding with full loss accounting, and (next) the serial and
-//! CAN drivers and calibration.
+//! Everything between the balance's wire and the wrench the loop uses:
+//! stream decoding with full loss accounting, the serial driver, and the
+//! calibration from counts to body-axis forces.
 
+mod calibration;
 mod serial;
 mod stream;
 
+pub use calibration::{Calibration, SensorMount, Wrench, pitch_rotation};
 pub use serial::{BalanceError, BalanceSource, SerialBalance};
-
 pub use stream::{ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamStats};
