@@ -3,9 +3,14 @@
 //! calibration from counts to body-axis forces.
 
 mod calibration;
+mod can;
 mod serial;
 mod stream;
 
+pub use can::{CanBalance, CanLayout, CanSampleWriter, check_can_rate};
 pub use calibration::{Calibration, SensorMount, Wrench, pitch_rotation};
 pub use serial::{BalanceError, BalanceSource, SerialBalance};
-pub use stream::{ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamStats};
+pub use stream::{
+    ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamAccounting, StreamStats,
+    extend_sequence_24,
+};

@@ -39,6 +39,8 @@ pub struct StreamStats {
     pub late: u64,
     /// Decoded messages that were not samples (identity, replies).
     pub other_messages: u64,
+    /// CAN error frames (bus errors, error-passive, bus-off) received.
+    pub bus_errors: u64,
 }
 
 impl StreamStats {
@@ -99,15 +101,93 @@ impl SequenceTracker {
 /// Host delay above the stream's best is "late" past this, ns.
 const DEFAULT_LATE_THRESHOLD_NS: u64 = 2_000_000;
 
-/// The serial path's sans-I/O core: bytes in, classified samples out.
-pub struct SerialSampleDecoder {
-    frames: FrameDecoder,
+/// Per-sample accounting shared by every transport: sequence order, loss
+/// and lateness, into one [`StreamStats`].
+#[derive(Clone, Debug)]
+pub struct StreamAccounting {
     sequence: SequenceTracker,
-    stats: StreamStats,
+    pub stats: StreamStats,
     late_threshold_ns: u64,
     /// Smallest `host_receive − device_time` seen: the transport's
     /// best-case latency plus the clock offset.
     min_offset_ns: Option<i128>,
+}
+
+impl Default for StreamAccounting {
+    fn default() -> Self {
+        Self {
+            sequence: SequenceTracker::default(),
+            stats: StreamStats::default(),
+            late_threshold_ns: DEFAULT_LATE_THRESHOLD_NS,
+            min_offset_ns: None,
+        }
+    }
+}
+
+impl StreamAccounting {
+    /// Classifies and counts a decoded sample; delivers it if it is new.
+    pub fn sample(
+        &mut self,
+        sample: BalanceSample,
+        host_receive_ns: u64,
+        deliver: &mut impl FnMut(ReceivedSample, SampleOrder),
+    ) {
+        self.stats.frames += 1;
+        let order = self.sequence.observe(sample.sequence);
+        match order {
+            SampleOrder::Duplicate => self.stats.duplicates += 1,
+            SampleOrder::Stale => self.stats.stale += 1,
+            SampleOrder::AfterGap { missing } => {
+                self.stats.gaps += 1;
+                self.stats.missing_samples += u64::from(missing);
+            }
+            SampleOrder::First | SampleOrder::InOrder => {}
+        }
+        if order.is_new() {
+            self.count_lateness(&sample, host_receive_ns);
+            deliver(ReceivedSample { sample, host_receive_ns }, order);
+        }
+    }
+
+    /// Counts a rejected serial frame.
+    pub fn rejected(&mut self, error: FrameError) {
+        self.stats.resyncs += 1;
+        match error {
+            FrameError::Crc => self.stats.crc_failures += 1,
+            FrameError::Oversize | FrameError::Cobs | FrameError::TooShort => self.stats.framing_errors += 1,
+            FrameError::Version { .. } => self.stats.version_mismatches += 1,
+            FrameError::Payload => self.stats.payload_errors += 1,
+        }
+    }
+
+    /// The last sequence delivered, for transports that carry fewer bits.
+    pub fn last_sequence(&self) -> Option<u32> {
+        self.sequence.last
+    }
+
+    fn count_lateness(&mut self, sample: &BalanceSample, host_receive_ns: u64) {
+        let offset = i128::from(host_receive_ns) - i128::from(sample.device_time_us) * 1000;
+        let best = *self.min_offset_ns.get_or_insert(offset);
+        if offset < best {
+            self.min_offset_ns = Some(offset);
+        } else if offset - best > i128::from(self.late_threshold_ns) {
+            self.stats.late += 1;
+        }
+    }
+}
+
+/// Widens a 24-bit sequence to 32 bits: the value with those low bits
+/// closest ahead of (or at most 2^23 behind) the last one seen.
+pub fn extend_sequence_24(last: Option<u32>, low_24: u32) -> u32 {
+    let Some(last) = last else { return low_24 };
+    let ahead = low_24.wrapping_sub(last) & 0xff_ffff;
+    if ahead < 1 << 23 { last.wrapping_add(ahead) } else { last.wrapping_sub((1 << 24) - ahead) }
+}
+
+/// The serial path's sans-I/O core: bytes in, classified samples out.
+pub struct SerialSampleDecoder {
+    frames: FrameDecoder,
+    accounting: StreamAccounting,
 }
 
 impl Default for SerialSampleDecoder {
@@ -118,22 +198,16 @@ impl Default for SerialSampleDecoder {
 
 impl SerialSampleDecoder {
     pub fn new() -> Self {
-        Self {
-            frames: FrameDecoder::new(),
-            sequence: SequenceTracker::default(),
-            stats: StreamStats::default(),
-            late_threshold_ns: DEFAULT_LATE_THRESHOLD_NS,
-            min_offset_ns: None,
-        }
+        Self { frames: FrameDecoder::new(), accounting: StreamAccounting::default() }
     }
 
     pub fn with_late_threshold_ns(mut self, threshold: u64) -> Self {
-        self.late_threshold_ns = threshold;
+        self.accounting.late_threshold_ns = threshold;
         self
     }
 
     pub fn stats(&self) -> &StreamStats {
-        &self.stats
+        &self.accounting.stats
     }
 
     /// Feeds bytes read at `host_receive_ns`; calls `deliver` for every new
@@ -145,66 +219,20 @@ impl SerialSampleDecoder {
         mut deliver: impl FnMut(ReceivedSample, SampleOrder),
         mut other: impl FnMut(Message),
     ) {
-        self.stats.bytes += bytes.len() as u64;
+        self.accounting.stats.bytes += bytes.len() as u64;
         for &byte in bytes {
-            let Some(result) = self.frames.push(byte) else {
-                continue;
-            };
-            let message = match result {
-                Ok(m) => m,
-                Err(error) => {
-                    self.count_rejection(error);
-                    continue;
+            match self.frames.push(byte) {
+                None => {}
+                Some(Err(error)) => self.accounting.rejected(error),
+                Some(Ok(Message::BalanceSample(sample))) => {
+                    self.accounting.sample(sample, host_receive_ns, &mut deliver)
                 }
-            };
-            self.stats.frames += 1;
-            let Message::BalanceSample(sample) = message else {
-                self.stats.other_messages += 1;
-                other(message);
-                continue;
-            };
-            let order = self.sequence.observe(sample.sequence);
-            match order {
-                SampleOrder::Duplicate => self.stats.duplicates += 1,
-                SampleOrder::Stale => self.stats.stale += 1,
-                SampleOrder::AfterGap { missing } => {
-                    self.stats.gaps += 1;
-                    self.stats.missing_samples += u64::from(missing);
+                Some(Ok(message)) => {
+                    self.accounting.stats.frames += 1;
+                    self.accounting.stats.other_messages += 1;
+                    other(message);
                 }
-                SampleOrder::First | SampleOrder::InOrder => {}
             }
-            if order.is_new() {
-                self.count_lateness(&sample, host_receive_ns);
-                deliver(
-                    ReceivedSample {
-                        sample,
-                        host_receive_ns,
-                    },
-                    order,
-                );
-            }
-        }
-    }
-
-    fn count_rejection(&mut self, error: FrameError) {
-        self.stats.resyncs += 1;
-        match error {
-            FrameError::Crc => self.stats.crc_failures += 1,
-            FrameError::Oversize | FrameError::Cobs | FrameError::TooShort => {
-                self.stats.framing_errors += 1
-            }
-            FrameError::Version { .. } => self.stats.version_mismatches += 1,
-            FrameError::Payload => self.stats.payload_errors += 1,
-        }
-    }
-
-    fn count_lateness(&mut self, sample: &BalanceSample, host_receive_ns: u64) {
-        let offset = i128::from(host_receive_ns) - i128::from(sample.device_time_us) * 1000;
-        let best = *self.min_offset_ns.get_or_insert(offset);
-        if offset < best {
-            self.min_offset_ns = Some(offset);
-        } else if offset - best > i128::from(self.late_threshold_ns) {
-            self.stats.late += 1;
         }
     }
 }
@@ -225,6 +253,15 @@ mod tests {
         let mut buf = [0u8; MAX_FRAME_LEN];
         let n = encode_frame(&Message::BalanceSample(sample), &mut buf).unwrap();
         buf[..n].to_vec()
+    }
+
+    #[test]
+    fn sequences_widen_from_24_bits_across_the_wrap() {
+        assert_eq!(extend_sequence_24(None, 5), 5);
+        assert_eq!(extend_sequence_24(Some(0x00ff_fffe), 0x00ff_ffff), 0x00ff_ffff);
+        assert_eq!(extend_sequence_24(Some(0x00ff_ffff), 0x0000_0001), 0x0100_0001);
+        assert_eq!(extend_sequence_24(Some(0x0100_0001), 0x00ff_fff0), 0x00ff_fff0);
+        assert_eq!(extend_sequence_24(Some(u32::MAX), 0x0000_0000), 0);
     }
 
     #[test]
