@@ -11,6 +11,7 @@
 
 pub mod balance;
 pub mod cli;
+pub mod compensation;
 pub mod model;
 pub mod ode;
 pub mod offline;

@@ -30,7 +30,8 @@ fn percentile(sorted: &[u64], p: f64) -> u64 {
 fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, seconds: u32) {
     let total = rate_hz * seconds;
     let epoch = Instant::now();
-    let mut balance = CanBalance::open(INTERFACE, layout, timing, rate_hz, max_load, epoch).expect("open vcan0");
+    let mut balance =
+        CanBalance::open(INTERFACE, layout, timing, rate_hz, max_load, epoch).expect("open vcan0");
     let writer = CanSampleWriter::open(INTERFACE, layout).unwrap();
     let sender = std::thread::spawn(move || {
         let period_ns = 1_000_000_000 / u64::from(rate_hz);
@@ -51,8 +52,14 @@ fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, sec
             .poll(Duration::from_millis(100), &mut |s, _| {
                 let expected = sample(received);
                 assert_eq!(s.sample.sequence, received);
-                assert_eq!((s.sample.counts, s.sample.status), (expected.counts, expected.status));
-                latency_ns.push(s.host_receive_ns.saturating_sub(period_ns * u64::from(received)));
+                assert_eq!(
+                    (s.sample.counts, s.sample.status),
+                    (expected.counts, expected.status)
+                );
+                latency_ns.push(
+                    s.host_receive_ns
+                        .saturating_sub(period_ns * u64::from(received)),
+                );
                 received += 1;
             })
             .unwrap();
@@ -61,7 +68,15 @@ fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, sec
     let stats = *balance.stats();
     let elapsed = epoch.elapsed().as_secs_f64();
     assert_eq!(received, total, "{stats:?}");
-    assert_eq!((stats.gaps, stats.missing_samples, stats.framing_errors, balance.incomplete_samples()), (0, 0, 0, 0));
+    assert_eq!(
+        (
+            stats.gaps,
+            stats.missing_samples,
+            stats.framing_errors,
+            balance.incomplete_samples()
+        ),
+        (0, 0, 0, 0)
+    );
     latency_ns.sort_unstable();
     println!(
         "{layout:?} at {rate_hz} Hz for {seconds} s: {total} samples, 0 gaps, in {elapsed:.1} s; \
@@ -76,7 +91,10 @@ fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, sec
 #[test]
 #[ignore = "needs vcan0: run through tests/vcan/run.sh"]
 fn can_fd_carries_10_khz_for_10_s_without_gaps() {
-    let fd = BusTiming { nominal_bps: 1_000_000, data_bps: Some(8_000_000) };
+    let fd = BusTiming {
+        nominal_bps: 1_000_000,
+        data_bps: Some(8_000_000),
+    };
     stream(CanLayout::Fd, fd, 10_000, 0.9, 10);
 }
 
@@ -84,24 +102,49 @@ fn can_fd_carries_10_khz_for_10_s_without_gaps() {
 #[ignore = "needs vcan0: run through tests/vcan/run.sh"]
 fn classic_can_carries_its_highest_rate_for_10_s_without_gaps() {
     // 3 frames x 135 bits = 405 us a sample at 1 Mbit/s: at most 2469 Hz.
-    let classic = BusTiming { nominal_bps: 1_000_000, data_bps: None };
+    let classic = BusTiming {
+        nominal_bps: 1_000_000,
+        data_bps: None,
+    };
     stream(CanLayout::Classic, classic, 2469, 1.0, 10);
 }
 
 #[test]
 fn a_rate_the_bus_cannot_carry_is_refused_before_opening() {
-    let classic = BusTiming { nominal_bps: 1_000_000, data_bps: None };
-    let err = match CanBalance::open(INTERFACE, CanLayout::Classic, classic, 10_000, 1.0, Instant::now()) {
+    let classic = BusTiming {
+        nominal_bps: 1_000_000,
+        data_bps: None,
+    };
+    let err = match CanBalance::open(
+        INTERFACE,
+        CanLayout::Classic,
+        classic,
+        10_000,
+        1.0,
+        Instant::now(),
+    ) {
         Err(e) => e.to_string(),
         Ok(_) => panic!("10 kHz over classic CAN at 1 Mbit/s was accepted"),
     };
-    for part in ["10000 Hz", "3 frame(s) of 135 bits at 1000000 bit/s", "405.0 us", "405%", "2469 Hz"] {
+    for part in [
+        "10000 Hz",
+        "3 frame(s) of 135 bits at 1000000 bit/s",
+        "405.0 us",
+        "405%",
+        "2469 Hz",
+    ] {
         assert!(err.contains(part), "{err}\nmissing {part:?}");
     }
-    let fd = BusTiming { nominal_bps: 1_000_000, data_bps: Some(5_000_000) };
+    let fd = BusTiming {
+        nominal_bps: 1_000_000,
+        data_bps: Some(5_000_000),
+    };
     let err = match CanBalance::open(INTERFACE, CanLayout::Fd, fd, 10_000, 0.8, Instant::now()) {
         Err(e) => e.to_string(),
         Ok(_) => panic!("89% load accepted under an 80% limit"),
     };
-    assert!(err.contains("33 bits at 1000000 bit/s + 279 bits at 5000000 bit/s") && err.contains("89%"), "{err}");
+    assert!(
+        err.contains("33 bits at 1000000 bit/s + 279 bits at 5000000 bit/s") && err.contains("89%"),
+        "{err}"
+    );
 }

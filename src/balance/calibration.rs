@@ -18,23 +18,42 @@ pub struct Wrench {
 
 impl Wrench {
     pub fn zero() -> Self {
-        Self { force: Vector3::zeros(), moment: Vector3::zeros() }
+        Self {
+            force: Vector3::zeros(),
+            moment: Vector3::zeros(),
+        }
     }
     pub fn from_vector(v: &Vector6<f64>) -> Self {
-        Self { force: Vector3::new(v[0], v[1], v[2]), moment: Vector3::new(v[3], v[4], v[5]) }
+        Self {
+            force: Vector3::new(v[0], v[1], v[2]),
+            moment: Vector3::new(v[3], v[4], v[5]),
+        }
     }
     pub fn to_vector(self) -> Vector6<f64> {
-        Vector6::new(self.force.x, self.force.y, self.force.z, self.moment.x, self.moment.y, self.moment.z)
+        Vector6::new(
+            self.force.x,
+            self.force.y,
+            self.force.z,
+            self.moment.x,
+            self.moment.y,
+            self.moment.z,
+        )
     }
     pub fn is_finite(&self) -> bool {
-        self.force.iter().chain(self.moment.iter()).all(|v| v.is_finite())
+        self.force
+            .iter()
+            .chain(self.moment.iter())
+            .all(|v| v.is_finite())
     }
 }
 
 impl std::ops::Sub for Wrench {
     type Output = Wrench;
     fn sub(self, o: Wrench) -> Wrench {
-        Wrench { force: self.force - o.force, moment: self.moment - o.moment }
+        Wrench {
+            force: self.force - o.force,
+            moment: self.moment - o.moment,
+        }
     }
 }
 
@@ -49,7 +68,11 @@ pub struct Calibration {
 
 impl Calibration {
     pub fn new(counts_per_unit: [f64; 6], matrix: Matrix6<f64>) -> Self {
-        Self { counts_per_unit: Vector6::from(counts_per_unit), matrix, bias: Vector6::zeros() }
+        Self {
+            counts_per_unit: Vector6::from(counts_per_unit),
+            matrix,
+            bias: Vector6::zeros(),
+        }
     }
 
     /// The sensor-frame wrench, about the sensor origin, before the bias.
@@ -84,7 +107,9 @@ impl Calibration {
     /// simulated sensors and tests. `None` if the matrix is singular.
     pub fn counts_for(&self, wrench: &Wrench) -> Option<[i32; 6]> {
         let scaled = self.matrix.try_inverse()? * (wrench.to_vector() + self.bias);
-        Some(std::array::from_fn(|i| (scaled[i] * self.counts_per_unit[i]).round() as i32))
+        Some(std::array::from_fn(|i| {
+            (scaled[i] * self.counts_per_unit[i]).round() as i32
+        }))
     }
 }
 
@@ -101,14 +126,20 @@ impl SensorMount {
     /// Body axes pitched by `angle` (rad, nose up) from the sensor axes
     /// about the common y axis, with the centre of mass at `centre_of_mass`.
     pub fn pitched(angle: f64, centre_of_mass: Vector3<f64>) -> Self {
-        Self { sensor_to_body: pitch_rotation(angle).transpose(), centre_of_mass }
+        Self {
+            sensor_to_body: pitch_rotation(angle).transpose(),
+            centre_of_mass,
+        }
     }
 
     /// The wrench about the centre of mass in body axes:
     /// `F_b = R F_s`, `M_b = R (M_s − r × F_s)`.
     pub fn to_body(&self, sensor: &Wrench) -> Wrench {
         let moment_at_com = sensor.moment - self.centre_of_mass.cross(&sensor.force);
-        Wrench { force: self.sensor_to_body * sensor.force, moment: self.sensor_to_body * moment_at_com }
+        Wrench {
+            force: self.sensor_to_body * sensor.force,
+            moment: self.sensor_to_body * moment_at_com,
+        }
     }
 }
 
@@ -125,32 +156,56 @@ mod tests {
 
     fn coupled_matrix() -> Matrix6<f64> {
         // A realistic, well-conditioned cross-coupled calibration.
-        Matrix6::from_fn(|i, j| if i == j { 1.0 + 0.01 * i as f64 } else { 0.003 * (i as f64 - j as f64) })
+        Matrix6::from_fn(|i, j| {
+            if i == j {
+                1.0 + 0.01 * i as f64
+            } else {
+                0.003 * (i as f64 - j as f64)
+            }
+        })
     }
 
     #[test]
     fn a_known_wrench_survives_counts_calibration_and_transform() {
-        let mut calibration = Calibration::new([2.0e6, 2.0e6, 2.0e6, 4.0e8, 4.0e8, 4.0e8], coupled_matrix());
+        let mut calibration =
+            Calibration::new([2.0e6, 2.0e6, 2.0e6, 4.0e8, 4.0e8, 4.0e8], coupled_matrix());
         calibration.bias = Vector6::new(1e-3, -2e-3, 5e-4, 1e-6, -3e-6, 2e-6);
         // The insect's wrench at its centre of mass, in body axes.
-        let body = Wrench { force: Vector3::new(5e-3, 1e-4, -14e-3), moment: Vector3::new(2e-7, -150e-6, 1e-7) };
+        let body = Wrench {
+            force: Vector3::new(5e-3, 1e-4, -14e-3),
+            moment: Vector3::new(2e-7, -150e-6, 1e-7),
+        };
         let mount = SensorMount::pitched(7f64.to_radians(), Vector3::new(0.012, 0.0, -0.004));
         // Build the sensor-frame wrench independently: rotate to the sensor
         // frame, then move the moment from the centre of mass to the origin.
         let r_body_to_sensor = pitch_rotation(7f64.to_radians());
         let force_s = r_body_to_sensor * body.force;
-        let sensor = Wrench { force: force_s, moment: r_body_to_sensor * body.moment + mount.centre_of_mass.cross(&force_s) };
+        let sensor = Wrench {
+            force: force_s,
+            moment: r_body_to_sensor * body.moment + mount.centre_of_mass.cross(&force_s),
+        };
         let counts = calibration.counts_for(&sensor).unwrap();
         let recovered = mount.to_body(&calibration.wrench(&counts));
         // One count of quantisation: 5e-7 N and 2.5e-9 N m per channel.
-        assert!((recovered.force - body.force).norm() < 2e-6, "{:?}", recovered.force - body.force);
-        assert!((recovered.moment - body.moment).norm() < 2e-8, "{:?}", recovered.moment - body.moment);
+        assert!(
+            (recovered.force - body.force).norm() < 2e-6,
+            "{:?}",
+            recovered.force - body.force
+        );
+        assert!(
+            (recovered.moment - body.moment).norm() < 2e-8,
+            "{:?}",
+            recovered.moment - body.moment
+        );
     }
 
     #[test]
     fn tare_removes_the_mean_load() {
         let mut calibration = Calibration::new([1e6; 6], Matrix6::identity());
-        let loaded = [[1000, -2000, 3000, 0, 10, -10], [1002, -1998, 3002, 2, 12, -8]];
+        let loaded = [
+            [1000, -2000, 3000, 0, 10, -10],
+            [1002, -1998, 3002, 2, 12, -8],
+        ];
         assert!(calibration.tare(loaded.iter()));
         let w = calibration.wrench(&[1001, -1999, 3001, 1, 11, -9]);
         assert!(w.force.norm() < 1e-9 && w.moment.norm() < 1e-6);

@@ -9,13 +9,18 @@
 use std::time::{Duration, Instant};
 
 use firmware_proto::can::{
-    BusTiming, ClassicReassembler, FD_SAMPLE_LEN, RateTooHigh, check_sample_rate, decode_fd_sample, id,
+    BusTiming, ClassicReassembler, FD_SAMPLE_LEN, RateTooHigh, check_sample_rate, decode_fd_sample,
+    id,
 };
 use firmware_proto::{BalanceSample, Message};
-use socketcan::{CanAnyFrame, CanFdSocket, CanFilter, EmbeddedFrame, Frame, ShouldRetry, Socket, SocketOptions};
+use socketcan::{
+    CanAnyFrame, CanFdSocket, CanFilter, EmbeddedFrame, Frame, ShouldRetry, Socket, SocketOptions,
+};
 
 use super::serial::{BalanceError, BalanceSource};
-use super::stream::{ReceivedSample, SampleOrder, StreamAccounting, StreamStats, extend_sequence_24};
+use super::stream::{
+    ReceivedSample, SampleOrder, StreamAccounting, StreamStats, extend_sequence_24,
+};
 
 /// Which frame layout the balance uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -32,7 +37,10 @@ pub fn check_can_rate(timing: BusTiming, rate_hz: u32, max_load: f64) -> Result<
 fn describe_refusal(timing: BusTiming, e: &RateTooHigh) -> String {
     let c = e.cost;
     let per_frame = match timing.data_bps {
-        None => format!("{} bits at {} bit/s", c.nominal_bits_per_frame, timing.nominal_bps),
+        None => format!(
+            "{} bits at {} bit/s",
+            c.nominal_bits_per_frame, timing.nominal_bps
+        ),
         Some(data) => format!(
             "{} bits at {} bit/s + {} bits at {} bit/s",
             c.nominal_bits_per_frame, timing.nominal_bps, c.data_bits_per_frame, data
@@ -73,16 +81,23 @@ impl CanBalance {
         max_load: f64,
         epoch: Instant,
     ) -> Result<Self, BalanceError> {
-        let io = |source| BalanceError::Io { path: interface.to_owned(), source };
+        let io = |source| BalanceError::Io {
+            path: interface.to_owned(),
+            source,
+        };
         let wants_fd = layout == CanLayout::Fd;
         if wants_fd != timing.data_bps.is_some() {
             return Err(io(std::io::Error::other(
                 "the CAN FD layout needs a data-phase bit rate, and the classic layout must not have one",
             )));
         }
-        check_can_rate(timing, sample_rate_hz, max_load).map_err(|m| io(std::io::Error::other(m)))?;
+        check_can_rate(timing, sample_rate_hz, max_load)
+            .map_err(|m| io(std::io::Error::other(m)))?;
         let socket = CanFdSocket::open(interface).map_err(io)?;
-        let filters: Vec<CanFilter> = id::FROM_BALANCE.iter().map(|i| CanFilter::new(u32::from(*i), 0x7ff)).collect();
+        let filters: Vec<CanFilter> = id::FROM_BALANCE
+            .iter()
+            .map(|i| CanFilter::new(u32::from(*i), 0x7ff))
+            .collect();
         socket.set_filters(&filters).map_err(io)?;
         socket.set_error_filter_accept_all().map_err(io)?;
         Ok(Self {
@@ -111,7 +126,9 @@ impl CanBalance {
         };
         match (frame, self.layout) {
             (CanAnyFrame::Error(_), _) => self.accounting.stats.bus_errors += 1,
-            (CanAnyFrame::Fd(f), CanLayout::Fd) if !f.is_extended() && f.raw_id() == u32::from(id::BALANCE_SAMPLE) => {
+            (CanAnyFrame::Fd(f), CanLayout::Fd)
+                if !f.is_extended() && f.raw_id() == u32::from(id::BALANCE_SAMPLE) =>
+            {
                 match decode_fd_sample(f.data(), self.sample_rate_hz) {
                     Ok(sample) => self.accounting.sample(sample, received_ns, &mut deliver),
                     Err(_) => self.count_bad_frame(),
@@ -119,16 +136,21 @@ impl CanBalance {
             }
             (CanAnyFrame::Normal(f), CanLayout::Classic)
                 if !f.is_extended()
-                    && (u32::from(id::BALANCE_SAMPLE)..=u32::from(id::BALANCE_SAMPLE_PART_2)).contains(&f.raw_id()) =>
+                    && (u32::from(id::BALANCE_SAMPLE)..=u32::from(id::BALANCE_SAMPLE_PART_2))
+                        .contains(&f.raw_id()) =>
             {
                 let part = (f.raw_id() - u32::from(id::BALANCE_SAMPLE)) as u8;
                 match self.reassembler.push(part, f.data()) {
                     None => {}
                     Some(Ok(classic)) => {
-                        let sequence = extend_sequence_24(self.accounting.last_sequence(), classic.sequence_24);
+                        let sequence = extend_sequence_24(
+                            self.accounting.last_sequence(),
+                            classic.sequence_24,
+                        );
                         let sample = BalanceSample {
                             sequence,
-                            device_time_us: u64::from(sequence) * 1_000_000 / u64::from(self.sample_rate_hz.max(1)),
+                            device_time_us: u64::from(sequence) * 1_000_000
+                                / u64::from(self.sample_rate_hz.max(1)),
                             counts: classic.counts,
                             status: classic.status,
                         };
@@ -157,7 +179,11 @@ impl CanBalance {
 }
 
 impl BalanceSource for CanBalance {
-    fn poll(&mut self, timeout: Duration, deliver: &mut dyn FnMut(ReceivedSample, SampleOrder)) -> Result<usize, BalanceError> {
+    fn poll(
+        &mut self,
+        timeout: Duration,
+        deliver: &mut dyn FnMut(ReceivedSample, SampleOrder),
+    ) -> Result<usize, BalanceError> {
         let mut delivered = 0;
         let mut count = |s: ReceivedSample, o: SampleOrder| {
             delivered += 1;
@@ -168,20 +194,33 @@ impl BalanceSource for CanBalance {
             Ok(frame) => frame,
             Err(e) if e.should_retry() => return Ok(0),
             Err(e) if e.raw_os_error() == Some(19) || e.raw_os_error() == Some(6) => {
-                return Err(BalanceError::Disconnected { path: self.interface.clone() });
+                return Err(BalanceError::Disconnected {
+                    path: self.interface.clone(),
+                });
             }
-            Err(source) => return Err(BalanceError::Io { path: self.interface.clone(), source }),
+            Err(source) => {
+                return Err(BalanceError::Io {
+                    path: self.interface.clone(),
+                    source,
+                });
+            }
         };
         self.handle(first, &mut count);
         self.socket
             .set_nonblocking(true)
-            .map_err(|source| BalanceError::Io { path: self.interface.clone(), source })?;
+            .map_err(|source| BalanceError::Io {
+                path: self.interface.clone(),
+                source,
+            })?;
         while let Ok(frame) = self.socket.read_frame() {
             self.handle(frame, &mut count);
         }
         self.socket
             .set_nonblocking(false)
-            .map_err(|source| BalanceError::Io { path: self.interface.clone(), source })?;
+            .map_err(|source| BalanceError::Io {
+                path: self.interface.clone(),
+                source,
+            })?;
         Ok(delivered)
     }
 
@@ -199,24 +238,36 @@ pub struct CanSampleWriter {
 
 impl CanSampleWriter {
     pub fn open(interface: &str, layout: CanLayout) -> std::io::Result<Self> {
-        Ok(Self { socket: CanFdSocket::open(interface)?, layout })
+        Ok(Self {
+            socket: CanFdSocket::open(interface)?,
+            layout,
+        })
     }
 
     pub fn send(&self, sample: &BalanceSample) -> std::io::Result<()> {
         let invalid = |e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{e:?}"));
-        let standard = |raw: u16| socketcan::StandardId::new(raw).expect("IDs in the map are 11-bit");
+        let standard =
+            |raw: u16| socketcan::StandardId::new(raw).expect("IDs in the map are 11-bit");
         match self.layout {
             CanLayout::Fd => {
-                let data: [u8; FD_SAMPLE_LEN] = firmware_proto::can::encode_fd_sample(sample).map_err(invalid)?;
+                let data: [u8; FD_SAMPLE_LEN] =
+                    firmware_proto::can::encode_fd_sample(sample).map_err(invalid)?;
                 let mut frame = socketcan::CanFdFrame::new(standard(id::BALANCE_SAMPLE), &data)
                     .ok_or_else(|| std::io::Error::other("CAN FD frame construction"))?;
                 frame.set_brs(true);
                 self.socket.write_frame_insist(&frame)
             }
             CanLayout::Classic => {
-                for (part, data) in firmware_proto::can::encode_classic_sample(sample).map_err(invalid)?.iter().enumerate() {
-                    let frame = socketcan::CanDataFrame::new(standard(id::BALANCE_SAMPLE + part as u16), data)
-                        .ok_or_else(|| std::io::Error::other("CAN frame construction"))?;
+                for (part, data) in firmware_proto::can::encode_classic_sample(sample)
+                    .map_err(invalid)?
+                    .iter()
+                    .enumerate()
+                {
+                    let frame = socketcan::CanDataFrame::new(
+                        standard(id::BALANCE_SAMPLE + part as u16),
+                        data,
+                    )
+                    .ok_or_else(|| std::io::Error::other("CAN frame construction"))?;
                     self.socket.write_frame_insist(&frame)?;
                 }
                 Ok(())

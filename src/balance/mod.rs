@@ -7,10 +7,10 @@ mod can;
 mod serial;
 mod stream;
 
-pub use can::{CanBalance, CanLayout, CanSampleWriter, check_can_rate};
 pub use calibration::{Calibration, SensorMount, Wrench, pitch_rotation};
+pub use can::{CanBalance, CanLayout, CanSampleWriter, check_can_rate};
 pub use serial::{BalanceError, BalanceSource, SerialBalance};
 pub use stream::{
-    ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamAccounting, StreamStats,
-    extend_sequence_24,
+    ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamAccounting,
+    StreamStats, extend_sequence_24,
 };

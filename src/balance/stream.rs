@@ -145,7 +145,13 @@ impl StreamAccounting {
         }
         if order.is_new() {
             self.count_lateness(&sample, host_receive_ns);
-            deliver(ReceivedSample { sample, host_receive_ns }, order);
+            deliver(
+                ReceivedSample {
+                    sample,
+                    host_receive_ns,
+                },
+                order,
+            );
         }
     }
 
@@ -154,7 +160,9 @@ impl StreamAccounting {
         self.stats.resyncs += 1;
         match error {
             FrameError::Crc => self.stats.crc_failures += 1,
-            FrameError::Oversize | FrameError::Cobs | FrameError::TooShort => self.stats.framing_errors += 1,
+            FrameError::Oversize | FrameError::Cobs | FrameError::TooShort => {
+                self.stats.framing_errors += 1
+            }
             FrameError::Version { .. } => self.stats.version_mismatches += 1,
             FrameError::Payload => self.stats.payload_errors += 1,
         }
@@ -181,7 +189,11 @@ impl StreamAccounting {
 pub fn extend_sequence_24(last: Option<u32>, low_24: u32) -> u32 {
     let Some(last) = last else { return low_24 };
     let ahead = low_24.wrapping_sub(last) & 0xff_ffff;
-    if ahead < 1 << 23 { last.wrapping_add(ahead) } else { last.wrapping_sub((1 << 24) - ahead) }
+    if ahead < 1 << 23 {
+        last.wrapping_add(ahead)
+    } else {
+        last.wrapping_sub((1 << 24) - ahead)
+    }
 }
 
 /// The serial path's sans-I/O core: bytes in, classified samples out.
@@ -198,7 +210,10 @@ impl Default for SerialSampleDecoder {
 
 impl SerialSampleDecoder {
     pub fn new() -> Self {
-        Self { frames: FrameDecoder::new(), accounting: StreamAccounting::default() }
+        Self {
+            frames: FrameDecoder::new(),
+            accounting: StreamAccounting::default(),
+        }
     }
 
     pub fn with_late_threshold_ns(mut self, threshold: u64) -> Self {
@@ -225,7 +240,8 @@ impl SerialSampleDecoder {
                 None => {}
                 Some(Err(error)) => self.accounting.rejected(error),
                 Some(Ok(Message::BalanceSample(sample))) => {
-                    self.accounting.sample(sample, host_receive_ns, &mut deliver)
+                    self.accounting
+                        .sample(sample, host_receive_ns, &mut deliver)
                 }
                 Some(Ok(message)) => {
                     self.accounting.stats.frames += 1;
@@ -258,9 +274,18 @@ mod tests {
     #[test]
     fn sequences_widen_from_24_bits_across_the_wrap() {
         assert_eq!(extend_sequence_24(None, 5), 5);
-        assert_eq!(extend_sequence_24(Some(0x00ff_fffe), 0x00ff_ffff), 0x00ff_ffff);
-        assert_eq!(extend_sequence_24(Some(0x00ff_ffff), 0x0000_0001), 0x0100_0001);
-        assert_eq!(extend_sequence_24(Some(0x0100_0001), 0x00ff_fff0), 0x00ff_fff0);
+        assert_eq!(
+            extend_sequence_24(Some(0x00ff_fffe), 0x00ff_ffff),
+            0x00ff_ffff
+        );
+        assert_eq!(
+            extend_sequence_24(Some(0x00ff_ffff), 0x0000_0001),
+            0x0100_0001
+        );
+        assert_eq!(
+            extend_sequence_24(Some(0x0100_0001), 0x00ff_fff0),
+            0x00ff_fff0
+        );
         assert_eq!(extend_sequence_24(Some(u32::MAX), 0x0000_0000), 0);
     }
 

@@ -1,0 +1,400 @@
+//! Payload compensation: what the balance feels that is not the insect's
+//! own force.
+//!
+//! The balance carries the insect and its adapter (the payload). As the
+//! stage pitches and translates, the payload's weight turns in the sensor
+//! frame and its inertia loads the sensor. Both are predicted from the
+//! platform's kinematics and a payload model identified beforehand with
+//! the insect not flying, then subtracted. What remains is the
+//! aerodynamic wrench, which the sensor mount moves to the body axes.
+//!
+//! The payload is taken as bilaterally symmetric (products of inertia
+//! with y vanish), so a pitch-only motion loads it through `m`, its
+//! centre of mass and `I_yy` alone.
+
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+
+use crate::balance::{Wrench, pitch_rotation};
+
+/// The stage's motion at one sample, in SI.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PlatformKinematics {
+    /// Stage pitch, rad, nose up.
+    pub pitch: f64,
+    pub pitch_rate: f64,
+    pub pitch_acceleration: f64,
+    /// Acceleration of the sensor origin in the world frame (x forward,
+    /// z down), m/s², from the surge and heave stages.
+    pub linear_acceleration: Vector3<f64>,
+}
+
+/// Insect plus adapter, as the balance carries them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PayloadModel {
+    pub mass: f64,
+    /// Centre of mass in the sensor frame, m.
+    pub centre_of_mass: Vector3<f64>,
+    /// Pitching inertia about the centre of mass, kg m².
+    pub pitch_inertia: f64,
+    pub gravity: f64,
+}
+
+impl PayloadModel {
+    /// The wrench the payload exerts on the sensor, about the sensor
+    /// origin in the sensor frame: `F = m R^T (g − a_cm)`,
+    /// `M = c × F − I_yy θ̈ ŷ`.
+    pub fn sensor_load(&self, k: &PlatformKinematics) -> Wrench {
+        let sensor_to_world = pitch_rotation(k.pitch);
+        let omega = Vector3::new(0.0, k.pitch_rate, 0.0);
+        let alpha = Vector3::new(0.0, k.pitch_acceleration, 0.0);
+        let c = self.centre_of_mass;
+        let relative = alpha.cross(&c) + omega.cross(&omega.cross(&c));
+        let a_cm_world = k.linear_acceleration + sensor_to_world * relative;
+        let gravity_world = Vector3::new(0.0, 0.0, self.gravity);
+        let force = self.mass * (sensor_to_world.transpose() * (gravity_world - a_cm_world));
+        let moment = c.cross(&force) - self.pitch_inertia * alpha;
+        Wrench { force, moment }
+    }
+
+    /// The measured sensor wrench less the payload's load: the insect's
+    /// aerodynamic wrench about the sensor origin, in the sensor frame.
+    pub fn compensate(&self, measured: &Wrench, k: &PlatformKinematics) -> Wrench {
+        *measured - self.sensor_load(k)
+    }
+}
+
+/// One static hold: stage pitch and the mean raw sensor wrench (before
+/// any bias), the insect not flying.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StaticHold {
+    pub pitch: f64,
+    pub wrench: Wrench,
+}
+
+/// What the static fit finds: the payload and the sensor bias together.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PayloadFit {
+    pub mass: f64,
+    pub centre_of_mass: Vector3<f64>,
+    /// The sensor's zero: subtract it from raw wrenches.
+    pub bias: Wrench,
+    /// RMS of the fit residuals: force (N) and moment (N m).
+    pub rms_force_residual: f64,
+    pub rms_moment_residual: f64,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PayloadFitError {
+    #[error(
+        "payload identification needs static holds at 3 or more distinct pitch angles, got {0}"
+    )]
+    TooFewAngles(usize),
+    #[error("payload identification is ill-conditioned (pitch angles too close together)")]
+    IllConditioned,
+    #[error(
+        "payload identification gave a non-positive mass ({0} kg): check the holds and the sign of gravity"
+    )]
+    NonPositiveMass(f64),
+}
+
+/// Least-squares mass, centre of mass and bias from static holds.
+///
+/// With `p = m c` the model is linear: `F_i = m g_s(θ_i) + b_F` and
+/// `M_i = p × g_s(θ_i) + b_M`, ten unknowns, six equations a hold.
+/// Gravity stays in the sensor's x–z plane, which still separates every
+/// unknown once three distinct angles are held.
+pub fn identify_payload(holds: &[StaticHold], gravity: f64) -> Result<PayloadFit, PayloadFitError> {
+    let mut angles: Vec<f64> = holds.iter().map(|h| h.pitch).collect();
+    angles.sort_by(f64::total_cmp);
+    angles.dedup_by(|a, b| (*a - *b).abs() < 1e-3);
+    if angles.len() < 3 {
+        return Err(PayloadFitError::TooFewAngles(angles.len()));
+    }
+    let rows = 6 * holds.len();
+    let mut a = DMatrix::<f64>::zeros(rows, 10);
+    let mut b = DVector::<f64>::zeros(rows);
+    for (i, hold) in holds.iter().enumerate() {
+        let g = pitch_rotation(hold.pitch).transpose() * Vector3::new(0.0, 0.0, gravity);
+        // p × g = -[g]× p
+        let cross_g: Matrix3<f64> = -g.cross_matrix();
+        for r in 0..3 {
+            a[(6 * i + r, 0)] = g[r];
+            a[(6 * i + r, 4 + r)] = 1.0;
+            b[6 * i + r] = hold.wrench.force[r];
+            for c in 0..3 {
+                a[(6 * i + 3 + r, 1 + c)] = cross_g[(r, c)];
+            }
+            a[(6 * i + 3 + r, 7 + r)] = 1.0;
+            b[6 * i + 3 + r] = hold.wrench.moment[r];
+        }
+    }
+    let svd = a.clone().svd(true, true);
+    let smallest = svd
+        .singular_values
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
+    let largest = svd.singular_values.iter().copied().fold(0.0, f64::max);
+    if smallest <= largest * 1e-10 {
+        return Err(PayloadFitError::IllConditioned);
+    }
+    let x = svd
+        .solve(&b, 0.0)
+        .map_err(|_| PayloadFitError::IllConditioned)?;
+    let mass = x[0];
+    if mass.is_nan() || mass <= 0.0 {
+        return Err(PayloadFitError::NonPositiveMass(mass));
+    }
+    let residual = &a * &x - &b;
+    let (mut force_sq, mut moment_sq) = (0.0, 0.0);
+    for i in 0..holds.len() {
+        for r in 0..3 {
+            force_sq += residual[6 * i + r].powi(2);
+            moment_sq += residual[6 * i + 3 + r].powi(2);
+        }
+    }
+    let n = holds.len() as f64;
+    Ok(PayloadFit {
+        mass,
+        centre_of_mass: Vector3::new(x[1], x[2], x[3]) / mass,
+        bias: Wrench {
+            force: Vector3::new(x[4], x[5], x[6]),
+            moment: Vector3::new(x[7], x[8], x[9]),
+        },
+        rms_force_residual: (force_sq / n).sqrt(),
+        rms_moment_residual: (moment_sq / n).sqrt(),
+    })
+}
+
+/// Least-squares `I_yy` from a pitching motion (insect not flying), given
+/// the static fit: the pitching-moment residual is `−I_yy θ̈`.
+pub fn identify_pitch_inertia(
+    fit: &PayloadFit,
+    gravity: f64,
+    samples: &[(PlatformKinematics, Wrench)],
+) -> Option<f64> {
+    let static_model = PayloadModel {
+        mass: fit.mass,
+        centre_of_mass: fit.centre_of_mass,
+        pitch_inertia: 0.0,
+        gravity,
+    };
+    let (mut num, mut den) = (0.0, 0.0);
+    for (k, raw) in samples {
+        let residual = (*raw - fit.bias).moment.y - static_model.sensor_load(k).moment.y;
+        num += -residual * k.pitch_acceleration;
+        den += k.pitch_acceleration * k.pitch_acceleration;
+    }
+    (den > 0.0).then(|| num / den)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::balance::Calibration;
+    use nalgebra::{Matrix6, Vector6};
+
+    const G: f64 = 9.8066;
+
+    /// The truth, computed a second way: Newton–Euler in the world frame,
+    /// with the sensor's reaction rotated into the sensor frame at the end.
+    fn newton_euler_sensor_wrench(
+        m: f64,
+        c_sensor: Vector3<f64>,
+        i_yy: f64,
+        k: &PlatformKinematics,
+    ) -> Wrench {
+        let (s, co) = k.pitch.sin_cos();
+        // World-frame CoM offset, its velocity and acceleration from
+        // differentiating r(θ) = R(θ) c twice along θ(t).
+        let r = Vector3::new(
+            co * c_sensor.x + s * c_sensor.z,
+            c_sensor.y,
+            -s * c_sensor.x + co * c_sensor.z,
+        );
+        let dr_dtheta = Vector3::new(
+            -s * c_sensor.x + co * c_sensor.z,
+            0.0,
+            -co * c_sensor.x - s * c_sensor.z,
+        );
+        let d2r_dtheta2 = -Vector3::new(r.x, 0.0, r.z);
+        let a_cm = k.linear_acceleration
+            + dr_dtheta * k.pitch_acceleration
+            + d2r_dtheta2 * k.pitch_rate.powi(2);
+        // The sensor pushes the payload with F_sp: m a = F_sp + m g.
+        let f_sp_world = m * a_cm - m * Vector3::new(0.0, 0.0, G);
+        // About the CoM: I θ̈ = M_sp + (o − cm) × F_sp, all about y.
+        let m_sp_world_y = i_yy * k.pitch_acceleration + r.cross(&f_sp_world).y;
+        // The balance reads the reaction, expressed in its own frame.
+        let to_sensor = pitch_rotation(k.pitch).transpose();
+        let moment_world = {
+            // The full moment vector about the sensor origin: r × F_sp
+            // components off y, plus the inertial couple on y.
+            let mut v = r.cross(&f_sp_world);
+            v.y = m_sp_world_y;
+            v
+        };
+        Wrench {
+            force: -(to_sensor * f_sp_world),
+            moment: -(to_sensor * moment_world),
+        }
+    }
+
+    fn payload() -> (f64, Vector3<f64>, f64) {
+        // 1.432 g locust plus a 0.6 g adapter, CoM 18 mm ahead and 6 mm
+        // below the sensor origin, slightly off-centre in y.
+        (2.032e-3, Vector3::new(0.018, 0.0004, 0.006), 6.0e-7)
+    }
+
+    fn sensor() -> Calibration {
+        let matrix = Matrix6::from_fn(|i, j| {
+            if i == j {
+                1.0
+            } else {
+                0.002 * (i as f64 - j as f64)
+            }
+        });
+        let mut c = Calibration::new([5e6, 5e6, 5e6, 2e9, 2e9, 2e9], matrix);
+        c.bias = Vector6::zeros();
+        c
+    }
+
+    /// The sensor's reading through counts: bias added, quantised.
+    fn read(calibration: &Calibration, true_bias: &Wrench, load: &Wrench) -> Wrench {
+        let counts = calibration
+            .counts_for(&Wrench {
+                force: load.force + true_bias.force,
+                moment: load.moment + true_bias.moment,
+            })
+            .unwrap();
+        calibration.wrench(&counts)
+    }
+
+    #[test]
+    fn the_two_load_models_agree_on_arbitrary_motion() {
+        let (m, c, i) = payload();
+        let model = PayloadModel {
+            mass: m,
+            centre_of_mass: c,
+            pitch_inertia: i,
+            gravity: G,
+        };
+        let k = PlatformKinematics {
+            pitch: 0.3,
+            pitch_rate: -4.0,
+            pitch_acceleration: 150.0,
+            linear_acceleration: Vector3::new(1.5, 0.0, -2.0),
+        };
+        let a = model.sensor_load(&k);
+        let b = newton_euler_sensor_wrench(m, c, i, &k);
+        assert!((a.force - b.force).norm() < 1e-12 * m * G);
+        assert!((a.moment - b.moment).norm() < 1e-12 * m * G * c.norm());
+    }
+
+    fn identified() -> (PayloadFit, Calibration, Wrench) {
+        let (m, c, _) = payload();
+        let calibration = sensor();
+        let true_bias = Wrench {
+            force: Vector3::new(3e-3, -1e-3, 2e-3),
+            moment: Vector3::new(1e-5, 4e-5, -2e-5),
+        };
+        let holds: Vec<StaticHold> = [-20.0f64, -10.0, 0.0, 10.0, 20.0, 30.0]
+            .iter()
+            .map(|deg| {
+                let k = PlatformKinematics {
+                    pitch: deg.to_radians(),
+                    ..Default::default()
+                };
+                StaticHold {
+                    pitch: k.pitch,
+                    wrench: read(
+                        &calibration,
+                        &true_bias,
+                        &newton_euler_sensor_wrench(m, c, 0.0, &k),
+                    ),
+                }
+            })
+            .collect();
+        (identify_payload(&holds, G).unwrap(), calibration, true_bias)
+    }
+
+    #[test]
+    fn a_known_payload_is_identified_to_a_tenth_of_a_percent() {
+        let (m, c, _) = payload();
+        let (fit, _, true_bias) = identified();
+        println!(
+            "payload: mass {:.6e} kg (true {m:.6e}), CoM {:?} (true {c:?}); rms residual {:.1e} N, {:.1e} N m",
+            fit.mass, fit.centre_of_mass, fit.rms_force_residual, fit.rms_moment_residual
+        );
+        assert!((fit.mass - m).abs() < 1e-3 * m);
+        assert!((fit.centre_of_mass - c).norm() < 1e-3 * c.norm());
+        assert!((fit.bias.force - true_bias.force).norm() < 1e-3 * m * G);
+    }
+
+    #[test]
+    fn compensation_leaves_under_one_percent_of_weight_at_5_hz_pitching() {
+        let (m, c, i) = payload();
+        let (fit, calibration, true_bias) = identified();
+        let omega = 2.0 * std::f64::consts::PI * 5.0;
+        let amplitude = 10f64.to_radians();
+        let motion: Vec<(PlatformKinematics, Wrench)> = (0..2000)
+            .map(|n| {
+                let t = n as f64 * 1e-4;
+                let k = PlatformKinematics {
+                    pitch: amplitude * (omega * t).sin(),
+                    pitch_rate: amplitude * omega * (omega * t).cos(),
+                    pitch_acceleration: -amplitude * omega * omega * (omega * t).sin(),
+                    linear_acceleration: Vector3::zeros(),
+                };
+                (
+                    k,
+                    read(
+                        &calibration,
+                        &true_bias,
+                        &newton_euler_sensor_wrench(m, c, i, &k),
+                    ),
+                )
+            })
+            .collect();
+        let inertia = identify_pitch_inertia(&fit, G, &motion).unwrap();
+        assert!((inertia - i).abs() < 0.01 * i, "I_yy {inertia} vs {i}");
+        let model = PayloadModel {
+            mass: fit.mass,
+            centre_of_mass: fit.centre_of_mass,
+            pitch_inertia: inertia,
+            gravity: G,
+        };
+        let weight = m * G;
+        let (mut worst_force, mut worst_moment) = (0.0f64, 0.0f64);
+        for (k, raw) in &motion {
+            let residual = model.compensate(&(*raw - fit.bias), k);
+            worst_force = worst_force.max(residual.force.norm());
+            worst_moment = worst_moment.max(residual.moment.norm());
+        }
+        println!(
+            "5 Hz +-10 deg pitching: residual force {:.3}% of weight, moment {:.3}% of m g |c|",
+            100.0 * worst_force / weight,
+            100.0 * worst_moment / (weight * c.norm())
+        );
+        assert!(worst_force < 0.01 * weight);
+        assert!(worst_moment < 0.01 * weight * c.norm());
+        // Uncompensated, the same motion reads about the whole weight.
+        let uncompensated = motion
+            .iter()
+            .map(|(_, w)| (*w - fit.bias).force.norm())
+            .fold(0.0, f64::max);
+        assert!(uncompensated > 0.9 * weight);
+    }
+
+    #[test]
+    fn too_few_angles_are_refused() {
+        let hold = StaticHold {
+            pitch: 0.1,
+            wrench: Wrench::zero(),
+        };
+        assert_eq!(
+            identify_payload(&[hold, hold, hold], G),
+            Err(PayloadFitError::TooFewAngles(1))
+        );
+    }
+}
