@@ -17,7 +17,7 @@ fn sample(sequence: u32) -> BalanceSample {
         sequence,
         device_time_us: 0,
         counts: [c % 8_000_000, -(c % 77), 1 << 22, -(1 << 23), 0, 4242],
-        status: SampleStatus((sequence % 3 == 0) as u8),
+        status: SampleStatus(sequence.is_multiple_of(3) as u8),
     }
 }
 
