@@ -11,8 +11,10 @@
 
 pub mod balance;
 pub mod cli;
+pub mod clock;
 pub mod compensation;
 pub mod model;
 pub mod ode;
 pub mod offline;
 pub mod plot;
+pub mod sim;

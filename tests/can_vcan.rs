@@ -5,6 +5,8 @@
 
 use std::time::{Duration, Instant};
 
+use tether_rig::clock::{monotonic_ns, sleep_until_ns};
+
 use firmware_proto::can::BusTiming;
 use firmware_proto::{BalanceSample, SampleStatus};
 use tether_rig::balance::{BalanceSource, CanBalance, CanLayout, CanSampleWriter};
@@ -29,17 +31,15 @@ fn percentile(sorted: &[u64], p: f64) -> u64 {
 /// checks that every one arrives, in order and intact.
 fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, seconds: u32) {
     let total = rate_hz * seconds;
-    let epoch = Instant::now();
     let mut balance =
-        CanBalance::open(INTERFACE, layout, timing, rate_hz, max_load, epoch).expect("open vcan0");
+        CanBalance::open(INTERFACE, layout, timing, rate_hz, max_load).expect("open vcan0");
+    let start_ns = monotonic_ns() + 50_000_000;
+    let started = Instant::now();
     let writer = CanSampleWriter::open(INTERFACE, layout).unwrap();
     let sender = std::thread::spawn(move || {
         let period_ns = 1_000_000_000 / u64::from(rate_hz);
         for k in 0..total {
-            let due = Duration::from_nanos(period_ns * u64::from(k));
-            if let Some(wait) = due.checked_sub(epoch.elapsed()) {
-                std::thread::sleep(wait);
-            }
+            sleep_until_ns(start_ns + period_ns * u64::from(k));
             writer.send(&sample(k)).unwrap();
         }
     });
@@ -66,7 +66,7 @@ fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, sec
     }
     sender.join().unwrap();
     let stats = *balance.stats();
-    let elapsed = epoch.elapsed().as_secs_f64();
+    let elapsed = started.elapsed().as_secs_f64();
     assert_eq!(received, total, "{stats:?}");
     assert_eq!(
         (
@@ -115,14 +115,7 @@ fn a_rate_the_bus_cannot_carry_is_refused_before_opening() {
         nominal_bps: 1_000_000,
         data_bps: None,
     };
-    let err = match CanBalance::open(
-        INTERFACE,
-        CanLayout::Classic,
-        classic,
-        10_000,
-        1.0,
-        Instant::now(),
-    ) {
+    let err = match CanBalance::open(INTERFACE, CanLayout::Classic, classic, 10_000, 1.0) {
         Err(e) => e.to_string(),
         Ok(_) => panic!("10 kHz over classic CAN at 1 Mbit/s was accepted"),
     };
@@ -139,7 +132,7 @@ fn a_rate_the_bus_cannot_carry_is_refused_before_opening() {
         nominal_bps: 1_000_000,
         data_bps: Some(5_000_000),
     };
-    let err = match CanBalance::open(INTERFACE, CanLayout::Fd, fd, 10_000, 0.8, Instant::now()) {
+    let err = match CanBalance::open(INTERFACE, CanLayout::Fd, fd, 10_000, 0.8) {
         Err(e) => e.to_string(),
         Ok(_) => panic!("89% load accepted under an 80% limit"),
     };

@@ -2,11 +2,12 @@
 //! side writes framed samples into the pty master, the driver opens the
 //! slave path as it would a USB-CDC device.
 
-use std::io::Write;
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use firmware_proto::serial::{MAX_FRAME_LEN, encode_frame};
-use firmware_proto::{BalanceSample, Message, SampleStatus};
+use firmware_proto::{BalanceCommand, BalanceSample, Message, SampleStatus};
 use serialport::{SerialPort, TTYPort};
 use tether_rig::balance::{BalanceError, BalanceSource, SerialBalance};
 
@@ -22,50 +23,70 @@ fn frame(sequence: u32, device_time_us: u64) -> Vec<u8> {
     buf[..n].to_vec()
 }
 
+/// A child spawned by one test inherits the pty descriptors another test
+/// holds open (the pty crate does not set close-on-exec), which would keep
+/// a "vanished" device alive: the tests here run one at a time.
+static PTY_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn percentile(sorted: &[u64], p: f64) -> u64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
+/// `tether mock-balance --serial` in its own process, the real driver in
+/// this one: 10 kHz for `TETHER_PTY_SECONDS` (2 s by default; `.ci/run`
+/// runs 60 s), started by the host's command, every sample accounted for.
 #[test]
-fn ten_khz_stream_over_a_pty_arrives_without_gaps() {
-    const SAMPLES: u32 = 20_000; // 2 s at 10 kHz
-    let (mut master, slave) = TTYPort::pair().expect("open a pty pair");
-    let path = slave.name().expect("pty slave path");
-    let epoch = Instant::now();
-    let mut balance = SerialBalance::open(&path, 3_000_000, epoch).unwrap();
-    let writer = std::thread::spawn(move || {
-        // Paced by the sample clock: sample k is due at k × 100 µs.
-        for k in 0..SAMPLES {
-            let due = Duration::from_micros(100 * u64::from(k));
-            if let Some(wait) = due.checked_sub(epoch.elapsed()) {
-                std::thread::sleep(wait);
-            }
-            let now_us = epoch.elapsed().as_micros() as u64;
-            master.write_all(&frame(k, now_us)).unwrap();
-        }
-        master.flush().unwrap();
-        std::thread::sleep(Duration::from_millis(200));
-        drop(slave);
-        master
-    });
-    let mut sequences = Vec::with_capacity(SAMPLES as usize);
-    let mut latency_ns = Vec::with_capacity(SAMPLES as usize);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while sequences.len() < SAMPLES as usize && Instant::now() < deadline {
+fn ten_khz_from_a_separate_mock_process_arrives_without_gaps() {
+    let _serial = PTY_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let seconds: u32 = std::env::var("TETHER_PTY_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let total = 10_000 * seconds;
+    let mut mock = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "mock-balance",
+            "--serial",
+            "--rate",
+            "10000",
+            "--duration",
+            &seconds.to_string(),
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start tether mock-balance");
+    let mut lines = BufReader::new(mock.stdout.take().unwrap()).lines();
+    let announced = lines.next().unwrap().unwrap();
+    let path = announced
+        .strip_prefix("serial: ")
+        .expect("the mock announces its pty")
+        .to_string();
+    let mut balance = SerialBalance::open(&path, 3_000_000).unwrap();
+    balance
+        .send(&Message::BalanceCommand(BalanceCommand::RequestIdentity))
+        .unwrap();
+    balance
+        .send(&Message::BalanceCommand(BalanceCommand::StartStream))
+        .unwrap();
+    let mut next = 0u32;
+    let mut latency_ns = Vec::with_capacity(total as usize);
+    let deadline = Instant::now() + Duration::from_secs(u64::from(seconds) * 3 + 20);
+    while next < total && Instant::now() < deadline {
         balance
-            .poll(Duration::from_millis(50), &mut |s, _| {
-                sequences.push(s.sample.sequence);
+            .poll(Duration::from_millis(100), &mut |s, _| {
+                assert_eq!(s.sample.sequence, next);
                 latency_ns.push(
                     s.host_receive_ns
                         .saturating_sub(s.sample.device_time_us * 1000),
                 );
+                next += 1;
             })
             .unwrap();
     }
-    let _master = writer.join().unwrap();
     let stats = *balance.stats();
-    assert_eq!(sequences.len(), SAMPLES as usize, "{stats:?}");
-    assert!(sequences.iter().enumerate().all(|(i, s)| *s == i as u32));
+    let report = lines.next().and_then(Result::ok).unwrap_or_default();
+    assert!(mock.wait().unwrap().success());
+    assert_eq!(next, total, "{stats:?}");
     assert_eq!(
         (
             stats.gaps,
@@ -75,21 +96,28 @@ fn ten_khz_stream_over_a_pty_arrives_without_gaps() {
         ),
         (0, 0, 0, 0)
     );
+    let identity = balance
+        .identity()
+        .expect("the mock answered RequestIdentity");
+    assert_eq!(identity.sample_rate_hz, 10_000);
     latency_ns.sort_unstable();
     println!(
-        "pty, 10 kHz x {SAMPLES}: write-to-decode latency p50 {} us, p99 {} us, max {} us; {} bytes, 0 gaps",
+        "pty from a separate process, 10 kHz x {seconds} s: {total} samples, 0 gaps; sample-to-decode latency \
+         p50 {} us, p99 {} us, p99.9 {} us, max {} us; late (>2 ms over best) {}; mock: {report}",
         percentile(&latency_ns, 0.5) / 1000,
         percentile(&latency_ns, 0.99) / 1000,
+        percentile(&latency_ns, 0.999) / 1000,
         latency_ns.last().unwrap() / 1000,
-        stats.bytes
+        stats.late
     );
 }
 
 #[test]
 fn a_vanished_device_is_an_error_not_a_panic() {
+    let _serial = PTY_TESTS.lock().unwrap_or_else(|e| e.into_inner());
     let (mut master, slave) = TTYPort::pair().unwrap();
     let path = slave.name().unwrap();
-    let mut balance = SerialBalance::open(&path, 115_200, Instant::now()).unwrap();
+    let mut balance = SerialBalance::open(&path, 115_200).unwrap();
     master.write_all(&frame(0, 0)).unwrap();
     let mut got = 0;
     for _ in 0..20 {
@@ -114,7 +142,7 @@ fn a_vanished_device_is_an_error_not_a_panic() {
         Err(BalanceError::Disconnected { path: p }) => assert_eq!(p, path),
         other => panic!("expected a disconnect, got {other:?}"),
     }
-    match SerialBalance::open("/dev/nonexistent-balance", 115_200, Instant::now()) {
+    match SerialBalance::open("/dev/nonexistent-balance", 115_200) {
         Err(e) => assert!(e.to_string().contains("/dev/nonexistent-balance"), "{e}"),
         Ok(_) => panic!("opened a device that does not exist"),
     }

@@ -6,7 +6,7 @@
 //! never wakes the reader for platform traffic; error frames are enabled
 //! and counted as bus errors.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use firmware_proto::can::{
     BusTiming, ClassicReassembler, FD_SAMPLE_LEN, RateTooHigh, check_sample_rate, decode_fd_sample,
@@ -67,7 +67,6 @@ pub struct CanBalance {
     sample_rate_hz: u32,
     reassembler: ClassicReassembler,
     accounting: StreamAccounting,
-    epoch: Instant,
 }
 
 impl CanBalance {
@@ -79,7 +78,6 @@ impl CanBalance {
         timing: BusTiming,
         sample_rate_hz: u32,
         max_load: f64,
-        epoch: Instant,
     ) -> Result<Self, BalanceError> {
         let io = |source| BalanceError::Io {
             path: interface.to_owned(),
@@ -107,7 +105,6 @@ impl CanBalance {
             sample_rate_hz,
             reassembler: ClassicReassembler::new(),
             accounting: StreamAccounting::default(),
-            epoch,
         })
     }
 
@@ -117,7 +114,7 @@ impl CanBalance {
     }
 
     fn handle(&mut self, frame: CanAnyFrame, deliver: &mut dyn FnMut(ReceivedSample, SampleOrder)) {
-        let received_ns = self.epoch.elapsed().as_nanos() as u64;
+        let received_ns = crate::clock::monotonic_ns();
         let mut deliver = |s, o| deliver(s, o);
         self.accounting.stats.bytes += match &frame {
             CanAnyFrame::Normal(f) => f.data().len() as u64,

@@ -3,10 +3,10 @@
 //! physics), decoded by [`SerialSampleDecoder`].
 
 use std::io::{ErrorKind, Read, Write};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use firmware_proto::Message;
 use firmware_proto::serial::{MAX_FRAME_LEN, encode_frame};
+use firmware_proto::{BalanceIdentity, Message};
 
 use super::stream::{ReceivedSample, SampleOrder, SerialSampleDecoder, StreamStats};
 
@@ -42,14 +42,14 @@ pub struct SerialBalance {
     path: String,
     port: Box<dyn serialport::SerialPort>,
     decoder: SerialSampleDecoder,
-    epoch: Instant,
     buffer: Box<[u8; 4096]>,
+    identity: Option<BalanceIdentity>,
 }
 
 impl SerialBalance {
-    /// Opens `path` (a tty or pty) at `baud`; `epoch` is the instant host
-    /// receive times count from.
-    pub fn open(path: &str, baud: u32, epoch: Instant) -> Result<Self, BalanceError> {
+    /// Opens `path` (a tty or pty) at `baud`. Receive times are
+    /// [`crate::clock::monotonic_ns`].
+    pub fn open(path: &str, baud: u32) -> Result<Self, BalanceError> {
         let port = serialport::new(path, baud)
             .timeout(Duration::from_millis(10))
             .open()
@@ -61,9 +61,14 @@ impl SerialBalance {
             path: path.to_owned(),
             port,
             decoder: SerialSampleDecoder::new(),
-            epoch,
             buffer: Box::new([0; 4096]),
+            identity: None,
         })
+    }
+
+    /// The identity the balance last reported, if it has.
+    pub fn identity(&self) -> Option<&BalanceIdentity> {
+        self.identity.as_ref()
     }
 
     pub fn send(&mut self, message: &Message) -> Result<(), BalanceError> {
@@ -119,8 +124,9 @@ impl BalanceSource for SerialBalance {
             }
             Err(e) => return Err(io(&self.path, e)),
         };
-        let received_ns = self.epoch.elapsed().as_nanos() as u64;
+        let received_ns = crate::clock::monotonic_ns();
         let mut delivered = 0;
+        let identity = &mut self.identity;
         self.decoder.feed(
             &self.buffer[..n],
             received_ns,
@@ -128,7 +134,11 @@ impl BalanceSource for SerialBalance {
                 delivered += 1;
                 deliver(s, o)
             },
-            |_| {},
+            |message| {
+                if let Message::BalanceIdentity(id) = message {
+                    *identity = Some(id);
+                }
+            },
         );
         Ok(delivered)
     }

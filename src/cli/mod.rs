@@ -24,6 +24,33 @@ pub struct Cli {
 pub enum Command {
     /// Offline simulation of the seed's NLTP, NLTI and LTI models (§5.2, Figs 8–12).
     Sim(SimArgs),
+    /// The simulated balance as its own process, speaking the real wire protocol.
+    MockBalance(MockBalanceArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct MockBalanceArgs {
+    /// Serve on a new pseudo-terminal and print its path.
+    #[arg(long, required = true)]
+    pub serial: bool,
+    /// Sample rate, Hz.
+    #[arg(long, default_value_t = 10_000)]
+    pub rate: u32,
+    /// Stop after this many seconds of samples (default: until killed).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Built-in locust whose forces the balance reads.
+    #[arg(long, default_value = "G")]
+    pub locust: String,
+    /// Noise seed: the same seed gives the same stream, bit for bit.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// White measurement noise, counts RMS.
+    #[arg(long, default_value_t = 20.0)]
+    pub noise_counts: f64,
+    /// Stream at once instead of waiting for the host's StartStream.
+    #[arg(long)]
+    pub autostart: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -110,6 +137,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(args) => commands::sim::run(args),
+        Command::MockBalance(args) => commands::mock_balance::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

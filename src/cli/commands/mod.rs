@@ -1,1 +1,2 @@
+pub mod mock_balance;
 pub mod sim;
