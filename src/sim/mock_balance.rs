@@ -149,10 +149,10 @@ pub fn serve_serial(
                 Ok(0) => break,
                 Ok(n) => {
                     for b in &buf[..n] {
-                        if let Some(Ok(Message::BalanceCommand(c))) = decoder.push(*b) {
-                            if commands_tx.send(c).is_err() {
-                                return;
-                            }
+                        if let Some(Ok(Message::BalanceCommand(c))) = decoder.push(*b)
+                            && commands_tx.send(c).is_err()
+                        {
+                            return;
                         }
                     }
                 }

@@ -12,10 +12,8 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     if args.rate == 0 {
         bail!("--rate must be at least 1 Hz");
     }
-    if let Some(d) = args.duration {
-        if !(d.is_finite() && d > 0.0) {
-            bail!("--duration must be positive and finite, got {d}");
-        }
+    if let Some(d) = args.duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
+        bail!("--duration must be positive and finite, got {d}");
     }
     if !(args.noise_counts.is_finite() && args.noise_counts >= 0.0) {
         bail!(
