@@ -147,3 +147,65 @@ fn a_vanished_device_is_an_error_not_a_panic() {
         Ok(_) => panic!("opened a device that does not exist"),
     }
 }
+
+/// A device that goes away and comes back under the same (symlinked) name,
+/// as USB serial devices do under `/dev/serial/by-id`: the driver reports
+/// the disconnect, reconnects, and counts the samples it missed as a gap.
+#[test]
+fn a_device_that_comes_back_is_reconnected_and_the_gap_counted() {
+    let _serial = PTY_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(format!("tether-reconnect-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let link = dir.join("balance");
+    let plug = |first: u32, count: u32| {
+        let (mut master, slave) = TTYPort::pair().unwrap();
+        let _ = std::fs::remove_file(&link);
+        std::os::unix::fs::symlink(slave.name().unwrap(), &link).unwrap();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            for k in first..first + count {
+                master.write_all(&frame(k, u64::from(k) * 100)).unwrap();
+            }
+            std::thread::sleep(Duration::from_millis(300));
+            drop(slave);
+            drop(master);
+        })
+    };
+    let path = link.to_str().unwrap().to_string();
+    let first_device = plug(0, 100);
+    let mut balance = SerialBalance::open(&path, 115_200).unwrap();
+    let mut got = Vec::new();
+    let disconnected = loop {
+        match balance.poll(Duration::from_millis(20), &mut |s, _| {
+            got.push(s.sample.sequence)
+        }) {
+            Ok(_) => continue,
+            Err(BalanceError::Disconnected { .. }) => break true,
+            Err(e) => panic!("{e}"),
+        }
+    };
+    first_device.join().unwrap();
+    assert!(disconnected && got.len() == 100);
+    // Gone: reconnecting fails, with the path in the error.
+    let _ = std::fs::remove_file(&link);
+    let err = balance
+        .reconnect(2, Duration::from_millis(10))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&path), "{err}");
+    // Back, having sampled on while away: 100..150 were never sent to us.
+    let second_device = plug(150, 50);
+    balance.reconnect(10, Duration::from_millis(20)).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while got.len() < 150 && Instant::now() < deadline {
+        let _ = balance.poll(Duration::from_millis(20), &mut |s, _| {
+            got.push(s.sample.sequence)
+        });
+    }
+    second_device.join().unwrap();
+    assert_eq!(got.len(), 150);
+    assert_eq!(got[100], 150);
+    let stats = balance.stats();
+    assert_eq!((stats.gaps, stats.missing_samples), (1, 50));
+    let _ = std::fs::remove_dir_all(&dir);
+}

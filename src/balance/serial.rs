@@ -40,6 +40,7 @@ pub trait BalanceSource {
 
 pub struct SerialBalance {
     path: String,
+    baud: u32,
     port: Box<dyn serialport::SerialPort>,
     decoder: SerialSampleDecoder,
     buffer: Box<[u8; 4096]>,
@@ -59,10 +60,41 @@ impl SerialBalance {
             })?;
         Ok(Self {
             path: path.to_owned(),
+            baud,
             port,
             decoder: SerialSampleDecoder::new(),
             buffer: Box::new([0; 4096]),
             identity: None,
+        })
+    }
+
+    /// Reopens the same path after a disconnect (a USB device back under
+    /// its stable `/dev/serial/by-id` name). Stream statistics and the
+    /// sequence tracker carry over, so samples lost while the device was
+    /// away are counted as a gap when it returns.
+    pub fn reconnect(&mut self, attempts: u32, interval: Duration) -> Result<(), BalanceError> {
+        let mut last_error = None;
+        for attempt in 0..attempts.max(1) {
+            if attempt > 0 {
+                std::thread::sleep(interval);
+            }
+            match serialport::new(&self.path, self.baud)
+                .timeout(Duration::from_millis(10))
+                .open()
+            {
+                Ok(port) => {
+                    self.port = port;
+                    self.decoder.reset_framing();
+                    return Ok(());
+                }
+                Err(source) => last_error = Some(source),
+            }
+        }
+        Err(BalanceError::Open {
+            path: self.path.clone(),
+            source: last_error.unwrap_or_else(|| {
+                serialport::Error::new(serialport::ErrorKind::NoDevice, "no attempt made")
+            }),
         })
     }
 

@@ -225,6 +225,16 @@ impl SerialSampleDecoder {
         &self.accounting.stats
     }
 
+    /// Drops a partial frame (the link was re-established mid-frame);
+    /// counting and sequence tracking carry on.
+    pub fn reset_framing(&mut self) {
+        if self.frames.pending() > 0 {
+            self.accounting.stats.resyncs += 1;
+            self.accounting.stats.framing_errors += 1;
+        }
+        self.frames = FrameDecoder::new();
+    }
+
     /// Feeds bytes read at `host_receive_ns`; calls `deliver` for every new
     /// sample in stream order. Non-sample messages go to `other`.
     pub fn feed(
