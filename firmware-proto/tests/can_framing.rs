@@ -7,6 +7,8 @@ use firmware_proto::can::*;
 use firmware_proto::*;
 use proptest::prelude::*;
 
+mod common;
+
 fn count() -> impl Strategy<Value = i32> {
     -(1i32 << 23)..(1i32 << 23)
 }
@@ -48,6 +50,24 @@ proptest! {
         prop_assert_eq!(back.counts, s.counts);
         prop_assert_eq!(back.status, s.status);
         prop_assert_eq!(r.incomplete, 0);
+    }
+
+    #[test]
+    fn every_message_that_fits_round_trips_through_one_fd_frame(m in common::message()) {
+        let mut buf = [0u8; 64];
+        match (m, encode_fd_message(&m, &mut buf)) {
+            (Message::BalanceSample(s), Err(CanEncodeError::NoCanId)) => {
+                // Samples have their own layout; any 24-bit sample round-trips.
+                let fits = s.counts.iter().all(|c| (-(1 << 23)..(1 << 23)).contains(c));
+                if fits {
+                    let back = decode_fd_sample(&encode_fd_sample(&s).unwrap(), 1).unwrap();
+                    prop_assert_eq!((back.sequence, back.counts, back.status), (s.sequence, s.counts, s.status));
+                }
+            }
+            (Message::BalanceIdentity(BalanceIdentity { calibration: Some(_), .. }), Err(CanEncodeError::TooLarge)) => {}
+            (_, Ok((id, len))) => prop_assert_eq!(decode_fd_message(id, &buf[..len]), Ok(m)),
+            (m, Err(e)) => prop_assert!(false, "{m:?} did not encode: {e:?}"),
+        }
     }
 
     #[test]
