@@ -58,7 +58,7 @@ fn stream(layout: CanLayout, timing: BusTiming, rate_hz: u32, max_load: f64, sec
                 );
                 latency_ns.push(
                     s.host_receive_ns
-                        .saturating_sub(period_ns * u64::from(received)),
+                        .saturating_sub(start_ns + period_ns * u64::from(received)),
                 );
                 received += 1;
             })

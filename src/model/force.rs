@@ -114,11 +114,18 @@ impl ForceModel {
     /// Values of the nine series at time `t`, in [`Series`] order.
     #[inline]
     pub fn series_at(&self, t: f64) -> [f64; 9] {
+        self.series_at_phase(self.omega * t)
+    }
+
+    /// Values of the nine series at wing-beat phase `phase` (rad): for a
+    /// wing beat whose frequency wanders, as a live insect's does (§4.2).
+    #[inline]
+    pub fn series_at_phase(&self, phase: f64) -> [f64; 9] {
         let mut values = self.mean;
         if self.harmonics == 0 {
             return values;
         }
-        let (sin1, cos1) = (self.omega * t).sin_cos();
+        let (sin1, cos1) = phase.sin_cos();
         let (mut sin_n, mut cos_n) = (sin1, cos1);
         for n in 0..self.harmonics {
             let a = &self.cos_coefficients[n];
@@ -139,7 +146,19 @@ impl ForceModel {
     /// extra derivatives).
     #[inline]
     pub fn forces(&self, t: f64, alpha: f64, speed: f64, q: f64) -> LongitudinalForces {
-        let v = self.series_at(t);
+        self.forces_at_phase(self.omega * t, alpha, speed, q)
+    }
+
+    /// Eq (4.10) at wing-beat phase `phase` rather than time.
+    #[inline]
+    pub fn forces_at_phase(
+        &self,
+        phase: f64,
+        alpha: f64,
+        speed: f64,
+        q: f64,
+    ) -> LongitudinalForces {
+        let v = self.series_at_phase(phase);
         let d_alpha = alpha - self.alpha_ref;
         let d_speed = speed - self.speed_ref;
         LongitudinalForces {

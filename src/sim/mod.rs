@@ -6,6 +6,9 @@
 //! a calibrated 24-bit sensor with seeded noise. The simulated platform,
 //! tunnel, payload loads and fault injection are still to come.
 
+mod locust;
 mod mock_balance;
+
+pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
 pub use mock_balance::{MockBalance, MockBalanceOptions, MockReport, serve_serial};
