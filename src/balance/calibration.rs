@@ -47,6 +47,16 @@ impl Wrench {
     }
 }
 
+impl std::ops::Add for Wrench {
+    type Output = Wrench;
+    fn add(self, o: Wrench) -> Wrench {
+        Wrench {
+            force: self.force + o.force,
+            moment: self.moment + o.moment,
+        }
+    }
+}
+
 impl std::ops::Sub for Wrench {
     type Output = Wrench;
     fn sub(self, o: Wrench) -> Wrench {

@@ -196,48 +196,15 @@ mod tests {
 
     const G: f64 = 9.8066;
 
-    /// The truth, computed a second way: Newton–Euler in the world frame,
-    /// with the sensor's reaction rotated into the sensor frame at the end.
+    /// The truth, computed a second way: the simulated rig's world-frame
+    /// Newton–Euler.
     fn newton_euler_sensor_wrench(
         m: f64,
-        c_sensor: Vector3<f64>,
+        c: Vector3<f64>,
         i_yy: f64,
         k: &PlatformKinematics,
     ) -> Wrench {
-        let (s, co) = k.pitch.sin_cos();
-        // World-frame CoM offset, its velocity and acceleration from
-        // differentiating r(θ) = R(θ) c twice along θ(t).
-        let r = Vector3::new(
-            co * c_sensor.x + s * c_sensor.z,
-            c_sensor.y,
-            -s * c_sensor.x + co * c_sensor.z,
-        );
-        let dr_dtheta = Vector3::new(
-            -s * c_sensor.x + co * c_sensor.z,
-            0.0,
-            -co * c_sensor.x - s * c_sensor.z,
-        );
-        let d2r_dtheta2 = -Vector3::new(r.x, 0.0, r.z);
-        let a_cm = k.linear_acceleration
-            + dr_dtheta * k.pitch_acceleration
-            + d2r_dtheta2 * k.pitch_rate.powi(2);
-        // The sensor pushes the payload with F_sp: m a = F_sp + m g.
-        let f_sp_world = m * a_cm - m * Vector3::new(0.0, 0.0, G);
-        // About the CoM: I θ̈ = M_sp + (o − cm) × F_sp, all about y.
-        let m_sp_world_y = i_yy * k.pitch_acceleration + r.cross(&f_sp_world).y;
-        // The balance reads the reaction, expressed in its own frame.
-        let to_sensor = pitch_rotation(k.pitch).transpose();
-        let moment_world = {
-            // The full moment vector about the sensor origin: r × F_sp
-            // components off y, plus the inertial couple on y.
-            let mut v = r.cross(&f_sp_world);
-            v.y = m_sp_world_y;
-            v
-        };
-        Wrench {
-            force: -(to_sensor * f_sp_world),
-            moment: -(to_sensor * moment_world),
-        }
+        crate::sim::payload_sensor_wrench(m, c, i_yy, G, k)
     }
 
     fn payload() -> (f64, Vector3<f64>, f64) {
