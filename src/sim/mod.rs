@@ -8,11 +8,13 @@
 
 mod locust;
 mod mock_balance;
+mod platform;
 mod sensor;
 
 pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
 pub use mock_balance::{MockBalance, MockBalanceOptions, MockReport, serve_serial};
+pub use platform::{PlatformPose, ServoAxis, ServoConfig, SimulatedPlatform, TunnelFan};
 pub use sensor::{
     ADC_FULL_SCALE, SensorConfig, SimulatedSensor, body_to_sensor, payload_sensor_wrench,
 };
