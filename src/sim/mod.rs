@@ -6,11 +6,15 @@
 //! a calibrated 24-bit sensor with seeded noise. The simulated platform,
 //! tunnel, payload loads and fault injection are still to come.
 
+mod faults;
 mod locust;
 mod mock_balance;
 mod platform;
 mod sensor;
 
+pub use faults::{
+    Fault, FaultState, InjectedFault, PlatformAxis, PlatformFaults, ScheduledFault, SensorFaults,
+};
 pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
 pub use mock_balance::{MockBalance, MockBalanceOptions, MockReport, serve_serial};

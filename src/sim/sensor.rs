@@ -110,6 +110,8 @@ impl Default for SensorConfig {
 pub struct SimulatedSensor {
     config: SensorConfig,
     calibration: Calibration,
+    /// The calibration matrix inverted once: wrench to scaled counts.
+    inverse: Matrix6<f64>,
     rng: Xoshiro256PlusPlus,
 }
 
@@ -117,9 +119,16 @@ impl SimulatedSensor {
     pub fn new(config: SensorConfig, seed: u64) -> Self {
         let mut calibration = Calibration::new(config.counts_per_unit, config.matrix);
         calibration.bias = Vector6::from(config.bias);
+        // A singular matrix is a config error caught when the rig config
+        // is validated; the identity keeps a bad one from panicking here.
+        let inverse = config
+            .matrix
+            .try_inverse()
+            .unwrap_or_else(Matrix6::identity);
         Self {
             config,
             calibration,
+            inverse,
             rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x5e45_0a11),
         }
     }

@@ -1,0 +1,373 @@
+//! Fault injection on the simulated rig, by sample index or by time, each
+//! logged as ground truth so tests check the controller against it.
+//!
+//! Stream faults act on the encoded frames (drop, corrupt, duplicate,
+//! reorder, stall), sensor faults on the readings (saturation, the ADC
+//! fault flag, a bias jump), transport faults on the link (disconnect),
+//! platform faults on the stages (drive fault, lost heartbeat, a
+//! following error).
+
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::Deserialize;
+
+use firmware_proto::serial::{MAX_FRAME_LEN, encode_frame};
+use firmware_proto::{BalanceSample, Message};
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Fault {
+    DropFrames {
+        count: u32,
+    },
+    CorruptBytes {
+        probability: f64,
+        duration_s: f64,
+    },
+    Stall {
+        duration_s: f64,
+    },
+    DuplicateFrames {
+        count: u32,
+    },
+    /// Swaps `count` consecutive pairs of frames.
+    ReorderFrames {
+        count: u32,
+    },
+    SaturateChannel {
+        channel: u8,
+        duration_s: f64,
+    },
+    AdcFault {
+        duration_s: f64,
+    },
+    /// Adds to the bias, N and N m (Fx, Fy, Fz, Mx, My, Mz).
+    BiasJump {
+        step: [f64; 6],
+    },
+    Disconnect {
+        duration_s: f64,
+    },
+    DriveFault {
+        code: u16,
+    },
+    LostHeartbeat {
+        duration_s: f64,
+    },
+    /// Adds `offset` (rad or m) to an axis's position for a while.
+    FollowingError {
+        axis: PlatformAxis,
+        offset: f64,
+        duration_s: f64,
+    },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlatformAxis {
+    Pitch,
+    Surge,
+    Heave,
+}
+
+/// A fault and when it strikes: `at_sample` or `at_s` (exactly one).
+/// Unknown keys are refused by the fault kinds themselves (serde cannot
+/// deny them on a struct with a flattened part).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct ScheduledFault {
+    pub at_sample: Option<u64>,
+    pub at_s: Option<f64>,
+    #[serde(flatten)]
+    pub fault: Fault,
+}
+
+impl ScheduledFault {
+    /// Parses one fault written as a TOML inline table, e.g.
+    /// `{ kind = "stall", duration_s = 0.2, at_s = 1.0 }`.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        #[derive(Deserialize)]
+        struct Wrapper {
+            fault: ScheduledFault,
+        }
+        let wrapper: Wrapper = toml::from_str(&format!("fault = {text}"))
+            .map_err(|e| format!("fault {text:?}: {e}"))?;
+        wrapper
+            .fault
+            .validated()
+            .map_err(|e| format!("fault {text:?}: {e}"))
+    }
+
+    pub fn validated(self) -> Result<Self, String> {
+        match (self.at_sample, self.at_s) {
+            (Some(_), None) => {}
+            (None, Some(t)) if t.is_finite() && t >= 0.0 => {}
+            _ => return Err("give exactly one of at_sample or at_s (s, not negative)".into()),
+        }
+        let durations = match &self.fault {
+            Fault::CorruptBytes {
+                probability,
+                duration_s,
+            } => {
+                if !(0.0..=1.0).contains(probability) {
+                    return Err(format!("probability must be in [0, 1], got {probability}"));
+                }
+                vec![*duration_s]
+            }
+            Fault::Stall { duration_s }
+            | Fault::SaturateChannel { duration_s, .. }
+            | Fault::AdcFault { duration_s }
+            | Fault::Disconnect { duration_s }
+            | Fault::LostHeartbeat { duration_s }
+            | Fault::FollowingError { duration_s, .. } => vec![*duration_s],
+            _ => vec![],
+        };
+        if let Some(d) = durations.iter().find(|d| !(d.is_finite() && **d > 0.0)) {
+            return Err(format!("duration_s must be positive, got {d}"));
+        }
+        if let Fault::SaturateChannel { channel, .. } = self.fault
+            && channel > 5
+        {
+            return Err(format!("channel must be 0..=5, got {channel}"));
+        }
+        Ok(self)
+    }
+
+    fn start_sample(&self, rate_hz: f64) -> u64 {
+        self.at_sample
+            .unwrap_or_else(|| (self.at_s.unwrap_or(0.0) * rate_hz).round() as u64)
+    }
+}
+
+/// One injected fault as it happened: the ground truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InjectedFault {
+    pub start_sample: u64,
+    /// First sample after the fault (equal to the start for one-shot faults
+    /// applied at a single sample; `count` faults end when spent).
+    pub end_sample: u64,
+    pub fault: Fault,
+}
+
+/// The active state of a schedule, advanced one sample at a time.
+pub struct FaultState {
+    schedule: Vec<(u64, u64, Fault)>,
+    rate_hz: f64,
+    rng: Xoshiro256PlusPlus,
+    pending_drops: u32,
+    pending_duplicates: u32,
+    pending_reorders: u32,
+    held_frame: Option<Vec<u8>>,
+    /// The ground truth, in order of onset.
+    pub log: Vec<InjectedFault>,
+}
+
+/// What sensor-level faults do to a sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SensorFaults {
+    pub saturated_channels: u8,
+    pub adc_fault: bool,
+    pub bias_jump: Option<[f64; 6]>,
+}
+
+/// What platform-level faults do at a sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PlatformFaults {
+    pub drive_fault: Option<u16>,
+    pub heartbeat_lost: bool,
+    pub following_error: [f64; 3],
+}
+
+impl FaultState {
+    pub fn new(schedule: &[ScheduledFault], rate_hz: f64, seed: u64) -> Self {
+        let mut entries: Vec<(u64, u64, Fault)> = schedule
+            .iter()
+            .map(|s| {
+                let start = s.start_sample(rate_hz);
+                let length = match &s.fault {
+                    Fault::CorruptBytes { duration_s, .. }
+                    | Fault::Stall { duration_s }
+                    | Fault::SaturateChannel { duration_s, .. }
+                    | Fault::AdcFault { duration_s }
+                    | Fault::Disconnect { duration_s }
+                    | Fault::LostHeartbeat { duration_s }
+                    | Fault::FollowingError { duration_s, .. } => {
+                        (duration_s * rate_hz).round() as u64
+                    }
+                    Fault::DropFrames { count } | Fault::DuplicateFrames { count } => {
+                        u64::from(*count)
+                    }
+                    Fault::ReorderFrames { count } => 2 * u64::from(*count),
+                    Fault::BiasJump { .. } | Fault::DriveFault { .. } => 0,
+                };
+                (start, start + length, s.fault.clone())
+            })
+            .collect();
+        entries.sort_by_key(|e| e.0);
+        Self {
+            schedule: entries,
+            rate_hz,
+            rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0xfa17),
+            pending_drops: 0,
+            pending_duplicates: 0,
+            pending_reorders: 0,
+            held_frame: None,
+            log: Vec::new(),
+        }
+    }
+
+    fn active(&self, k: u64) -> impl Iterator<Item = &Fault> {
+        self.schedule
+            .iter()
+            .filter(move |(s, e, _)| k >= *s && k < *e)
+            .map(|(_, _, f)| f)
+    }
+
+    /// Registers the faults starting at sample `k` (call once per sample,
+    /// in order) and returns the sensor faults in force.
+    pub fn begin_sample(&mut self, k: u64) -> SensorFaults {
+        for (start, end, fault) in &self.schedule {
+            if *start == k {
+                self.log.push(InjectedFault {
+                    start_sample: *start,
+                    end_sample: *end,
+                    fault: fault.clone(),
+                });
+                match fault {
+                    Fault::DropFrames { count } => self.pending_drops += count,
+                    Fault::DuplicateFrames { count } => self.pending_duplicates += count,
+                    Fault::ReorderFrames { count } => self.pending_reorders += count,
+                    _ => {}
+                }
+            }
+        }
+        let mut faults = SensorFaults::default();
+        for fault in self.active(k) {
+            match fault {
+                Fault::SaturateChannel { channel, .. } => faults.saturated_channels |= 1 << channel,
+                Fault::AdcFault { .. } => faults.adc_fault = true,
+                _ => {}
+            }
+        }
+        for (start, _, fault) in &self.schedule {
+            if let (true, Fault::BiasJump { step }) = (*start == k, fault) {
+                faults.bias_jump = Some(*step);
+            }
+        }
+        faults
+    }
+
+    pub fn platform_faults(&self, k: u64) -> PlatformFaults {
+        let mut faults = PlatformFaults::default();
+        for (start, end, fault) in &self.schedule {
+            match fault {
+                Fault::DriveFault { code } if k >= *start => faults.drive_fault = Some(*code),
+                Fault::LostHeartbeat { .. } if k >= *start && k < *end => {
+                    faults.heartbeat_lost = true
+                }
+                Fault::FollowingError { axis, offset, .. } if k >= *start && k < *end => {
+                    faults.following_error[*axis as usize] += offset;
+                }
+                _ => {}
+            }
+        }
+        faults
+    }
+
+    /// Whether the link is stalled (frames held back) at sample `k`.
+    pub fn stalled(&self, k: u64) -> bool {
+        self.active(k).any(|f| matches!(f, Fault::Stall { .. }))
+    }
+
+    /// Whether the link is down at sample `k` (frames are lost).
+    pub fn disconnected(&self, k: u64) -> bool {
+        self.active(k)
+            .any(|f| matches!(f, Fault::Disconnect { .. }))
+    }
+
+    /// Encodes sample `k` into `out` with the stream faults in force.
+    pub fn emit(&mut self, k: u64, sample: &BalanceSample, out: &mut Vec<u8>) {
+        if self.disconnected(k) {
+            return;
+        }
+        if self.pending_drops > 0 {
+            self.pending_drops -= 1;
+            return;
+        }
+        let mut frame = [0u8; MAX_FRAME_LEN];
+        let Ok(n) = encode_frame(&Message::BalanceSample(*sample), &mut frame) else {
+            return;
+        };
+        let mut bytes = frame[..n].to_vec();
+        let corruption = self.active(k).find_map(|f| match f {
+            Fault::CorruptBytes { probability, .. } => Some(*probability),
+            _ => None,
+        });
+        if let Some(p) = corruption {
+            for b in bytes.iter_mut() {
+                if self.rng.random::<f64>() < p {
+                    *b ^= self.rng.random_range(1..=255u8);
+                }
+            }
+        }
+        if let Some(held) = self.held_frame.take() {
+            out.extend_from_slice(&bytes);
+            out.extend_from_slice(&held);
+            return;
+        }
+        if self.pending_reorders > 0 {
+            self.pending_reorders -= 1;
+            self.held_frame = Some(bytes);
+            return;
+        }
+        out.extend_from_slice(&bytes);
+        if self.pending_duplicates > 0 {
+            self.pending_duplicates -= 1;
+            out.extend_from_slice(&bytes);
+        }
+    }
+
+    pub fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn faults_parse_from_toml_and_bad_ones_say_why() {
+        let f =
+            ScheduledFault::parse(r#"{ kind = "stall", duration_s = 0.2, at_s = 1.0 }"#).unwrap();
+        assert_eq!(f.fault, Fault::Stall { duration_s: 0.2 });
+        let f = ScheduledFault::parse(r#"{ kind = "drop_frames", count = 5, at_sample = 100 }"#)
+            .unwrap();
+        assert_eq!(
+            (f.fault, f.at_sample),
+            (Fault::DropFrames { count: 5 }, Some(100))
+        );
+        for (bad, why) in [
+            (r#"{ kind = "stall", duration_s = 0.2 }"#, "exactly one of"),
+            (
+                r#"{ kind = "stall", duration_s = -1.0, at_s = 1.0 }"#,
+                "positive",
+            ),
+            (r#"{ kind = "melt", at_s = 1.0 }"#, "melt"),
+            (
+                r#"{ kind = "stall", duration_s = 0.2, at_s = 1.0, colour = 3 }"#,
+                "colour",
+            ),
+            (
+                r#"{ kind = "saturate_channel", channel = 9, duration_s = 1.0, at_s = 0.0 }"#,
+                "channel",
+            ),
+            (
+                r#"{ kind = "corrupt_bytes", probability = 2.0, duration_s = 1.0, at_s = 0.0 }"#,
+                "probability",
+            ),
+        ] {
+            let e = ScheduledFault::parse(bad).unwrap_err();
+            assert!(e.contains(why), "{bad}: {e}");
+        }
+    }
+}
