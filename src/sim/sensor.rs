@@ -155,12 +155,7 @@ impl SimulatedSensor {
                 self.calibration.bias[i] += self.config.bias_drift[i] * dt.sqrt() * kick;
             }
         }
-        let scaled = self
-            .calibration
-            .matrix
-            .try_inverse()
-            .unwrap_or_else(Matrix6::identity)
-            * (wrench.to_vector() + self.calibration.bias);
+        let scaled = self.inverse * (wrench.to_vector() + self.calibration.bias);
         let mut status = SampleStatus::default();
         let mut counts = [0i32; 6];
         for i in 0..6 {
