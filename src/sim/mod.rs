@@ -10,6 +10,7 @@ mod faults;
 mod locust;
 mod mock_balance;
 mod platform;
+mod rig;
 mod sensor;
 
 pub use faults::{
@@ -19,6 +20,7 @@ pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
 pub use mock_balance::{MockBalance, MockBalanceOptions, MockReport, serve_serial};
 pub use platform::{PlatformPose, ServoAxis, ServoConfig, SimulatedPlatform, TunnelFan};
+pub use rig::{RigConfig, RigTruth, SimulatedRig};
 pub use sensor::{
     ADC_FULL_SCALE, SensorConfig, SimulatedSensor, body_to_sensor, payload_sensor_wrench,
 };
