@@ -61,6 +61,8 @@ fn ten_khz_from_a_separate_mock_process_arrives_without_gaps() {
         .strip_prefix("serial: ")
         .expect("the mock announces its pty")
         .to_string();
+    let platform = lines.next().unwrap().unwrap();
+    assert!(platform.starts_with("platform: /dev/pts/"), "{platform}");
     let mut balance = SerialBalance::open(&path, 3_000_000).unwrap();
     balance
         .send(&Message::BalanceCommand(BalanceCommand::RequestIdentity))

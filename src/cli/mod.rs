@@ -51,6 +51,23 @@ pub struct MockBalanceArgs {
     /// Stream at once instead of waiting for the host's StartStream.
     #[arg(long)]
     pub autostart: bool,
+    /// Make sample k+1 only after the platform setpoint from sample k.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Realistic stages (bandwidth, delay, limits) instead of ideal ones.
+    #[arg(long)]
+    pub realistic: bool,
+    /// The balance clock's error, ppm.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub clock_ppm: f64,
+    /// A stable symlink for the balance pty, re-pointed when a disconnect
+    /// fault replugs it.
+    #[arg(long)]
+    pub link: Option<PathBuf>,
+    /// A scheduled fault as a TOML inline table, e.g.
+    /// '{ kind = "drop_frames", count = 10, at_s = 1.0 }'. Repeatable.
+    #[arg(long)]
+    pub fault: Vec<String>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]

@@ -1,136 +1,52 @@
-//! The mock balance: samples on the sample clock, commands answered.
+//! The simulated rig as a device: the balance on one pty and the platform
+//! on another, speaking the real wire protocol, on the sample clock.
+//!
+//! Free-running, sample k goes out at its due time whatever the host
+//! does; after a stall the backlog goes out at once, as a device FIFO
+//! drains, so a stall costs latency, never a sample. In lockstep, sample
+//! k+1 is made only once the platform setpoint computed from sample k has
+//! arrived, which makes a closed loop deterministic whatever the OS does.
 
 use std::io::{Read, Write};
+use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::Duration;
 
 use firmware_proto::serial::{FrameDecoder, MAX_FRAME_LEN, encode_frame};
-use firmware_proto::{
-    BalanceCommand, BalanceIdentity, BalanceSample, Message, PROTOCOL_VERSION, SampleStatus,
-};
-use nalgebra::{Matrix6, Vector3};
+use firmware_proto::{BalanceCommand, BalanceIdentity, Message, PROTOCOL_VERSION, PlatformCommand};
 use serialport::{SerialPort, TTYPort};
 
-use crate::balance::{Calibration, Wrench};
+use super::platform::PlatformPose;
+use super::rig::{RigConfig, SimulatedRig};
 use crate::clock::{monotonic_ns, sleep_until_ns};
-use crate::model::{ForceModel, LocustModel};
-
-/// Counts per N for forces and per N m for moments: 0.08 N and 1.6 mN m
-/// full scale on a 24-bit ADC, comfortably above a locust's loads.
-pub const COUNTS_PER_UNIT: [f64; 6] = [1e8, 1e8, 1e8, 5e9, 5e9, 5e9];
-const FULL_SCALE: i64 = (1 << 23) - 1;
+use crate::model::LocustModel;
 
 #[derive(Clone, Debug)]
 pub struct MockBalanceOptions {
-    pub sample_rate_hz: u32,
+    pub rig: RigConfig,
+    pub locust: LocustModel,
     /// Stop after this many samples; `None` streams until stopped.
     pub samples: Option<u64>,
-    pub locust: LocustModel,
-    pub seed: u64,
-    /// White noise on every channel, counts RMS (uniform).
-    pub noise_counts: f64,
     /// Stream without waiting for `StartStream`.
     pub autostart: bool,
-}
-
-/// The sample generator, independent of any transport: sample `k` is a
-/// pure function of `k`, the options and the seed.
-pub struct MockBalance {
-    forces: ForceModel,
-    alpha: f64,
-    speed: f64,
-    calibration: Calibration,
-    rate_hz: u32,
-    noise_counts: f64,
-    rng: u64,
-}
-
-impl MockBalance {
-    pub fn new(options: &MockBalanceOptions) -> Self {
-        Self {
-            forces: ForceModel::periodic(&options.locust),
-            alpha: options.locust.alpha_ref,
-            speed: options.locust.speed_ref,
-            calibration: Calibration::new(COUNTS_PER_UNIT, Matrix6::identity()),
-            rate_hz: options.sample_rate_hz.max(1),
-            noise_counts: options.noise_counts,
-            rng: options.seed.max(1),
-        }
-    }
-
-    pub fn calibration(&self) -> &Calibration {
-        &self.calibration
-    }
-
-    fn noise(&mut self) -> f64 {
-        // xorshift64*: fast, seeded, the same stream on every machine.
-        self.rng ^= self.rng >> 12;
-        self.rng ^= self.rng << 25;
-        self.rng ^= self.rng >> 27;
-        let unit =
-            (self.rng.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64;
-        // Uniform on [-√3 σ, √3 σ] has RMS σ.
-        (2.0 * unit - 1.0) * 3f64.sqrt() * self.noise_counts
-    }
-
-    /// The true wrench at sample `k` (sensor frame = body axes at the CoM).
-    pub fn true_wrench(&self, sequence: u64) -> Wrench {
-        let t = sequence as f64 / f64::from(self.rate_hz);
-        let f = self.forces.forces(t, self.alpha, self.speed, 0.0);
-        Wrench {
-            force: Vector3::new(f.x, 0.0, f.z),
-            moment: Vector3::new(0.0, f.m, 0.0),
-        }
-    }
-
-    pub fn sample(&mut self, sequence: u64, device_time_us: u64) -> BalanceSample {
-        let wrench = self.true_wrench(sequence);
-        let ideal = self.calibration.counts_for(&wrench).unwrap_or([0; 6]);
-        let mut status = SampleStatus::default();
-        let mut counts = [0i32; 6];
-        for channel in 0..6 {
-            let raw = (f64::from(ideal[channel]) + self.noise()).round() as i64;
-            if raw.abs() > FULL_SCALE {
-                status = status.with_saturated(channel);
-            }
-            counts[channel] = raw.clamp(-FULL_SCALE - 1, FULL_SCALE) as i32;
-        }
-        BalanceSample {
-            sequence: sequence as u32,
-            device_time_us,
-            counts,
-            status,
-        }
-    }
-
-    pub fn identity(&self) -> BalanceIdentity {
-        BalanceIdentity {
-            serial_number: 0x5117,
-            firmware_version: [0, 1, 0],
-            protocol_version: PROTOCOL_VERSION,
-            sample_rate_hz: self.rate_hz,
-            counts_per_unit: COUNTS_PER_UNIT.map(|v| v as f32),
-            calibration: Some(std::array::from_fn(|i| {
-                std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 })
-            })),
-        }
-    }
+    pub lockstep: bool,
+    /// A stable name for the balance pty (a symlink, re-pointed when a
+    /// disconnect fault replugs the device), as udev gives USB serial.
+    pub link: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct MockReport {
-    pub samples_sent: u64,
+    pub samples_made: u64,
     /// Samples sent after their due time (the writer stalled), still sent.
     pub sent_late: u64,
     pub commands: u64,
+    pub setpoints: u64,
+    /// Platform frames dropped because nobody read the platform port.
+    pub platform_frames_dropped: u64,
 }
 
-/// Creates a pty, announces its path, then streams until the sample
-/// budget is spent or the reader goes away.
-pub fn serve_serial(
-    options: &MockBalanceOptions,
-    announce: impl FnOnce(&str),
-) -> std::io::Result<MockReport> {
+fn pty() -> std::io::Result<(TTYPort, TTYPort, String)> {
     let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
     let path = slave
         .name()
@@ -138,19 +54,21 @@ pub fn serve_serial(
     master
         .set_timeout(Duration::from_secs(2))
         .map_err(std::io::Error::other)?;
-    let mut reader = master.try_clone_native().map_err(std::io::Error::other)?;
-    announce(&path);
-    let (commands_tx, commands) = mpsc::channel();
+    Ok((master, slave, path))
+}
+
+/// Reads frames from `port` on a thread and forwards the messages.
+fn spawn_reader(mut port: TTYPort, tx: mpsc::Sender<Message>) {
     std::thread::spawn(move || {
         let mut decoder = FrameDecoder::new();
-        let mut buf = [0u8; 256];
+        let mut buf = [0u8; 512];
         loop {
-            match reader.read(&mut buf) {
+            match port.read(&mut buf) {
                 Ok(0) => break,
                 Ok(n) => {
                     for b in &buf[..n] {
-                        if let Some(Ok(Message::BalanceCommand(c))) = decoder.push(*b)
-                            && commands_tx.send(c).is_err()
+                        if let Some(Ok(m)) = decoder.push(*b)
+                            && tx.send(m).is_err()
                         {
                             return;
                         }
@@ -161,105 +79,222 @@ pub fn serve_serial(
             }
         }
     });
-    let mut mock = MockBalance::new(options);
+}
+
+fn send(port: &mut TTYPort, message: &Message) -> std::io::Result<()> {
+    let mut frame = [0u8; MAX_FRAME_LEN];
+    let n =
+        encode_frame(message, &mut frame).map_err(|e| std::io::Error::other(format!("{e:?}")))?;
+    port.write_all(&frame[..n])
+}
+
+struct Balance {
+    master: TTYPort,
+    _slave: TTYPort,
+}
+
+impl Balance {
+    fn plug(link: &Option<PathBuf>, tx: &mpsc::Sender<Message>) -> std::io::Result<(Self, String)> {
+        let (master, slave, path) = pty()?;
+        spawn_reader(
+            master.try_clone_native().map_err(std::io::Error::other)?,
+            tx.clone(),
+        );
+        let name = match link {
+            Some(link) => {
+                let _ = std::fs::remove_file(link);
+                std::os::unix::fs::symlink(&path, link)?;
+                link.display().to_string()
+            }
+            None => path,
+        };
+        Ok((
+            Self {
+                master,
+                _slave: slave,
+            },
+            name,
+        ))
+    }
+}
+
+fn identity(rig: &SimulatedRig) -> BalanceIdentity {
+    let sensor = &rig.config().sensor;
+    BalanceIdentity {
+        serial_number: 0x5117,
+        firmware_version: [0, 2, 0],
+        protocol_version: PROTOCOL_VERSION,
+        sample_rate_hz: rig.config().sample_rate_hz,
+        counts_per_unit: sensor.counts_per_unit.map(|v| v as f32),
+        calibration: Some(std::array::from_fn(|i| {
+            std::array::from_fn(|j| sensor.matrix[(i, j)] as f32)
+        })),
+    }
+}
+
+/// Serves the simulated rig: announces the balance and platform ptys
+/// (`announce("serial", path)`, `announce("platform", path)`), then
+/// streams until the sample budget is spent.
+pub fn serve_serial(
+    options: &MockBalanceOptions,
+    mut announce: impl FnMut(&str, &str),
+) -> std::io::Result<MockReport> {
+    let (balance_tx, balance_rx) = mpsc::channel();
+    let (mut balance, name) = Balance::plug(&options.link, &balance_tx)?;
+    let (mut platform, platform_slave, platform_path) = pty()?;
+    // A UART does not wait for its listener: platform frames nobody reads
+    // are dropped (and counted), never allowed to stall the balance.
+    platform
+        .set_timeout(Duration::ZERO)
+        .map_err(std::io::Error::other)?;
+    let (platform_tx, platform_rx) = mpsc::channel();
+    spawn_reader(
+        platform.try_clone_native().map_err(std::io::Error::other)?,
+        platform_tx,
+    );
+    announce("serial", &name);
+    announce("platform", &platform_path);
+    let _keep_platform_open = platform_slave;
+
+    let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
     let mut report = MockReport::default();
     let mut streaming = options.autostart;
-    let mut rate = options.sample_rate_hz.max(1);
-    let mut sequence: u64 = 0;
+    let rate = u64::from(options.rig.sample_rate_hz.max(1));
+    let period_ns = (1e9 * rig.sample_interval()) as u64;
     let mut origin_ns = monotonic_ns();
-    let mut frame = [0u8; MAX_FRAME_LEN];
-    let _keep_slave_open = slave;
+    rig.set_device_clock_origin_us(origin_ns / 1000);
+    let mut pose = options.rig.initial_pose;
+    let mut tunnel = options.rig.tunnel_speed;
+    let mut last_setpoint: Option<u32> = None;
+    let mut pending = Vec::new();
+    let mut unplugged = false;
+    let mut k: u64 = 0;
     loop {
-        while let Ok(command) = commands.try_recv() {
+        let handle_platform = |m: Message,
+                               pose: &mut PlatformPose,
+                               tunnel: &mut f64,
+                               last: &mut Option<u32>,
+                               report: &mut MockReport| match m {
+            Message::PlatformSetpoint(s) => {
+                *pose = PlatformPose {
+                    pitch: f64::from(s.position[0]),
+                    surge: f64::from(s.position[1]),
+                    heave: f64::from(s.position[2]),
+                };
+                *last = Some(s.sample_sequence);
+                report.setpoints += 1;
+            }
+            Message::TunnelSetpoint(t) => *tunnel = f64::from(t.speed_m_per_s),
+            Message::PlatformCommand(PlatformCommand::QuickStop | PlatformCommand::Disable) => {}
+            _ => {}
+        };
+        while let Ok(m) = platform_rx.try_recv() {
+            handle_platform(m, &mut pose, &mut tunnel, &mut last_setpoint, &mut report);
+        }
+        while let Ok(m) = balance_rx.try_recv() {
+            let Message::BalanceCommand(command) = m else {
+                continue;
+            };
             report.commands += 1;
             match command {
                 BalanceCommand::StartStream if !streaming => {
                     streaming = true;
-                    origin_ns = monotonic_ns() - sequence * 1_000_000_000 / u64::from(rate);
+                    origin_ns = monotonic_ns().saturating_sub(k * period_ns);
+                    if k == 0 {
+                        rig.set_device_clock_origin_us(origin_ns / 1000);
+                    }
                 }
-                BalanceCommand::StartStream => {}
                 BalanceCommand::StopStream => streaming = false,
-                BalanceCommand::SetRate { hz } if hz > 0 => {
-                    rate = hz;
-                    mock.rate_hz = hz;
-                    origin_ns = monotonic_ns() - sequence * 1_000_000_000 / u64::from(rate);
-                }
-                BalanceCommand::SetRate { .. } => {}
-                BalanceCommand::RequestIdentity => {
-                    let n = encode_frame(&Message::BalanceIdentity(mock.identity()), &mut frame)
-                        .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
-                    master.write_all(&frame[..n])?;
-                }
+                BalanceCommand::RequestIdentity => send(
+                    &mut balance.master,
+                    &Message::BalanceIdentity(identity(&rig)),
+                )?,
+                // The simulated balance runs at its configured rate.
+                BalanceCommand::SetRate { .. } | BalanceCommand::StartStream => {}
             }
         }
-        if options.samples.is_some_and(|limit| sequence >= limit) {
+        if options.samples.is_some_and(|limit| k >= limit) {
             break;
         }
         if !streaming {
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
-        // Sample k is taken at origin + k / rate; after a stall the backlog
-        // goes out at once, as a device FIFO drains: late, never lost.
-        let due_ns = origin_ns + sequence * 1_000_000_000 / u64::from(rate);
-        if monotonic_ns() > due_ns + 1_000_000 {
-            report.sent_late += 1;
+        if options.lockstep && k > 0 {
+            // Wait for the setpoint computed from sample k - 1.
+            let deadline = monotonic_ns() + 5_000_000_000;
+            while last_setpoint.is_none_or(|s| u64::from(s) + 1 < k) {
+                let Ok(m) = platform_rx.recv_timeout(Duration::from_millis(100)) else {
+                    if monotonic_ns() > deadline {
+                        return Err(std::io::Error::new(
+                            std::io::ErrorKind::TimedOut,
+                            format!(
+                                "lockstep: no platform setpoint for sample {} within 5 s",
+                                k - 1
+                            ),
+                        ));
+                    }
+                    continue;
+                };
+                handle_platform(m, &mut pose, &mut tunnel, &mut last_setpoint, &mut report);
+            }
+        } else {
+            let due_ns = origin_ns + k * period_ns;
+            if monotonic_ns() > due_ns + 1_000_000 {
+                report.sent_late += 1;
+            }
+            sleep_until_ns(due_ns);
         }
-        sleep_until_ns(due_ns);
-        let sample = mock.sample(sequence, due_ns / 1000);
-        let n = encode_frame(&Message::BalanceSample(sample), &mut frame)
-            .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
-        master.write_all(&frame[..n])?;
-        sequence += 1;
-        report.samples_sent += 1;
+        let (sample, _truth) = rig.step(pose, tunnel);
+        rig.emit(&sample, &mut pending);
+        report.samples_made += 1;
+        // A disconnect unplugs the device: with a stable link it comes
+        // back as a new pty under the same name.
+        let down = rig.faults().disconnected(k);
+        if down && !unplugged && options.link.is_some() {
+            if let Some(link) = &options.link {
+                let _ = std::fs::remove_file(link);
+            }
+            balance = Balance::plug(&None, &balance_tx)?.0;
+            unplugged = true;
+        } else if !down && unplugged {
+            balance = Balance::plug(&options.link, &balance_tx)?.0;
+            unplugged = false;
+        }
+        if !rig.faults().stalled(k) && !pending.is_empty() {
+            if !unplugged {
+                balance.master.write_all(&pending).map_err(|e| {
+                    if e.kind() == std::io::ErrorKind::TimedOut {
+                        std::io::Error::new(e.kind(), "no host has read the balance port for 2 s")
+                    } else {
+                        e
+                    }
+                })?;
+            }
+            pending.clear();
+        }
+        let mut platform_send = |m: &Message| match send(&mut platform, m) {
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                report.platform_frames_dropped += 1;
+                Ok(())
+            }
+            other => other,
+        };
+        if k.is_multiple_of(10) {
+            platform_send(&Message::PlatformFeedback(rig.platform_feedback()))?;
+        }
+        if k.is_multiple_of((rate / 100).max(1))
+            && let Some(heartbeat) = rig.platform_heartbeat()
+        {
+            platform_send(&Message::PlatformHeartbeat(heartbeat))?;
+        }
+        k += 1;
     }
-    master.flush()?;
+    if !pending.is_empty() && !unplugged {
+        balance.master.write_all(&pending)?;
+    }
+    balance.master.flush()?;
     // Let the reader drain the pty before its slave end closes.
     std::thread::sleep(Duration::from_millis(200));
     Ok(report)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::model::load_builtin;
-
-    fn options(seed: u64) -> MockBalanceOptions {
-        MockBalanceOptions {
-            sample_rate_hz: 10_000,
-            samples: None,
-            locust: load_builtin("G").unwrap(),
-            seed,
-            noise_counts: 20.0,
-            autostart: true,
-        }
-    }
-
-    #[test]
-    fn the_same_seed_gives_the_same_stream_and_another_seed_does_not() {
-        let run = |seed| {
-            let mut m = MockBalance::new(&options(seed));
-            (0..5000).map(|k| m.sample(k, k * 100)).collect::<Vec<_>>()
-        };
-        assert_eq!(run(7), run(7));
-        assert_ne!(run(7), run(8));
-    }
-
-    #[test]
-    fn counts_decode_to_the_model_forces_within_the_noise() {
-        let mut m = MockBalance::new(&MockBalanceOptions {
-            noise_counts: 0.0,
-            ..options(1)
-        });
-        for k in [0u64, 123, 4567] {
-            let s = m.sample(k, 0);
-            let w = m.calibration().wrench(&s.counts);
-            let truth = m.true_wrench(k);
-            // Half a count of quantisation.
-            assert!(
-                (w.force - truth.force).norm() < 1e-8 && (w.moment - truth.moment).norm() < 2e-10
-            );
-            assert!(!s.status.any_saturated());
-        }
-    }
 }

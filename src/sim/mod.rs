@@ -1,10 +1,11 @@
 //! The simulated rig: a balance that speaks the real wire protocol over
 //! real transports, so the controller's real code paths run against it.
 //!
-//! Today the mock balance streams the forces of a tethered locust held at
-//! the model's reference condition (eq 4.10 at alpha_ref, U_ref) through
-//! a calibrated 24-bit sensor with seeded noise. The simulated platform,
-//! tunnel, payload loads and fault injection are still to come.
+//! The parts: a simulated locust (eq 4.10 driven by the relative flow it
+//! actually receives), the sensor (payload loads by Newton–Euler, inverse
+//! calibration, 24-bit counts), the platform and tunnel (servos and a
+//! fan), and fault injection, assembled into [`SimulatedRig`] and served
+//! over ptys by [`serve_serial`].
 
 mod faults;
 mod locust;
@@ -18,7 +19,7 @@ pub use faults::{
 };
 pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
-pub use mock_balance::{MockBalance, MockBalanceOptions, MockReport, serve_serial};
+pub use mock_balance::{MockBalanceOptions, MockReport, serve_serial};
 pub use platform::{PlatformPose, ServoAxis, ServoConfig, SimulatedPlatform, TunnelFan};
 pub use rig::{RigConfig, RigTruth, SimulatedRig};
 pub use sensor::{

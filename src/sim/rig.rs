@@ -87,6 +87,7 @@ pub struct SimulatedRig {
     dt: f64,
     sequence: u64,
     heartbeat: u32,
+    device_clock_origin_us: u64,
 }
 
 impl SimulatedRig {
@@ -106,8 +107,16 @@ impl SimulatedRig {
             dt,
             sequence: 0,
             heartbeat: 0,
+            device_clock_origin_us: 0,
             config,
         }
+    }
+
+    /// Where the balance's own clock reads zero, µs: a device served on
+    /// this machine starts it from the host clock, so latencies can be
+    /// measured end to end.
+    pub fn set_device_clock_origin_us(&mut self, origin_us: u64) {
+        self.device_clock_origin_us = origin_us;
     }
 
     pub fn sample_interval(&self) -> f64 {
@@ -174,7 +183,8 @@ impl SimulatedRig {
         if sensor_faults.adc_fault {
             status = status.with_adc_fault();
         }
-        let device_time_us = k * 1_000_000 / u64::from(self.config.sample_rate_hz.max(1));
+        let device_time_us = self.device_clock_origin_us
+            + k * 1_000_000 / u64::from(self.config.sample_rate_hz.max(1));
         let sample = BalanceSample {
             sequence: k as u32,
             device_time_us,

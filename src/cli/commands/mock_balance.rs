@@ -1,12 +1,12 @@
-//! `tether mock-balance`: the simulated balance as a separate process.
+//! `tether mock-balance`: the simulated rig as a separate process.
 
 use std::io::Write;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 
 use crate::cli::MockBalanceArgs;
 use crate::model::load_builtin;
-use crate::sim::{MockBalanceOptions, serve_serial};
+use crate::sim::{MockBalanceOptions, RigConfig, ScheduledFault, serve_serial};
 
 pub fn run(args: MockBalanceArgs) -> Result<()> {
     if args.rate == 0 {
@@ -21,24 +21,48 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
             args.noise_counts
         );
     }
+    if !args.clock_ppm.is_finite() || args.clock_ppm.abs() > 1e4 {
+        bail!(
+            "--clock-ppm must be finite and within ±10000, got {}",
+            args.clock_ppm
+        );
+    }
+    let faults = args
+        .fault
+        .iter()
+        .map(|text| ScheduledFault::parse(text).map_err(|e| anyhow!("--fault: {e}")))
+        .collect::<Result<Vec<_>>>()?;
+    let locust = load_builtin(&args.locust)?;
+    let mut rig = RigConfig::reference(&locust);
+    rig.sample_rate_hz = args.rate;
+    rig.seed = args.seed;
+    rig.sensor.noise_counts = args.noise_counts;
+    rig.ideal_actuators = !args.realistic;
+    rig.clock_ppm = args.clock_ppm;
+    rig.faults = faults;
     let options = MockBalanceOptions {
-        sample_rate_hz: args.rate,
+        rig,
+        locust,
         samples: args
             .duration
             .map(|d| (d * f64::from(args.rate)).round() as u64),
-        locust: load_builtin(&args.locust)?,
-        seed: args.seed,
-        noise_counts: args.noise_counts,
         autostart: args.autostart,
+        lockstep: args.lockstep,
+        link: args.link.clone(),
     };
-    let report = serve_serial(&options, |path| {
-        println!("serial: {path}");
+    let report = serve_serial(&options, |what, path| {
+        println!("{what}: {path}");
         let _ = std::io::stdout().flush();
     })
     .context("mock balance")?;
     println!(
-        "streamed {} samples ({} sent late after a stall), answered {} commands",
-        report.samples_sent, report.sent_late, report.commands
+        "made {} samples ({} sent late after a stall), answered {} commands, took {} setpoints, \
+         dropped {} unread platform frames",
+        report.samples_made,
+        report.sent_late,
+        report.commands,
+        report.setpoints,
+        report.platform_frames_dropped
     );
     Ok(())
 }
