@@ -88,18 +88,33 @@ fn send(port: &mut TTYPort, message: &Message) -> std::io::Result<()> {
     port.write_all(&frame[..n])
 }
 
+/// The balance's pty. Commands are read here, not on a thread, so that
+/// dropping it really closes the pty: an unplug the host can see.
 struct Balance {
     master: TTYPort,
     _slave: TTYPort,
+    decoder: FrameDecoder,
 }
 
 impl Balance {
-    fn plug(link: &Option<PathBuf>, tx: &mpsc::Sender<Message>) -> std::io::Result<(Self, String)> {
+    /// Commands that have arrived, without waiting.
+    fn commands(&mut self, out: &mut Vec<BalanceCommand>) -> std::io::Result<()> {
+        let waiting = self.master.bytes_to_read().map_err(std::io::Error::other)? as usize;
+        if waiting == 0 {
+            return Ok(());
+        }
+        let mut buf = [0u8; 512];
+        let n = self.master.read(&mut buf[..waiting.min(512)])?;
+        for b in &buf[..n] {
+            if let Some(Ok(Message::BalanceCommand(c))) = self.decoder.push(*b) {
+                out.push(c);
+            }
+        }
+        Ok(())
+    }
+
+    fn plug(link: &Option<PathBuf>) -> std::io::Result<(Self, String)> {
         let (master, slave, path) = pty()?;
-        spawn_reader(
-            master.try_clone_native().map_err(std::io::Error::other)?,
-            tx.clone(),
-        );
         let name = match link {
             Some(link) => {
                 let _ = std::fs::remove_file(link);
@@ -112,6 +127,7 @@ impl Balance {
             Self {
                 master,
                 _slave: slave,
+                decoder: FrameDecoder::new(),
             },
             name,
         ))
@@ -139,8 +155,8 @@ pub fn serve_serial(
     options: &MockBalanceOptions,
     mut announce: impl FnMut(&str, &str),
 ) -> std::io::Result<MockReport> {
-    let (balance_tx, balance_rx) = mpsc::channel();
-    let (mut balance, name) = Balance::plug(&options.link, &balance_tx)?;
+    let (mut balance, name) = Balance::plug(&options.link)?;
+    let mut commands = Vec::new();
     let (mut platform, platform_slave, platform_path) = pty()?;
     // A UART does not wait for its listener: platform frames nobody reads
     // are dropped (and counted), never allowed to stall the balance.
@@ -191,10 +207,12 @@ pub fn serve_serial(
         while let Ok(m) = platform_rx.try_recv() {
             handle_platform(m, &mut pose, &mut tunnel, &mut last_setpoint, &mut report);
         }
-        while let Ok(m) = balance_rx.try_recv() {
-            let Message::BalanceCommand(command) = m else {
-                continue;
-            };
+        if let Err(e) = balance.commands(&mut commands)
+            && !unplugged
+        {
+            return Err(e);
+        }
+        for command in commands.drain(..) {
             report.commands += 1;
             match command {
                 BalanceCommand::StartStream if !streaming => {
@@ -255,10 +273,10 @@ pub fn serve_serial(
             if let Some(link) = &options.link {
                 let _ = std::fs::remove_file(link);
             }
-            balance = Balance::plug(&None, &balance_tx)?.0;
+            balance = Balance::plug(&None)?.0;
             unplugged = true;
         } else if !down && unplugged {
-            balance = Balance::plug(&options.link, &balance_tx)?.0;
+            balance = Balance::plug(&options.link)?.0;
             unplugged = false;
         }
         if !rig.faults().stalled(k) && !pending.is_empty() {

@@ -50,12 +50,17 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         lockstep: args.lockstep,
         link: args.link.clone(),
     };
+    // The announcements are how a host finds the ports; a host that stops
+    // listening afterwards must not bring the device down (no println!,
+    // which panics on a closed pipe).
+    let mut out = std::io::stdout();
     let report = serve_serial(&options, |what, path| {
-        println!("{what}: {path}");
-        let _ = std::io::stdout().flush();
+        let _ = writeln!(out, "{what}: {path}");
+        let _ = out.flush();
     })
     .context("mock balance")?;
-    println!(
+    let _ = writeln!(
+        out,
         "made {} samples ({} sent late after a stall), answered {} commands, took {} setpoints, \
          dropped {} unread platform frames",
         report.samples_made,
