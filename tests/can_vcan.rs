@@ -141,3 +141,50 @@ fn a_rate_the_bus_cannot_carry_is_refused_before_opening() {
         "{err}"
     );
 }
+
+/// `tether mock-balance --can vcan0` as its own process in the VM (the
+/// runner copies the binary in with `TETHER_VCAN_FILES`), read by the real
+/// CAN driver: the simulated rig over SocketCAN, every sample accounted for.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn the_mock_balance_process_streams_the_simulated_rig_over_can_fd() {
+    let fd = BusTiming {
+        nominal_bps: 1_000_000,
+        data_bps: Some(8_000_000),
+    };
+    let mut balance =
+        CanBalance::open(INTERFACE, CanLayout::Fd, fd, 10_000, 0.9).expect("open vcan0");
+    let mut mock = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "mock-balance",
+            "--can",
+            INTERFACE,
+            "--rate",
+            "10000",
+            "--duration",
+            "3",
+            "--autostart",
+        ])
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("start tether mock-balance in the VM");
+    let mut next = 0u32;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while next < 30_000 && Instant::now() < deadline {
+        balance
+            .poll(Duration::from_millis(200), &mut |s, _| {
+                assert_eq!(s.sample.sequence, next);
+                assert!(!s.sample.status.any_saturated());
+                next += 1;
+            })
+            .unwrap();
+    }
+    assert!(mock.wait().unwrap().success());
+    let stats = *balance.stats();
+    assert_eq!(next, 30_000, "{stats:?}");
+    assert_eq!(
+        (stats.gaps, stats.missing_samples, stats.framing_errors),
+        (0, 0, 0)
+    );
+    println!("mock-balance process over CAN FD: 30000 samples of the simulated rig, 0 gaps");
+}

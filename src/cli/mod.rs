@@ -30,9 +30,16 @@ pub enum Command {
 
 #[derive(Args, Debug)]
 pub struct MockBalanceArgs {
-    /// Serve on a new pseudo-terminal and print its path.
-    #[arg(long, required = true)]
+    /// Serve on new pseudo-terminals (balance and platform) and print
+    /// their paths.
+    #[arg(long, required_unless_present = "can", conflicts_with = "can")]
     pub serial: bool,
+    /// Serve the balance on this SocketCAN interface instead.
+    #[arg(long, value_name = "INTERFACE")]
+    pub can: Option<String>,
+    /// The CAN frame layout: one CAN FD frame a sample, or three classic.
+    #[arg(long, value_enum, default_value_t = CanLayoutArg::Fd)]
+    pub can_layout: CanLayoutArg,
     /// Sample rate, Hz.
     #[arg(long, default_value_t = 10_000)]
     pub rate: u32,
@@ -85,6 +92,12 @@ pub enum EnvelopeArg {
     Free,
     /// Run for the full duration.
     None,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CanLayoutArg {
+    Fd,
+    Classic,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]

@@ -316,3 +316,67 @@ pub fn serve_serial(
     std::thread::sleep(Duration::from_millis(200));
     Ok(report)
 }
+
+/// Serves the simulated balance on a SocketCAN interface, free-running:
+/// samples in the given layout, commands on `BALANCE_COMMAND`.
+pub fn serve_can(
+    options: &MockBalanceOptions,
+    interface: &str,
+    layout: crate::balance::CanLayout,
+) -> std::io::Result<MockReport> {
+    use socketcan::{CanAnyFrame, CanFdSocket, CanFilter, EmbeddedFrame, Socket, SocketOptions};
+
+    let writer = crate::balance::CanSampleWriter::open(interface, layout)?;
+    let commands = CanFdSocket::open(interface)?;
+    commands.set_filters(&[CanFilter::new(
+        u32::from(firmware_proto::can::id::BALANCE_COMMAND),
+        0x7ff,
+    )])?;
+    commands.set_nonblocking(true)?;
+    let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
+    let period_ns = (1e9 * rig.sample_interval()) as u64;
+    let mut report = MockReport::default();
+    let mut streaming = options.autostart;
+    let mut origin_ns = monotonic_ns();
+    rig.set_device_clock_origin_us(origin_ns / 1000);
+    let mut k: u64 = 0;
+    while options.samples.is_none_or(|limit| k < limit) {
+        while let Ok(frame) = commands.read_frame() {
+            let data = match &frame {
+                CanAnyFrame::Fd(f) if !f.is_extended() => f.data(),
+                _ => continue,
+            };
+            if let Ok(Message::BalanceCommand(command)) = firmware_proto::can::decode_fd_message(
+                firmware_proto::can::id::BALANCE_COMMAND,
+                data,
+            ) {
+                report.commands += 1;
+                match command {
+                    BalanceCommand::StartStream if !streaming => {
+                        streaming = true;
+                        origin_ns = monotonic_ns().saturating_sub(k * period_ns);
+                    }
+                    BalanceCommand::StopStream => streaming = false,
+                    _ => {}
+                }
+            }
+        }
+        if !streaming {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
+        let due_ns = origin_ns + k * period_ns;
+        if monotonic_ns() > due_ns + 1_000_000 {
+            report.sent_late += 1;
+        }
+        sleep_until_ns(due_ns);
+        let (sample, _) = rig.step(options.rig.initial_pose, options.rig.tunnel_speed);
+        // Stream faults that make sense on a bus: drops and unplugs.
+        if !rig.faults().disconnected(k) {
+            writer.send(&sample)?;
+        }
+        report.samples_made += 1;
+        k += 1;
+    }
+    Ok(report)
+}

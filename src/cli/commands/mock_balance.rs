@@ -4,9 +4,10 @@ use std::io::Write;
 
 use anyhow::{Context, Result, anyhow, bail};
 
-use crate::cli::MockBalanceArgs;
+use crate::balance::CanLayout;
+use crate::cli::{CanLayoutArg, MockBalanceArgs};
 use crate::model::load_builtin;
-use crate::sim::{MockBalanceOptions, RigConfig, ScheduledFault, serve_serial};
+use crate::sim::{MockBalanceOptions, RigConfig, ScheduledFault, serve_can, serve_serial};
 
 pub fn run(args: MockBalanceArgs) -> Result<()> {
     if args.rate == 0 {
@@ -54,11 +55,23 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     // listening afterwards must not bring the device down (no println!,
     // which panics on a closed pipe).
     let mut out = std::io::stdout();
-    let report = serve_serial(&options, |what, path| {
-        let _ = writeln!(out, "{what}: {path}");
-        let _ = out.flush();
-    })
-    .context("mock balance")?;
+    let report = match &args.can {
+        Some(interface) => {
+            let layout = match args.can_layout {
+                CanLayoutArg::Fd => CanLayout::Fd,
+                CanLayoutArg::Classic => CanLayout::Classic,
+            };
+            let _ = writeln!(out, "can: {interface}");
+            let _ = out.flush();
+            serve_can(&options, interface, layout)
+                .with_context(|| format!("mock balance on {interface}"))?
+        }
+        None => serve_serial(&options, |what, path| {
+            let _ = writeln!(out, "{what}: {path}");
+            let _ = out.flush();
+        })
+        .context("mock balance")?,
+    };
     let _ = writeln!(
         out,
         "made {} samples ({} sent late after a stall), answered {} commands, took {} setpoints, \
