@@ -83,10 +83,15 @@ fn a_stall_delays_samples_and_an_unplug_loses_them_countably() {
         burst_ns / 1_000_000
     );
     assert!(arrivals.iter().any(|(s, _)| *s == 4999));
-    // The unplug: 7000..8000 were sampled while nobody could read them.
+    // The unplug: 7000..8000 were sampled while nobody could read them,
+    // and whatever the device sent on its new port before the host had
+    // reopened it (opening a port flushes its input) is lost too: one gap,
+    // at least 1000 missing, and every sample either delivered or counted.
     assert_eq!(disconnects, 1);
-    assert_eq!((stats.gaps, stats.missing_samples), (1, 1000), "{stats:?}");
-    assert_eq!(arrivals.len(), 12_000 - 1000);
+    assert_eq!(stats.gaps, 1, "{stats:?}");
+    assert!(stats.missing_samples >= 1000 && stats.missing_samples < 1500, "{stats:?}");
+    assert_eq!(arrivals.len() as u64 + stats.missing_samples, 12_000);
+    assert!(arrivals.windows(2).all(|w| w[1].0 > w[0].0));
     let _ = std::fs::remove_dir_all(&dir);
     println!(
         "stall: samples held {} ms then delivered; unplug: disconnect seen, reconnected, 1000 samples counted missing",

@@ -40,21 +40,25 @@ pub struct MockBalanceArgs {
     /// The CAN frame layout: one CAN FD frame a sample, or three classic.
     #[arg(long, value_enum, default_value_t = CanLayoutArg::Fd)]
     pub can_layout: CanLayoutArg,
-    /// Sample rate, Hz.
-    #[arg(long, default_value_t = 10_000)]
-    pub rate: u32,
+    /// The simulated rig to serve (the `[sim]` section of a rig config);
+    /// the options below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Sample rate, Hz (default 10000).
+    #[arg(long)]
+    pub rate: Option<u32>,
     /// Stop after this many seconds of samples (default: until killed).
     #[arg(long)]
     pub duration: Option<f64>,
-    /// Built-in locust whose forces the balance reads.
-    #[arg(long, default_value = "G")]
-    pub locust: String,
+    /// Built-in locust whose forces the balance reads (default G).
+    #[arg(long)]
+    pub locust: Option<String>,
     /// Noise seed: the same seed gives the same stream, bit for bit.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// White measurement noise, counts RMS.
-    #[arg(long, default_value_t = 20.0)]
-    pub noise_counts: f64,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// White measurement noise, counts RMS (default 20).
+    #[arg(long)]
+    pub noise_counts: Option<f64>,
     /// Stream at once instead of waiting for the host's StartStream.
     #[arg(long)]
     pub autostart: bool,
@@ -62,11 +66,14 @@ pub struct MockBalanceArgs {
     #[arg(long)]
     pub lockstep: bool,
     /// Realistic stages (bandwidth, delay, limits) instead of ideal ones.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "ideal")]
     pub realistic: bool,
+    /// Ideal stages: every command followed exactly and at once.
+    #[arg(long)]
+    pub ideal: bool,
     /// The balance clock's error, ppm.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub clock_ppm: f64,
+    #[arg(long, allow_negative_numbers = true)]
+    pub clock_ppm: Option<f64>,
     /// A stable symlink for the balance pty, re-pointed when a disconnect
     /// fault replugs it.
     #[arg(long)]

@@ -7,6 +7,7 @@
 //! fan), and fault injection, assembled into [`SimulatedRig`] and served
 //! over ptys by [`serve_serial`].
 
+mod config;
 mod faults;
 mod locust;
 mod mock_balance;
@@ -14,6 +15,7 @@ mod platform;
 mod rig;
 mod sensor;
 
+pub use config::{RigConfigError, SimRigSpec};
 pub use faults::{
     Fault, FaultState, InjectedFault, PlatformAxis, PlatformFaults, ScheduledFault, SensorFaults,
 };

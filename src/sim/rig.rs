@@ -62,6 +62,17 @@ impl RigConfig {
     }
 }
 
+impl RigConfig {
+    /// The same rig with another insect: the payload's insect part, the
+    /// held pose and the tunnel move to the new model's reference.
+    pub fn retarget(&mut self, model: &LocustModel) {
+        let reference = Self::reference(model);
+        self.payload = reference.payload;
+        self.initial_pose = reference.initial_pose;
+        self.tunnel_speed = reference.tunnel_speed;
+    }
+}
+
 /// The ground truth of one sample.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RigTruth {

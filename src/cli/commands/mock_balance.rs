@@ -7,46 +7,70 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::balance::CanLayout;
 use crate::cli::{CanLayoutArg, MockBalanceArgs};
 use crate::model::load_builtin;
-use crate::sim::{MockBalanceOptions, RigConfig, ScheduledFault, serve_can, serve_serial};
+use crate::sim::{
+    MockBalanceOptions, RigConfig, ScheduledFault, SimRigSpec, serve_can, serve_serial,
+};
 
 pub fn run(args: MockBalanceArgs) -> Result<()> {
-    if args.rate == 0 {
-        bail!("--rate must be at least 1 Hz");
+    let (locust, mut rig) = match &args.config {
+        Some(path) => {
+            let spec = SimRigSpec::load(path)?;
+            (spec.locust, spec.rig)
+        }
+        None => {
+            let locust = load_builtin("G")?;
+            let mut rig = RigConfig::reference(&locust);
+            rig.sensor.noise_counts = 20.0;
+            (locust, rig)
+        }
+    };
+    let locust = match &args.locust {
+        Some(name) => {
+            let chosen = load_builtin(name)?;
+            rig.retarget(&chosen);
+            chosen
+        }
+        None => locust,
+    };
+    if let Some(rate) = args.rate {
+        if rate == 0 || rate > 100_000 {
+            bail!("--rate must be 1..=100000 Hz, got {rate}");
+        }
+        rig.sample_rate_hz = rate;
     }
     if let Some(d) = args.duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
         bail!("--duration must be positive and finite, got {d}");
     }
-    if !(args.noise_counts.is_finite() && args.noise_counts >= 0.0) {
-        bail!(
-            "--noise-counts must be finite and not negative, got {}",
-            args.noise_counts
-        );
+    if let Some(noise) = args.noise_counts {
+        if !(noise.is_finite() && noise >= 0.0) {
+            bail!("--noise-counts must be finite and not negative, got {noise}");
+        }
+        rig.sensor.noise_counts = noise;
     }
-    if !args.clock_ppm.is_finite() || args.clock_ppm.abs() > 1e4 {
-        bail!(
-            "--clock-ppm must be finite and within ±10000, got {}",
-            args.clock_ppm
-        );
+    if let Some(ppm) = args.clock_ppm {
+        if !ppm.is_finite() || ppm.abs() > 1e4 {
+            bail!("--clock-ppm must be finite and within ±10000, got {ppm}");
+        }
+        rig.clock_ppm = ppm;
     }
-    let faults = args
-        .fault
-        .iter()
-        .map(|text| ScheduledFault::parse(text).map_err(|e| anyhow!("--fault: {e}")))
-        .collect::<Result<Vec<_>>>()?;
-    let locust = load_builtin(&args.locust)?;
-    let mut rig = RigConfig::reference(&locust);
-    rig.sample_rate_hz = args.rate;
-    rig.seed = args.seed;
-    rig.sensor.noise_counts = args.noise_counts;
-    rig.ideal_actuators = !args.realistic;
-    rig.clock_ppm = args.clock_ppm;
-    rig.faults = faults;
+    if let Some(seed) = args.seed {
+        rig.seed = seed;
+    }
+    if args.realistic {
+        rig.ideal_actuators = false;
+    }
+    if args.ideal {
+        rig.ideal_actuators = true;
+    }
+    for text in &args.fault {
+        rig.faults
+            .push(ScheduledFault::parse(text).map_err(|e| anyhow!("--fault: {e}"))?);
+    }
+    let rate = rig.sample_rate_hz;
     let options = MockBalanceOptions {
         rig,
         locust,
-        samples: args
-            .duration
-            .map(|d| (d * f64::from(args.rate)).round() as u64),
+        samples: args.duration.map(|d| (d * f64::from(rate)).round() as u64),
         autostart: args.autostart,
         lockstep: args.lockstep,
         link: args.link.clone(),
