@@ -89,7 +89,10 @@ fn a_stall_delays_samples_and_an_unplug_loses_them_countably() {
     // at least 1000 missing, and every sample either delivered or counted.
     assert_eq!(disconnects, 1);
     assert_eq!(stats.gaps, 1, "{stats:?}");
-    assert!(stats.missing_samples >= 1000 && stats.missing_samples < 1500, "{stats:?}");
+    assert!(
+        stats.missing_samples >= 1000 && stats.missing_samples < 1500,
+        "{stats:?}"
+    );
     assert_eq!(arrivals.len() as u64 + stats.missing_samples, 12_000);
     assert!(arrivals.windows(2).all(|w| w[1].0 > w[0].0));
     let _ = std::fs::remove_dir_all(&dir);
@@ -143,4 +146,37 @@ fn lockstep_makes_a_sample_only_after_the_setpoint_from_the_previous_one() {
         platform.write_all(&frame[..n]).unwrap();
     }
     assert!(child.wait().unwrap().success());
+}
+
+#[test]
+fn the_balance_answers_set_rate_and_identity() {
+    let (mut child, path, _) = start(&["--rate", "10000", "--duration", "0.2"]);
+    let mut balance = SerialBalance::open(&path, 3_000_000).unwrap();
+    for command in [
+        BalanceCommand::SetRate { hz: 5000 },
+        BalanceCommand::RequestIdentity,
+        BalanceCommand::StartStream,
+    ] {
+        balance.send(&Message::BalanceCommand(command)).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut samples = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while samples.len() < 2000 && Instant::now() < deadline {
+        balance
+            .poll(Duration::from_millis(50), &mut |s, _| {
+                samples.push(s.sample)
+            })
+            .unwrap();
+    }
+    assert!(child.wait().unwrap().success());
+    assert_eq!(balance.identity().map(|i| i.sample_rate_hz), Some(5000));
+    // The budget is 2000 samples (0.2 s at the starting 10 kHz), now
+    // taken 200 us apart by the balance's own clock.
+    assert_eq!(samples.len(), 2000);
+    assert!(
+        samples
+            .windows(2)
+            .all(|w| w[1].device_time_us - w[0].device_time_us == 200)
+    );
 }

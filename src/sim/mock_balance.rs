@@ -175,10 +175,9 @@ pub fn serve_serial(
     let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
     let mut report = MockReport::default();
     let mut streaming = options.autostart;
-    let rate = u64::from(options.rig.sample_rate_hz.max(1));
-    let period_ns = (1e9 * rig.sample_interval()) as u64;
-    let mut origin_ns = monotonic_ns();
-    rig.set_device_clock_origin_us(origin_ns / 1000);
+    let mut period_ns = (1e9 * rig.sample_interval()) as u64;
+    let mut next_due_ns = monotonic_ns();
+    rig.set_device_clock_origin_us(next_due_ns / 1000);
     let mut pose = options.rig.initial_pose;
     let mut tunnel = options.rig.tunnel_speed;
     let mut last_setpoint: Option<u32> = None;
@@ -217,9 +216,9 @@ pub fn serve_serial(
             match command {
                 BalanceCommand::StartStream if !streaming => {
                     streaming = true;
-                    origin_ns = monotonic_ns().saturating_sub(k * period_ns);
+                    next_due_ns = monotonic_ns();
                     if k == 0 {
-                        rig.set_device_clock_origin_us(origin_ns / 1000);
+                        rig.set_device_clock_origin_us(next_due_ns / 1000);
                     }
                 }
                 BalanceCommand::StopStream => streaming = false,
@@ -227,7 +226,11 @@ pub fn serve_serial(
                     &mut balance.master,
                     &Message::BalanceIdentity(identity(&rig)),
                 )?,
-                // The simulated balance runs at its configured rate.
+                BalanceCommand::SetRate { hz } if (1..=100_000).contains(&hz) => {
+                    rig.set_sample_rate(hz);
+                    period_ns = (1e9 * rig.sample_interval()) as u64;
+                }
+                // Out-of-range rates are ignored; the identity tells the truth.
                 BalanceCommand::SetRate { .. } | BalanceCommand::StartStream => {}
             }
         }
@@ -257,12 +260,12 @@ pub fn serve_serial(
                 handle_platform(m, &mut pose, &mut tunnel, &mut last_setpoint, &mut report);
             }
         } else {
-            let due_ns = origin_ns + k * period_ns;
-            if monotonic_ns() > due_ns + 1_000_000 {
+            if monotonic_ns() > next_due_ns + 1_000_000 {
                 report.sent_late += 1;
             }
-            sleep_until_ns(due_ns);
+            sleep_until_ns(next_due_ns);
         }
+        next_due_ns += period_ns;
         let (sample, _truth) = rig.step(pose, tunnel);
         rig.emit(&sample, &mut pending);
         report.samples_made += 1;
@@ -301,7 +304,7 @@ pub fn serve_serial(
         if k.is_multiple_of(10) {
             platform_send(&Message::PlatformFeedback(rig.platform_feedback()))?;
         }
-        if k.is_multiple_of((rate / 100).max(1))
+        if k.is_multiple_of(u64::from(rig.config().sample_rate_hz / 100).max(1))
             && let Some(heartbeat) = rig.platform_heartbeat()
         {
             platform_send(&Message::PlatformHeartbeat(heartbeat))?;
@@ -337,8 +340,8 @@ pub fn serve_can(
     let period_ns = (1e9 * rig.sample_interval()) as u64;
     let mut report = MockReport::default();
     let mut streaming = options.autostart;
-    let mut origin_ns = monotonic_ns();
-    rig.set_device_clock_origin_us(origin_ns / 1000);
+    let mut next_due_ns = monotonic_ns();
+    rig.set_device_clock_origin_us(next_due_ns / 1000);
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
         while let Ok(frame) = commands.read_frame() {
@@ -354,7 +357,7 @@ pub fn serve_can(
                 match command {
                     BalanceCommand::StartStream if !streaming => {
                         streaming = true;
-                        origin_ns = monotonic_ns().saturating_sub(k * period_ns);
+                        next_due_ns = monotonic_ns();
                     }
                     BalanceCommand::StopStream => streaming = false,
                     _ => {}
@@ -365,11 +368,11 @@ pub fn serve_can(
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
-        let due_ns = origin_ns + k * period_ns;
-        if monotonic_ns() > due_ns + 1_000_000 {
+        if monotonic_ns() > next_due_ns + 1_000_000 {
             report.sent_late += 1;
         }
-        sleep_until_ns(due_ns);
+        sleep_until_ns(next_due_ns);
+        next_due_ns += period_ns;
         let (sample, _) = rig.step(options.rig.initial_pose, options.rig.tunnel_speed);
         // Stream faults that make sense on a bus: drops and unplugs.
         if !rig.faults().disconnected(k) {

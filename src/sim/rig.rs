@@ -98,7 +98,10 @@ pub struct SimulatedRig {
     dt: f64,
     sequence: u64,
     heartbeat: u32,
-    device_clock_origin_us: u64,
+    /// The balance's own clock, ns: it ticks by the nominal period.
+    device_time_ns: u64,
+    /// True (host-clock) time since the start, s.
+    time: f64,
 }
 
 impl SimulatedRig {
@@ -118,7 +121,8 @@ impl SimulatedRig {
             dt,
             sequence: 0,
             heartbeat: 0,
-            device_clock_origin_us: 0,
+            device_time_ns: 0,
+            time: 0.0,
             config,
         }
     }
@@ -127,7 +131,16 @@ impl SimulatedRig {
     /// this machine starts it from the host clock, so latencies can be
     /// measured end to end.
     pub fn set_device_clock_origin_us(&mut self, origin_us: u64) {
-        self.device_clock_origin_us = origin_us;
+        self.device_time_ns = origin_us * 1000;
+    }
+
+    /// Changes the sample rate from the next sample on (the balance's
+    /// `SetRate` command). Fault times given in seconds stay where the
+    /// starting rate put them, in samples.
+    pub fn set_sample_rate(&mut self, rate_hz: u32) {
+        let rate = rate_hz.max(1);
+        self.config.sample_rate_hz = rate;
+        self.dt = 1.0 / (f64::from(rate) * (1.0 + self.config.clock_ppm * 1e-6));
     }
 
     pub fn sample_interval(&self) -> f64 {
@@ -194,8 +207,8 @@ impl SimulatedRig {
         if sensor_faults.adc_fault {
             status = status.with_adc_fault();
         }
-        let device_time_us = self.device_clock_origin_us
-            + k * 1_000_000 / u64::from(self.config.sample_rate_hz.max(1));
+        let device_time_us = self.device_time_ns / 1000;
+        self.device_time_ns += 1_000_000_000 / u64::from(self.config.sample_rate_hz.max(1));
         let sample = BalanceSample {
             sequence: k as u32,
             device_time_us,
@@ -204,7 +217,7 @@ impl SimulatedRig {
         };
         let truth = RigTruth {
             sequence: k,
-            time: k as f64 * self.dt,
+            time: self.time,
             locust,
             kinematics,
             alpha,
@@ -213,6 +226,7 @@ impl SimulatedRig {
             platform_faults,
         };
         self.sequence += 1;
+        self.time += self.dt;
         (sample, truth)
     }
 
