@@ -9,6 +9,7 @@ use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 
 use firmware_proto::can::BusTiming;
 use firmware_proto::{BalanceSample, SampleStatus};
+use socketcan::{EmbeddedFrame, Socket, SocketOptions};
 use tether_rig::balance::{BalanceSource, CanBalance, CanLayout, CanSampleWriter};
 
 const INTERFACE: &str = "vcan0";
@@ -164,17 +165,59 @@ fn the_mock_balance_process_streams_the_simulated_rig_over_can_fd() {
             "--duration",
             "3",
             "--autostart",
+            "--realistic",
         ])
         .stdout(std::process::Stdio::null())
         .spawn()
         .expect("start tether mock-balance in the VM");
+    // The platform on the same bus: a setpoint in, feedback out.
+    let platform = socketcan::CanFdSocket::open(INTERFACE).unwrap();
+    platform
+        .set_filters(&[socketcan::CanFilter::new(
+            u32::from(firmware_proto::can::id::PLATFORM_FEEDBACK),
+            0x7ff,
+        )])
+        .unwrap();
+    platform.set_nonblocking(true).unwrap();
+    let mut sent_setpoint = false;
+    let mut pitch_seen = Vec::new();
     let mut next = 0u32;
     let deadline = Instant::now() + Duration::from_secs(60);
     while next < 30_000 && Instant::now() < deadline {
+        if next > 5000 && !sent_setpoint {
+            let setpoint =
+                firmware_proto::Message::PlatformSetpoint(firmware_proto::PlatformSetpoint {
+                    sample_sequence: next,
+                    position: [0.13, 0.0, 0.0],
+                });
+            let mut data = [0u8; 64];
+            let (id, len) = firmware_proto::can::encode_fd_message(&setpoint, &mut data).unwrap();
+            let frame =
+                socketcan::CanFdFrame::new(socketcan::StandardId::new(id).unwrap(), &data[..len])
+                    .unwrap();
+            platform.write_frame_insist(&frame).unwrap();
+            sent_setpoint = true;
+        }
+        while let Ok(socketcan::CanAnyFrame::Fd(f)) = platform.read_frame() {
+            if let Ok(firmware_proto::Message::PlatformFeedback(fb)) =
+                firmware_proto::can::decode_fd_message(
+                    firmware_proto::can::id::PLATFORM_FEEDBACK,
+                    f.data(),
+                )
+            {
+                pitch_seen.push(fb.position[0]);
+            }
+        }
         balance
             .poll(Duration::from_millis(200), &mut |s, _| {
                 assert_eq!(s.sample.sequence, next);
-                assert!(!s.sample.status.any_saturated());
+                assert!(
+                    !s.sample.status.any_saturated(),
+                    "sample {} saturated: {:?} {:?}",
+                    s.sample.sequence,
+                    s.sample.status,
+                    s.sample.counts
+                );
                 next += 1;
             })
             .unwrap();
@@ -186,5 +229,20 @@ fn the_mock_balance_process_streams_the_simulated_rig_over_can_fd() {
         (stats.gaps, stats.missing_samples, stats.framing_errors),
         (0, 0, 0)
     );
-    println!("mock-balance process over CAN FD: 30000 samples of the simulated rig, 0 gaps");
+    // Feedback came at about 1 kHz and shows the realistic pitch stage
+    // settling on the 0.13 rad setpoint.
+    assert!(
+        pitch_seen.len() > 2000,
+        "{} feedback frames",
+        pitch_seen.len()
+    );
+    assert!(
+        (pitch_seen.last().unwrap() - 0.13).abs() < 1e-4,
+        "pitch {:?}",
+        pitch_seen.last()
+    );
+    println!(
+        "mock-balance process over CAN FD: 30000 samples of the simulated rig, 0 gaps; {} platform feedback frames, setpoint followed",
+        pitch_seen.len()
+    );
 }

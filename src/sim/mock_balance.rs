@@ -46,6 +46,14 @@ pub struct MockReport {
     pub platform_frames_dropped: u64,
 }
 
+/// The run's report with the faults it injected: the ground truth a
+/// test of the controller compares against.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MockOutcome {
+    pub report: MockReport,
+    pub injected: Vec<super::faults::InjectedFault>,
+}
+
 fn pty() -> std::io::Result<(TTYPort, TTYPort, String)> {
     let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
     let path = slave
@@ -154,7 +162,7 @@ fn identity(rig: &SimulatedRig) -> BalanceIdentity {
 pub fn serve_serial(
     options: &MockBalanceOptions,
     mut announce: impl FnMut(&str, &str),
-) -> std::io::Result<MockReport> {
+) -> std::io::Result<MockOutcome> {
     let (mut balance, name) = Balance::plug(&options.link)?;
     let mut commands = Vec::new();
     let (mut platform, platform_slave, platform_path) = pty()?;
@@ -317,51 +325,85 @@ pub fn serve_serial(
     balance.master.flush()?;
     // Let the reader drain the pty before its slave end closes.
     std::thread::sleep(Duration::from_millis(200));
-    Ok(report)
+    Ok(MockOutcome {
+        report,
+        injected: rig.faults().log.clone(),
+    })
 }
 
-/// Serves the simulated balance on a SocketCAN interface, free-running:
-/// samples in the given layout, commands on `BALANCE_COMMAND`.
+/// Serves the simulated rig on a SocketCAN interface, free-running: the
+/// balance's samples in the given layout and its commands on
+/// `BALANCE_COMMAND`, and the platform as CAN FD messages (setpoints in,
+/// feedback at 1 kHz and heartbeat at 100 Hz out).
 pub fn serve_can(
     options: &MockBalanceOptions,
     interface: &str,
     layout: crate::balance::CanLayout,
-) -> std::io::Result<MockReport> {
-    use socketcan::{CanAnyFrame, CanFdSocket, CanFilter, EmbeddedFrame, Socket, SocketOptions};
+) -> std::io::Result<MockOutcome> {
+    use firmware_proto::can::{decode_fd_message, encode_fd_message, id};
+    use socketcan::{
+        CanAnyFrame, CanFdFrame, CanFdSocket, CanFilter, EmbeddedFrame, Frame, Socket,
+        SocketOptions, StandardId,
+    };
 
     let writer = crate::balance::CanSampleWriter::open(interface, layout)?;
-    let commands = CanFdSocket::open(interface)?;
-    commands.set_filters(&[CanFilter::new(
-        u32::from(firmware_proto::can::id::BALANCE_COMMAND),
-        0x7ff,
-    )])?;
-    commands.set_nonblocking(true)?;
+    let socket = CanFdSocket::open(interface)?;
+    let inbound = [
+        id::BALANCE_COMMAND,
+        id::PLATFORM_SETPOINT,
+        id::PLATFORM_COMMAND,
+        id::TUNNEL_SETPOINT,
+    ];
+    socket.set_filters(&inbound.map(|i| CanFilter::new(u32::from(i), 0x7ff)))?;
+    socket.set_nonblocking(true)?;
+    let send = |message: &Message| -> std::io::Result<()> {
+        let mut data = [0u8; 64];
+        let (can_id, len) = encode_fd_message(message, &mut data)
+            .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
+        let standard = StandardId::new(can_id)
+            .ok_or_else(|| std::io::Error::other("CAN ID beyond 11 bits"))?;
+        let frame = CanFdFrame::new(standard, &data[..len])
+            .ok_or_else(|| std::io::Error::other("CAN FD frame"))?;
+        socket.write_frame_insist(&frame)
+    };
     let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
     let period_ns = (1e9 * rig.sample_interval()) as u64;
+    let rate = u64::from(rig.config().sample_rate_hz.max(1));
     let mut report = MockReport::default();
     let mut streaming = options.autostart;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
+    let mut pose = options.rig.initial_pose;
+    let mut tunnel = options.rig.tunnel_speed;
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
-        while let Ok(frame) = commands.read_frame() {
-            let data = match &frame {
-                CanAnyFrame::Fd(f) if !f.is_extended() => f.data(),
-                _ => continue,
+        while let Ok(frame) = socket.read_frame() {
+            let CanAnyFrame::Fd(f) = &frame else { continue };
+            let Ok(message) = decode_fd_message(f.raw_id() as u16, f.data()) else {
+                continue;
             };
-            if let Ok(Message::BalanceCommand(command)) = firmware_proto::can::decode_fd_message(
-                firmware_proto::can::id::BALANCE_COMMAND,
-                data,
-            ) {
-                report.commands += 1;
-                match command {
-                    BalanceCommand::StartStream if !streaming => {
-                        streaming = true;
-                        next_due_ns = monotonic_ns();
+            match message {
+                Message::BalanceCommand(command) => {
+                    report.commands += 1;
+                    match command {
+                        BalanceCommand::StartStream if !streaming => {
+                            streaming = true;
+                            next_due_ns = monotonic_ns();
+                        }
+                        BalanceCommand::StopStream => streaming = false,
+                        _ => {}
                     }
-                    BalanceCommand::StopStream => streaming = false,
-                    _ => {}
                 }
+                Message::PlatformSetpoint(s) => {
+                    report.setpoints += 1;
+                    pose = PlatformPose {
+                        pitch: f64::from(s.position[0]),
+                        surge: f64::from(s.position[1]),
+                        heave: f64::from(s.position[2]),
+                    };
+                }
+                Message::TunnelSetpoint(t) => tunnel = f64::from(t.speed_m_per_s),
+                _ => {}
             }
         }
         if !streaming {
@@ -373,13 +415,24 @@ pub fn serve_can(
         }
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
-        let (sample, _) = rig.step(options.rig.initial_pose, options.rig.tunnel_speed);
+        let (sample, _) = rig.step(pose, tunnel);
         // Stream faults that make sense on a bus: drops and unplugs.
         if !rig.faults().disconnected(k) {
             writer.send(&sample)?;
         }
+        if k.is_multiple_of((rate / 1000).max(1)) {
+            send(&Message::PlatformFeedback(rig.platform_feedback()))?;
+        }
+        if k.is_multiple_of((rate / 100).max(1))
+            && let Some(heartbeat) = rig.platform_heartbeat()
+        {
+            send(&Message::PlatformHeartbeat(heartbeat))?;
+        }
         report.samples_made += 1;
         k += 1;
     }
-    Ok(report)
+    Ok(MockOutcome {
+        report,
+        injected: rig.faults().log.clone(),
+    })
 }

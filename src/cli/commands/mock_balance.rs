@@ -79,7 +79,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     // listening afterwards must not bring the device down (no println!,
     // which panics on a closed pipe).
     let mut out = std::io::stdout();
-    let report = match &args.can {
+    let outcome = match &args.can {
         Some(interface) => {
             let layout = match args.can_layout {
                 CanLayoutArg::Fd => CanLayout::Fd,
@@ -96,6 +96,14 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         })
         .context("mock balance")?,
     };
+    for fault in &outcome.injected {
+        let _ = writeln!(
+            out,
+            "injected: samples {}..{}: {:?}",
+            fault.start_sample, fault.end_sample, fault.fault
+        );
+    }
+    let report = outcome.report;
     let _ = writeln!(
         out,
         "made {} samples ({} sent late after a stall), answered {} commands, took {} setpoints, \
