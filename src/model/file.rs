@@ -29,25 +29,8 @@ const SERIES_DIMENSIONS: [&str; 9] = [
     "N m/(m/s)",
 ];
 
-#[derive(Debug, thiserror::Error)]
-pub enum ModelFileError {
-    #[error("{}: cannot read model file: {source}", path.display())]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{}: {source}", path.display())]
-    Syntax {
-        path: PathBuf,
-        source: Box<toml::de::Error>,
-    },
-    #[error("{}: key `{key}`: {problem}", path.display())]
-    Invalid {
-        path: PathBuf,
-        key: String,
-        problem: String,
-    },
-}
+/// Errors reading a model file: they name the file and the key.
+pub type ModelFileError = crate::files::FileError;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -114,10 +97,7 @@ pub struct LocustModel {
 
 impl LocustModel {
     pub fn load(path: &Path) -> Result<Self, ModelFileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ModelFileError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
+        let text = crate::files::read_text(path)?;
         let mut model = Self::parse(&text, path)?;
         model.source = Some(path.to_owned());
         Ok(model)
@@ -125,10 +105,7 @@ impl LocustModel {
 
     /// Parses model-file text; `path` only names the file in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ModelFileError> {
-        let raw: RawModel = toml::from_str(text).map_err(|e| ModelFileError::Syntax {
-            path: path.to_owned(),
-            source: Box::new(e),
-        })?;
+        let raw: RawModel = crate::files::parse_toml(text, path)?;
         Validator { path }.model(raw)
     }
 
@@ -245,11 +222,7 @@ struct Validator<'a> {
 
 impl Validator<'_> {
     fn invalid(&self, key: impl Into<String>, problem: impl Into<String>) -> ModelFileError {
-        ModelFileError::Invalid {
-            path: self.path.to_owned(),
-            key: key.into(),
-            problem: problem.into(),
-        }
+        ModelFileError::invalid(self.path, key, problem)
     }
 
     fn positive(&self, key: &str, value: f64) -> Result<f64, ModelFileError> {

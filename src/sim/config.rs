@@ -4,7 +4,7 @@
 //! Errors name the file and the key; values are checked before anything
 //! is opened or streamed.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::Vector3;
 use serde::Deserialize;
@@ -13,29 +13,11 @@ use super::faults::ScheduledFault;
 use super::locust::LocustSimConfig;
 use super::rig::RigConfig;
 use crate::balance::SensorMount;
-use crate::model::{LocustModel, ModelFileError, load_builtin};
+use crate::model::{LocustModel, load_builtin};
 
-#[derive(Debug, thiserror::Error)]
-pub enum RigConfigError {
-    #[error("{}: cannot read rig config: {source}", path.display())]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{}: {source}", path.display())]
-    Syntax {
-        path: PathBuf,
-        source: Box<toml::de::Error>,
-    },
-    #[error("{}: key `{key}`: {problem}", path.display())]
-    Invalid {
-        path: PathBuf,
-        key: String,
-        problem: String,
-    },
-    #[error(transparent)]
-    Model(#[from] ModelFileError),
-}
+/// Errors reading a rig config (or the model it names): they name the
+/// file and the key.
+pub type RigConfigError = crate::files::FileError;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -147,23 +129,13 @@ pub struct SimRigSpec {
 
 impl SimRigSpec {
     pub fn load(path: &Path) -> Result<Self, RigConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| RigConfigError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
+        let text = crate::files::read_text(path)?;
         Self::parse(&text, path)
     }
 
     pub fn parse(text: &str, path: &Path) -> Result<Self, RigConfigError> {
-        let raw: RawFile = toml::from_str(text).map_err(|e| RigConfigError::Syntax {
-            path: path.to_owned(),
-            source: Box::new(e),
-        })?;
-        let invalid = |key: &str, problem: String| RigConfigError::Invalid {
-            path: path.to_owned(),
-            key: key.into(),
-            problem,
-        };
+        let raw: RawFile = crate::files::parse_toml(text, path)?;
+        let invalid = |key: &str, problem: String| RigConfigError::invalid(path, key, problem);
         let check = |key: &str, value: f64, ok: bool, what: &str| {
             if value.is_finite() && ok {
                 Ok(value)
