@@ -13,6 +13,7 @@ pub mod balance;
 pub mod cli;
 pub mod clock;
 pub mod compensation;
+pub mod control;
 pub mod files;
 pub mod fit;
 pub mod model;

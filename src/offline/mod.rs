@@ -3,7 +3,7 @@
 
 mod figures;
 
-pub use figures::{FigureSpec, seed_figure};
+pub use figures::{FigureSpec, most_persistent_t0, seed_figure};
 
 use std::io::Write;
 use std::path::Path;

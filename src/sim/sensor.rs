@@ -88,11 +88,15 @@ pub struct SensorConfig {
 }
 
 impl Default for SensorConfig {
-    /// 0.08 N and 1.6 mN m full scale, slight cross-coupling, a bias, and
-    /// no noise or drift.
+    /// ±0.42 N and ±8.4 mN m full scale, slight cross-coupling, a bias,
+    /// and no noise or drift. The range is set by the payload's inertial
+    /// loads, not the insect's: cueing the NLTP pitch oscillation of Fig. 12
+    /// takes pitch accelerations of ~2500 rad/s², whose couple on a 2 g
+    /// payload (I_yy ≈ 5.5e-7 kg m²) is ~1.4 mN m, ten times the insect's
+    /// own pitching moment.
     fn default() -> Self {
         Self {
-            counts_per_unit: [1e8, 1e8, 1e8, 5e9, 5e9, 5e9],
+            counts_per_unit: [2e7, 2e7, 2e7, 1e9, 1e9, 1e9],
             matrix: Matrix6::from_fn(|i, j| {
                 if i == j {
                     1.0

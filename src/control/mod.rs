@@ -1,0 +1,208 @@
+//! The controller's loop core: one balance sample in, one platform
+//! command out, on the sample clock.
+//!
+//! For each sample, in order: calibrate → compensate → EOM step → cueing
+//! → safety. The EOM step is RK4 over one sample interval with the
+//! measured X, Z, M held; time is `k / rate`, never a wall clock, so a run
+//! is a pure function of its samples and its config (replay reproduces it
+//! bit for bit). Nothing here allocates, locks or does I/O: the loop
+//! thread, replay and tests drive the same core.
+
+use crate::balance::{Calibration, SensorMount};
+use crate::compensation::{PayloadModel, PlatformKinematics};
+use crate::model::{
+    BodyState, Envelope, HeldForces, LongitudinalForces, RigidBody, flow_angle_and_speed,
+};
+use crate::ode::rk4_step;
+use crate::sim::PlatformPose;
+
+/// How much of each simulated channel reaches the insect: 0 holds it at
+/// the reference, 1 is full virtual free flight (as a visual arena's
+/// closed-loop gain).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Coupling {
+    pub alpha: f64,
+    pub speed: f64,
+}
+
+impl Coupling {
+    pub const FREE_FLIGHT: Self = Self {
+        alpha: 1.0,
+        speed: 1.0,
+    };
+}
+
+/// How the measured force is held over a sample interval.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ForceHold {
+    /// The latest sample's force, constant: first-order accurate.
+    ZeroOrder,
+    /// Extrapolated along the line through the last two samples:
+    /// second-order accurate (as Adams–Bashforth 2 is).
+    Linear,
+}
+
+#[derive(Clone, Debug)]
+pub struct LoopConfig {
+    pub force_hold: ForceHold,
+    pub sample_rate_hz: u32,
+    pub calibration: Calibration,
+    pub payload: PayloadModel,
+    pub mount: SensorMount,
+    pub body: RigidBody,
+    pub coupling: Coupling,
+    /// Where a coupling of 0 holds the flow: angle (rad) and speed (m/s).
+    pub reference_alpha: f64,
+    pub reference_speed: f64,
+    pub envelope: Envelope,
+    pub initial_state: BodyState,
+    /// Model time of sample 0, s (the simulation's t0).
+    pub start_time: f64,
+}
+
+/// What the platform should do after a sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlatformCommand {
+    pub pose: PlatformPose,
+    pub tunnel_speed: f64,
+    /// Pitch attitude for a visual horizon, rad.
+    pub horizon_theta: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LoopOutput {
+    pub sequence: u64,
+    /// Model time at the end of the step, s.
+    pub time: f64,
+    /// The insect's force in body axes at its CoM, as measured.
+    pub forces: LongitudinalForces,
+    /// State at the end of the step.
+    pub state: BodyState,
+    pub alpha: f64,
+    pub speed: f64,
+    pub command: PlatformCommand,
+    pub inside_envelope: bool,
+    /// A non-finite measurement was refused; the state was held.
+    pub rejected_non_finite: bool,
+}
+
+pub struct LoopCore {
+    config: LoopConfig,
+    dt: f64,
+    sequence: u64,
+    state: BodyState,
+    previous_forces: Option<LongitudinalForces>,
+}
+
+/// The rigid body driven by a force that changes linearly over the step.
+struct ExtrapolatedForces {
+    body: RigidBody,
+    at: f64,
+    forces: LongitudinalForces,
+    slope: LongitudinalForces,
+}
+
+impl crate::ode::OdeSystem<4> for ExtrapolatedForces {
+    #[inline]
+    fn derivative(&self, t: f64, y: &BodyState, dydt: &mut BodyState) {
+        let s = t - self.at;
+        let f = LongitudinalForces {
+            x: self.forces.x + self.slope.x * s,
+            z: self.forces.z + self.slope.z * s,
+            m: self.forces.m + self.slope.m * s,
+        };
+        *dydt = self.body.derivative(y, &f);
+    }
+}
+
+impl LoopCore {
+    pub fn new(config: LoopConfig) -> Self {
+        Self {
+            dt: 1.0 / f64::from(config.sample_rate_hz.max(1)),
+            sequence: 0,
+            state: config.initial_state,
+            previous_forces: None,
+            config,
+        }
+    }
+
+    pub fn state(&self) -> BodyState {
+        self.state
+    }
+
+    /// The command for the state the loop starts from (before sample 0).
+    pub fn initial_command(&self) -> PlatformCommand {
+        self.cue(&self.config.initial_state)
+    }
+
+    fn cue(&self, state: &BodyState) -> PlatformCommand {
+        let (alpha, speed) = flow_angle_and_speed(state);
+        let c = &self.config;
+        PlatformCommand {
+            pose: PlatformPose {
+                pitch: c.reference_alpha + c.coupling.alpha * (alpha - c.reference_alpha),
+                surge: 0.0,
+                heave: 0.0,
+            },
+            tunnel_speed: c.reference_speed + c.coupling.speed * (speed - c.reference_speed),
+            horizon_theta: state[3],
+        }
+    }
+
+    /// Runs one sample: raw counts and the platform's kinematics at the
+    /// instant the sample was taken.
+    #[inline]
+    pub fn step(&mut self, counts: &[i32; 6], kinematics: &PlatformKinematics) -> LoopOutput {
+        let c = &self.config;
+        let sensor = c.calibration.wrench(counts);
+        let body = c.mount.to_body(&c.payload.compensate(&sensor, kinematics));
+        let forces = LongitudinalForces {
+            x: body.force.x,
+            z: body.force.z,
+            m: body.moment.y,
+        };
+        let t = c.start_time + self.sequence as f64 * self.dt;
+        let finite = forces.x.is_finite() && forces.z.is_finite() && forces.m.is_finite();
+        if finite {
+            match (c.force_hold, self.previous_forces) {
+                (ForceHold::Linear, Some(previous)) => {
+                    let slope = LongitudinalForces {
+                        x: (forces.x - previous.x) / self.dt,
+                        z: (forces.z - previous.z) / self.dt,
+                        m: (forces.m - previous.m) / self.dt,
+                    };
+                    let system = ExtrapolatedForces {
+                        body: c.body,
+                        at: t,
+                        forces,
+                        slope,
+                    };
+                    rk4_step(&system, t, &mut self.state, self.dt);
+                }
+                _ => rk4_step(
+                    &HeldForces {
+                        body: c.body,
+                        forces,
+                    },
+                    t,
+                    &mut self.state,
+                    self.dt,
+                ),
+            }
+            self.previous_forces = Some(forces);
+        }
+        self.sequence += 1;
+        let (alpha, speed) = flow_angle_and_speed(&self.state);
+        LoopOutput {
+            sequence: self.sequence - 1,
+            time: t + self.dt,
+            forces,
+            state: self.state,
+            alpha,
+            speed,
+            command: self.cue(&self.state),
+            inside_envelope: self.config.envelope.contains(&self.state),
+            rejected_non_finite: !finite,
+        }
+    }
+}
