@@ -26,6 +26,43 @@ pub enum Command {
     Sim(SimArgs),
     /// The simulated balance as its own process, speaking the real wire protocol.
     MockBalance(MockBalanceArgs),
+    /// Closed-loop virtual free flight (the seed's third class, §6.2), in trials.
+    Run(RunArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum HoldArg {
+    /// Force extrapolated linearly over the sample (second order).
+    Linear,
+    /// Force held constant over the sample (first order).
+    Zero,
+}
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Rig config (default: the embedded rig-config/sim.toml, the simulated rig in process).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long, default_value_t = 3)]
+    pub trials: u32,
+    /// Longest trial, s.
+    #[arg(long, default_value_t = 5.0)]
+    pub trial_time: f64,
+    /// Rest at the trim pose between trials, s.
+    #[arg(long, default_value_t = 0.5)]
+    pub rest: f64,
+    #[arg(long, value_enum, default_value_t = HoldArg::Linear)]
+    pub hold: HoldArg,
+    /// Coupling of the flow angle: 0 holds it at trim, 1 is free flight.
+    #[arg(long, default_value_t = 1.0)]
+    pub coupling_alpha: f64,
+    /// Coupling of the flow speed.
+    #[arg(long, default_value_t = 1.0)]
+    pub coupling_speed: f64,
+    #[arg(long, default_value = "logs")]
+    pub out_dir: PathBuf,
+    #[arg(long, default_value = "run")]
+    pub name: String,
 }
 
 #[derive(Args, Debug)]
@@ -175,6 +212,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Sim(args) => commands::sim::run(args),
         Command::MockBalance(args) => commands::mock_balance::run(args),
+        Command::Run(args) => commands::run::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

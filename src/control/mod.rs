@@ -8,6 +8,10 @@
 //! bit for bit). Nothing here allocates, locks or does I/O: the loop
 //! thread, replay and tests drive the same core.
 
+mod session;
+
+pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
+
 use crate::balance::{Calibration, SensorMount};
 use crate::compensation::{PayloadModel, PlatformKinematics};
 use crate::model::{
@@ -128,6 +132,17 @@ impl LoopCore {
 
     pub fn state(&self) -> BodyState {
         self.state
+    }
+
+    pub fn sample_interval(&self) -> f64 {
+        self.dt
+    }
+
+    /// Back to the initial (trim) state for a new trial; the sample clock
+    /// runs on.
+    pub fn reset(&mut self) {
+        self.state = self.config.initial_state;
+        self.previous_forces = None;
     }
 
     /// The command for the state the loop starts from (before sample 0).

@@ -98,6 +98,8 @@ struct RawRandomBouts {
 struct RawSensor {
     #[serde(default)]
     noise_counts: f64,
+    counts_per_N: Option<f64>,
+    counts_per_N_m: Option<f64>,
     bias_force_N: Option<[f64; 3]>,
     bias_moment_N_m: Option<[f64; 3]>,
     #[serde(default)]
@@ -243,6 +245,14 @@ impl SimRigSpec {
         }
         let s = &sim.sensor;
         rig.sensor.noise_counts = non_negative("sim.sensor.noise_counts", s.noise_counts)?;
+        if let Some(c) = s.counts_per_N {
+            let c = positive("sim.sensor.counts_per_N", c)?;
+            rig.sensor.counts_per_unit[..3].fill(c);
+        }
+        if let Some(c) = s.counts_per_N_m {
+            let c = positive("sim.sensor.counts_per_N_m", c)?;
+            rig.sensor.counts_per_unit[3..].fill(c);
+        }
         if let Some(f) = s.bias_force_N {
             rig.sensor.bias[..3].copy_from_slice(&f);
         }

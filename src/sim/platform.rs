@@ -29,16 +29,19 @@ pub struct ServoConfig {
 }
 
 impl ServoConfig {
-    /// A pitch stage: 25 Hz, ζ 0.7, 2 ms delay, ±40°, 20 rad/s, 2000 rad/s².
+    /// A fast pitch stage (a galvanometer-class rotary drive): 100 Hz,
+    /// ζ 0.7, 0.5 ms delay, ±40°, 60 rad/s, 20 000 rad/s². Virtual free
+    /// flight needs this much: the NLTP pitch oscillation at the wing-beat
+    /// frequency reaches ~20 rad/s and ~2500 rad/s².
     pub fn pitch_stage() -> Self {
         Self {
-            bandwidth_hz: 25.0,
+            bandwidth_hz: 100.0,
             damping: 0.7,
-            delay_s: 0.002,
+            delay_s: 0.0005,
             position_min: -40f64.to_radians(),
             position_max: 40f64.to_radians(),
-            rate_limit: 20.0,
-            acceleration_limit: 2000.0,
+            rate_limit: 60.0,
+            acceleration_limit: 20_000.0,
         }
     }
     /// A small fast linear stage: 40 Hz, ±20 mm, 1 m/s, 50 m/s².
@@ -275,8 +278,8 @@ mod tests {
             axis.step(dt, 0.1);
             trace.push(axis.position());
         }
-        // Nothing moves during the 2 ms transport delay.
-        assert!(trace[..19].iter().all(|p| *p == 0.0));
+        // Nothing moves during the 0.5 ms transport delay.
+        assert!(trace[..4].iter().all(|p| *p == 0.0));
         // ζ = 0.7: overshoot e^{−πζ/√(1−ζ²)} ≈ 4.6%.
         let peak = trace.iter().copied().fold(0.0, f64::max);
         assert!(

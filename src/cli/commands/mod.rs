@@ -1,2 +1,3 @@
 pub mod mock_balance;
+pub mod run;
 pub mod sim;

@@ -1,0 +1,211 @@
+//! A closed-loop run as a sequence of trials (issue: the controller).
+//!
+//! Each trial starts trimmed at the model's forward-flight equilibrium and
+//! runs the loop core until the state leaves the envelope or the trial's
+//! time limit. The platform then returns to the trim pose at a limited
+//! rate and rests before the next trial. Like the core, a session is a
+//! pure function of its samples: no clocks, no I/O.
+
+use super::{LoopCore, LoopOutput, PlatformCommand};
+use crate::compensation::PlatformKinematics;
+use crate::sim::PlatformPose;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SessionConfig {
+    pub trials: u32,
+    /// Longest trial, s.
+    pub trial_time_limit: f64,
+    /// Rest between trials once back at the trim pose, s.
+    pub rest_time: f64,
+    /// Return rates to the trim pose: pitch (rad/s) and tunnel (m/s per s).
+    pub return_pitch_rate: f64,
+    pub return_speed_rate: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrialEnd {
+    LeftEnvelope,
+    TimeLimit,
+    NonFiniteMeasurement,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrialSummary {
+    pub index: u32,
+    pub first_sample: u64,
+    pub duration: f64,
+    pub end: TrialEnd,
+    /// Ranges over the trial: alpha (rad) and U (m/s).
+    pub alpha_range: (f64, f64),
+    pub speed_range: (f64, f64),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Phase {
+    Running {
+        trial: u32,
+        since: u64,
+    },
+    /// Ramping back to the trim pose, then resting until `rest_until`.
+    Returning {
+        trial: u32,
+    },
+    Resting {
+        trial: u32,
+        until: u64,
+    },
+    Done,
+}
+
+/// What a session did with one sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SessionStep {
+    pub phase: Phase,
+    pub command: PlatformCommand,
+    /// The loop's output when a trial was running, with the trial's index
+    /// and first sample.
+    pub flight: Option<(LoopOutput, u32, u64)>,
+}
+
+pub struct Session {
+    core: LoopCore,
+    config: SessionConfig,
+    dt: f64,
+    trim: PlatformCommand,
+    phase: Phase,
+    command: PlatformCommand,
+    sample: u64,
+    current: Option<TrialSummary>,
+    pub trials: Vec<TrialSummary>,
+}
+
+impl Session {
+    pub fn new(core: LoopCore, config: SessionConfig) -> Self {
+        let trim = core.initial_command();
+        let dt = core.sample_interval();
+        let phase = if config.trials == 0 {
+            Phase::Done
+        } else {
+            Phase::Running { trial: 0, since: 0 }
+        };
+        Self {
+            core,
+            config,
+            dt,
+            trim,
+            phase,
+            command: trim,
+            sample: 0,
+            current: None,
+            trials: Vec::with_capacity(config.trials as usize),
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// The command before any sample: the trim pose.
+    pub fn command(&self) -> PlatformCommand {
+        self.command
+    }
+
+    pub fn step(&mut self, counts: &[i32; 6], kinematics: &PlatformKinematics) -> SessionStep {
+        let k = self.sample;
+        self.sample += 1;
+        let mut flight = None;
+        match self.phase {
+            Phase::Running { trial, since } => {
+                let out = self.core.step(counts, kinematics);
+                let summary = self.current.get_or_insert(TrialSummary {
+                    index: trial,
+                    first_sample: since,
+                    duration: 0.0,
+                    end: TrialEnd::TimeLimit,
+                    alpha_range: (out.alpha, out.alpha),
+                    speed_range: (out.speed, out.speed),
+                });
+                summary.duration = (k + 1 - since) as f64 * self.dt;
+                summary.alpha_range = (
+                    summary.alpha_range.0.min(out.alpha),
+                    summary.alpha_range.1.max(out.alpha),
+                );
+                summary.speed_range = (
+                    summary.speed_range.0.min(out.speed),
+                    summary.speed_range.1.max(out.speed),
+                );
+                let end = if out.rejected_non_finite {
+                    Some(TrialEnd::NonFiniteMeasurement)
+                } else if !out.inside_envelope {
+                    Some(TrialEnd::LeftEnvelope)
+                } else if summary.duration >= self.config.trial_time_limit {
+                    Some(TrialEnd::TimeLimit)
+                } else {
+                    None
+                };
+                if let Some(end) = end {
+                    summary.end = end;
+                    if let Some(done) = self.current.take() {
+                        self.trials.push(done);
+                    }
+                    // The reaction: hold the last command, then ramp home.
+                    self.phase = Phase::Returning { trial };
+                } else {
+                    self.command = out.command;
+                }
+                flight = Some((out, trial, since));
+            }
+            Phase::Returning { trial } => {
+                if self.ramp_to_trim() {
+                    let until = k + (self.config.rest_time / self.dt).round() as u64;
+                    self.phase = Phase::Resting { trial, until };
+                }
+            }
+            Phase::Resting { trial, until } => {
+                if k >= until {
+                    if trial + 1 >= self.config.trials {
+                        self.phase = Phase::Done;
+                    } else {
+                        self.core.reset();
+                        self.phase = Phase::Running {
+                            trial: trial + 1,
+                            since: k + 1,
+                        };
+                    }
+                }
+            }
+            Phase::Done => {}
+        }
+        SessionStep {
+            phase: self.phase,
+            command: self.command,
+            flight,
+        }
+    }
+
+    /// Moves the command one sample toward the trim pose at the return
+    /// rates; `true` once there.
+    fn ramp_to_trim(&mut self) -> bool {
+        let toward = |from: f64, to: f64, rate: f64| {
+            let step = rate * self.dt;
+            from + (to - from).clamp(-step, step)
+        };
+        let c = &mut self.command;
+        c.pose = PlatformPose {
+            pitch: toward(
+                c.pose.pitch,
+                self.trim.pose.pitch,
+                self.config.return_pitch_rate,
+            ),
+            surge: toward(c.pose.surge, self.trim.pose.surge, 0.05),
+            heave: toward(c.pose.heave, self.trim.pose.heave, 0.05),
+        };
+        c.tunnel_speed = toward(
+            c.tunnel_speed,
+            self.trim.tunnel_speed,
+            self.config.return_speed_rate,
+        );
+        c.horizon_theta = self.trim.horizon_theta;
+        c.pose == self.trim.pose && c.tunnel_speed == self.trim.tunnel_speed
+    }
+}
