@@ -19,5 +19,6 @@ pub mod fit;
 pub mod model;
 pub mod ode;
 pub mod offline;
+pub mod platform;
 pub mod plot;
 pub mod sim;

@@ -59,10 +59,20 @@ pub struct RunArgs {
     /// Coupling of the flow speed.
     #[arg(long, default_value_t = 1.0)]
     pub coupling_speed: f64,
+    /// Where the rig is: the simulated rig in this process, or the mock
+    /// balance as a separate process over real ptys (lockstep).
+    #[arg(long, value_enum, default_value_t = TransportArg::InProcess)]
+    pub transport: TransportArg,
     #[arg(long, default_value = "logs")]
     pub out_dir: PathBuf,
     #[arg(long, default_value = "run")]
     pub name: String,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TransportArg {
+    InProcess,
+    MockSerial,
 }
 
 #[derive(Args, Debug)]
@@ -102,6 +112,10 @@ pub struct MockBalanceArgs {
     /// Make sample k+1 only after the platform setpoint from sample k.
     #[arg(long)]
     pub lockstep: bool,
+    /// Start the stages and tunnel at the locust's forward-flight
+    /// equilibrium (a closed loop's trim) instead of its reference.
+    #[arg(long)]
+    pub trim_equilibrium: bool,
     /// Realistic stages (bandwidth, delay, limits) instead of ideal ones.
     #[arg(long, conflicts_with = "ideal")]
     pub realistic: bool,

@@ -8,7 +8,10 @@
 //! bit for bit). Nothing here allocates, locks or does I/O: the loop
 //! thread, replay and tests drive the same core.
 
+mod kinematics;
 mod session;
+
+pub use kinematics::IdealStageEstimate;
 
 pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
 

@@ -66,6 +66,15 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         rig.faults
             .push(ScheduledFault::parse(text).map_err(|e| anyhow!("--fault: {e}"))?);
     }
+    if args.trim_equilibrium {
+        let trim = crate::model::forward_flight(&locust)?;
+        rig.initial_pose = crate::sim::PlatformPose {
+            pitch: trim.alpha,
+            surge: 0.0,
+            heave: 0.0,
+        };
+        rig.tunnel_speed = trim.speed;
+    }
     let rate = rig.sample_rate_hz;
     let options = MockBalanceOptions {
         rig,

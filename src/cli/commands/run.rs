@@ -1,24 +1,130 @@
 //! `tether run`: closed-loop virtual free flight in trials.
 //!
-//! Today the rig is the simulated one, in process and sample-clocked, so
-//! a run is deterministic. The platform's kinematics for compensation come
-//! from the simulated stages, standing in for platform feedback. The
-//! real-time loop thread, the serial and CAN paths and logging to MCAP
-//! come next.
+//! The rig is the simulated one: in this process on the sample clock, or
+//! as a separate `tether mock-balance` process over real ptys in lockstep
+//! (the real serial balance and platform drivers). The platform's motion
+//! for compensation is the ideal stage's, estimated from the commands
+//! sent; a realistic stage needs its feedback (next, with the real-time
+//! loop thread and MCAP logging).
 
-use std::io::Write;
-use std::path::Path;
-use std::time::Instant;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 
-use crate::cli::{HoldArg, RunArgs};
-use crate::control::{Coupling, ForceHold, LoopConfig, LoopCore, Session, SessionConfig, TrialEnd};
+use crate::balance::{BalanceSource, SerialBalance};
+use crate::cli::{HoldArg, RunArgs, TransportArg};
+use crate::compensation::PlatformKinematics;
+use crate::control::{
+    Coupling, ForceHold, IdealStageEstimate, LoopConfig, LoopCore, Phase, PlatformCommand, Session,
+    SessionConfig, SessionStep, TrialEnd,
+};
 use crate::model::{Envelope, RigidBody, forward_flight};
+use crate::platform::{Platform, SerialPlatform, as_sent};
 use crate::plot::{Curve, time_histories};
 use crate::sim::{PlatformPose, SimRigSpec, SimulatedRig};
 
 const EMBEDDED_SIM: &str = include_str!("../../../rig-config/sim.toml");
+
+/// Per-sample record keeping shared by every transport.
+struct Recorder {
+    rate: f64,
+    csv: std::io::BufWriter<std::fs::File>,
+    compute_ns: Vec<u32>,
+    cueing_alpha: Vec<f64>,
+    cueing_speed: Vec<f64>,
+    curves: Vec<(Vec<f64>, Vec<[f64; 4]>)>,
+    desired: (f64, f64),
+    saturated_in_trials: u64,
+}
+
+impl Recorder {
+    fn new(path: &Path, rate: u32, trim: (f64, f64)) -> Result<Self> {
+        let mut csv = std::io::BufWriter::new(
+            std::fs::File::create(path)
+                .with_context(|| format!("cannot write {}", path.display()))?,
+        );
+        writeln!(
+            csv,
+            "sample,trial,t_s,u_m_per_s,w_m_per_s,q_rad_per_s,theta_rad,alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,\
+             cmd_pitch_rad,cmd_tunnel_m_per_s,achieved_alpha_rad,achieved_U_m_per_s"
+        )?;
+        Ok(Self {
+            rate: f64::from(rate),
+            csv,
+            compute_ns: Vec::new(),
+            cueing_alpha: Vec::new(),
+            cueing_speed: Vec::new(),
+            curves: Vec::new(),
+            desired: trim,
+            saturated_in_trials: 0,
+        })
+    }
+
+    /// Records sample `k`; `achieved` is the flow the insect actually got
+    /// (known in process, the command's over an ideal link).
+    fn record(
+        &mut self,
+        k: u64,
+        step: &SessionStep,
+        achieved: (f64, f64),
+        saturated: bool,
+        compute_ns: u32,
+    ) -> Result<()> {
+        self.compute_ns.push(compute_ns);
+        let Some((out, trial, since)) = step.flight else {
+            self.desired = (step.command.pose.pitch, step.command.tunnel_speed);
+            return Ok(());
+        };
+        if saturated {
+            self.saturated_in_trials += 1;
+        }
+        // Cueing error: the flow the insect got against the flow the
+        // equations asked for at this sample.
+        self.cueing_alpha.push(achieved.0 - self.desired.0);
+        self.cueing_speed.push(achieved.1 - self.desired.1);
+        let t = (k + 1 - since) as f64 / self.rate;
+        while self.curves.len() <= trial as usize {
+            self.curves.push((Vec::new(), Vec::new()));
+        }
+        if k % 10 == 0 {
+            let curve = &mut self.curves[trial as usize];
+            curve.0.push(t);
+            curve.1.push(out.state);
+        }
+        let [u, w, q, theta] = out.state;
+        writeln!(
+            self.csv,
+            "{k},{trial},{t:.6},{u:.9e},{w:.9e},{q:.9e},{theta:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
+            out.alpha,
+            out.speed,
+            out.forces.x,
+            out.forces.z,
+            out.forces.m,
+            out.command.pose.pitch,
+            out.command.tunnel_speed,
+            achieved.0,
+            achieved.1
+        )?;
+        self.desired = (out.alpha, out.speed);
+        Ok(())
+    }
+}
+
+fn timed(
+    session: &mut Session,
+    counts: &[i32; 6],
+    kinematics: &PlatformKinematics,
+) -> (SessionStep, u32) {
+    let start = Instant::now();
+    let step = session.step(counts, kinematics);
+    (
+        step,
+        start.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32,
+    )
+}
 
 pub fn run(args: RunArgs) -> Result<()> {
     for (name, v) in [("trial-time", args.trial_time), ("rest", args.rest)] {
@@ -34,10 +140,14 @@ pub fn run(args: RunArgs) -> Result<()> {
             bail!("--{name} must be in [0, 1], got {v}");
         }
     }
-    let spec = match &args.config {
-        Some(path) => SimRigSpec::load(path)?,
-        None => SimRigSpec::parse(EMBEDDED_SIM, Path::new("rig-config/sim.toml (embedded)"))?,
+    let (config_text, config_path) = match &args.config {
+        Some(path) => (crate::files::read_text(path)?, path.clone()),
+        None => (
+            EMBEDDED_SIM.to_string(),
+            PathBuf::from("rig-config/sim.toml (embedded)"),
+        ),
     };
+    let spec = SimRigSpec::parse(&config_text, &config_path)?;
     let model = spec.locust;
     let trim = forward_flight(&model)?;
     let mut rig_config = spec.rig;
@@ -48,14 +158,20 @@ pub fn run(args: RunArgs) -> Result<()> {
     };
     rig_config.tunnel_speed = trim.speed;
     let rate = rig_config.sample_rate_hz;
-    let mut rig = SimulatedRig::new(&model, rig_config.clone());
+    // The host's calibration: the balance's matrix and the true bias (a
+    // tare with the insect at rest belongs to the payload-calibration
+    // phase, which is still to be wired in).
+    let calibration = SimulatedRig::new(&model, rig_config.clone())
+        .sensor()
+        .calibration()
+        .clone();
     let core = LoopCore::new(LoopConfig {
         force_hold: match args.hold {
             HoldArg::Linear => ForceHold::Linear,
             HoldArg::Zero => ForceHold::ZeroOrder,
         },
         sample_rate_hz: rate,
-        calibration: rig.sensor().calibration().clone(),
+        calibration,
         payload: rig_config.payload,
         mount: rig_config.mount,
         body: RigidBody::of(&model),
@@ -80,12 +196,16 @@ pub fn run(args: RunArgs) -> Result<()> {
         },
     );
     println!(
-        "tether run: closed-loop virtual free flight of locust {} on the simulated rig ({} actuators, {rate} Hz), {} trials",
+        "tether run: closed-loop virtual free flight of locust {} on the simulated rig ({} actuators, {rate} Hz, {}), {} trials",
         model.name,
         if rig_config.ideal_actuators {
             "ideal"
         } else {
             "realistic"
+        },
+        match args.transport {
+            TransportArg::InProcess => "in process",
+            TransportArg::MockSerial => "mock process over ptys, lockstep",
         },
         args.trials
     );
@@ -98,73 +218,168 @@ pub fn run(args: RunArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
     let csv_path = args.out_dir.join(format!("{}.csv", args.name));
-    let mut csv = std::io::BufWriter::new(
-        std::fs::File::create(&csv_path)
-            .with_context(|| format!("cannot write {}", csv_path.display()))?,
-    );
-    writeln!(
-        csv,
-        "sample,trial,t_s,u_m_per_s,w_m_per_s,q_rad_per_s,theta_rad,alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,\
-         cmd_pitch_rad,cmd_tunnel_m_per_s,achieved_alpha_rad,achieved_U_m_per_s,true_X_N,true_Z_N,true_M_N_m"
-    )?;
-    let mut compute_ns: Vec<u32> = Vec::new();
-    let mut cueing_alpha: Vec<f64> = Vec::new();
-    let mut cueing_speed: Vec<f64> = Vec::new();
-    let mut curves: Vec<(Vec<f64>, Vec<[f64; 4]>)> = Vec::new();
-    let mut desired = (trim.alpha, trim.speed);
-    let mut command = session.command();
+    let mut recorder = Recorder::new(&csv_path, rate, (trim.alpha, trim.speed))?;
     let limit =
         (f64::from(args.trials) * (args.trial_time + args.rest + 2.0) * f64::from(rate)) as u64;
-    let mut saturated = 0u64;
-    for k in 0..limit {
-        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
-        let start = Instant::now();
-        let step = session.step(&sample.counts, &truth.kinematics);
-        compute_ns.push(start.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32);
-        if let Some((out, trial, since)) = step.flight {
-            if sample.status.any_saturated() {
-                saturated += 1;
+    let lost = match args.transport {
+        TransportArg::InProcess => {
+            let mut rig = SimulatedRig::new(&model, rig_config.clone());
+            let mut command = session.command();
+            for k in 0..limit {
+                let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+                let (step, ns) = timed(&mut session, &sample.counts, &truth.kinematics);
+                recorder.record(
+                    k,
+                    &step,
+                    (truth.alpha, truth.speed),
+                    sample.status.any_saturated(),
+                    ns,
+                )?;
+                command = step.command;
+                if step.phase == Phase::Done {
+                    break;
+                }
             }
-            // Cueing error: the flow the insect got against the flow the
-            // equations asked for at this sample.
-            cueing_alpha.push(truth.alpha - desired.0);
-            cueing_speed.push(truth.speed - desired.1);
-            let t = (k + 1 - since) as f64 / f64::from(rate);
-            if curves.len() <= trial as usize {
-                curves.push((Vec::new(), Vec::new()));
-            }
-            let curve = &mut curves[trial as usize];
-            if k % 10 == 0 {
-                curve.0.push(t);
-                curve.1.push(out.state);
-            }
-            let [u, w, q, theta] = out.state;
-            writeln!(
-                csv,
-                "{k},{trial},{t:.6},{u:.9e},{w:.9e},{q:.9e},{theta:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
-                out.alpha,
-                out.speed,
-                out.forces.x,
-                out.forces.z,
-                out.forces.m,
-                out.command.pose.pitch,
-                out.command.tunnel_speed,
-                truth.alpha,
-                truth.speed,
-                truth.locust.forces.x,
-                truth.locust.forces.z,
-                truth.locust.forces.m
-            )?;
-            desired = (out.alpha, out.speed);
-        } else {
-            desired = (step.command.pose.pitch, step.command.tunnel_speed);
+            0
         }
-        command = step.command;
-        if step.phase == crate::control::Phase::Done {
-            break;
+        TransportArg::MockSerial => {
+            let config_copy = args.out_dir.join(format!("{}.rig.toml", args.name));
+            std::fs::write(&config_copy, &config_text)
+                .with_context(|| format!("cannot write {}", config_copy.display()))?;
+            drive_mock_serial(
+                &mut session,
+                &mut recorder,
+                &config_copy,
+                rate,
+                limit,
+                trim.alpha,
+            )?
         }
+    };
+    recorder.csv.flush()?;
+    print_summary(&session, &mut recorder, lost);
+    println!("wrote {}", csv_path.display());
+    let labels: Vec<String> = (1..=recorder.curves.len())
+        .map(|i| format!("trial {i}"))
+        .collect();
+    let plot: Vec<Curve<'_>> = recorder
+        .curves
+        .iter()
+        .zip(&labels)
+        .enumerate()
+        .map(|(i, ((times, states), label))| Curve {
+            label,
+            times,
+            states,
+            group: i,
+            dashed: false,
+        })
+        .collect();
+    let png = args.out_dir.join(format!("{}.png", args.name));
+    time_histories(
+        &png,
+        "tether run: closed-loop virtual free flight, simulated rig",
+        &plot,
+    )?;
+    println!("wrote {}", png.display());
+    Ok(())
+}
+
+/// Kills the mock when the run ends, however it ends.
+struct MockProcess(Child);
+
+impl Drop for MockProcess {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
     }
-    csv.flush()?;
+}
+
+fn drive_mock_serial(
+    session: &mut Session,
+    recorder: &mut Recorder,
+    config: &Path,
+    rate: u32,
+    limit: u64,
+    trim_pitch: f64,
+) -> Result<u64> {
+    let exe = std::env::current_exe()
+        .context("cannot find the tether binary to start the mock balance")?;
+    let seconds = format!("{}", limit as f64 / f64::from(rate) + 1.0);
+    let mut child = Command::new(exe)
+        .args([
+            "mock-balance",
+            "--serial",
+            "--lockstep",
+            "--trim-equilibrium",
+            "--duration",
+            &seconds,
+            "--config",
+        ])
+        .arg(config)
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("cannot start tether mock-balance")?;
+    let stdout = child
+        .stdout
+        .take()
+        .ok_or_else(|| anyhow!("mock balance has no stdout"))?;
+    let mock = MockProcess(child);
+    let mut lines = BufReader::new(stdout).lines();
+    let mut announced = |prefix: &str| -> Result<String> {
+        let line = lines
+            .next()
+            .ok_or_else(|| anyhow!("mock balance exited before announcing its ports"))??;
+        line.strip_prefix(prefix)
+            .map(str::to_string)
+            .ok_or_else(|| anyhow!("unexpected mock output {line:?}"))
+    };
+    let balance_path = announced("serial: ")?;
+    let platform_path = announced("platform: ")?;
+    let mut balance = SerialBalance::open(&balance_path, 3_000_000)?;
+    let mut platform = SerialPlatform::open(&platform_path, 3_000_000)?;
+    balance.send(&firmware_proto::Message::BalanceCommand(
+        firmware_proto::BalanceCommand::StartStream,
+    ))?;
+    let dt = 1.0 / f64::from(rate);
+    let mut stage = IdealStageEstimate::new(dt, trim_pitch);
+    let mut in_force: PlatformCommand = session.command();
+    let mut k: u64 = 0;
+    let deadline =
+        Instant::now() + Duration::from_secs_f64(limit as f64 / f64::from(rate) * 20.0 + 30.0);
+    'run: while k < limit && Instant::now() < deadline {
+        let mut batch = Vec::new();
+        balance.poll(Duration::from_millis(200), &mut |s, _| batch.push(s))?;
+        for received in batch {
+            // The stage moved to the command in force, as sent over the wire.
+            let (position, tunnel) = as_sent(&in_force);
+            let kinematics = stage.apply(f64::from(position[0]));
+            let (step, ns) = timed(session, &received.sample.counts, &kinematics);
+            recorder.record(
+                k,
+                &step,
+                (f64::from(position[0]), f64::from(tunnel)),
+                received.sample.status.any_saturated(),
+                ns,
+            )?;
+            platform.command(received.sample.sequence, &step.command)?;
+            in_force = step.command;
+            k += 1;
+            if step.phase == Phase::Done {
+                break 'run;
+            }
+        }
+        platform.poll()?;
+    }
+    let _ = balance.send(&firmware_proto::Message::BalanceCommand(
+        firmware_proto::BalanceCommand::StopStream,
+    ));
+    drop(mock);
+    let stats = balance.stats();
+    Ok(stats.missing_samples + stats.rejected_frames())
+}
+
+fn print_summary(session: &Session, recorder: &mut Recorder, lost: u64) {
     println!(
         "{:<6} {:>10} {:>16} {:>18} {:>18}",
         "trial", "duration", "ended by", "alpha range (deg)", "U range (m/s)"
@@ -190,45 +405,25 @@ pub fn run(args: RunArgs) -> Result<()> {
     let max_abs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
     println!(
         "cueing error: alpha RMS {:.3} deg, max {:.3} deg; U RMS {:.4} m/s, max {:.4} m/s",
-        rms(&cueing_alpha).to_degrees(),
-        max_abs(&cueing_alpha).to_degrees(),
-        rms(&cueing_speed),
-        max_abs(&cueing_speed)
+        rms(&recorder.cueing_alpha).to_degrees(),
+        max_abs(&recorder.cueing_alpha).to_degrees(),
+        rms(&recorder.cueing_speed),
+        max_abs(&recorder.cueing_speed)
     );
-    compute_ns.sort_unstable();
+    let compute = &mut recorder.compute_ns;
+    compute.sort_unstable();
     let pct = |p: f64| {
-        compute_ns
-            .get(((compute_ns.len().max(1) - 1) as f64 * p) as usize)
+        compute
+            .get(((compute.len().max(1) - 1) as f64 * p) as usize)
             .copied()
             .unwrap_or(0)
     };
     println!(
-        "loop compute per sample: p50 {:.2} us, p99 {:.2} us, max {:.2} us over {} samples; lost 0 (in process), saturated samples in trials {saturated}",
+        "loop compute per sample: p50 {:.2} us, p99 {:.2} us, max {:.2} us over {} samples; lost or rejected {lost}; saturated samples in trials {}",
         f64::from(pct(0.5)) / 1e3,
         f64::from(pct(0.99)) / 1e3,
         f64::from(pct(1.0)) / 1e3,
-        compute_ns.len()
+        compute.len(),
+        recorder.saturated_in_trials
     );
-    println!("wrote {}", csv_path.display());
-    let labels: Vec<String> = (1..=curves.len()).map(|i| format!("trial {i}")).collect();
-    let plot: Vec<Curve<'_>> = curves
-        .iter()
-        .zip(&labels)
-        .enumerate()
-        .map(|(i, ((times, states), label))| Curve {
-            label,
-            times,
-            states,
-            group: i,
-            dashed: false,
-        })
-        .collect();
-    let png = args.out_dir.join(format!("{}.png", args.name));
-    time_histories(
-        &png,
-        "tether run: closed-loop virtual free flight, simulated rig",
-        &plot,
-    )?;
-    println!("wrote {}", png.display());
-    Ok(())
 }

@@ -1,0 +1,148 @@
+//! Platform drivers: where the loop's commands go. One trait, so the
+//! serial and CAN drivers of the wire protocol, the CiA 402 driver (later)
+//! and the in-process simulation plug in unchanged.
+
+use std::io::{Read, Write};
+use std::time::Duration;
+
+use firmware_proto::serial::{FrameDecoder, MAX_FRAME_LEN, encode_frame};
+use firmware_proto::{
+    Message, PlatformFeedback, PlatformHeartbeat, PlatformSetpoint, TunnelSetpoint,
+};
+
+use crate::control::PlatformCommand;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlatformError {
+    #[error("cannot open platform port {path}: {source}")]
+    Open {
+        path: String,
+        source: serialport::Error,
+    },
+    #[error("platform port {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+}
+
+/// What the platform last reported.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PlatformStatus {
+    pub feedback: Option<PlatformFeedback>,
+    pub heartbeat: Option<PlatformHeartbeat>,
+    pub messages: u64,
+}
+
+pub trait Platform {
+    /// Sends the command computed from balance sample `sequence`.
+    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError>;
+    /// Takes in whatever the platform has sent, without waiting.
+    fn poll(&mut self) -> Result<&PlatformStatus, PlatformError>;
+}
+
+/// The platform on a serial port speaking `firmware-proto`.
+pub struct SerialPlatform {
+    path: String,
+    port: Box<dyn serialport::SerialPort>,
+    decoder: FrameDecoder,
+    status: PlatformStatus,
+    last_tunnel: Option<f32>,
+}
+
+impl SerialPlatform {
+    pub fn open(path: &str, baud: u32) -> Result<Self, PlatformError> {
+        let port = serialport::new(path, baud)
+            .timeout(Duration::from_millis(100))
+            .open()
+            .map_err(|source| PlatformError::Open {
+                path: path.to_owned(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_owned(),
+            port,
+            decoder: FrameDecoder::new(),
+            status: PlatformStatus::default(),
+            last_tunnel: None,
+        })
+    }
+
+    fn send(&mut self, message: &Message) -> Result<(), PlatformError> {
+        let mut frame = [0u8; MAX_FRAME_LEN];
+        let n = encode_frame(message, &mut frame).map_err(|e| PlatformError::Io {
+            path: self.path.clone(),
+            source: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
+        })?;
+        self.port
+            .write_all(&frame[..n])
+            .map_err(|source| PlatformError::Io {
+                path: self.path.clone(),
+                source,
+            })
+    }
+}
+
+/// The exact values a platform receives for a command: the wire carries
+/// `f32`, and the loop's own estimate of the stage's motion must use what
+/// the stage was actually told.
+pub fn as_sent(command: &PlatformCommand) -> ([f32; 3], f32) {
+    let p = command.pose;
+    (
+        [p.pitch as f32, p.surge as f32, p.heave as f32],
+        command.tunnel_speed as f32,
+    )
+}
+
+impl Platform for SerialPlatform {
+    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
+        let (position, tunnel) = as_sent(command);
+        // The tunnel first: a lockstep device advances on the setpoint.
+        if self.last_tunnel != Some(tunnel) {
+            self.send(&Message::TunnelSetpoint(TunnelSetpoint {
+                speed_m_per_s: tunnel,
+            }))?;
+            self.last_tunnel = Some(tunnel);
+        }
+        self.send(&Message::PlatformSetpoint(PlatformSetpoint {
+            sample_sequence: sequence,
+            position,
+        }))
+    }
+
+    fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {
+        let waiting = self.port.bytes_to_read().map_err(|e| PlatformError::Io {
+            path: self.path.clone(),
+            source: e.into(),
+        })?;
+        let mut buf = [0u8; 1024];
+        let mut left = waiting as usize;
+        while left > 0 {
+            let n = self
+                .port
+                .read(&mut buf[..left.min(1024)])
+                .map_err(|source| PlatformError::Io {
+                    path: self.path.clone(),
+                    source,
+                })?;
+            if n == 0 {
+                break;
+            }
+            left = left.saturating_sub(n);
+            for b in &buf[..n] {
+                match self.decoder.push(*b) {
+                    Some(Ok(Message::PlatformFeedback(f))) => {
+                        self.status.feedback = Some(f);
+                        self.status.messages += 1;
+                    }
+                    Some(Ok(Message::PlatformHeartbeat(h))) => {
+                        self.status.heartbeat = Some(h);
+                        self.status.messages += 1;
+                    }
+                    _ => {}
+                }
+            }
+        }
+        Ok(&self.status)
+    }
+}

@@ -1,0 +1,129 @@
+//! `tether run` over the real serial path: the mock balance as a separate
+//! process, the real balance and platform drivers, lockstep. With ideal
+//! stages, no noise and no wing-beat wander, trial 1 (released at t0 = 0)
+//! must be the NLTP solution of `tether sim`.
+
+use std::process::Command;
+
+use tether_rig::model::{Dynamics, Envelope, load_builtin};
+use tether_rig::ode::{AdaptiveOptions, Method, Output};
+use tether_rig::offline::{Scenario, simulate};
+
+#[test]
+fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
+    let dir = std::env::temp_dir().join(format!("tether-run-serial-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ideal = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap();
+    let quiet = ideal
+        .replace("clock_ppm = 20.0", "clock_ppm = 0.0")
+        .replace("frequency_wander = 0.015", "frequency_wander = 0.0")
+        .replace(
+            "turbulence_rms = { x_N = 2e-4, z_N = 2e-4, m_N_m = 5e-6 }",
+            "turbulence_rms = { x_N = 0.0, z_N = 0.0, m_N_m = 0.0 }",
+        )
+        .replace(
+            "drift_rms = { x_N = 5e-4, z_N = 5e-4, m_N_m = 1e-5 }",
+            "drift_rms = { x_N = 0.0, z_N = 0.0, m_N_m = 0.0 }",
+        )
+        .replace("noise_counts = 20.0", "noise_counts = 0.0")
+        .replace(
+            "bias_drift_force_N_per_sqrt_s = 1e-6",
+            "bias_drift_force_N_per_sqrt_s = 0.0",
+        )
+        .replace(
+            "bias_drift_moment_N_m_per_sqrt_s = 1e-8",
+            "bias_drift_moment_N_m_per_sqrt_s = 0.0",
+        );
+    assert_eq!(
+        quiet.matches("= 0.0").count() >= 7,
+        true,
+        "the quiet edits did not all apply"
+    );
+    let config = dir.join("quiet.toml");
+    std::fs::write(&config, quiet).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--transport",
+            "mock-serial",
+            "--trials",
+            "1",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--out-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("lost or rejected 0"), "{stdout}");
+    let csv = std::fs::read_to_string(dir.join("run.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    let flight: Vec<(f64, [f64; 4])> = rows
+        .iter()
+        .filter(|r| r[1] == 0.0)
+        .map(|r| (r[2], [r[3], r[4], r[5], r[6]]))
+        .collect();
+    let reference = simulate(&Scenario {
+        label: "reference".into(),
+        model: load_builtin("G").unwrap(),
+        dynamics: Dynamics::Nltp,
+        perturbation: [0.0; 4],
+        t0: 0.0,
+        duration: 3.0,
+        envelope: Some(Envelope::free_flight()),
+        integrator: AdaptiveOptions::new(Method::Dopri5, 1e-11, 1e-13),
+        output: Output::Every(1e-4),
+    })
+    .unwrap();
+    let ref_exit = reference.exit_after.unwrap();
+    let rig_exit = flight.last().unwrap().0;
+    let mut range = [(f64::INFINITY, f64::NEG_INFINITY); 4];
+    for y in &reference.trajectory.states {
+        for i in 0..4 {
+            range[i] = (range[i].0.min(y[i]), range[i].1.max(y[i]));
+        }
+    }
+    let mut worst = [0.0f64; 4];
+    for ((t, a), (tr, b)) in flight.iter().zip(
+        reference
+            .trajectory
+            .times
+            .iter()
+            .zip(&reference.trajectory.states)
+            .skip(1),
+    ) {
+        if (t - tr).abs() > 1e-9 {
+            break; // the reference's final point is its exact exit
+        }
+        for i in 0..4 {
+            worst[i] = worst[i].max((a[i] - b[i]).abs() / (range[i].1 - range[i].0));
+        }
+    }
+    println!(
+        "serial path, 10 kHz lockstep: exit {rig_exit:.4} s vs NLTP {ref_exit:.4} s; worst discrepancy u {:.3}%, w {:.3}%, q {:.3}%, theta {:.3}% of range",
+        100.0 * worst[0],
+        100.0 * worst[1],
+        100.0 * worst[2],
+        100.0 * worst[3]
+    );
+    assert!(worst.iter().all(|w| *w < 0.02), "{worst:?}");
+    assert!(
+        (rig_exit - ref_exit).abs() < 1e-3,
+        "exits {rig_exit} vs {ref_exit}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
