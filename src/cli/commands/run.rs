@@ -89,7 +89,7 @@ impl Recorder {
         while self.curves.len() <= trial as usize {
             self.curves.push((Vec::new(), Vec::new()));
         }
-        if k % 10 == 0 {
+        if k.is_multiple_of(10) {
             let curve = &mut self.curves[trial as usize];
             curve.0.push(t);
             curve.1.push(out.state);
