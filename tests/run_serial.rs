@@ -18,31 +18,34 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
         "/rig-config/sim-ideal.toml"
     ))
     .unwrap();
-    let quiet = ideal
-        .replace("clock_ppm = 20.0", "clock_ppm = 0.0")
-        .replace("frequency_wander = 0.015", "frequency_wander = 0.0")
-        .replace(
+    let mut quiet = ideal.clone();
+    for (from, to) in [
+        ("clock_ppm = 20.0", "clock_ppm = 0.0"),
+        ("frequency_wander = 0.015", "frequency_wander = 0.0"),
+        (
             "turbulence_rms = { x_N = 2e-4, z_N = 2e-4, m_N_m = 5e-6 }",
             "turbulence_rms = { x_N = 0.0, z_N = 0.0, m_N_m = 0.0 }",
-        )
-        .replace(
+        ),
+        (
             "drift_rms = { x_N = 5e-4, z_N = 5e-4, m_N_m = 1e-5 }",
             "drift_rms = { x_N = 0.0, z_N = 0.0, m_N_m = 0.0 }",
-        )
-        .replace("noise_counts = 20.0", "noise_counts = 0.0")
-        .replace(
+        ),
+        ("noise_counts = 20.0", "noise_counts = 0.0"),
+        (
             "bias_drift_force_N_per_sqrt_s = 1e-6",
             "bias_drift_force_N_per_sqrt_s = 0.0",
-        )
-        .replace(
+        ),
+        (
             "bias_drift_moment_N_m_per_sqrt_s = 1e-8",
             "bias_drift_moment_N_m_per_sqrt_s = 0.0",
+        ),
+    ] {
+        assert!(
+            quiet.contains(from),
+            "sim-ideal.toml no longer has {from:?}"
         );
-    assert_eq!(
-        quiet.matches("= 0.0").count() >= 7,
-        true,
-        "the quiet edits did not all apply"
-    );
+        quiet = quiet.replace(from, to);
+    }
     let config = dir.join("quiet.toml");
     std::fs::write(&config, quiet).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
