@@ -21,4 +21,5 @@ pub mod ode;
 pub mod offline;
 pub mod platform;
 pub mod plot;
+pub mod rt;
 pub mod sim;

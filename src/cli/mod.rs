@@ -63,6 +63,9 @@ pub struct RunArgs {
     /// balance as a separate process over real ptys (lockstep).
     #[arg(long, value_enum, default_value_t = TransportArg::InProcess)]
     pub transport: TransportArg,
+    /// Pin the loop thread to this CPU.
+    #[arg(long)]
+    pub cpu: Option<usize>,
     #[arg(long, default_value = "logs")]
     pub out_dir: PathBuf,
     #[arg(long, default_value = "run")]

@@ -246,14 +246,13 @@ pub fn run(args: RunArgs) -> Result<()> {
             let config_copy = args.out_dir.join(format!("{}.rig.toml", args.name));
             std::fs::write(&config_copy, &config_text)
                 .with_context(|| format!("cannot write {}", config_copy.display()))?;
-            drive_mock_serial(
-                &mut session,
-                &mut recorder,
-                &config_copy,
+            let link = MockLink {
+                config: &config_copy,
                 rate,
                 limit,
-                trim.alpha,
-            )?
+                trim_pitch: trim.alpha,
+            };
+            drive_mock_serial(&mut session, &mut recorder, &link, args.cpu)?
         }
     };
     recorder.csv.flush()?;
@@ -295,18 +294,30 @@ impl Drop for MockProcess {
     }
 }
 
-fn drive_mock_serial(
-    session: &mut Session,
-    recorder: &mut Recorder,
-    config: &Path,
+struct MockLink<'a> {
+    config: &'a Path,
     rate: u32,
     limit: u64,
     trim_pitch: f64,
+}
+
+/// Runs the loop against the mock over ptys. The loop runs on a thread of
+/// its own, real-time where the machine allows; returns the samples lost
+/// or rejected on the wire.
+fn drive_mock_serial(
+    session: &mut Session,
+    recorder: &mut Recorder,
+    link: &MockLink<'_>,
+    cpu: Option<usize>,
 ) -> Result<u64> {
     let exe = std::env::current_exe()
         .context("cannot find the tether binary to start the mock balance")?;
-    let seconds = format!("{}", limit as f64 / f64::from(rate) + 1.0);
-    let mut child = Command::new(exe)
+    let seconds = format!("{}", link.limit as f64 / f64::from(link.rate) + 1.0);
+    let mut command = Command::new(exe);
+    // Lockstep: the ideal stage's motion is then exactly the commands in
+    // force, which the loop knows. A free-running rig needs the stage's
+    // measured motion from its feedback, which is still to come.
+    command
         .args([
             "mock-balance",
             "--serial",
@@ -316,7 +327,8 @@ fn drive_mock_serial(
             &seconds,
             "--config",
         ])
-        .arg(config)
+        .arg(link.config);
+    let mut child = command
         .stdout(Stdio::piped())
         .spawn()
         .context("cannot start tether mock-balance")?;
@@ -338,45 +350,109 @@ fn drive_mock_serial(
     let platform_path = announced("platform: ")?;
     let mut balance = SerialBalance::open(&balance_path, 3_000_000)?;
     let mut platform = SerialPlatform::open(&platform_path, 3_000_000)?;
-    balance.send(&firmware_proto::Message::BalanceCommand(
-        firmware_proto::BalanceCommand::StartStream,
-    ))?;
-    let dt = 1.0 / f64::from(rate);
-    let mut stage = IdealStageEstimate::new(dt, trim_pitch);
-    let mut in_force: PlatformCommand = session.command();
-    let mut k: u64 = 0;
-    let deadline =
-        Instant::now() + Duration::from_secs_f64(limit as f64 / f64::from(rate) * 20.0 + 30.0);
-    'run: while k < limit && Instant::now() < deadline {
-        let mut batch = Vec::new();
-        balance.poll(Duration::from_millis(200), &mut |s, _| batch.push(s))?;
-        for received in batch {
-            // The stage moved to the command in force, as sent over the wire.
-            let (position, tunnel) = as_sent(&in_force);
-            let kinematics = stage.apply(f64::from(position[0]));
-            let (step, ns) = timed(session, &received.sample.counts, &kinematics);
-            recorder.record(
-                k,
-                &step,
-                (f64::from(position[0]), f64::from(tunnel)),
-                received.sample.status.any_saturated(),
-                ns,
-            )?;
-            platform.command(received.sample.sequence, &step.command)?;
-            in_force = step.command;
-            k += 1;
-            if step.phase == Phase::Done {
-                break 'run;
-            }
-        }
-        platform.poll()?;
-    }
-    let _ = balance.send(&firmware_proto::Message::BalanceCommand(
-        firmware_proto::BalanceCommand::StopStream,
-    ));
+    let (rate, limit) = (link.rate, link.limit);
+    let mut stage = IdealStageEstimate::new(1.0 / f64::from(rate), link.trim_pitch);
+    let outcome = std::thread::scope(|scope| {
+        scope
+            .spawn(|| -> Result<LoopStats> {
+                let realtime = crate::rt::enter_realtime(80, cpu);
+                println!("loop thread: {realtime}");
+                balance.send(&firmware_proto::Message::BalanceCommand(
+                    firmware_proto::BalanceCommand::StartStream,
+                ))?;
+                let mut stats = LoopStats::default();
+                let mut in_force: PlatformCommand = session.command();
+                let mut k: u64 = 0;
+                let mut batch = Vec::with_capacity(4096);
+                let mut last_arrival: Option<u64> = None;
+                let deadline = Instant::now()
+                    + Duration::from_secs_f64(limit as f64 / f64::from(rate) * 20.0 + 30.0);
+                'run: while k < limit && Instant::now() < deadline {
+                    batch.clear();
+                    balance.poll(Duration::from_millis(200), &mut |s, _| batch.push(s))?;
+                    let Some(newest) = batch.last().copied() else {
+                        continue;
+                    };
+                    if let Some(previous) = last_arrival
+                        && newest.host_receive_ns.saturating_sub(previous) > 2_000_000
+                        && batch.len() > 1
+                    {
+                        stats.stalls += 1;
+                        stats.longest_stall_ns = stats
+                            .longest_stall_ns
+                            .max(newest.host_receive_ns - previous);
+                    }
+                    last_arrival = Some(newest.host_receive_ns);
+                    // Every queued sample in order (catch-up), a command after
+                    // each: the lockstep device waits for it.
+                    let mut done = false;
+                    for received in &batch {
+                        let (position, tunnel) = as_sent(&in_force);
+                        let kinematics = stage.apply(f64::from(position[0]));
+                        let (step, ns) = timed(session, &received.sample.counts, &kinematics);
+                        recorder.record(
+                            k,
+                            &step,
+                            (f64::from(position[0]), f64::from(tunnel)),
+                            received.sample.status.any_saturated(),
+                            ns,
+                        )?;
+                        in_force = step.command;
+                        platform.command(received.sample.sequence, &step.command)?;
+                        k += 1;
+                        if step.phase == Phase::Done {
+                            done = true;
+                            break;
+                        }
+                    }
+                    let sent = crate::clock::monotonic_ns();
+                    for received in &batch {
+                        stats
+                            .arrival_to_command_ns
+                            .push(sent.saturating_sub(received.host_receive_ns));
+                    }
+                    platform.poll()?;
+                    if done {
+                        break 'run;
+                    }
+                }
+                let _ = balance.send(&firmware_proto::Message::BalanceCommand(
+                    firmware_proto::BalanceCommand::StopStream,
+                ));
+                stats.lost = balance.stats().missing_samples + balance.stats().rejected_frames();
+                Ok(stats)
+            })
+            .join()
+            .map_err(|_| anyhow!("the loop thread panicked"))?
+    })?;
     drop(mock);
-    let stats = balance.stats();
-    Ok(stats.missing_samples + stats.rejected_frames())
+    let mut latency = outcome.arrival_to_command_ns;
+    latency.sort_unstable();
+    let p = |q: f64| {
+        latency
+            .get(((latency.len().max(1) - 1) as f64 * q) as usize)
+            .copied()
+            .unwrap_or(0) as f64
+            / 1e3
+    };
+    println!(
+        "sample arrival to command: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us; stalls {} (longest {:.1} ms)",
+        p(0.5),
+        p(0.99),
+        p(0.999),
+        p(1.0),
+        outcome.stalls,
+        outcome.longest_stall_ns as f64 / 1e6
+    );
+    Ok(outcome.lost)
+}
+
+#[derive(Default)]
+struct LoopStats {
+    arrival_to_command_ns: Vec<u64>,
+    stalls: u64,
+    longest_stall_ns: u64,
+    lost: u64,
 }
 
 fn print_summary(session: &Session, recorder: &mut Recorder, lost: u64) {

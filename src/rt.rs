@@ -1,0 +1,95 @@
+//! Real-time scheduling for the loop thread: SCHED_FIFO, locked memory,
+//! optional CPU pinning. Each is tried, and refusal is reported, never
+//! fatal: the loop runs either way and the log says how it ran.
+//!
+//! The one `unsafe` block of the crate is here, for `sched_setscheduler`,
+//! which neither std nor nix wraps.
+
+use nix::sched::{CpuSet, sched_setaffinity};
+use nix::sys::mman::{MlockAllFlags, mlockall};
+use nix::unistd::Pid;
+
+/// What the calling thread actually got.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RealtimeReport {
+    /// `Ok(priority)` under SCHED_FIFO, or why not.
+    pub fifo: Result<i32, String>,
+    pub memory_locked: Result<(), String>,
+    /// `Some(Ok(cpu))` when pinned, `None` when not asked.
+    pub pinned: Option<Result<usize, String>>,
+}
+
+impl std::fmt::Display for RealtimeReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.fifo {
+            Ok(p) => write!(f, "SCHED_FIFO priority {p}")?,
+            Err(e) => write!(f, "normal scheduling (SCHED_FIFO refused: {e})")?,
+        }
+        match &self.memory_locked {
+            Ok(()) => write!(f, ", memory locked")?,
+            Err(e) => write!(f, ", memory not locked ({e})")?,
+        }
+        match &self.pinned {
+            Some(Ok(cpu)) => write!(f, ", pinned to CPU {cpu}"),
+            Some(Err(e)) => write!(f, ", not pinned ({e})"),
+            None => Ok(()),
+        }
+    }
+}
+
+impl RealtimeReport {
+    pub fn is_realtime(&self) -> bool {
+        self.fifo.is_ok() && self.memory_locked.is_ok()
+    }
+}
+
+/// Tries SCHED_FIFO at `priority`, `mlockall`, and pinning to `cpu`, for
+/// the calling thread.
+pub fn enter_realtime(priority: i32, cpu: Option<usize>) -> RealtimeReport {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: `sched_setscheduler` reads the `sched_param` we pass by
+    // reference for the duration of the call only; pid 0 is the calling
+    // thread. It has no other memory effects.
+    let status = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    let fifo = if status == 0 {
+        Ok(priority)
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    };
+    let memory_locked =
+        mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE).map_err(|e| e.to_string());
+    let pinned = cpu.map(|cpu| {
+        let mut set = CpuSet::new();
+        set.set(cpu).map_err(|e| e.to_string())?;
+        sched_setaffinity(Pid::from_raw(0), &set)
+            .map(|()| cpu)
+            .map_err(|e| e.to_string())
+    });
+    RealtimeReport {
+        fifo,
+        memory_locked,
+        pinned,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn realtime_is_tried_and_reported_whatever_the_machine_allows() {
+        // On a thread of its own, so the test harness keeps its policy.
+        let report = std::thread::spawn(|| enter_realtime(10, Some(0)))
+            .join()
+            .unwrap();
+        let text = report.to_string();
+        assert!(
+            text.contains("SCHED_FIFO") && text.contains("memory"),
+            "{text}"
+        );
+        assert!(matches!(report.pinned, Some(_)));
+        println!("real-time here: {text}");
+    }
+}
