@@ -89,7 +89,7 @@ mod tests {
             text.contains("SCHED_FIFO") && text.contains("memory"),
             "{text}"
         );
-        assert!(matches!(report.pinned, Some(_)));
+        assert!(report.pinned.is_some());
         println!("real-time here: {text}");
     }
 }
