@@ -55,12 +55,16 @@ fn a_stall_delays_samples_and_an_unplug_loses_them_countably() {
     balance
         .send(&Message::BalanceCommand(BalanceCommand::StartStream))
         .unwrap();
-    let mut arrivals: Vec<(u32, u64)> = Vec::new();
+    let mut arrivals: Vec<(u32, u64, u64)> = Vec::new();
     let mut disconnects = 0;
     let deadline = Instant::now() + Duration::from_secs(10);
-    while arrivals.last().is_none_or(|(s, _)| *s < 11_999) && Instant::now() < deadline {
+    while arrivals.last().is_none_or(|(s, _, _)| *s < 11_999) && Instant::now() < deadline {
         match balance.poll(Duration::from_millis(50), &mut |s, _| {
-            arrivals.push((s.sample.sequence, s.host_receive_ns))
+            arrivals.push((
+                s.sample.sequence,
+                s.host_receive_ns,
+                s.sample.device_time_us,
+            ))
         }) {
             Ok(_) => {}
             Err(BalanceError::Disconnected { .. }) => {
@@ -75,14 +79,17 @@ fn a_stall_delays_samples_and_an_unplug_loses_them_countably() {
     assert!(child.wait().unwrap().success());
     let stats = *balance.stats();
     // The stall: samples 3000..5000 held back, then delivered, none lost.
-    let held = arrivals.iter().position(|(s, _)| *s == 3000).unwrap();
-    let burst_ns = arrivals[held].1 - arrivals[held - 1].1;
+    // Sample 3000 cannot leave before the stall ends, 0.2 s after it was
+    // taken, however far behind a loaded machine runs: its delay from
+    // sample instant to arrival (both on the host clock) shows the hold.
+    let held = arrivals.iter().position(|(s, _, _)| *s == 3000).unwrap();
+    let burst_ns = arrivals[held].1 - arrivals[held].2 * 1000;
     assert!(
         burst_ns > 150_000_000,
-        "no stall seen: {} ms between 2999 and 3000",
+        "no stall seen: sample 3000 arrived {} ms after it was taken",
         burst_ns / 1_000_000
     );
-    assert!(arrivals.iter().any(|(s, _)| *s == 4999));
+    assert!(arrivals.iter().any(|(s, _, _)| *s == 4999));
     // The unplug: 7000..8000 were sampled while nobody could read them,
     // and whatever the device sent on its new port before the host had
     // reopened it (opening a port flushes its input) is lost too: one gap,

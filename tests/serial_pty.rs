@@ -164,7 +164,9 @@ fn a_device_that_comes_back_is_reconnected_and_the_gap_counted() {
         let _ = std::fs::remove_file(&link);
         std::os::unix::fs::symlink(slave.name().unwrap(), &link).unwrap();
         std::thread::spawn(move || {
-            std::thread::sleep(Duration::from_millis(100));
+            // Time for the host to (re)open the port first, even on a
+            // loaded machine: opening a port flushes its input.
+            std::thread::sleep(Duration::from_millis(300));
             for k in first..first + count {
                 master.write_all(&frame(k, u64::from(k) * 100)).unwrap();
             }
