@@ -8,9 +8,11 @@
 //! bit for bit). Nothing here allocates, locks or does I/O: the loop
 //! thread, replay and tests drive the same core.
 
+mod flight;
 mod kinematics;
 mod session;
 
+pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::IdealStageEstimate;
 
 pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
@@ -167,18 +169,30 @@ impl LoopCore {
         }
     }
 
+    /// The insect's force in body axes from raw counts: calibrated, the
+    /// payload compensated for the stage's motion, moved to the CoM.
+    #[inline]
+    pub fn measure(
+        &self,
+        counts: &[i32; 6],
+        kinematics: &PlatformKinematics,
+    ) -> LongitudinalForces {
+        let c = &self.config;
+        let sensor = c.calibration.wrench(counts);
+        let body = c.mount.to_body(&c.payload.compensate(&sensor, kinematics));
+        LongitudinalForces {
+            x: body.force.x,
+            z: body.force.z,
+            m: body.moment.y,
+        }
+    }
+
     /// Runs one sample: raw counts and the platform's kinematics at the
     /// instant the sample was taken.
     #[inline]
     pub fn step(&mut self, counts: &[i32; 6], kinematics: &PlatformKinematics) -> LoopOutput {
+        let forces = self.measure(counts, kinematics);
         let c = &self.config;
-        let sensor = c.calibration.wrench(counts);
-        let body = c.mount.to_body(&c.payload.compensate(&sensor, kinematics));
-        let forces = LongitudinalForces {
-            x: body.force.x,
-            z: body.force.z,
-            m: body.moment.y,
-        };
         let t = c.start_time + self.sequence as f64 * self.dt;
         let finite = forces.x.is_finite() && forces.z.is_finite() && forces.m.is_finite();
         if finite {

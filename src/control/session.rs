@@ -6,7 +6,11 @@
 //! rate and rests before the next trial. Like the core, a session is a
 //! pure function of its samples: no clocks, no I/O.
 
-use super::{LoopCore, LoopOutput, PlatformCommand};
+use firmware_proto::SampleStatus;
+
+use super::{
+    FlightDetector, FlightDetectorConfig, FlightStatus, LoopCore, LoopOutput, PlatformCommand,
+};
 use crate::compensation::PlatformKinematics;
 use crate::sim::PlatformPose;
 
@@ -19,6 +23,8 @@ pub struct SessionConfig {
     pub rest_time: f64,
     /// Return rates to the trim pose: pitch (rad/s) and tunnel (m/s per s).
     pub return_pitch_rate: f64,
+    /// Pitch acceleration allowed on the way back, rad/s².
+    pub return_pitch_acceleration: f64,
     pub return_speed_rate: f64,
 }
 
@@ -27,6 +33,11 @@ pub enum TrialEnd {
     LeftEnvelope,
     TimeLimit,
     NonFiniteMeasurement,
+    /// The insect stopped flying: hold, return, and wait for flight.
+    StoppedFlying,
+    /// A saturated channel or the ADC fault flag: motion stops at once and
+    /// the session ends in fault.
+    SensorFault,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -55,6 +66,10 @@ pub enum Phase {
         until: u64,
     },
     Done,
+    /// Stopped at once on a fault; the command is frozen.
+    Fault {
+        sample: u64,
+    },
 }
 
 /// What a session did with one sample.
@@ -65,6 +80,7 @@ pub struct SessionStep {
     /// The loop's output when a trial was running, with the trial's index
     /// and first sample.
     pub flight: Option<(LoopOutput, u32, u64)>,
+    pub flight_status: FlightStatus,
 }
 
 pub struct Session {
@@ -76,6 +92,9 @@ pub struct Session {
     command: PlatformCommand,
     sample: u64,
     current: Option<TrialSummary>,
+    detector: FlightDetector,
+    /// The commanded pitch rate, rad/s: where a return starts from.
+    pitch_velocity: f64,
     pub trials: Vec<TrialSummary>,
 }
 
@@ -97,6 +116,11 @@ impl Session {
             command: trim,
             sample: 0,
             current: None,
+            pitch_velocity: 0.0,
+            detector: FlightDetector::new(
+                FlightDetectorConfig::default(),
+                (1.0 / dt).round() as u32,
+            ),
             trials: Vec::with_capacity(config.trials as usize),
         }
     }
@@ -110,10 +134,19 @@ impl Session {
         self.command
     }
 
-    pub fn step(&mut self, counts: &[i32; 6], kinematics: &PlatformKinematics) -> SessionStep {
+    pub fn step(
+        &mut self,
+        counts: &[i32; 6],
+        status: SampleStatus,
+        kinematics: &PlatformKinematics,
+    ) -> SessionStep {
         let k = self.sample;
         self.sample += 1;
         let mut flight = None;
+        let flight_status = self
+            .detector
+            .update(self.core.measure(counts, kinematics).z);
+        let sensor_fault = status.any_saturated() || status.adc_fault();
         match self.phase {
             Phase::Running { trial, since } => {
                 let out = self.core.step(counts, kinematics);
@@ -134,8 +167,12 @@ impl Session {
                     summary.speed_range.0.min(out.speed),
                     summary.speed_range.1.max(out.speed),
                 );
-                let end = if out.rejected_non_finite {
+                let end = if sensor_fault {
+                    Some(TrialEnd::SensorFault)
+                } else if out.rejected_non_finite {
                     Some(TrialEnd::NonFiniteMeasurement)
+                } else if !flight_status.flying {
+                    Some(TrialEnd::StoppedFlying)
                 } else if !out.inside_envelope {
                     Some(TrialEnd::LeftEnvelope)
                 } else if summary.duration >= self.config.trial_time_limit {
@@ -148,9 +185,18 @@ impl Session {
                     if let Some(done) = self.current.take() {
                         self.trials.push(done);
                     }
-                    // The reaction: hold the last command, then ramp home.
-                    self.phase = Phase::Returning { trial };
+                    // The reaction: on a sensor fault, stop at once (the
+                    // command freezes); otherwise brake from the stage's
+                    // present velocity and ramp home, starting now.
+                    if end == TrialEnd::SensorFault {
+                        self.phase = Phase::Fault { sample: k };
+                    } else {
+                        self.phase = Phase::Returning { trial };
+                        self.ramp_to_trim();
+                    }
                 } else {
+                    self.pitch_velocity =
+                        (out.command.pose.pitch - self.command.pose.pitch) / self.dt;
                     self.command = out.command;
                 }
                 flight = Some((out, trial, since));
@@ -162,7 +208,8 @@ impl Session {
                 }
             }
             Phase::Resting { trial, until } => {
-                if k >= until {
+                // The next trial waits for the insect to fly.
+                if k >= until && flight_status.flying {
                     if trial + 1 >= self.config.trials {
                         self.phase = Phase::Done;
                     } else {
@@ -174,29 +221,52 @@ impl Session {
                     }
                 }
             }
-            Phase::Done => {}
+            Phase::Done | Phase::Fault { .. } => {}
+        }
+        if sensor_fault && !matches!(self.phase, Phase::Fault { .. } | Phase::Done) {
+            self.phase = Phase::Fault { sample: k };
         }
         SessionStep {
             phase: self.phase,
             command: self.command,
             flight,
+            flight_status,
         }
     }
 
     /// Moves the command one sample toward the trim pose at the return
     /// rates; `true` once there.
     fn ramp_to_trim(&mut self) -> bool {
+        // Pitch: a critically damped approach from the stage's present
+        // velocity, within the return rate and acceleration, so the stage
+        // never stops dead (an ideal stage would, with an inertial impulse
+        // the balance clips).
+        const RETURN_NATURAL_FREQUENCY: f64 = 30.0;
+        let wn = RETURN_NATURAL_FREQUENCY;
+        let a_max = self.config.return_pitch_acceleration;
+        let error = self.trim.pose.pitch - self.command.pose.pitch;
+        let over_rate = self.pitch_velocity.abs() > self.config.return_pitch_rate;
+        // Above the return rate (a trial can end at 20 rad/s), brake into
+        // it; the rate is reached through the acceleration limit, never by
+        // a jump.
+        let accel = if over_rate {
+            -a_max * self.pitch_velocity.signum()
+        } else {
+            (wn * wn * error - 2.0 * wn * self.pitch_velocity).clamp(-a_max, a_max)
+        };
+        self.pitch_velocity += accel * self.dt;
+        let mut pitch = self.command.pose.pitch + self.pitch_velocity * self.dt;
+        if error.abs() < 1e-7 && self.pitch_velocity.abs() < 1e-5 {
+            pitch = self.trim.pose.pitch;
+            self.pitch_velocity = 0.0;
+        }
         let toward = |from: f64, to: f64, rate: f64| {
             let step = rate * self.dt;
             from + (to - from).clamp(-step, step)
         };
         let c = &mut self.command;
         c.pose = PlatformPose {
-            pitch: toward(
-                c.pose.pitch,
-                self.trim.pose.pitch,
-                self.config.return_pitch_rate,
-            ),
+            pitch,
             surge: toward(c.pose.surge, self.trim.pose.surge, 0.05),
             heave: toward(c.pose.heave, self.trim.pose.heave, 0.05),
         };

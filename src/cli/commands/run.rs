@@ -115,11 +115,11 @@ impl Recorder {
 
 fn timed(
     session: &mut Session,
-    counts: &[i32; 6],
+    sample: &firmware_proto::BalanceSample,
     kinematics: &PlatformKinematics,
 ) -> (SessionStep, u32) {
     let start = Instant::now();
-    let step = session.step(counts, kinematics);
+    let step = session.step(&sample.counts, sample.status, kinematics);
     (
         step,
         start.elapsed().as_nanos().min(u128::from(u32::MAX)) as u32,
@@ -192,6 +192,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             trial_time_limit: args.trial_time,
             rest_time: args.rest,
             return_pitch_rate: 1.0,
+            return_pitch_acceleration: 1000.0,
             return_speed_rate: 2.0,
         },
     );
@@ -227,7 +228,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             let mut command = session.command();
             for k in 0..limit {
                 let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
-                let (step, ns) = timed(&mut session, &sample.counts, &truth.kinematics);
+                let (step, ns) = timed(&mut session, &sample, &truth.kinematics);
                 recorder.record(
                     k,
                     &step,
@@ -236,7 +237,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     ns,
                 )?;
                 command = step.command;
-                if step.phase == Phase::Done {
+                if matches!(step.phase, Phase::Done | Phase::Fault { .. }) {
                     break;
                 }
             }
@@ -389,7 +390,7 @@ fn drive_mock_serial(
                     for received in &batch {
                         let (position, tunnel) = as_sent(&in_force);
                         let kinematics = stage.apply(f64::from(position[0]));
-                        let (step, ns) = timed(session, &received.sample.counts, &kinematics);
+                        let (step, ns) = timed(session, &received.sample, &kinematics);
                         recorder.record(
                             k,
                             &step,
@@ -400,7 +401,7 @@ fn drive_mock_serial(
                         in_force = step.command;
                         platform.command(received.sample.sequence, &step.command)?;
                         k += 1;
-                        if step.phase == Phase::Done {
+                        if matches!(step.phase, Phase::Done | Phase::Fault { .. }) {
                             done = true;
                             break;
                         }
@@ -456,6 +457,13 @@ struct LoopStats {
 }
 
 fn print_summary(session: &Session, recorder: &mut Recorder, lost: u64) {
+    match session.phase() {
+        Phase::Done => {}
+        Phase::Fault { sample } => {
+            println!("STOPPED ON A FAULT at sample {sample}: motion frozen, session ended")
+        }
+        other => println!("the run ended with the session {other:?} (sample budget spent)"),
+    }
     println!(
         "{:<6} {:>10} {:>16} {:>18} {:>18}",
         "trial", "duration", "ended by", "alpha range (deg)", "U range (m/s)"
@@ -465,6 +473,8 @@ fn print_summary(session: &Session, recorder: &mut Recorder, lost: u64) {
             TrialEnd::LeftEnvelope => "envelope exit",
             TrialEnd::TimeLimit => "time limit",
             TrialEnd::NonFiniteMeasurement => "bad measurement",
+            TrialEnd::StoppedFlying => "stopped flying",
+            TrialEnd::SensorFault => "SENSOR FAULT",
         };
         println!(
             "{:<6} {:>9.4}s {:>16} {:>8.2} .. {:>6.2} {:>8.3} .. {:>6.3}",

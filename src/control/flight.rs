@@ -1,0 +1,163 @@
+//! Flight detection from Z: locusts stop flying without warning (seed §3).
+//!
+//! The wing beat shows in Z as a strong oscillation at ~20 Hz. The
+//! detector tracks Z's slow mean, times the negative-going crossings of
+//! it (the seed's own wing-beat marker, §4.2) for the frequency, and a
+//! running mean of |Z − mean| for the amplitude. Flying means both are
+//! in their bands; the verdict changes only after a hold-off, so one odd
+//! beat does not stop a trial.
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlightDetectorConfig {
+    pub frequency_band_hz: (f64, f64),
+    /// Smallest mean |Z − mean| that counts as flying, N.
+    pub min_amplitude: f64,
+    /// How long a verdict must hold before it changes, s.
+    pub hold_off: f64,
+}
+
+impl Default for FlightDetectorConfig {
+    /// 10–40 Hz and 1 mN: a flying locust's Z first harmonic is ~10–20 mN
+    /// (Table 2) at ~20 Hz.
+    fn default() -> Self {
+        Self {
+            frequency_band_hz: (10.0, 40.0),
+            min_amplitude: 1e-3,
+            hold_off: 0.1,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlightStatus {
+    pub flying: bool,
+    /// From the last full wing beat, Hz (0 before the first).
+    pub frequency_hz: f64,
+    pub amplitude: f64,
+}
+
+#[derive(Clone, Debug)]
+pub struct FlightDetector {
+    config: FlightDetectorConfig,
+    dt: f64,
+    mean: f64,
+    amplitude: f64,
+    above: bool,
+    last_crossing: Option<u64>,
+    samples: u64,
+    frequency: f64,
+    flying: bool,
+    disagreeing_since: Option<u64>,
+}
+
+impl FlightDetector {
+    pub fn new(config: FlightDetectorConfig, sample_rate_hz: u32) -> Self {
+        Self {
+            config,
+            dt: 1.0 / f64::from(sample_rate_hz.max(1)),
+            mean: f64::NAN,
+            amplitude: 0.0,
+            above: false,
+            last_crossing: None,
+            samples: 0,
+            frequency: 0.0,
+            flying: true,
+            disagreeing_since: None,
+        }
+    }
+
+    /// Feeds one Z sample (N).
+    pub fn update(&mut self, z: f64) -> FlightStatus {
+        let k = self.samples;
+        self.samples += 1;
+        if !z.is_finite() {
+            return self.status();
+        }
+        // Slow mean over ~0.2 s, amplitude over ~0.1 s.
+        let mean_rate = self.dt / 0.2;
+        let amplitude_rate = self.dt / 0.1;
+        if self.mean.is_nan() {
+            self.mean = z;
+        }
+        self.mean += (z - self.mean) * mean_rate;
+        self.amplitude += ((z - self.mean).abs() - self.amplitude) * amplitude_rate;
+        let above = z > self.mean;
+        if self.above && !above {
+            if let Some(previous) = self.last_crossing {
+                self.frequency = 1.0 / ((k - previous) as f64 * self.dt);
+            }
+            self.last_crossing = Some(k);
+        }
+        self.above = above;
+        // A beat overdue by twice the slowest period means no beat.
+        if let Some(previous) = self.last_crossing
+            && (k - previous) as f64 * self.dt > 2.0 / self.config.frequency_band_hz.0
+        {
+            self.frequency = 0.0;
+        }
+        let (lo, hi) = self.config.frequency_band_hz;
+        let looks_flying = self.frequency >= lo
+            && self.frequency <= hi
+            && self.amplitude >= self.config.min_amplitude;
+        if looks_flying == self.flying {
+            self.disagreeing_since = None;
+        } else {
+            let since = *self.disagreeing_since.get_or_insert(k);
+            if (k - since) as f64 * self.dt >= self.config.hold_off {
+                self.flying = looks_flying;
+                self.disagreeing_since = None;
+            }
+        }
+        self.status()
+    }
+
+    pub fn status(&self) -> FlightStatus {
+        FlightStatus {
+            flying: self.flying,
+            frequency_hz: self.frequency,
+            amplitude: self.amplitude,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::load_builtin;
+    use crate::sim::{LocustSimConfig, SimulatedLocust};
+
+    #[test]
+    fn a_rest_bout_is_detected_and_the_return_to_flight_too() {
+        let model = load_builtin("G").unwrap();
+        let config = LocustSimConfig {
+            bouts: vec![(1.0, 2.0)],
+            frequency_wander: 0.02,
+            ..Default::default()
+        };
+        let mut locust = SimulatedLocust::new(&model, config, 5);
+        let mut detector = FlightDetector::new(FlightDetectorConfig::default(), 10_000);
+        let (mut stopped_at, mut resumed_at, mut frequency_while_flying) = (None, None, Vec::new());
+        for k in 0..30_000u64 {
+            let truth = locust.step(1e-4, model.alpha_ref, model.speed_ref, 0.0);
+            let status = detector.update(truth.forces.z);
+            let t = k as f64 * 1e-4;
+            if t > 0.5 && t < 1.0 {
+                assert!(status.flying, "lost the flight at {t} s");
+                frequency_while_flying.push(status.frequency_hz);
+            }
+            if !status.flying && stopped_at.is_none() {
+                stopped_at = Some(t);
+            }
+            if status.flying && stopped_at.is_some() && resumed_at.is_none() {
+                resumed_at = Some(t);
+            }
+        }
+        let stopped = stopped_at.expect("the rest was not detected");
+        let resumed = resumed_at.expect("the return to flight was not detected");
+        println!("rest 1.0–2.0 s detected at {stopped:.3} s, flight again at {resumed:.3} s");
+        assert!(stopped > 1.0 && stopped < 1.4, "{stopped}");
+        assert!(resumed > 2.0 && resumed < 2.4, "{resumed}");
+        let mean = frequency_while_flying.iter().sum::<f64>() / frequency_while_flying.len() as f64;
+        assert!((mean - 20.0).abs() < 1.0, "wing-beat frequency {mean} Hz");
+    }
+}

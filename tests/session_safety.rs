@@ -1,0 +1,119 @@
+//! The session's reactions, against the simulated rig's scheduled faults
+//! and flight bouts: a saturated channel stops motion at once; a locust
+//! that stops flying ends the trial, and the next waits for flight.
+
+use tether_rig::control::{
+    Coupling, ForceHold, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialEnd,
+};
+use tether_rig::model::{Envelope, RigidBody, forward_flight, load_builtin};
+use tether_rig::sim::{Fault, PlatformPose, RigConfig, ScheduledFault, SimulatedRig};
+
+fn session_and_rig(configure: impl FnOnce(&mut RigConfig)) -> (Session, SimulatedRig) {
+    let model = load_builtin("G").unwrap();
+    let trim = forward_flight(&model).unwrap();
+    let mut rig_config = RigConfig::reference(&model);
+    rig_config.sensor.counts_per_unit = [2e6, 2e6, 2e6, 1e8, 1e8, 1e8];
+    rig_config.initial_pose = PlatformPose {
+        pitch: trim.alpha,
+        surge: 0.0,
+        heave: 0.0,
+    };
+    rig_config.tunnel_speed = trim.speed;
+    configure(&mut rig_config);
+    let rig = SimulatedRig::new(&model, rig_config.clone());
+    let core = LoopCore::new(LoopConfig {
+        force_hold: ForceHold::Linear,
+        sample_rate_hz: 10_000,
+        calibration: rig.sensor().calibration().clone(),
+        payload: rig_config.payload,
+        mount: rig_config.mount,
+        body: RigidBody::of(&model),
+        // Speed held: with pitch only the trials last, so bouts and
+        // faults land inside them.
+        coupling: Coupling {
+            alpha: 1.0,
+            speed: 0.0,
+        },
+        reference_alpha: trim.alpha,
+        reference_speed: trim.speed,
+        envelope: Envelope::from_degrees(0.1, 100.0, -80.0, 80.0),
+        initial_state: trim.state(),
+        start_time: 0.0,
+    });
+    let config = SessionConfig {
+        trials: 3,
+        trial_time_limit: 1.0,
+        rest_time: 0.1,
+        return_pitch_rate: 1.0,
+        return_pitch_acceleration: 1000.0,
+        return_speed_rate: 2.0,
+    };
+    (Session::new(core, config), rig)
+}
+
+#[test]
+fn a_saturated_channel_stops_motion_at_once() {
+    let (mut session, mut rig) = session_and_rig(|c| {
+        c.faults = vec![ScheduledFault {
+            at_sample: Some(1500),
+            at_s: None,
+            fault: Fault::SaturateChannel {
+                channel: 4,
+                duration_s: 0.01,
+            },
+        }];
+    });
+    let mut command = session.command();
+    let mut frozen = None;
+    for k in 0..4000u64 {
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        let step = session.step(&sample.counts, sample.status, &truth.kinematics);
+        if k < 1500 {
+            assert!(
+                matches!(step.phase, Phase::Running { .. }),
+                "{k}: {:?}",
+                step.phase
+            );
+        } else {
+            assert_eq!(step.phase, Phase::Fault { sample: 1500 }, "sample {k}");
+            // The command never moves again.
+            assert_eq!(*frozen.get_or_insert(step.command), step.command);
+        }
+        command = step.command;
+    }
+    assert_eq!(
+        session.trials.last().map(|t| t.end),
+        Some(TrialEnd::SensorFault)
+    );
+}
+
+#[test]
+fn a_locust_that_stops_flying_ends_the_trial_and_the_next_waits_for_flight() {
+    let (mut session, mut rig) = session_and_rig(|c| c.locust.bouts = vec![(0.15, 3.0)]);
+    let mut command = session.command();
+    let mut second_trial_started = None;
+    for k in 0..40_000u64 {
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        let step = session.step(&sample.counts, sample.status, &truth.kinematics);
+        if let (Phase::Running { trial: 1, since }, None) = (step.phase, second_trial_started) {
+            second_trial_started = Some(since);
+        }
+        command = step.command;
+        let _ = k;
+    }
+    let first = session.trials[0];
+    assert_eq!(first.end, TrialEnd::StoppedFlying, "{first:?}");
+    // The rest began at 0.15 s; the detector's verdict follows within 0.4 s.
+    assert!(first.duration > 0.15 && first.duration < 0.55, "{first:?}");
+    // Back at trim and rested long before the locust flies again at 3 s:
+    // the next trial waits for flight, then starts within the detector's
+    // hold-off.
+    let since = second_trial_started.expect("a second trial");
+    let t = since as f64 * 1e-4;
+    assert!(t > 3.0 && t < 3.5, "second trial at {t} s");
+    println!(
+        "stopped flying: trial 1 ended after {:.3} s; trial 2 began at {:.3} s",
+        first.duration,
+        since as f64 * 1e-4
+    );
+}
