@@ -189,7 +189,15 @@ impl BalanceSource for CanBalance {
         // Block for the first frame, then drain what is already queued.
         let first = match self.socket.read_frame_timeout(timeout) {
             Ok(frame) => frame,
-            Err(e) if e.should_retry() => return Ok(0),
+            Err(e)
+                if e.should_retry()
+                    || matches!(
+                        e.kind(),
+                        std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                    ) =>
+            {
+                return Ok(0);
+            }
             Err(e) if e.raw_os_error() == Some(19) || e.raw_os_error() == Some(6) => {
                 return Err(BalanceError::Disconnected {
                     path: self.interface.clone(),
