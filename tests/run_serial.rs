@@ -130,3 +130,42 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The stream watchdog: the mock stalls its stream (a scheduled fault) and
+/// the loop, hearing nothing for longer than the watchdog, stops motion.
+#[test]
+fn a_stalled_stream_stops_motion() {
+    let dir = std::env::temp_dir().join(format!("tether-run-stall-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ideal = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap();
+    let stalling =
+        format!("{ideal}\n[[sim.faults]]\nkind = \"stall\"\nduration_s = 2.0\nat_s = 0.2\n");
+    let config = dir.join("stall.toml");
+    std::fs::write(&config, stalling).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--transport",
+            "mock-serial",
+            "--trials",
+            "1",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--out-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("STREAM STALL: no balance sample for 500 ms after 2000 samples"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("STOPPED ON A FAULT"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -38,6 +38,8 @@ pub enum TrialEnd {
     /// A saturated channel or the ADC fault flag: motion stops at once and
     /// the session ends in fault.
     SensorFault,
+    /// No sample within the stream watchdog: motion stops at once.
+    StreamStall,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -127,6 +129,27 @@ impl Session {
 
     pub fn phase(&self) -> Phase {
         self.phase
+    }
+
+    /// A fault seen outside the samples (a stalled stream, a platform
+    /// fault): motion stops at once, the command freezes, the session ends.
+    pub fn stop_on_fault(&mut self, reason: TrialEnd) {
+        if let Some(mut trial) = self.current.take() {
+            trial.end = reason;
+            self.trials.push(trial);
+        }
+        self.phase = Phase::Fault {
+            sample: self.sample,
+        };
+    }
+
+    /// An operator's stop: the trial in progress is recorded and the session
+    /// ends; the caller brings the platform to rest.
+    pub fn stop(&mut self) {
+        if let Some(trial) = self.current.take() {
+            self.trials.push(trial);
+        }
+        self.phase = Phase::Done;
     }
 
     /// The command before any sample: the trim pose.

@@ -126,7 +126,18 @@ fn timed(
     )
 }
 
+/// Set by Ctrl-C or SIGTERM: the loop ends the session cleanly, the log is
+/// flushed and the summary printed.
+static STOP_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+fn stop_requested() -> bool {
+    STOP_REQUESTED.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
+    // A second handler cannot be installed; ignoring that keeps a repeated
+    // call (in tests) harmless.
+    let _ = ctrlc::set_handler(|| STOP_REQUESTED.store(true, std::sync::atomic::Ordering::Relaxed));
     for (name, v) in [("trial-time", args.trial_time), ("rest", args.rest)] {
         if !(v.is_finite() && v > 0.0) {
             bail!("--{name} must be positive and finite, got {v}");
@@ -227,6 +238,11 @@ pub fn run(args: RunArgs) -> Result<()> {
             let mut rig = SimulatedRig::new(&model, rig_config.clone());
             let mut command = session.command();
             for k in 0..limit {
+                if stop_requested() {
+                    session.stop();
+                    println!("stopped by the operator");
+                    break;
+                }
                 let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
                 let (step, ns) = timed(&mut session, &sample, &truth.kinematics);
                 recorder.record(
@@ -294,6 +310,9 @@ impl Drop for MockProcess {
         let _ = self.0.wait();
     }
 }
+
+/// How long the loop waits for a sample before it stops motion.
+const STREAM_WATCHDOG: Duration = Duration::from_millis(500);
 
 struct MockLink<'a> {
     config: &'a Path,
@@ -368,12 +387,30 @@ fn drive_mock_serial(
                 let mut last_arrival: Option<u64> = None;
                 let deadline = Instant::now()
                     + Duration::from_secs_f64(limit as f64 / f64::from(rate) * 20.0 + 30.0);
+                let mut last_sample_at = Instant::now();
                 'run: while k < limit && Instant::now() < deadline {
+                    if stop_requested() {
+                        session.stop();
+                        println!("stopped by the operator");
+                        break;
+                    }
                     batch.clear();
-                    balance.poll(Duration::from_millis(200), &mut |s, _| batch.push(s))?;
+                    balance.poll(Duration::from_millis(10), &mut |s, _| batch.push(s))?;
                     let Some(newest) = batch.last().copied() else {
+                        // The stream watchdog: in lockstep the next sample
+                        // comes straight after our command, so silence means
+                        // the device or its link has failed.
+                        if last_sample_at.elapsed() > STREAM_WATCHDOG {
+                            session.stop_on_fault(TrialEnd::StreamStall);
+                            println!(
+                                "STREAM STALL: no balance sample for {} ms after {k} samples: motion stopped",
+                                STREAM_WATCHDOG.as_millis()
+                            );
+                            break;
+                        }
                         continue;
                     };
+                    last_sample_at = Instant::now();
                     if let Some(previous) = last_arrival
                         && newest.host_receive_ns.saturating_sub(previous) > 2_000_000
                         && batch.len() > 1
@@ -475,6 +512,7 @@ fn print_summary(session: &Session, recorder: &mut Recorder, lost: u64) {
             TrialEnd::NonFiniteMeasurement => "bad measurement",
             TrialEnd::StoppedFlying => "stopped flying",
             TrialEnd::SensorFault => "SENSOR FAULT",
+            TrialEnd::StreamStall => "STREAM STALL",
         };
         println!(
             "{:<6} {:>9.4}s {:>16} {:>8.2} .. {:>6.2} {:>8.3} .. {:>6.3}",
