@@ -1,0 +1,36 @@
+//! `tether run` as an operator uses it: Ctrl-C ends a run cleanly.
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+
+#[test]
+fn sigint_ends_the_run_with_its_summary_and_log() {
+    let dir = std::env::temp_dir().join(format!("tether-run-sigint-{}", std::process::id()));
+    let child = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+        ])
+        .args(["--trials", "100000", "--trial-time", "0.5", "--out-dir"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(Pid::from_raw(child.id() as i32), Signal::SIGINT).unwrap();
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("stopped by the operator"), "{stdout}");
+    assert!(
+        stdout.contains("cueing error") && stdout.contains("wrote"),
+        "{stdout}"
+    );
+    let csv = std::fs::read_to_string(dir.join("run.csv")).unwrap();
+    assert!(csv.lines().count() > 100, "the log was not flushed");
+    let _ = std::fs::remove_dir_all(&dir);
+}
