@@ -4,8 +4,8 @@
 //! as it would fly), up to the sample-and-hold discretisation, which must
 //! shrink at first order as the rate rises.
 
-use tether_rig::control::{Coupling, ForceHold, LoopConfig, LoopCore};
-use tether_rig::model::{BodyState, Dynamics, Envelope, RigidBody, forward_flight, load_builtin};
+use tether_rig::control::{ForceHold, LoopConfig, LoopCore};
+use tether_rig::model::{BodyState, Dynamics, Envelope, forward_flight, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, most_persistent_t0, simulate};
 use tether_rig::sim::{PlatformPose, RigConfig, SimulatedRig};
@@ -40,17 +40,15 @@ fn closed_loop(rate_hz: u32, t0: f64, max_time: f64, hold: ForceHold) -> Flight 
     let mut rig = SimulatedRig::new(&model, rig_config.clone());
     let mut core = LoopCore::new(LoopConfig {
         force_hold: hold,
-        sample_rate_hz: rate_hz,
-        calibration: rig.sensor().calibration().clone(),
-        payload: rig_config.payload,
-        mount: rig_config.mount,
-        body: RigidBody::of(&model),
-        coupling: Coupling::FREE_FLIGHT,
-        reference_alpha: model.alpha_ref,
-        reference_speed: model.speed_ref,
-        envelope: Envelope::free_flight(),
-        initial_state: eq.state(),
         start_time: t0,
+        ..LoopConfig::trimmed_free_flight(
+            &model,
+            &eq,
+            rate_hz,
+            rig.sensor().calibration().clone(),
+            rig_config.payload,
+            rig_config.mount,
+        )
     });
     let mut command = core.initial_command();
     let mut trajectory = Vec::new();

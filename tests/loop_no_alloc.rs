@@ -4,8 +4,8 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use tether_rig::control::{Coupling, ForceHold, LoopConfig, LoopCore};
-use tether_rig::model::{Envelope, RigidBody, forward_flight, load_builtin};
+use tether_rig::control::{LoopConfig, LoopCore};
+use tether_rig::model::{forward_flight, load_builtin};
 use tether_rig::sim::{RigConfig, SimulatedRig};
 
 struct Counting;
@@ -44,20 +44,14 @@ fn the_loop_core_does_not_allocate_per_sample() {
     let recorded: Vec<_> = (0..20_000)
         .map(|_| rig.step(config.initial_pose, config.tunnel_speed))
         .collect();
-    let mut core = LoopCore::new(LoopConfig {
-        force_hold: ForceHold::Linear,
-        sample_rate_hz: 10_000,
-        calibration: rig.sensor().calibration().clone(),
-        payload: config.payload,
-        mount: config.mount,
-        body: RigidBody::of(&model),
-        coupling: Coupling::FREE_FLIGHT,
-        reference_alpha: model.alpha_ref,
-        reference_speed: model.speed_ref,
-        envelope: Envelope::free_flight(),
-        initial_state: eq.state(),
-        start_time: 0.0,
-    });
+    let mut core = LoopCore::new(LoopConfig::trimmed_free_flight(
+        &model,
+        &eq,
+        10_000,
+        rig.sensor().calibration().clone(),
+        config.payload,
+        config.mount,
+    ));
     let before = ALLOCATIONS.load(Ordering::Relaxed);
     let mut checksum = 0.0;
     for (sample, truth) in &recorded {

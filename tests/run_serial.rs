@@ -9,6 +9,26 @@ use tether_rig::model::{Dynamics, Envelope, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
+/// One trial of `tether run` over the mock process with this rig config.
+fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::process::Output {
+    let config = dir.join("rig.toml");
+    std::fs::write(&config, config_text).unwrap();
+    Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--transport",
+            "mock-serial",
+            "--trials",
+            "1",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--out-dir")
+        .arg(dir)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
     let dir = std::env::temp_dir().join(format!("tether-run-serial-{}", std::process::id()));
@@ -46,22 +66,7 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
         );
         quiet = quiet.replace(from, to);
     }
-    let config = dir.join("quiet.toml");
-    std::fs::write(&config, quiet).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args([
-            "run",
-            "--transport",
-            "mock-serial",
-            "--trials",
-            "1",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--out-dir")
-        .arg(&dir)
-        .output()
-        .unwrap();
+    let out = one_trial_over_the_mock(&dir, &quiet);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -144,22 +149,7 @@ fn a_stalled_stream_stops_motion() {
     .unwrap();
     let stalling =
         format!("{ideal}\n[[sim.faults]]\nkind = \"stall\"\nduration_s = 2.0\nat_s = 0.2\n");
-    let config = dir.join("stall.toml");
-    std::fs::write(&config, stalling).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args([
-            "run",
-            "--transport",
-            "mock-serial",
-            "--trials",
-            "1",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--out-dir")
-        .arg(&dir)
-        .output()
-        .unwrap();
+    let out = one_trial_over_the_mock(&dir, &stalling);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     assert!(

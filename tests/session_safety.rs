@@ -3,9 +3,9 @@
 //! that stops flying ends the trial, and the next waits for flight.
 
 use tether_rig::control::{
-    Coupling, ForceHold, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialEnd,
+    Coupling, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialEnd,
 };
-use tether_rig::model::{Envelope, RigidBody, forward_flight, load_builtin};
+use tether_rig::model::{Envelope, forward_flight, load_builtin};
 use tether_rig::sim::{Fault, PlatformPose, RigConfig, ScheduledFault, SimulatedRig};
 
 fn session_and_rig(configure: impl FnOnce(&mut RigConfig)) -> (Session, SimulatedRig) {
@@ -22,23 +22,21 @@ fn session_and_rig(configure: impl FnOnce(&mut RigConfig)) -> (Session, Simulate
     configure(&mut rig_config);
     let rig = SimulatedRig::new(&model, rig_config.clone());
     let core = LoopCore::new(LoopConfig {
-        force_hold: ForceHold::Linear,
-        sample_rate_hz: 10_000,
-        calibration: rig.sensor().calibration().clone(),
-        payload: rig_config.payload,
-        mount: rig_config.mount,
-        body: RigidBody::of(&model),
         // Speed held: with pitch only the trials last, so bouts and
         // faults land inside them.
         coupling: Coupling {
             alpha: 1.0,
             speed: 0.0,
         },
-        reference_alpha: trim.alpha,
-        reference_speed: trim.speed,
         envelope: Envelope::from_degrees(0.1, 100.0, -80.0, 80.0),
-        initial_state: trim.state(),
-        start_time: 0.0,
+        ..LoopConfig::trimmed_free_flight(
+            &model,
+            &trim,
+            10_000,
+            rig.sensor().calibration().clone(),
+            rig_config.payload,
+            rig_config.mount,
+        )
     });
     let config = SessionConfig {
         trials: 3,

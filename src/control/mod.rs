@@ -69,6 +69,35 @@ pub struct LoopConfig {
     pub start_time: f64,
 }
 
+impl LoopConfig {
+    /// Free flight of `model` from its forward-flight `trim`, on a balance
+    /// with this calibration carrying this payload: linear force hold, full
+    /// coupling, the free-flight envelope. Callers change what differs.
+    pub fn trimmed_free_flight(
+        model: &crate::model::LocustModel,
+        trim: &crate::model::Equilibrium,
+        sample_rate_hz: u32,
+        calibration: Calibration,
+        payload: PayloadModel,
+        mount: SensorMount,
+    ) -> Self {
+        Self {
+            force_hold: ForceHold::Linear,
+            sample_rate_hz,
+            calibration,
+            payload,
+            mount,
+            body: RigidBody::of(model),
+            coupling: Coupling::FREE_FLIGHT,
+            reference_alpha: trim.alpha,
+            reference_speed: trim.speed,
+            envelope: Envelope::free_flight(),
+            initial_state: trim.state(),
+            start_time: 0.0,
+        }
+    }
+}
+
 /// What the platform should do after a sample.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PlatformCommand {

@@ -21,7 +21,7 @@ use crate::control::{
     Coupling, ForceHold, IdealStageEstimate, LoopConfig, LoopCore, Phase, PlatformCommand, Session,
     SessionConfig, SessionStep, TrialEnd,
 };
-use crate::model::{Envelope, RigidBody, forward_flight};
+use crate::model::forward_flight;
 use crate::platform::{Platform, SerialPlatform, as_sent};
 use crate::plot::{Curve, time_histories};
 use crate::sim::{PlatformPose, SimRigSpec, SimulatedRig};
@@ -181,20 +181,18 @@ pub fn run(args: RunArgs) -> Result<()> {
             HoldArg::Linear => ForceHold::Linear,
             HoldArg::Zero => ForceHold::ZeroOrder,
         },
-        sample_rate_hz: rate,
-        calibration,
-        payload: rig_config.payload,
-        mount: rig_config.mount,
-        body: RigidBody::of(&model),
         coupling: Coupling {
             alpha: args.coupling_alpha,
             speed: args.coupling_speed,
         },
-        reference_alpha: trim.alpha,
-        reference_speed: trim.speed,
-        envelope: Envelope::free_flight(),
-        initial_state: trim.state(),
-        start_time: 0.0,
+        ..LoopConfig::trimmed_free_flight(
+            &model,
+            &trim,
+            rate,
+            calibration,
+            rig_config.payload,
+            rig_config.mount,
+        )
     });
     let mut session = Session::new(
         core,
