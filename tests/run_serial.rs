@@ -159,3 +159,78 @@ fn a_stalled_stream_stops_motion() {
     assert!(stdout.contains("STOPPED ON A FAULT"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Class 1: the seed's angle series (recording times scaled to 0.15 s) on
+/// the mock over the serial path produces exactly the protocol's segments,
+/// in order, each of its length and at its angle, recoverable from the log.
+#[test]
+fn an_angle_series_protocol_is_recorded_segment_by_segment() {
+    let dir = std::env::temp_dir().join(format!("tether-run-protocol-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let protocol_path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/protocols/angle-series.toml"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--transport",
+            "mock-serial",
+            "--protocol",
+            protocol_path,
+            "--time-scale",
+            "0.01",
+        ])
+        .args([
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+            "--out-dir",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    let protocol =
+        tether_rig::control::Protocol::load(std::path::Path::new(protocol_path)).unwrap();
+    let csv = std::fs::read_to_string(dir.join("run.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    let mut segments: Vec<(usize, Vec<&Vec<f64>>)> = Vec::new();
+    for row in &rows {
+        let index = row[1] as usize;
+        match segments.last_mut() {
+            Some((i, members)) if *i == index => members.push(row),
+            _ => segments.push((index, vec![row])),
+        }
+    }
+    assert_eq!(segments.len(), protocol.segments.len());
+    for ((index, members), (expected_index, segment)) in
+        segments.iter().zip(protocol.segments.iter().enumerate())
+    {
+        assert_eq!(*index, expected_index, "segments out of order");
+        assert_eq!(
+            members.len(),
+            1500,
+            "segment {index} ({}) has {} samples",
+            segment.label,
+            members.len()
+        );
+        // Contiguous samples, all at the segment's angle and speed.
+        assert!(
+            members.windows(2).all(|w| w[1][0] == w[0][0] + 1.0),
+            "segment {index} has a hole"
+        );
+        assert!(members.iter().all(|r| (r[3] - segment.alpha).abs() < 1e-6 && (r[4] - segment.speed).abs() < 1e-6));
+        // The locust flies throughout and its wing beat is seen.
+        assert!(
+            members.iter().all(|r| r[8] == 1.0),
+            "segment {index}: not flying"
+        );
+    }
+    assert!(stdout.contains("lost or rejected 0"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

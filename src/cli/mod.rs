@@ -66,6 +66,12 @@ pub struct RunArgs {
     /// Pin the loop thread to this CPU.
     #[arg(long)]
     pub cpu: Option<usize>,
+    /// Run a class 1 protocol (rig-config/protocols/) instead of closed-loop trials.
+    #[arg(long)]
+    pub protocol: Option<PathBuf>,
+    /// Multiply the protocol's recording times (rehearsals: 0.01 turns 15 s into 0.15 s).
+    #[arg(long, default_value_t = 1.0)]
+    pub time_scale: f64,
     #[arg(long, default_value = "logs")]
     pub out_dir: PathBuf,
     #[arg(long, default_value = "run")]

@@ -10,10 +10,12 @@
 
 mod flight;
 mod kinematics;
+mod protocol;
 mod session;
 
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::IdealStageEstimate;
+pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 
 pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
 

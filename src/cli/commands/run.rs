@@ -18,8 +18,9 @@ use crate::balance::{BalanceSource, SerialBalance};
 use crate::cli::{HoldArg, RunArgs, TransportArg};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
-    Coupling, ForceHold, IdealStageEstimate, LoopConfig, LoopCore, Phase, PlatformCommand, Session,
-    SessionConfig, SessionStep, TrialEnd,
+    Coupling, FlightDetector, FlightDetectorConfig, ForceHold, IdealStageEstimate, LoopConfig,
+    LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Session, SessionConfig,
+    SessionStep, TrialEnd,
 };
 use crate::model::forward_flight;
 use crate::platform::{Platform, SerialPlatform, as_sent};
@@ -126,6 +127,106 @@ fn timed(
     )
 }
 
+/// What a transport drives: one balance sample in, the next command out.
+trait Controller {
+    fn command(&self) -> PlatformCommand;
+    /// Handles sample `k`; returns the command for the next sample and
+    /// whether the run is over. `achieved` is the flow the insect got.
+    fn on_sample(
+        &mut self,
+        k: u64,
+        sample: &firmware_proto::BalanceSample,
+        kinematics: &PlatformKinematics,
+        achieved: (f64, f64),
+    ) -> Result<(PlatformCommand, bool)>;
+    fn stop(&mut self);
+    fn stop_on_fault(&mut self);
+}
+
+/// Class 3: the session of closed-loop trials.
+struct ClosedLoop {
+    session: Session,
+    recorder: Recorder,
+}
+
+impl Controller for ClosedLoop {
+    fn command(&self) -> PlatformCommand {
+        self.session.command()
+    }
+    fn on_sample(
+        &mut self,
+        k: u64,
+        sample: &firmware_proto::BalanceSample,
+        kinematics: &PlatformKinematics,
+        achieved: (f64, f64),
+    ) -> Result<(PlatformCommand, bool)> {
+        let (step, ns) = timed(&mut self.session, sample, kinematics);
+        self.recorder
+            .record(k, &step, achieved, sample.status.any_saturated(), ns)?;
+        Ok((
+            step.command,
+            matches!(step.phase, Phase::Done | Phase::Fault { .. }),
+        ))
+    }
+    fn stop(&mut self) {
+        self.session.stop();
+    }
+    fn stop_on_fault(&mut self) {
+        self.session.stop_on_fault(TrialEnd::StreamStall);
+    }
+}
+
+/// Class 1: a prescribed protocol, every sample's measured force logged
+/// with the segment it belongs to.
+struct Prescribed {
+    runner: ProtocolRunner,
+    core: LoopCore,
+    detector: FlightDetector,
+    csv: std::io::BufWriter<std::fs::File>,
+    rate: f64,
+    faulted: bool,
+}
+
+impl Controller for Prescribed {
+    fn command(&self) -> PlatformCommand {
+        self.runner.command()
+    }
+    fn on_sample(
+        &mut self,
+        k: u64,
+        sample: &firmware_proto::BalanceSample,
+        kinematics: &PlatformKinematics,
+        achieved: (f64, f64),
+    ) -> Result<(PlatformCommand, bool)> {
+        let forces = self.core.measure(&sample.counts, kinematics);
+        let flight = self.detector.update(forces.z);
+        let (segment, command) = self.runner.step();
+        if let Some(segment) = segment {
+            writeln!(
+                self.csv,
+                "{k},{segment},{:.6},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{},{:.3}",
+                k as f64 / self.rate,
+                achieved.0,
+                achieved.1,
+                forces.x,
+                forces.z,
+                forces.m,
+                u8::from(flight.flying),
+                flight.frequency_hz
+            )?;
+        }
+        if sample.status.any_saturated() || sample.status.adc_fault() {
+            println!("SENSOR FAULT at sample {k}: motion stopped");
+            self.faulted = true;
+        }
+        Ok((command, self.runner.done() || self.faulted))
+    }
+    fn stop(&mut self) {}
+    fn stop_on_fault(&mut self) {
+        self.faulted = true;
+    }
+}
+
 /// Set by Ctrl-C or SIGTERM: the loop ends the session cleanly, the log is
 /// flushed and the summary printed.
 static STOP_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -176,7 +277,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         .sensor()
         .calibration()
         .clone();
-    let core = LoopCore::new(LoopConfig {
+    let loop_config = LoopConfig {
         force_hold: match args.hold {
             HoldArg::Linear => ForceHold::Linear,
             HoldArg::Zero => ForceHold::ZeroOrder,
@@ -193,8 +294,10 @@ pub fn run(args: RunArgs) -> Result<()> {
             rig_config.payload,
             rig_config.mount,
         )
-    });
-    let mut session = Session::new(
+    };
+    let core = LoopCore::new(loop_config.clone());
+    let session_core = LoopCore::new(loop_config);
+    let session = Session::new(
         core,
         SessionConfig {
             trials: args.trials,
@@ -227,49 +330,81 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
+    if let Some(path) = &args.protocol {
+        let protocol = Protocol::load(path)?.time_scaled(args.time_scale);
+        let csv_path = args.out_dir.join(format!("{}.csv", args.name));
+        let mut csv = std::io::BufWriter::new(
+            std::fs::File::create(&csv_path)
+                .with_context(|| format!("cannot write {}", csv_path.display()))?,
+        );
+        writeln!(
+            csv,
+            "sample,segment,t_s,alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,flying,wingbeat_hz"
+        )?;
+        println!(
+            "protocol {} ({} segments, recording times x{}), open loop: class 1",
+            protocol.name,
+            protocol.segments.len(),
+            args.time_scale
+        );
+        let total: f64 = protocol.segments.iter().map(|s| s.duration + 5.0).sum();
+        let limit = (total * f64::from(rate)) as u64;
+        let start = session.command();
+        let mut prescribed = Prescribed {
+            runner: ProtocolRunner::new(protocol, rate, start),
+            core: session_core,
+            detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
+            csv,
+            rate: f64::from(rate),
+            faulted: false,
+        };
+        let lost = drive(
+            &mut prescribed,
+            &args,
+            &model,
+            &rig_config,
+            &config_text,
+            limit,
+            trim.alpha,
+        )?;
+        prescribed.csv.flush()?;
+        println!(
+            "{:<4} {:<14} {:>10} {:>10} {:>12} {:>10}",
+            "seg", "label", "alpha (deg)", "U (m/s)", "first sample", "duration"
+        );
+        for r in &prescribed.runner.records {
+            println!(
+                "{:<4} {:<14} {:>10.1} {:>10.2} {:>12} {:>9.3}s",
+                r.index,
+                r.label,
+                r.alpha.to_degrees(),
+                r.speed,
+                r.first_sample,
+                r.samples as f64 / f64::from(rate)
+            );
+        }
+        println!("lost or rejected {lost}");
+        println!("wrote {}", csv_path.display());
+        return Ok(());
+    }
     let csv_path = args.out_dir.join(format!("{}.csv", args.name));
-    let mut recorder = Recorder::new(&csv_path, rate, (trim.alpha, trim.speed))?;
+    let recorder = Recorder::new(&csv_path, rate, (trim.alpha, trim.speed))?;
     let limit =
         (f64::from(args.trials) * (args.trial_time + args.rest + 2.0) * f64::from(rate)) as u64;
-    let lost = match args.transport {
-        TransportArg::InProcess => {
-            let mut rig = SimulatedRig::new(&model, rig_config.clone());
-            let mut command = session.command();
-            for k in 0..limit {
-                if stop_requested() {
-                    session.stop();
-                    println!("stopped by the operator");
-                    break;
-                }
-                let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
-                let (step, ns) = timed(&mut session, &sample, &truth.kinematics);
-                recorder.record(
-                    k,
-                    &step,
-                    (truth.alpha, truth.speed),
-                    sample.status.any_saturated(),
-                    ns,
-                )?;
-                command = step.command;
-                if matches!(step.phase, Phase::Done | Phase::Fault { .. }) {
-                    break;
-                }
-            }
-            0
-        }
-        TransportArg::MockSerial => {
-            let config_copy = args.out_dir.join(format!("{}.rig.toml", args.name));
-            std::fs::write(&config_copy, &config_text)
-                .with_context(|| format!("cannot write {}", config_copy.display()))?;
-            let link = MockLink {
-                config: &config_copy,
-                rate,
-                limit,
-                trim_pitch: trim.alpha,
-            };
-            drive_mock_serial(&mut session, &mut recorder, &link, args.cpu)?
-        }
-    };
+    let mut closed = ClosedLoop { session, recorder };
+    let lost = drive(
+        &mut closed,
+        &args,
+        &model,
+        &rig_config,
+        &config_text,
+        limit,
+        trim.alpha,
+    )?;
+    let ClosedLoop {
+        session,
+        mut recorder,
+    } = closed;
     recorder.csv.flush()?;
     print_summary(&session, &mut recorder, lost);
     println!("wrote {}", csv_path.display());
@@ -299,6 +434,56 @@ pub fn run(args: RunArgs) -> Result<()> {
     Ok(())
 }
 
+/// Runs `controller` against the rig the arguments name; returns the
+/// samples lost or rejected on the wire.
+fn drive(
+    controller: &mut (dyn Controller + Send),
+    args: &RunArgs,
+    model: &crate::model::LocustModel,
+    rig_config: &crate::sim::RigConfig,
+    config_text: &str,
+    limit: u64,
+    trim_pitch: f64,
+) -> Result<u64> {
+    match args.transport {
+        TransportArg::InProcess => {
+            let mut rig = SimulatedRig::new(model, rig_config.clone());
+            let mut command = controller.command();
+            for k in 0..limit {
+                if stop_requested() {
+                    controller.stop();
+                    println!("stopped by the operator");
+                    break;
+                }
+                let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+                let (next, done) = controller.on_sample(
+                    k,
+                    &sample,
+                    &truth.kinematics,
+                    (truth.alpha, truth.speed),
+                )?;
+                command = next;
+                if done {
+                    break;
+                }
+            }
+            Ok(0)
+        }
+        TransportArg::MockSerial => {
+            let config_copy = args.out_dir.join(format!("{}.rig.toml", args.name));
+            std::fs::write(&config_copy, config_text)
+                .with_context(|| format!("cannot write {}", config_copy.display()))?;
+            let link = MockLink {
+                config: &config_copy,
+                rate: rig_config.sample_rate_hz,
+                limit,
+                trim_pitch,
+            };
+            drive_mock_serial(controller, &link, args.cpu)
+        }
+    }
+}
+
 /// Kills the mock when the run ends, however it ends.
 struct MockProcess(Child);
 
@@ -323,8 +508,7 @@ struct MockLink<'a> {
 /// its own, real-time where the machine allows; returns the samples lost
 /// or rejected on the wire.
 fn drive_mock_serial(
-    session: &mut Session,
-    recorder: &mut Recorder,
+    controller: &mut (dyn Controller + Send),
     link: &MockLink<'_>,
     cpu: Option<usize>,
 ) -> Result<u64> {
@@ -379,7 +563,7 @@ fn drive_mock_serial(
                     firmware_proto::BalanceCommand::StartStream,
                 ))?;
                 let mut stats = LoopStats::default();
-                let mut in_force: PlatformCommand = session.command();
+                let mut in_force: PlatformCommand = controller.command();
                 let mut k: u64 = 0;
                 let mut batch = Vec::with_capacity(4096);
                 let mut last_arrival: Option<u64> = None;
@@ -388,7 +572,7 @@ fn drive_mock_serial(
                 let mut last_sample_at = Instant::now();
                 'run: while k < limit && Instant::now() < deadline {
                     if stop_requested() {
-                        session.stop();
+                        controller.stop();
                         println!("stopped by the operator");
                         break;
                     }
@@ -399,7 +583,7 @@ fn drive_mock_serial(
                         // comes straight after our command, so silence means
                         // the device or its link has failed.
                         if last_sample_at.elapsed() > STREAM_WATCHDOG {
-                            session.stop_on_fault(TrialEnd::StreamStall);
+                            controller.stop_on_fault();
                             println!(
                                 "STREAM STALL: no balance sample for {} ms after {k} samples: motion stopped",
                                 STREAM_WATCHDOG.as_millis()
@@ -425,18 +609,16 @@ fn drive_mock_serial(
                     for received in &batch {
                         let (position, tunnel) = as_sent(&in_force);
                         let kinematics = stage.apply(f64::from(position[0]));
-                        let (step, ns) = timed(session, &received.sample, &kinematics);
-                        recorder.record(
+                        let (next, finished) = controller.on_sample(
                             k,
-                            &step,
+                            &received.sample,
+                            &kinematics,
                             (f64::from(position[0]), f64::from(tunnel)),
-                            received.sample.status.any_saturated(),
-                            ns,
                         )?;
-                        in_force = step.command;
-                        platform.command(received.sample.sequence, &step.command)?;
+                        in_force = next;
+                        platform.command(received.sample.sequence, &next)?;
                         k += 1;
-                        if matches!(step.phase, Phase::Done | Phase::Fault { .. }) {
+                        if finished {
                             done = true;
                             break;
                         }
