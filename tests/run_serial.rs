@@ -234,3 +234,50 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
     assert!(stdout.contains("lost or rejected 0"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The platform watchdog: a lost heartbeat and a drive fault each stop
+/// motion.
+#[test]
+fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
+    let ideal = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap();
+    for (fault, expected) in [
+        (
+            "kind = \"lost_heartbeat\"\nduration_s = 0.1\nat_s = 0.2",
+            "PLATFORM HEARTBEAT LOST",
+        ),
+        (
+            "kind = \"drive_fault\"\ncode = 8976\nat_s = 0.2",
+            "PLATFORM FAULT (code 0x2310)",
+        ),
+    ] {
+        let dir = std::env::temp_dir().join(format!(
+            "tether-run-platform-{}-{}",
+            std::process::id(),
+            expected.len()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = one_trial_over_the_mock(&dir, &format!("{ideal}\n[[sim.faults]]\n{fault}\n"));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{stdout}");
+        assert!(
+            stdout.contains(expected) && stdout.contains("STOPPED ON A FAULT"),
+            "{stdout}"
+        );
+        // Stopped within the watchdog of the fault at sample 2000.
+        let after: u64 = stdout
+            .split(" after ")
+            .nth(1)
+            .and_then(|rest| rest.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{stdout}"));
+        assert!(
+            (2000..2000 + 400).contains(&after),
+            "stopped after {after} samples"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -40,6 +40,8 @@ pub enum TrialEnd {
     SensorFault,
     /// No sample within the stream watchdog: motion stops at once.
     StreamStall,
+    /// The platform reported a drive fault or its heartbeat stopped.
+    PlatformFault,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -140,7 +140,7 @@ trait Controller {
         achieved: (f64, f64),
     ) -> Result<(PlatformCommand, bool)>;
     fn stop(&mut self);
-    fn stop_on_fault(&mut self);
+    fn stop_on_fault(&mut self, reason: TrialEnd);
 }
 
 /// Class 3: the session of closed-loop trials.
@@ -171,8 +171,8 @@ impl Controller for ClosedLoop {
     fn stop(&mut self) {
         self.session.stop();
     }
-    fn stop_on_fault(&mut self) {
-        self.session.stop_on_fault(TrialEnd::StreamStall);
+    fn stop_on_fault(&mut self, reason: TrialEnd) {
+        self.session.stop_on_fault(reason);
     }
 }
 
@@ -222,7 +222,7 @@ impl Controller for Prescribed {
         Ok((command, self.runner.done() || self.faulted))
     }
     fn stop(&mut self) {}
-    fn stop_on_fault(&mut self) {
+    fn stop_on_fault(&mut self, _reason: TrialEnd) {
         self.faulted = true;
     }
 }
@@ -494,6 +494,10 @@ impl Drop for MockProcess {
     }
 }
 
+/// Samples without a new platform heartbeat before motion stops: 30 ms
+/// at 10 kHz, three beats of a 100 Hz heartbeat.
+const HEARTBEAT_WATCHDOG_SAMPLES: u64 = 300;
+
 /// How long the loop waits for a sample before it stops motion.
 const STREAM_WATCHDOG: Duration = Duration::from_millis(500);
 
@@ -570,6 +574,8 @@ fn drive_mock_serial(
                 let deadline = Instant::now()
                     + Duration::from_secs_f64(limit as f64 / f64::from(rate) * 20.0 + 30.0);
                 let mut last_sample_at = Instant::now();
+                // (counter, sample it was first seen at)
+                let mut last_heartbeat: (u32, u64) = (u32::MAX, 0);
                 'run: while k < limit && Instant::now() < deadline {
                     if stop_requested() {
                         controller.stop();
@@ -583,7 +589,7 @@ fn drive_mock_serial(
                         // comes straight after our command, so silence means
                         // the device or its link has failed.
                         if last_sample_at.elapsed() > STREAM_WATCHDOG {
-                            controller.stop_on_fault();
+                            controller.stop_on_fault(TrialEnd::StreamStall);
                             println!(
                                 "STREAM STALL: no balance sample for {} ms after {k} samples: motion stopped",
                                 STREAM_WATCHDOG.as_millis()
@@ -629,7 +635,26 @@ fn drive_mock_serial(
                             .arrival_to_command_ns
                             .push(sent.saturating_sub(received.host_receive_ns));
                     }
-                    platform.poll()?;
+                    // The platform watchdog: a drive fault, or a heartbeat
+                    // that stops, stops motion.
+                    let status = platform.poll()?;
+                    if let Some(heartbeat) = status.heartbeat {
+                        if heartbeat.counter != last_heartbeat.0 {
+                            last_heartbeat = (heartbeat.counter, k);
+                        }
+                        if heartbeat.state == firmware_proto::DriveState::Fault {
+                            controller.stop_on_fault(TrialEnd::PlatformFault);
+                            println!("PLATFORM FAULT (code {:#06x}) after {k} samples: motion stopped", heartbeat.fault_code);
+                            break 'run;
+                        }
+                    }
+                    if k.saturating_sub(last_heartbeat.1) > HEARTBEAT_WATCHDOG_SAMPLES {
+                        controller.stop_on_fault(TrialEnd::PlatformFault);
+                        println!(
+                            "PLATFORM HEARTBEAT LOST: none for {HEARTBEAT_WATCHDOG_SAMPLES} samples after {k} samples: motion stopped"
+                        );
+                        break 'run;
+                    }
                     if done {
                         break 'run;
                     }
@@ -693,6 +718,7 @@ fn print_summary(session: &Session, recorder: &mut Recorder, lost: u64) {
             TrialEnd::StoppedFlying => "stopped flying",
             TrialEnd::SensorFault => "SENSOR FAULT",
             TrialEnd::StreamStall => "STREAM STALL",
+            TrialEnd::PlatformFault => "PLATFORM FAULT",
         };
         println!(
             "{:<6} {:>9.4}s {:>16} {:>8.2} .. {:>6.2} {:>8.3} .. {:>6.3}",
