@@ -7,16 +7,16 @@ use serde::de::DeserializeOwned;
 
 #[derive(Debug, thiserror::Error)]
 pub enum FileError {
-    #[error("{}: cannot read: {source}", path.display())]
+    #[error("{}: cannot read: {cause}", path.display())]
     Read {
         path: PathBuf,
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// TOML syntax or shape; the message carries the line, column and key.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {cause}", path.display())]
     Syntax {
         path: PathBuf,
-        source: Box<toml::de::Error>,
+        cause: Box<toml::de::Error>,
     },
     #[error("{}: key `{key}`: {problem}", path.display())]
     Invalid {
@@ -37,9 +37,9 @@ impl FileError {
 }
 
 pub fn read_text(path: &Path) -> Result<String, FileError> {
-    std::fs::read_to_string(path).map_err(|source| FileError::Read {
+    std::fs::read_to_string(path).map_err(|cause| FileError::Read {
         path: path.to_owned(),
-        source,
+        cause,
     })
 }
 
@@ -47,6 +47,6 @@ pub fn read_text(path: &Path) -> Result<String, FileError> {
 pub fn parse_toml<T: DeserializeOwned>(text: &str, path: &Path) -> Result<T, FileError> {
     toml::from_str(text).map_err(|e| FileError::Syntax {
         path: path.to_owned(),
-        source: Box::new(e),
+        cause: Box::new(e),
     })
 }

@@ -281,3 +281,69 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+/// Class 2: a flow recorded by `tether sim` played back on the mock over
+/// the serial path: at every sample the insect was given exactly the
+/// recorded flow, interpolated to the sample time.
+#[test]
+fn a_recorded_flow_is_played_back_sample_by_sample() {
+    let dir = std::env::temp_dir().join(format!("tether-run-playback-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let tether = env!("CARGO_BIN_EXE_tether");
+    let sim = Command::new(tether)
+        .args([
+            "sim",
+            "--locust",
+            "G",
+            "--duration",
+            "0.3",
+            "--envelope",
+            "none",
+            "--name",
+            "recorded",
+            "--out-dir",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(sim.status.success());
+    let recorded = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.extension().is_some_and(|x| x == "csv"))
+        .unwrap();
+    let out = Command::new(tether)
+        .args(["run", "--transport", "mock-serial", "--playback"])
+        .arg(&recorded)
+        .args([
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+            "--out-dir",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("lost or rejected 0"),
+        "{stdout}"
+    );
+    let trajectory = tether_rig::control::FlowTrajectory::load_csv(&recorded).unwrap();
+    let log = std::fs::read_to_string(dir.join("run.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    // 0.3 s at 10 kHz, every sample checked against the recording.
+    assert!(rows.len() >= 3000, "{} rows", rows.len());
+    for row in &rows {
+        let (alpha, speed) = trajectory.at(row[1]).unwrap();
+        assert!(
+            (row[2] - alpha).abs() < 1e-6 && (row[3] - speed).abs() < 1e-6,
+            "t = {}: {row:?}",
+            row[1]
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -79,9 +79,9 @@ impl CanBalance {
         sample_rate_hz: u32,
         max_load: f64,
     ) -> Result<Self, BalanceError> {
-        let io = |source| BalanceError::Io {
+        let io = |cause| BalanceError::Io {
             path: interface.to_owned(),
-            source,
+            cause,
         };
         let wants_fd = layout == CanLayout::Fd;
         if wants_fd != timing.data_bps.is_some() {
@@ -203,28 +203,28 @@ impl BalanceSource for CanBalance {
                     path: self.interface.clone(),
                 });
             }
-            Err(source) => {
+            Err(cause) => {
                 return Err(BalanceError::Io {
                     path: self.interface.clone(),
-                    source,
+                    cause,
                 });
             }
         };
         self.handle(first, &mut count);
         self.socket
             .set_nonblocking(true)
-            .map_err(|source| BalanceError::Io {
+            .map_err(|cause| BalanceError::Io {
                 path: self.interface.clone(),
-                source,
+                cause,
             })?;
         while let Ok(frame) = self.socket.read_frame() {
             self.handle(frame, &mut count);
         }
         self.socket
             .set_nonblocking(false)
-            .map_err(|source| BalanceError::Io {
+            .map_err(|cause| BalanceError::Io {
                 path: self.interface.clone(),
-                source,
+                cause,
             })?;
         Ok(delivered)
     }

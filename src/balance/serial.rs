@@ -12,21 +12,18 @@ use super::stream::{ReceivedSample, SampleOrder, SerialSampleDecoder, StreamStat
 
 #[derive(Debug, thiserror::Error)]
 pub enum BalanceError {
-    #[error("cannot open balance port {path}: {source}")]
+    #[error("cannot open balance port {path}: {cause}")]
     Open {
         path: String,
-        source: serialport::Error,
+        cause: serialport::Error,
     },
-    #[error("balance port {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    #[error("balance port {path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
     #[error("balance port {path} disconnected (the device went away)")]
     Disconnected { path: String },
 }
 
-/// A source of balance samples, whatever the transport.
+/// A cause of balance samples, whatever the transport.
 pub trait BalanceSource {
     /// Waits up to `timeout` for input and delivers every new sample it
     /// completed; returns how many. `Ok(0)` means no sample in time.
@@ -54,9 +51,9 @@ impl SerialBalance {
         let port = serialport::new(path, baud)
             .timeout(Duration::from_millis(10))
             .open()
-            .map_err(|source| BalanceError::Open {
+            .map_err(|cause| BalanceError::Open {
                 path: path.to_owned(),
-                source,
+                cause,
             })?;
         Ok(Self {
             path: path.to_owned(),
@@ -87,12 +84,12 @@ impl SerialBalance {
                     self.decoder.reset_framing();
                     return Ok(());
                 }
-                Err(source) => last_error = Some(source),
+                Err(cause) => last_error = Some(cause),
             }
         }
         Err(BalanceError::Open {
             path: self.path.clone(),
-            source: last_error.unwrap_or_else(|| {
+            cause: last_error.unwrap_or_else(|| {
                 serialport::Error::new(serialport::ErrorKind::NoDevice, "no attempt made")
             }),
         })
@@ -108,13 +105,13 @@ impl SerialBalance {
         // Host-built messages always fit; a failure is a protocol bug.
         let len = encode_frame(message, &mut frame).map_err(|e| BalanceError::Io {
             path: self.path.clone(),
-            source: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
+            cause: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
         })?;
         self.port
             .write_all(&frame[..len])
-            .map_err(|source| BalanceError::Io {
+            .map_err(|cause| BalanceError::Io {
                 path: self.path.clone(),
-                source,
+                cause,
             })
     }
 }
@@ -125,9 +122,9 @@ impl BalanceSource for SerialBalance {
         timeout: Duration,
         deliver: &mut dyn FnMut(ReceivedSample, SampleOrder),
     ) -> Result<usize, BalanceError> {
-        let io = |path: &str, source| BalanceError::Io {
+        let io = |path: &str, cause| BalanceError::Io {
             path: path.to_owned(),
-            source,
+            cause,
         };
         self.port
             .set_timeout(timeout)

@@ -69,6 +69,10 @@ pub struct RunArgs {
     /// Run a class 1 protocol (rig-config/protocols/) instead of closed-loop trials.
     #[arg(long)]
     pub protocol: Option<PathBuf>,
+    /// Class 2: move the insect along this recorded flow (a CSV with
+    /// time, alpha_rad and U_m_per_s, as `tether sim` writes).
+    #[arg(long, conflicts_with = "protocol")]
+    pub playback: Option<PathBuf>,
     /// Multiply the protocol's recording times (rehearsals: 0.01 turns 15 s into 0.15 s).
     #[arg(long, default_value_t = 1.0)]
     pub time_scale: f64,

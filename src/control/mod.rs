@@ -10,11 +10,13 @@
 
 mod flight;
 mod kinematics;
+mod playback;
 mod protocol;
 mod session;
 
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::IdealStageEstimate;
+pub use playback::FlowTrajectory;
 pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 
 pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};

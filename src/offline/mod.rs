@@ -51,15 +51,12 @@ pub enum SimError {
         "there is no seed figure {0} to simulate; the simulation figures are 8, 9, 10, 11 and 12"
     )]
     UnknownFigure(u32),
-    #[error("{label}: {source}")]
-    Integration { label: String, source: OdeError },
+    #[error("{label}: {cause}")]
+    Integration { label: String, cause: OdeError },
     #[error("{label}: the initial state is already outside the envelope")]
     StartsOutside { label: String },
-    #[error("cannot write {path}: {source}")]
-    Write {
-        path: String,
-        source: std::io::Error,
-    },
+    #[error("cannot write {path}: {cause}")]
+    Write { path: String, cause: std::io::Error },
 }
 
 /// NLTP, NLTI or LTI behind one [`OdeSystem`]. Built once per run, so
@@ -118,9 +115,9 @@ pub fn simulate(scenario: &Scenario) -> Result<SimulationRun, SimError> {
             .is_some()
             .then_some(&margin as &dyn Fn(f64, &BodyState) -> f64),
     )
-    .map_err(|source| SimError::Integration {
+    .map_err(|cause| SimError::Integration {
         label: scenario.label.clone(),
-        source,
+        cause,
     })?;
     let exit_after =
         (trajectory.stop == StopReason::Event).then(|| trajectory.final_time() - scenario.t0);
@@ -170,9 +167,9 @@ pub fn most_persistent(sweep: &[SweepPoint]) -> Option<SweepPoint> {
 
 /// Writes a run as CSV in SI units, one row per output time.
 pub fn write_csv(path: &Path, run: &SimulationRun) -> Result<(), SimError> {
-    let write_error = |source| SimError::Write {
+    let write_error = |cause| SimError::Write {
         path: path.display().to_string(),
-        source,
+        cause,
     };
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(write_error)?);
     let mut body = || -> std::io::Result<()> {

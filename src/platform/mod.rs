@@ -14,16 +14,13 @@ use crate::control::PlatformCommand;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlatformError {
-    #[error("cannot open platform port {path}: {source}")]
+    #[error("cannot open platform port {path}: {cause}")]
     Open {
         path: String,
-        source: serialport::Error,
+        cause: serialport::Error,
     },
-    #[error("platform port {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    #[error("platform port {path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
 }
 
 /// What the platform last reported.
@@ -55,9 +52,9 @@ impl SerialPlatform {
         let port = serialport::new(path, baud)
             .timeout(Duration::from_millis(100))
             .open()
-            .map_err(|source| PlatformError::Open {
+            .map_err(|cause| PlatformError::Open {
                 path: path.to_owned(),
-                source,
+                cause,
             })?;
         Ok(Self {
             path: path.to_owned(),
@@ -72,13 +69,13 @@ impl SerialPlatform {
         let mut frame = [0u8; MAX_FRAME_LEN];
         let n = encode_frame(message, &mut frame).map_err(|e| PlatformError::Io {
             path: self.path.clone(),
-            source: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
+            cause: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
         })?;
         self.port
             .write_all(&frame[..n])
-            .map_err(|source| PlatformError::Io {
+            .map_err(|cause| PlatformError::Io {
                 path: self.path.clone(),
-                source,
+                cause,
             })
     }
 }
@@ -113,7 +110,7 @@ impl Platform for SerialPlatform {
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {
         let waiting = self.port.bytes_to_read().map_err(|e| PlatformError::Io {
             path: self.path.clone(),
-            source: e.into(),
+            cause: e.into(),
         })?;
         let mut buf = [0u8; 1024];
         let mut left = waiting as usize;
@@ -121,9 +118,9 @@ impl Platform for SerialPlatform {
             let n = self
                 .port
                 .read(&mut buf[..left.min(1024)])
-                .map_err(|source| PlatformError::Io {
+                .map_err(|cause| PlatformError::Io {
                     path: self.path.clone(),
-                    source,
+                    cause,
                 })?;
             if n == 0 {
                 break;

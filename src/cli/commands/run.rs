@@ -17,6 +17,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::balance::{BalanceSource, SerialBalance};
 use crate::cli::{HoldArg, RunArgs, TransportArg};
 use crate::compensation::PlatformKinematics;
+use crate::control::FlowTrajectory;
 use crate::control::{
     Coupling, FlightDetector, FlightDetectorConfig, ForceHold, IdealStageEstimate, LoopConfig,
     LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Session, SessionConfig,
@@ -227,6 +228,86 @@ impl Controller for Prescribed {
     }
 }
 
+/// Class 2: a recorded flow played back, open loop; every sample's
+/// measured force is logged with the flow the insect was given.
+struct Playback {
+    trajectory: FlowTrajectory,
+    core: LoopCore,
+    detector: FlightDetector,
+    csv: std::io::BufWriter<std::fs::File>,
+    rate: f64,
+    /// First sample of the playback, once the stage reached its start.
+    started: Option<u64>,
+    command: PlatformCommand,
+    faulted: bool,
+}
+
+impl Controller for Playback {
+    fn command(&self) -> PlatformCommand {
+        self.command
+    }
+    fn on_sample(
+        &mut self,
+        k: u64,
+        sample: &firmware_proto::BalanceSample,
+        kinematics: &PlatformKinematics,
+        achieved: (f64, f64),
+    ) -> Result<(PlatformCommand, bool)> {
+        let forces = self.core.measure(&sample.counts, kinematics);
+        let flight = self.detector.update(forces.z);
+        if let Some(start) = self.started {
+            writeln!(
+                self.csv,
+                "{k},{:.6},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{}",
+                (k - start) as f64 / self.rate,
+                achieved.0,
+                achieved.1,
+                forces.x,
+                forces.z,
+                forces.m,
+                u8::from(flight.flying)
+            )?;
+        }
+        if sample.status.any_saturated() || sample.status.adc_fault() {
+            println!("SENSOR FAULT at sample {k}: motion stopped");
+            self.faulted = true;
+            return Ok((self.command, true));
+        }
+        let finished = match self.started {
+            None => {
+                // Move to where the trajectory starts, at limited rates.
+                let (alpha, speed) = self
+                    .trajectory
+                    .at(0.0)
+                    .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
+                let dt = 1.0 / self.rate;
+                let toward =
+                    |from: f64, to: f64, rate: f64| from + (to - from).clamp(-rate * dt, rate * dt);
+                self.command.pose.pitch =
+                    toward(self.command.pose.pitch, alpha, 20f64.to_radians());
+                self.command.tunnel_speed = toward(self.command.tunnel_speed, speed, 0.5);
+                if self.command.pose.pitch == alpha && self.command.tunnel_speed == speed {
+                    self.started = Some(k + 1);
+                }
+                false
+            }
+            Some(start) => match self.trajectory.at((k + 1 - start) as f64 / self.rate) {
+                Some((alpha, speed)) => {
+                    self.command.pose.pitch = alpha;
+                    self.command.tunnel_speed = speed;
+                    false
+                }
+                None => true,
+            },
+        };
+        Ok((self.command, finished))
+    }
+    fn stop(&mut self) {}
+    fn stop_on_fault(&mut self, _reason: TrialEnd) {
+        self.faulted = true;
+    }
+}
+
 /// Set by Ctrl-C or SIGTERM: the loop ends the session cleanly, the log is
 /// flushed and the summary printed.
 static STOP_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -308,8 +389,18 @@ pub fn run(args: RunArgs) -> Result<()> {
             return_speed_rate: 2.0,
         },
     );
+    let experiment = if args.playback.is_some() {
+        "class 2 playback".to_string()
+    } else if args.protocol.is_some() {
+        "class 1 protocol".to_string()
+    } else {
+        format!(
+            "closed-loop virtual free flight (class 3), {} trials",
+            args.trials
+        )
+    };
     println!(
-        "tether run: closed-loop virtual free flight of locust {} on the simulated rig ({} actuators, {rate} Hz, {}), {} trials",
+        "tether run: {experiment} with locust {} on the simulated rig ({} actuators, {rate} Hz, {})",
         model.name,
         if rig_config.ideal_actuators {
             "ideal"
@@ -319,8 +410,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         match args.transport {
             TransportArg::InProcess => "in process",
             TransportArg::MockSerial => "mock process over ptys, lockstep",
-        },
-        args.trials
+        }
     );
     println!(
         "trim: forward-flight equilibrium alpha {:.2} deg, U {:.3} m/s, theta {:.2} deg",
@@ -330,6 +420,53 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
+    if let Some(path) = &args.playback {
+        let trajectory = FlowTrajectory::load_csv(path)?;
+        let csv_path = args.out_dir.join(format!("{}.csv", args.name));
+        let mut csv = std::io::BufWriter::new(
+            std::fs::File::create(&csv_path)
+                .with_context(|| format!("cannot write {}", csv_path.display()))?,
+        );
+        writeln!(csv, "sample,t_s,alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,flying")?;
+        println!(
+            "playback of {} ({:.3} s), open loop: class 2",
+            path.display(),
+            trajectory.duration()
+        );
+        let limit = ((trajectory.duration() + 5.0) * f64::from(rate)) as u64;
+        let mut playback = Playback {
+            trajectory,
+            core: session_core,
+            detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
+            csv,
+            rate: f64::from(rate),
+            started: None,
+            command: session.command(),
+            faulted: false,
+        };
+        let lost = drive(
+            &mut playback,
+            &args,
+            &model,
+            &rig_config,
+            &config_text,
+            limit,
+            trim.alpha,
+        )?;
+        playback.csv.flush()?;
+        println!(
+            "played {} s from sample {}; lost or rejected {lost}{}",
+            playback.trajectory.duration(),
+            playback.started.map_or("-".to_string(), |s| s.to_string()),
+            if playback.faulted {
+                "; STOPPED ON A FAULT"
+            } else {
+                ""
+            }
+        );
+        println!("wrote {}", csv_path.display());
+        return Ok(());
+    }
     if let Some(path) = &args.protocol {
         let protocol = Protocol::load(path)?.time_scaled(args.time_scale);
         let csv_path = args.out_dir.join(format!("{}.csv", args.name));
