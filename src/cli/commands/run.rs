@@ -177,10 +177,9 @@ impl Controller for ClosedLoop {
     }
 }
 
-/// Class 1: a prescribed protocol, every sample's measured force logged
-/// with the segment it belongs to.
-struct Prescribed {
-    runner: ProtocolRunner,
+/// What the open-loop classes share: each sample's force measured,
+/// flight tracked, and logged with where in the experiment it fell.
+struct OpenLoopLog {
     core: LoopCore,
     detector: FlightDetector,
     csv: std::io::BufWriter<std::fs::File>,
@@ -188,25 +187,41 @@ struct Prescribed {
     faulted: bool,
 }
 
-impl Controller for Prescribed {
-    fn command(&self) -> PlatformCommand {
-        self.runner.command()
+impl OpenLoopLog {
+    /// The log's columns after the experiment's own.
+    const COLUMNS: &'static str = "alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,flying,wingbeat_hz";
+
+    fn new(path: &Path, leading_columns: &str, core: LoopCore, rate: u32) -> Result<Self> {
+        let mut csv = std::io::BufWriter::new(
+            std::fs::File::create(path)
+                .with_context(|| format!("cannot write {}", path.display()))?,
+        );
+        writeln!(csv, "{leading_columns},{}", Self::COLUMNS)?;
+        Ok(Self {
+            core,
+            detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
+            csv,
+            rate: f64::from(rate),
+            faulted: false,
+        })
     }
-    fn on_sample(
+
+    /// Measures sample `k`; logs it after `leading` (the experiment's own
+    /// columns) when that is given. A sensor fault stops the experiment.
+    fn record(
         &mut self,
         k: u64,
         sample: &firmware_proto::BalanceSample,
         kinematics: &PlatformKinematics,
         achieved: (f64, f64),
-    ) -> Result<(PlatformCommand, bool)> {
+        leading: Option<std::fmt::Arguments<'_>>,
+    ) -> Result<()> {
         let forces = self.core.measure(&sample.counts, kinematics);
         let flight = self.detector.update(forces.z);
-        let (segment, command) = self.runner.step();
-        if let Some(segment) = segment {
+        if let Some(leading) = leading {
             writeln!(
                 self.csv,
-                "{k},{segment},{:.6},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{},{:.3}",
-                k as f64 / self.rate,
+                "{leading},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{},{:.3}",
                 achieved.0,
                 achieved.1,
                 forces.x,
@@ -220,11 +235,45 @@ impl Controller for Prescribed {
             println!("SENSOR FAULT at sample {k}: motion stopped");
             self.faulted = true;
         }
-        Ok((command, self.runner.done() || self.faulted))
+        Ok(())
+    }
+}
+
+/// Class 1: a prescribed protocol, every sample's measured force logged
+/// with the segment it belongs to.
+struct Prescribed {
+    runner: ProtocolRunner,
+    log: OpenLoopLog,
+}
+
+impl Controller for Prescribed {
+    fn command(&self) -> PlatformCommand {
+        self.runner.command()
+    }
+    fn on_sample(
+        &mut self,
+        k: u64,
+        sample: &firmware_proto::BalanceSample,
+        kinematics: &PlatformKinematics,
+        achieved: (f64, f64),
+    ) -> Result<(PlatformCommand, bool)> {
+        let (segment, command) = self.runner.step();
+        let t = k as f64 / self.log.rate;
+        match segment {
+            Some(segment) => self.log.record(
+                k,
+                sample,
+                kinematics,
+                achieved,
+                Some(format_args!("{k},{segment},{t:.6}")),
+            )?,
+            None => self.log.record(k, sample, kinematics, achieved, None)?,
+        }
+        Ok((command, self.runner.done() || self.log.faulted))
     }
     fn stop(&mut self) {}
     fn stop_on_fault(&mut self, _reason: TrialEnd) {
-        self.faulted = true;
+        self.log.faulted = true;
     }
 }
 
@@ -232,14 +281,10 @@ impl Controller for Prescribed {
 /// measured force is logged with the flow the insect was given.
 struct Playback {
     trajectory: FlowTrajectory,
-    core: LoopCore,
-    detector: FlightDetector,
-    csv: std::io::BufWriter<std::fs::File>,
-    rate: f64,
+    log: OpenLoopLog,
     /// First sample of the playback, once the stage reached its start.
     started: Option<u64>,
     command: PlatformCommand,
-    faulted: bool,
 }
 
 impl Controller for Playback {
@@ -253,24 +298,20 @@ impl Controller for Playback {
         kinematics: &PlatformKinematics,
         achieved: (f64, f64),
     ) -> Result<(PlatformCommand, bool)> {
-        let forces = self.core.measure(&sample.counts, kinematics);
-        let flight = self.detector.update(forces.z);
-        if let Some(start) = self.started {
-            writeln!(
-                self.csv,
-                "{k},{:.6},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{}",
-                (k - start) as f64 / self.rate,
-                achieved.0,
-                achieved.1,
-                forces.x,
-                forces.z,
-                forces.m,
-                u8::from(flight.flying)
-            )?;
+        match self.started {
+            Some(start) => {
+                let t = (k - start) as f64 / self.log.rate;
+                self.log.record(
+                    k,
+                    sample,
+                    kinematics,
+                    achieved,
+                    Some(format_args!("{k},{t:.6}")),
+                )?;
+            }
+            None => self.log.record(k, sample, kinematics, achieved, None)?,
         }
-        if sample.status.any_saturated() || sample.status.adc_fault() {
-            println!("SENSOR FAULT at sample {k}: motion stopped");
-            self.faulted = true;
+        if self.log.faulted {
             return Ok((self.command, true));
         }
         let finished = match self.started {
@@ -280,7 +321,7 @@ impl Controller for Playback {
                     .trajectory
                     .at(0.0)
                     .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
-                let dt = 1.0 / self.rate;
+                let dt = 1.0 / self.log.rate;
                 let toward =
                     |from: f64, to: f64, rate: f64| from + (to - from).clamp(-rate * dt, rate * dt);
                 self.command.pose.pitch =
@@ -291,7 +332,7 @@ impl Controller for Playback {
                 }
                 false
             }
-            Some(start) => match self.trajectory.at((k + 1 - start) as f64 / self.rate) {
+            Some(start) => match self.trajectory.at((k + 1 - start) as f64 / self.log.rate) {
                 Some((alpha, speed)) => {
                     self.command.pose.pitch = alpha;
                     self.command.tunnel_speed = speed;
@@ -304,7 +345,7 @@ impl Controller for Playback {
     }
     fn stop(&mut self) {}
     fn stop_on_fault(&mut self, _reason: TrialEnd) {
-        self.faulted = true;
+        self.log.faulted = true;
     }
 }
 
@@ -423,11 +464,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if let Some(path) = &args.playback {
         let trajectory = FlowTrajectory::load_csv(path)?;
         let csv_path = args.out_dir.join(format!("{}.csv", args.name));
-        let mut csv = std::io::BufWriter::new(
-            std::fs::File::create(&csv_path)
-                .with_context(|| format!("cannot write {}", csv_path.display()))?,
-        );
-        writeln!(csv, "sample,t_s,alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,flying")?;
+        let log = OpenLoopLog::new(&csv_path, "sample,t_s", session_core, rate)?;
         println!(
             "playback of {} ({:.3} s), open loop: class 2",
             path.display(),
@@ -436,13 +473,9 @@ pub fn run(args: RunArgs) -> Result<()> {
         let limit = ((trajectory.duration() + 5.0) * f64::from(rate)) as u64;
         let mut playback = Playback {
             trajectory,
-            core: session_core,
-            detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
-            csv,
-            rate: f64::from(rate),
+            log,
             started: None,
             command: session.command(),
-            faulted: false,
         };
         let lost = drive(
             &mut playback,
@@ -453,12 +486,12 @@ pub fn run(args: RunArgs) -> Result<()> {
             limit,
             trim.alpha,
         )?;
-        playback.csv.flush()?;
+        playback.log.csv.flush()?;
         println!(
             "played {} s from sample {}; lost or rejected {lost}{}",
             playback.trajectory.duration(),
             playback.started.map_or("-".to_string(), |s| s.to_string()),
-            if playback.faulted {
+            if playback.log.faulted {
                 "; STOPPED ON A FAULT"
             } else {
                 ""
@@ -470,14 +503,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if let Some(path) = &args.protocol {
         let protocol = Protocol::load(path)?.time_scaled(args.time_scale);
         let csv_path = args.out_dir.join(format!("{}.csv", args.name));
-        let mut csv = std::io::BufWriter::new(
-            std::fs::File::create(&csv_path)
-                .with_context(|| format!("cannot write {}", csv_path.display()))?,
-        );
-        writeln!(
-            csv,
-            "sample,segment,t_s,alpha_rad,U_m_per_s,X_N,Z_N,M_N_m,flying,wingbeat_hz"
-        )?;
+        let log = OpenLoopLog::new(&csv_path, "sample,segment,t_s", session_core, rate)?;
         println!(
             "protocol {} ({} segments, recording times x{}), open loop: class 1",
             protocol.name,
@@ -489,11 +515,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         let start = session.command();
         let mut prescribed = Prescribed {
             runner: ProtocolRunner::new(protocol, rate, start),
-            core: session_core,
-            detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
-            csv,
-            rate: f64::from(rate),
-            faulted: false,
+            log,
         };
         let lost = drive(
             &mut prescribed,
@@ -504,7 +526,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             limit,
             trim.alpha,
         )?;
-        prescribed.csv.flush()?;
+        prescribed.log.csv.flush()?;
         println!(
             "{:<4} {:<14} {:>10} {:>10} {:>12} {:>10}",
             "seg", "label", "alpha (deg)", "U (m/s)", "first sample", "duration"
