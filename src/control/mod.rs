@@ -102,6 +102,13 @@ impl LoopConfig {
     }
 }
 
+/// One sample's step from `from` toward `to` at no more than `rate` per
+/// second: the rate limit every ramp of the stage and tunnel uses.
+#[inline]
+pub fn step_toward(from: f64, to: f64, rate: f64, dt: f64) -> f64 {
+    from + (to - from).clamp(-rate * dt, rate * dt)
+}
+
 /// What the platform should do after a sample.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PlatformCommand {

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use super::PlatformCommand;
+use super::{PlatformCommand, step_toward};
 use crate::files::FileError;
 use crate::sim::PlatformPose;
 
@@ -184,22 +184,22 @@ impl ProtocolRunner {
                 Some(current)
             }
             None => {
-                let toward = |from: f64, to: f64, rate: f64| {
-                    from + (to - from).clamp(-rate * self.dt, rate * self.dt)
-                };
+                let dt = self.dt;
                 let c = &mut self.command;
                 c.pose = PlatformPose {
-                    pitch: toward(
+                    pitch: step_toward(
                         c.pose.pitch,
                         segment.alpha,
                         self.protocol.transition_pitch_rate,
+                        dt,
                     ),
                     ..c.pose
                 };
-                c.tunnel_speed = toward(
+                c.tunnel_speed = step_toward(
                     c.tunnel_speed,
                     segment.speed,
                     self.protocol.transition_speed_rate,
+                    dt,
                 );
                 if c.pose.pitch == segment.alpha && c.tunnel_speed == segment.speed {
                     // The stage gets this command for the next sample: the

@@ -10,6 +10,7 @@ use firmware_proto::SampleStatus;
 
 use super::{
     FlightDetector, FlightDetectorConfig, FlightStatus, LoopCore, LoopOutput, PlatformCommand,
+    step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::sim::PlatformPose;
@@ -285,20 +286,18 @@ impl Session {
             pitch = self.trim.pose.pitch;
             self.pitch_velocity = 0.0;
         }
-        let toward = |from: f64, to: f64, rate: f64| {
-            let step = rate * self.dt;
-            from + (to - from).clamp(-step, step)
-        };
+        let dt = self.dt;
         let c = &mut self.command;
         c.pose = PlatformPose {
             pitch,
-            surge: toward(c.pose.surge, self.trim.pose.surge, 0.05),
-            heave: toward(c.pose.heave, self.trim.pose.heave, 0.05),
+            surge: step_toward(c.pose.surge, self.trim.pose.surge, 0.05, dt),
+            heave: step_toward(c.pose.heave, self.trim.pose.heave, 0.05, dt),
         };
-        c.tunnel_speed = toward(
+        c.tunnel_speed = step_toward(
             c.tunnel_speed,
             self.trim.tunnel_speed,
             self.config.return_speed_rate,
+            dt,
         );
         c.horizon_theta = self.trim.horizon_theta;
         c.pose == self.trim.pose && c.tunnel_speed == self.trim.tunnel_speed

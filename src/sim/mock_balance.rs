@@ -13,7 +13,7 @@ use std::sync::mpsc;
 use std::time::Duration;
 
 use firmware_proto::serial::{FrameDecoder, MAX_FRAME_LEN, encode_frame};
-use firmware_proto::{BalanceCommand, BalanceIdentity, Message, PROTOCOL_VERSION, PlatformCommand};
+use firmware_proto::{BalanceCommand, BalanceIdentity, Message, PROTOCOL_VERSION};
 use serialport::{SerialPort, TTYPort};
 
 use super::platform::PlatformPose;
@@ -44,6 +44,41 @@ pub struct MockReport {
     pub setpoints: u64,
     /// Platform frames dropped because nobody read the platform port.
     pub platform_frames_dropped: u64,
+}
+
+/// What the platform has been told: the stages' and tunnel's setpoints,
+/// and the balance sample the last setpoint was computed from.
+struct PlatformInputs {
+    pose: PlatformPose,
+    tunnel: f64,
+    last_setpoint: Option<u32>,
+}
+
+impl PlatformInputs {
+    fn new(rig: &RigConfig) -> Self {
+        Self {
+            pose: rig.initial_pose,
+            tunnel: rig.tunnel_speed,
+            last_setpoint: None,
+        }
+    }
+
+    /// Takes in a platform message, whatever the transport.
+    fn apply(&mut self, message: &Message, report: &mut MockReport) {
+        match message {
+            Message::PlatformSetpoint(s) => {
+                self.pose = PlatformPose {
+                    pitch: f64::from(s.position[0]),
+                    surge: f64::from(s.position[1]),
+                    heave: f64::from(s.position[2]),
+                };
+                self.last_setpoint = Some(s.sample_sequence);
+                report.setpoints += 1;
+            }
+            Message::TunnelSetpoint(t) => self.tunnel = f64::from(t.speed_m_per_s),
+            _ => {}
+        }
+    }
 }
 
 /// The run's report with the faults it injected: the ground truth a
@@ -186,33 +221,13 @@ pub fn serve_serial(
     let mut period_ns = (1e9 * rig.sample_interval()) as u64;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let mut pose = options.rig.initial_pose;
-    let mut tunnel = options.rig.tunnel_speed;
-    let mut last_setpoint: Option<u32> = None;
+    let mut inputs = PlatformInputs::new(&options.rig);
     let mut pending = Vec::new();
     let mut unplugged = false;
     let mut k: u64 = 0;
     loop {
-        let handle_platform = |m: Message,
-                               pose: &mut PlatformPose,
-                               tunnel: &mut f64,
-                               last: &mut Option<u32>,
-                               report: &mut MockReport| match m {
-            Message::PlatformSetpoint(s) => {
-                *pose = PlatformPose {
-                    pitch: f64::from(s.position[0]),
-                    surge: f64::from(s.position[1]),
-                    heave: f64::from(s.position[2]),
-                };
-                *last = Some(s.sample_sequence);
-                report.setpoints += 1;
-            }
-            Message::TunnelSetpoint(t) => *tunnel = f64::from(t.speed_m_per_s),
-            Message::PlatformCommand(PlatformCommand::QuickStop | PlatformCommand::Disable) => {}
-            _ => {}
-        };
         while let Ok(m) = platform_rx.try_recv() {
-            handle_platform(m, &mut pose, &mut tunnel, &mut last_setpoint, &mut report);
+            inputs.apply(&m, &mut report);
         }
         if let Err(e) = balance.commands(&mut commands)
             && !unplugged
@@ -252,7 +267,7 @@ pub fn serve_serial(
         if options.lockstep && k > 0 {
             // Wait for the setpoint computed from sample k - 1.
             let deadline = monotonic_ns() + 5_000_000_000;
-            while last_setpoint.is_none_or(|s| u64::from(s) + 1 < k) {
+            while inputs.last_setpoint.is_none_or(|s| u64::from(s) + 1 < k) {
                 let Ok(m) = platform_rx.recv_timeout(Duration::from_millis(100)) else {
                     if monotonic_ns() > deadline {
                         return Err(std::io::Error::new(
@@ -265,7 +280,7 @@ pub fn serve_serial(
                     }
                     continue;
                 };
-                handle_platform(m, &mut pose, &mut tunnel, &mut last_setpoint, &mut report);
+                inputs.apply(&m, &mut report);
             }
         } else {
             if monotonic_ns() > next_due_ns + 1_000_000 {
@@ -274,7 +289,7 @@ pub fn serve_serial(
             sleep_until_ns(next_due_ns);
         }
         next_due_ns += period_ns;
-        let (sample, _truth) = rig.step(pose, tunnel);
+        let (sample, _truth) = rig.step(inputs.pose, inputs.tunnel);
         rig.emit(&sample, &mut pending);
         report.samples_made += 1;
         // A disconnect unplugs the device: with a stable link it comes
@@ -373,8 +388,7 @@ pub fn serve_can(
     let mut streaming = options.autostart;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let mut pose = options.rig.initial_pose;
-    let mut tunnel = options.rig.tunnel_speed;
+    let mut inputs = PlatformInputs::new(&options.rig);
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
         while let Ok(frame) = socket.read_frame() {
@@ -394,16 +408,7 @@ pub fn serve_can(
                         _ => {}
                     }
                 }
-                Message::PlatformSetpoint(s) => {
-                    report.setpoints += 1;
-                    pose = PlatformPose {
-                        pitch: f64::from(s.position[0]),
-                        surge: f64::from(s.position[1]),
-                        heave: f64::from(s.position[2]),
-                    };
-                }
-                Message::TunnelSetpoint(t) => tunnel = f64::from(t.speed_m_per_s),
-                _ => {}
+                other => inputs.apply(&other, &mut report),
             }
         }
         if !streaming {
@@ -415,7 +420,7 @@ pub fn serve_can(
         }
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
-        let (sample, _) = rig.step(pose, tunnel);
+        let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
         // Stream faults that make sense on a bus: drops and unplugs.
         if !rig.faults().disconnected(k) {
             writer.send(&sample)?;

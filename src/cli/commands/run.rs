@@ -17,12 +17,12 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::balance::{BalanceSource, SerialBalance};
 use crate::cli::{HoldArg, RunArgs, TransportArg};
 use crate::compensation::PlatformKinematics;
-use crate::control::FlowTrajectory;
 use crate::control::{
     Coupling, FlightDetector, FlightDetectorConfig, ForceHold, IdealStageEstimate, LoopConfig,
     LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Session, SessionConfig,
     SessionStep, TrialEnd,
 };
+use crate::control::{FlowTrajectory, step_toward};
 use crate::model::forward_flight;
 use crate::platform::{Platform, SerialPlatform, as_sent};
 use crate::plot::{Curve, time_histories};
@@ -322,11 +322,9 @@ impl Controller for Playback {
                     .at(0.0)
                     .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
                 let dt = 1.0 / self.log.rate;
-                let toward =
-                    |from: f64, to: f64, rate: f64| from + (to - from).clamp(-rate * dt, rate * dt);
                 self.command.pose.pitch =
-                    toward(self.command.pose.pitch, alpha, 20f64.to_radians());
-                self.command.tunnel_speed = toward(self.command.tunnel_speed, speed, 0.5);
+                    step_toward(self.command.pose.pitch, alpha, 20f64.to_radians(), dt);
+                self.command.tunnel_speed = step_toward(self.command.tunnel_speed, speed, 0.5, dt);
                 if self.command.pose.pitch == alpha && self.command.tunnel_speed == speed {
                     self.started = Some(k + 1);
                 }
