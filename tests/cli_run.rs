@@ -30,7 +30,19 @@ fn sigint_ends_the_run_with_its_summary_and_log() {
         stdout.contains("cueing error") && stdout.contains("wrote"),
         "{stdout}"
     );
-    let csv = std::fs::read_to_string(dir.join("run.csv")).unwrap();
-    assert!(csv.lines().count() > 100, "the log was not flushed");
+    // The log is complete (the writer finished it) and says who stopped.
+    let log = tether_rig::log::read_log(&dir.join("run.mcap")).unwrap();
+    assert!(log.is_complete());
+    let events: Vec<tether_rig::log::schema::Event> =
+        log.decode_all(tether_rig::log::topics::EVENTS).unwrap();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.external && e.kind == tether_rig::log::schema::event::Kind::Operator as i32),
+        "{events:?}"
+    );
+    let raw: Vec<tether_rig::log::schema::RawSample> =
+        log.decode_all(tether_rig::log::topics::RAW).unwrap();
+    assert!(raw.len() > 100, "the log was not flushed");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -5,6 +5,8 @@
 
 use std::process::Command;
 
+use tether_rig::log::schema as pb;
+use tether_rig::log::{read_log, topics};
 use tether_rig::model::{Dynamics, Envelope, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
@@ -74,16 +76,18 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("lost or rejected 0"), "{stdout}");
-    let csv = std::fs::read_to_string(dir.join("run.csv")).unwrap();
-    let rows: Vec<Vec<f64>> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
-    let flight: Vec<(f64, [f64; 4])> = rows
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+    // Trial 1 starts at sample 0, so model time is time since release.
+    let flight: Vec<(f64, [f64; 4])> = states
         .iter()
-        .filter(|r| r[1] == 0.0)
-        .map(|r| (r[2], [r[3], r[4], r[5], r[6]]))
+        .filter(|s| s.trial == 0)
+        .map(|s| {
+            (
+                s.time_s,
+                [s.u_m_per_s, s.w_m_per_s, s.q_rad_per_s, s.theta_rad],
+            )
+        })
         .collect();
     let reference = simulate(&Scenario {
         label: "reference".into(),
@@ -193,42 +197,44 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
     assert!(out.status.success(), "{stdout}");
     let protocol =
         tether_rig::control::Protocol::load(std::path::Path::new(protocol_path)).unwrap();
-    let csv = std::fs::read_to_string(dir.join("run.csv")).unwrap();
-    let rows: Vec<Vec<f64>> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let feedback: Vec<pb::PlatformFeedback> = log.decode_all(topics::FEEDBACK).unwrap();
+    let flight: Vec<pb::Flight> = log.decode_all(topics::FLIGHT).unwrap();
+    // Every sample is logged, so sample k is message k.
+    assert!(
+        feedback
+            .iter()
+            .enumerate()
+            .all(|(k, f)| f.sample == k as u64)
+    );
+    let marks: Vec<(i64, bool, u64)> = events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::Segment as i32)
+        .map(|e| (e.code, e.text.contains("start"), e.sample))
         .collect();
-    let mut segments: Vec<(usize, Vec<&Vec<f64>>)> = Vec::new();
-    for row in &rows {
-        let index = row[1] as usize;
-        match segments.last_mut() {
-            Some((i, members)) if *i == index => members.push(row),
-            _ => segments.push((index, vec![row])),
-        }
-    }
-    assert_eq!(segments.len(), protocol.segments.len());
-    for ((index, members), (expected_index, segment)) in
-        segments.iter().zip(protocol.segments.iter().enumerate())
-    {
-        assert_eq!(*index, expected_index, "segments out of order");
+    assert_eq!(marks.len(), 2 * protocol.segments.len(), "{marks:?}");
+    for (expected_index, (pair, segment)) in marks.chunks(2).zip(&protocol.segments).enumerate() {
+        let (start, end) = (pair[0], pair[1]);
+        assert_eq!(start.0, expected_index as i64, "segments out of order");
+        assert!(start.1 && !end.1 && end.0 == start.0, "{pair:?}");
+        let members = start.2 as usize..end.2 as usize;
         assert_eq!(
             members.len(),
             1500,
-            "segment {index} ({}) has {} samples",
+            "segment {expected_index} ({}) has {} samples",
             segment.label,
             members.len()
         );
-        // Contiguous samples, all at the segment's angle and speed.
-        assert!(
-            members.windows(2).all(|w| w[1][0] == w[0][0] + 1.0),
-            "segment {index} has a hole"
-        );
-        assert!(members.iter().all(|r| (r[3] - segment.alpha).abs() < 1e-6 && (r[4] - segment.speed).abs() < 1e-6));
+        // All at the segment's angle and speed.
+        assert!(feedback[members.clone()].iter().all(|f| {
+            (f.achieved_alpha_rad - segment.alpha).abs() < 1e-6
+                && (f.achieved_speed_m_per_s - segment.speed).abs() < 1e-6
+        }));
         // The locust flies throughout and its wing beat is seen.
         assert!(
-            members.iter().all(|r| r[8] == 1.0),
-            "segment {index}: not flying"
+            flight[members].iter().all(|f| f.flying),
+            "segment {expected_index}: not flying"
         );
     }
     assert!(stdout.contains("lost or rejected 0"), "{stdout}");
@@ -329,20 +335,25 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
         "{stdout}"
     );
     let trajectory = tether_rig::control::FlowTrajectory::load_csv(&recorded).unwrap();
-    let log = std::fs::read_to_string(dir.join("run.csv")).unwrap();
-    let rows: Vec<Vec<f64>> = log
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let start = events
+        .iter()
+        .find(|e| e.kind == pb::event::Kind::Segment as i32)
+        .expect("the playback's start is marked")
+        .sample;
+    let feedback: Vec<pb::PlatformFeedback> = log.decode_all(topics::FEEDBACK).unwrap();
+    let played: Vec<&pb::PlatformFeedback> =
+        feedback.iter().filter(|f| f.sample >= start).collect();
     // 0.3 s at 10 kHz, every sample checked against the recording.
-    assert!(rows.len() >= 3000, "{} rows", rows.len());
-    for row in &rows {
-        let (alpha, speed) = trajectory.at(row[1]).unwrap();
+    assert!(played.len() >= 3000, "{} samples", played.len());
+    for f in played {
+        let t = (f.sample - start) as f64 / 1e4;
+        let (alpha, speed) = trajectory.at(t).unwrap();
         assert!(
-            (row[2] - alpha).abs() < 1e-6 && (row[3] - speed).abs() < 1e-6,
-            "t = {}: {row:?}",
-            row[1]
+            (f.achieved_alpha_rad - alpha).abs() < 1e-6
+                && (f.achieved_speed_m_per_s - speed).abs() < 1e-6,
+            "t = {t}: {f:?}"
         );
     }
     let _ = std::fs::remove_dir_all(&dir);

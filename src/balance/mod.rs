@@ -12,5 +12,5 @@ pub use can::{CanBalance, CanLayout, CanSampleWriter, check_can_rate};
 pub use serial::{BalanceError, BalanceSource, SerialBalance};
 pub use stream::{
     ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamAccounting,
-    StreamStats, extend_sequence_24,
+    StreamStats, extend_sequence_24, extend_sequence_32,
 };

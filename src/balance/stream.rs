@@ -196,6 +196,20 @@ pub fn extend_sequence_24(last: Option<u32>, low_24: u32) -> u32 {
     }
 }
 
+/// Widens a 32-bit wire sequence to 64 bits, as [`extend_sequence_24`]
+/// does: the value closest ahead of (or at most 2^31 behind) the last.
+pub fn extend_sequence_32(last: Option<u64>, low_32: u32) -> u64 {
+    let Some(last) = last else {
+        return u64::from(low_32);
+    };
+    let ahead = low_32.wrapping_sub(last as u32);
+    if ahead < 1 << 31 {
+        last.wrapping_add(u64::from(ahead))
+    } else {
+        last.wrapping_sub(u64::from(ahead.wrapping_neg()))
+    }
+}
+
 /// The serial path's sans-I/O core: bytes in, classified samples out.
 pub struct SerialSampleDecoder {
     frames: FrameDecoder,

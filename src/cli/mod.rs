@@ -28,6 +28,53 @@ pub enum Command {
     MockBalance(MockBalanceArgs),
     /// Closed-loop virtual free flight (the seed's third class, §6.2), in trials.
     Run(RunArgs),
+    /// What a run log holds: channels, counts, gaps, faults, segments, timing.
+    Inspect(InspectArgs),
+    /// One CSV per channel of a run log, units in the header.
+    Export(ExportArgs),
+    /// PNG figures of a run log's states and forces.
+    Plot(PlotArgs),
+    /// Re-runs a log's loop on its logged samples and checks it bit for bit.
+    Replay(ReplayArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    pub log: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    pub log: PathBuf,
+    /// Directory for the CSV files.
+    #[arg(long)]
+    pub csv: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct PlotArgs {
+    pub log: PathBuf,
+    /// Directory for the PNG files (default: beside the log).
+    #[arg(long)]
+    pub out_dir: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    pub log: PathBuf,
+    /// What-if: fly the logged samples with this model file instead.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// What-if: fly the logged samples with this rig config instead.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The log of a what-if run (default: beside the input, `-whatif`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Class 2 from a log: drive the simulated platform along the logged
+    /// flow, open loop, and log the new run.
+    #[arg(long, conflicts_with_all = ["model", "config"])]
+    pub to_platform: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -80,6 +127,21 @@ pub struct RunArgs {
     pub out_dir: PathBuf,
     #[arg(long, default_value = "run")]
     pub name: String,
+    /// What a full log queue does: stop the experiment, or count and go on.
+    #[arg(long, value_enum, default_value_t = LogOverflowArg::Stop)]
+    pub log_overflow: LogOverflowArg,
+    /// Records the log queue holds.
+    #[arg(long, default_value_t = 1 << 16)]
+    pub log_queue: usize,
+    /// Slow the log writer by this much per record (tests of overflow).
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub log_throttle_us: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogOverflowArg {
+    Stop,
+    Continue,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -240,6 +302,10 @@ pub fn main() -> ExitCode {
         Command::Sim(args) => commands::sim::run(args),
         Command::MockBalance(args) => commands::mock_balance::run(args),
         Command::Run(args) => commands::run::run(args),
+        Command::Inspect(args) => commands::inspect::run(args),
+        Command::Export(args) => commands::export::run(args),
+        Command::Plot(args) => commands::plot_log::run(args),
+        Command::Replay(args) => commands::replay::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

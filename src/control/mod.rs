@@ -8,12 +8,18 @@
 //! bit for bit). Nothing here allocates, locks or does I/O: the loop
 //! thread, replay and tests drive the same core.
 
+mod experiment;
 mod flight;
 mod kinematics;
 mod playback;
 mod protocol;
 mod session;
 
+pub use experiment::{
+    ClosedLoop, Events, Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan,
+    ForceHoldSetting, OpenLoopMeasure, Playback, Prescribed, RunSetup, SampleInput, SampleOutcome,
+    build_experiment,
+};
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::IdealStageEstimate;
 pub use playback::FlowTrajectory;
@@ -131,6 +137,11 @@ pub struct LoopOutput {
     pub speed: f64,
     pub command: PlatformCommand,
     pub inside_envelope: bool,
+    /// Outside the range the forces were measured in (Figs 8–9): the model
+    /// extrapolates, as the seed's Fig. 10 does. A soft bound, only logged.
+    pub extrapolating: bool,
+    /// Earth-frame x (forward) and z (down) since the trial began, m.
+    pub position: [f64; 2],
     /// A non-finite measurement was refused; the state was held.
     pub rejected_non_finite: bool,
 }
@@ -140,7 +151,16 @@ pub struct LoopCore {
     dt: f64,
     sequence: u64,
     state: BodyState,
+    position: [f64; 2],
     previous_forces: Option<LongitudinalForces>,
+}
+
+/// Earth-frame velocity (x forward, z down) of a body state, m/s.
+#[inline]
+fn earth_velocity(state: &BodyState) -> [f64; 2] {
+    let [u, w, _, theta] = *state;
+    let (sin, cos) = theta.sin_cos();
+    [u * cos + w * sin, -u * sin + w * cos]
 }
 
 /// The rigid body driven by a force that changes linearly over the step.
@@ -170,6 +190,7 @@ impl LoopCore {
             dt: 1.0 / f64::from(config.sample_rate_hz.max(1)),
             sequence: 0,
             state: config.initial_state,
+            position: [0.0; 2],
             previous_forces: None,
             config,
         }
@@ -187,6 +208,7 @@ impl LoopCore {
     /// runs on.
     pub fn reset(&mut self) {
         self.state = self.config.initial_state;
+        self.position = [0.0; 2];
         self.previous_forces = None;
     }
 
@@ -235,6 +257,7 @@ impl LoopCore {
         let c = &self.config;
         let t = c.start_time + self.sequence as f64 * self.dt;
         let finite = forces.x.is_finite() && forces.z.is_finite() && forces.m.is_finite();
+        let velocity_before = earth_velocity(&self.state);
         if finite {
             match (c.force_hold, self.previous_forces) {
                 (ForceHold::Linear, Some(previous)) => {
@@ -263,6 +286,12 @@ impl LoopCore {
             }
             self.previous_forces = Some(forces);
         }
+        // Position by the trapezoid rule: it only feeds the log and the
+        // cueing of surge and heave, never the dynamics.
+        let velocity_after = earth_velocity(&self.state);
+        for axis in 0..2 {
+            self.position[axis] += 0.5 * self.dt * (velocity_before[axis] + velocity_after[axis]);
+        }
         self.sequence += 1;
         let (alpha, speed) = flow_angle_and_speed(&self.state);
         LoopOutput {
@@ -274,6 +303,8 @@ impl LoopCore {
             speed,
             command: self.cue(&self.state),
             inside_envelope: self.config.envelope.contains(&self.state),
+            extrapolating: !Envelope::fitted().contains(&self.state),
+            position: self.position,
             rejected_non_finite: !finite,
         }
     }

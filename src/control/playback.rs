@@ -19,7 +19,12 @@ impl FlowTrajectory {
     /// time column (`time_since_release_s`, or `t_s`): what `tether sim`
     /// writes, and any recording in the same units.
     pub fn load_csv(path: &Path) -> Result<Self, FileError> {
-        let text = crate::files::read_text(path)?;
+        Self::parse_csv(&crate::files::read_text(path)?, path)
+    }
+
+    /// As [`load_csv`](Self::load_csv), from the file's text (`path` names
+    /// it in errors).
+    pub fn parse_csv(text: &str, path: &Path) -> Result<Self, FileError> {
         let mut lines = text.lines().enumerate();
         let invalid = |key: String, problem: String| FileError::invalid(path, key, problem);
         let (_, header) = lines

@@ -43,6 +43,11 @@ pub enum TrialEnd {
     StreamStall,
     /// The platform reported a drive fault or its heartbeat stopped.
     PlatformFault,
+    /// The log could not keep up or could not write: motion stops, since
+    /// a gap in the data ruins the experiment.
+    LogLost,
+    /// An operator's stop.
+    Operator,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -149,10 +154,20 @@ impl Session {
     /// An operator's stop: the trial in progress is recorded and the session
     /// ends; the caller brings the platform to rest.
     pub fn stop(&mut self) {
-        if let Some(trial) = self.current.take() {
+        if let Some(mut trial) = self.current.take() {
+            trial.end = TrialEnd::Operator;
             self.trials.push(trial);
         }
         self.phase = Phase::Done;
+    }
+
+    /// The insect's force from raw counts, as the loop measures it.
+    pub fn measure(
+        &self,
+        counts: &[i32; 6],
+        kinematics: &PlatformKinematics,
+    ) -> crate::model::LongitudinalForces {
+        self.core.measure(counts, kinematics)
     }
 
     /// The command before any sample: the trim pose.

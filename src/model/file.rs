@@ -134,6 +134,14 @@ pub fn builtin_model_path(name: &str) -> PathBuf {
 }
 
 /// Loads one of the seed's locusts (`"R"`, `"G"` or `"B"`).
+/// The text of a built-in model file (R, G or B), if `name` is one.
+pub fn builtin_model_text(name: &str) -> Option<&'static str> {
+    BUILTIN_MODELS
+        .iter()
+        .find(|(n, _)| n.eq_ignore_ascii_case(name))
+        .map(|(_, text)| *text)
+}
+
 pub fn load_builtin(name: &str) -> Result<LocustModel, ModelFileError> {
     let path = builtin_model_path(name);
     let Some((_, text)) = BUILTIN_MODELS

@@ -18,6 +18,6 @@ pub use eom::{
 pub use equilibrium::{Equilibrium, EquilibriumError, equilibria, forward_flight};
 pub use file::{
     ExtraDerivatives, LocustModel, ModelFileError, Parameter, Provenance, SERIES_NAMES,
-    SeriesTable, builtin_model_path, load_builtin,
+    SeriesTable, builtin_model_path, builtin_model_text, load_builtin,
 };
 pub use force::{ForceModel, LongitudinalForces, MAX_HARMONICS, Series};

@@ -60,76 +60,143 @@ const PANELS: [(&str, usize, f64); 4] = [
     ("theta (deg)", 3, 180.0 / std::f64::consts::PI),
 ];
 
+/// u, w, q and theta against time since release, a panel each.
 pub fn time_histories(path: &Path, title: &str, curves: &[Curve<'_>]) -> Result<(), PlotError> {
+    let points: Vec<Vec<Vec<(f64, f64)>>> = PANELS
+        .iter()
+        .map(|&(_, index, scale)| {
+            curves
+                .iter()
+                .map(|c| {
+                    c.times
+                        .iter()
+                        .zip(c.states)
+                        .map(|(t, s)| (*t, s[index] * scale))
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let stacked: Vec<Panel<'_>> = PANELS
+        .iter()
+        .zip(&points)
+        .enumerate()
+        .map(|(i, ((label, _, _), per_curve))| Panel {
+            y_label: label,
+            legend: i == 0,
+            lines: curves
+                .iter()
+                .zip(per_curve)
+                .map(|(c, points)| Line {
+                    label: c.label,
+                    points,
+                    group: c.group,
+                    style: if c.dashed {
+                        LineStyle::Dashed
+                    } else {
+                        LineStyle::Solid
+                    },
+                })
+                .collect(),
+        })
+        .collect();
+    panels(path, title, "time since release (s)", &stacked)
+}
+
+/// One line (or cloud of dots) of a [`panels`] figure.
+pub struct Line<'a> {
+    pub label: &'a str,
+    pub points: &'a [(f64, f64)],
+    /// Lines sharing a group share a colour (e.g. one locust).
+    pub group: usize,
+    pub style: LineStyle,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LineStyle {
+    Solid,
+    Dashed,
+    /// Dots: forces against wing-beat phase, as the seed's Figs 2–7
+    /// scatter them.
+    Dots,
+}
+
+/// A panel: its y-axis label and its lines.
+pub struct Panel<'a> {
+    pub y_label: &'a str,
+    pub lines: Vec<Line<'a>>,
+    pub legend: bool,
+}
+
+/// Panels stacked over one shared x axis.
+pub fn panels(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    stacked: &[Panel<'_>],
+) -> Result<(), PlotError> {
     register_font();
     let fail = |e: &dyn std::fmt::Display| PlotError {
         path: path.display().to_string(),
         message: e.to_string(),
     };
-    let root = BitMapBackend::new(path, (1000, 1400)).into_drawing_area();
+    let height = 120 + 330 * stacked.len().max(1) as u32;
+    let root = BitMapBackend::new(path, (1000, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;
     let root = root.titled(title, (FONT, 24)).map_err(|e| fail(&e))?;
-    let panels = root.split_evenly((4, 1));
-    let t_max = curves
-        .iter()
-        .filter_map(|c| c.times.last())
-        .fold(0.0f64, |a, &b| a.max(b))
-        .max(1e-3);
-    for (area, (label, index, scale)) in panels.iter().zip(PANELS) {
-        let values = curves
-            .iter()
-            .flat_map(|c| c.states.iter().map(move |s| s[index] * scale));
-        let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
-            (lo.min(v), hi.max(v))
-        });
-        let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
-        let pad = ((hi - lo) * 0.05).max(1e-9);
+    let areas = root.split_evenly((stacked.len().max(1), 1));
+    let bounds = |pick: fn(&(f64, f64)) -> f64, lines: &mut dyn Iterator<Item = &Line<'_>>| {
+        let (lo, hi) = lines
+            .flat_map(|l| l.points.iter().map(pick))
+            .filter(|v| v.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                (lo.min(v), hi.max(v))
+            });
+        if lo.is_finite() && hi > lo {
+            let pad = (hi - lo) * 0.03;
+            (lo - pad, hi + pad)
+        } else if lo.is_finite() {
+            (lo - 1.0, lo + 1.0)
+        } else {
+            (0.0, 1.0)
+        }
+    };
+    let x_range = bounds(|p| p.0, &mut stacked.iter().flat_map(|p| p.lines.iter()));
+    for (area, panel) in areas.iter().zip(stacked) {
+        let y_range = bounds(|p| p.1, &mut panel.lines.iter());
         let mut chart = ChartBuilder::on(area)
             .margin(12)
             .x_label_area_size(36)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0.0..t_max, (lo - pad)..(hi + pad))
+            .y_label_area_size(80)
+            .build_cartesian_2d(x_range.0..x_range.1, y_range.0..y_range.1)
             .map_err(|e| fail(&e))?;
         chart
             .configure_mesh()
-            .x_desc("time since release (s)")
-            .y_desc(label)
+            .x_desc(x_label)
+            .y_desc(panel.y_label)
             .label_style((FONT, 16))
             .axis_desc_style((FONT, 18))
             .draw()
             .map_err(|e| fail(&e))?;
-        for curve in curves {
-            let colour = COLOURS[curve.group % COLOURS.len()];
-            let points = curve
-                .times
-                .iter()
-                .zip(curve.states)
-                .map(|(t, s)| (*t, s[index] * scale));
+        for line in &panel.lines {
+            let colour = COLOURS[line.group % COLOURS.len()];
             let style = ShapeStyle {
                 color: colour.to_rgba(),
-                filled: false,
-                stroke_width: 2,
+                filled: true,
+                stroke_width: if line.style == LineStyle::Dots { 1 } else { 2 },
             };
-            let series = if curve.dashed {
-                chart.draw_series(DashedLineSeries::new(points, 8, 5, style))
-            } else {
-                chart.draw_series(LineSeries::new(points, style))
+            let points = line.points.iter().copied();
+            let series = match line.style {
+                LineStyle::Dots => chart.draw_series(points.map(|p| Circle::new(p, 1, style))),
+                LineStyle::Dashed => chart.draw_series(DashedLineSeries::new(points, 8, 5, style)),
+                LineStyle::Solid => chart.draw_series(LineSeries::new(points, style)),
             }
             .map_err(|e| fail(&e))?;
-            if index == 0 {
-                series.label(curve.label).legend(move |(x, y)| {
-                    PathElement::new(
-                        vec![(x, y), (x + 20, y)],
-                        ShapeStyle {
-                            color: colour.to_rgba(),
-                            filled: false,
-                            stroke_width: 2,
-                        },
-                    )
-                });
-            }
+            series
+                .label(line.label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
         }
-        if index == 0 {
+        if panel.legend {
             chart
                 .configure_series_labels()
                 .label_font((FONT, 15))

@@ -13,7 +13,7 @@ use super::faults::ScheduledFault;
 use super::locust::LocustSimConfig;
 use super::rig::RigConfig;
 use crate::balance::SensorMount;
-use crate::model::{LocustModel, load_builtin};
+use crate::model::{LocustModel, builtin_model_text, load_builtin};
 
 /// Errors reading a rig config (or the model it names): they name the
 /// file and the key.
@@ -126,6 +126,8 @@ struct RawMount {
 /// A validated simulated rig: its locust model and the rig itself.
 pub struct SimRigSpec {
     pub locust: LocustModel,
+    /// The model file's text, so a log carries the model it flew.
+    pub model_text: String,
     pub rig: RigConfig,
 }
 
@@ -136,6 +138,16 @@ impl SimRigSpec {
     }
 
     pub fn parse(text: &str, path: &Path) -> Result<Self, RigConfigError> {
+        Self::parse_with_model(text, path, None)
+    }
+
+    /// As [`parse`](Self::parse), but with the model given as text (from a
+    /// log, or a what-if replay's `--model`) instead of the one it names.
+    pub fn parse_with_model(
+        text: &str,
+        path: &Path,
+        model: Option<(&str, &Path)>,
+    ) -> Result<Self, RigConfigError> {
         let raw: RawFile = crate::files::parse_toml(text, path)?;
         let invalid = |key: &str, problem: String| RigConfigError::invalid(path, key, problem);
         let check = |key: &str, value: f64, ok: bool, what: &str| {
@@ -153,11 +165,19 @@ impl SimRigSpec {
             ));
         }
         let sim = raw.sim;
-        let locust = if ["R", "G", "B"].contains(&sim.locust.as_str()) {
-            load_builtin(&sim.locust)?
-        } else {
-            let relative = path.parent().unwrap_or(Path::new(".")).join(&sim.locust);
-            LocustModel::load(&relative)?
+        let (locust, model_text) = match model {
+            Some((model_text, model_path)) => (
+                LocustModel::parse(model_text, model_path)?,
+                model_text.to_string(),
+            ),
+            None => match builtin_model_text(&sim.locust) {
+                Some(builtin) => (load_builtin(&sim.locust)?, builtin.to_string()),
+                None => {
+                    let relative = path.parent().unwrap_or(Path::new(".")).join(&sim.locust);
+                    let model_text = crate::files::read_text(&relative)?;
+                    (LocustModel::load(&relative)?, model_text)
+                }
+            },
         };
         let mut rig = RigConfig::reference(&locust);
         rig.sample_rate_hz = rate;
@@ -306,7 +326,11 @@ impl SimRigSpec {
                     .map_err(|e| invalid(&format!("sim.faults[{i}]"), e))
             })
             .collect::<Result<_, _>>()?;
-        Ok(Self { locust, rig })
+        Ok(Self {
+            locust,
+            model_text,
+            rig,
+        })
     }
 }
 

@@ -14,7 +14,7 @@ use serde::Deserialize;
 use firmware_proto::serial::{MAX_FRAME_LEN, encode_frame};
 use firmware_proto::{BalanceSample, Message};
 
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Fault {
     DropFrames {
@@ -199,7 +199,7 @@ impl FaultState {
                     Fault::ReorderFrames { count } => 2 * u64::from(*count),
                     Fault::BiasJump { .. } | Fault::DriveFault { .. } => 0,
                 };
-                (start, start + length, s.fault.clone())
+                (start, start + length, s.fault)
             })
             .collect();
         entries.sort_by_key(|e| e.0);
@@ -230,7 +230,7 @@ impl FaultState {
                 self.log.push(InjectedFault {
                     start_sample: *start,
                     end_sample: *end,
-                    fault: fault.clone(),
+                    fault: *fault,
                 });
                 match fault {
                     Fault::DropFrames { count } => self.pending_drops += count,

@@ -1,3 +1,7 @@
+pub mod export;
+pub mod inspect;
 pub mod mock_balance;
+pub mod plot_log;
+pub mod replay;
 pub mod run;
 pub mod sim;

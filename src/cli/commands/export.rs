@@ -1,0 +1,154 @@
+//! `tether export LOG --csv DIR`: one CSV per channel, a column per field,
+//! the unit in each column's header.
+//!
+//! The columns come from the schema the log itself carries (decoded with
+//! prost-reflect), so a field added to `tether.proto` exports without a
+//! change here.
+
+use std::io::Write;
+
+use anyhow::{Context, Result, anyhow};
+use prost_reflect::{DescriptorPool, DynamicMessage, FieldDescriptor, Kind, Value};
+
+use crate::cli::ExportArgs;
+use crate::log::{FILE_DESCRIPTOR_SET, read_log, topics};
+
+/// The unit a field's name ends in, as a header shows it.
+pub fn unit_of(field: &str) -> Option<&'static str> {
+    const SUFFIXES: [(&str, &str); 12] = [
+        ("_rad_per_s2", "rad/s^2"),
+        ("_m_per_s2", "m/s^2"),
+        ("_rad_per_s", "rad/s"),
+        ("_m_per_s", "m/s"),
+        ("_n_m", "N m"),
+        ("_rad", "rad"),
+        ("_hz", "Hz"),
+        ("_ns", "ns"),
+        ("_us", "us"),
+        ("_n", "N"),
+        ("_m", "m"),
+        ("_s", "s"),
+    ];
+    SUFFIXES
+        .iter()
+        .find(|(suffix, _)| field.ends_with(suffix))
+        .map(|(_, unit)| *unit)
+}
+
+/// A column: the field, and for a repeated field the element.
+struct Column {
+    field: FieldDescriptor,
+    element: Option<usize>,
+    header: String,
+}
+
+fn columns(message: &prost_reflect::MessageDescriptor) -> Vec<Column> {
+    let mut out = Vec::new();
+    for field in message.fields() {
+        let name = field.name().to_string();
+        let header = |suffix: &str| match unit_of(&name) {
+            Some(unit) => format!("{name}{suffix} ({unit})"),
+            None => format!("{name}{suffix}"),
+        };
+        if matches!(field.kind(), Kind::Message(_)) {
+            // Nested histograms stay in the log; their totals are in the
+            // scalar fields beside them.
+            continue;
+        }
+        if field.is_list() {
+            // Raw counts: Fx, Fy, Fz, Mx, My, Mz.
+            for (i, axis) in ["fx", "fy", "fz", "mx", "my", "mz"].iter().enumerate() {
+                out.push(Column {
+                    field: field.clone(),
+                    element: Some(i),
+                    header: header(&format!("_{axis}")),
+                });
+            }
+        } else {
+            out.push(Column {
+                field: field.clone(),
+                element: None,
+                header: header(""),
+            });
+        }
+    }
+    out
+}
+
+fn cell(value: &Value) -> String {
+    match value {
+        Value::Bool(b) => u8::from(*b).to_string(),
+        Value::I32(v) => v.to_string(),
+        Value::I64(v) => v.to_string(),
+        Value::U32(v) => v.to_string(),
+        Value::U64(v) => v.to_string(),
+        // Shortest text that reads back to the same bits.
+        Value::F64(v) => format!("{v:?}"),
+        Value::F32(v) => format!("{v:?}"),
+        Value::String(s) => format!("\"{}\"", s.replace('"', "\"\"")),
+        Value::EnumNumber(n) => n.to_string(),
+        other => format!("{other:?}"),
+    }
+}
+
+pub fn run(args: ExportArgs) -> Result<()> {
+    let log = read_log(&args.log)?;
+    if let Some(t) = &log.truncation {
+        println!(
+            "{} is truncated: exporting its complete records ({} trailing bytes lost)",
+            args.log.display(),
+            t.trailing_bytes
+        );
+    }
+    let pool = DescriptorPool::decode(FILE_DESCRIPTOR_SET).context("the embedded schema")?;
+    std::fs::create_dir_all(&args.csv)
+        .with_context(|| format!("cannot create {}", args.csv.display()))?;
+    let mut writers = Vec::new();
+    for (topic, schema) in topics::ALL {
+        let descriptor = pool
+            .get_message_by_name(schema)
+            .ok_or_else(|| anyhow!("the schema has no {schema}"))?;
+        let path = args.csv.join(format!(
+            "{}.csv",
+            topic.trim_start_matches('/').replace('/', "_")
+        ));
+        let mut out = std::io::BufWriter::new(
+            std::fs::File::create(&path)
+                .with_context(|| format!("cannot write {}", path.display()))?,
+        );
+        let cols = columns(&descriptor);
+        let header: Vec<&str> = std::iter::once("log_time (ns)")
+            .chain(cols.iter().map(|c| c.header.as_str()))
+            .collect();
+        writeln!(out, "{}", header.join(","))?;
+        writers.push((descriptor, cols, out, path, 0u64));
+    }
+    log.for_each_message(|m| -> Result<()> {
+        let (descriptor, cols, out, _, rows) = &mut writers[m.topic];
+        let message = DynamicMessage::decode(descriptor.clone(), m.data).map_err(|e| {
+            anyhow!(
+                "{}: message {rows} on {} in the chunk at byte {}: {e}",
+                args.log.display(),
+                topics::ALL[m.topic].0,
+                m.chunk_offset
+            )
+        })?;
+        write!(out, "{}", m.log_time)?;
+        for column in cols.iter() {
+            let value = message.get_field(&column.field);
+            let text = match (column.element, value.as_ref()) {
+                (Some(i), Value::List(items)) => items.get(i).map(cell).unwrap_or_default(),
+                (_, v) => cell(v),
+            };
+            write!(out, ",{text}")?;
+        }
+        writeln!(out)?;
+        *rows += 1;
+        Ok(())
+    })?;
+    for (_, _, mut out, path, rows) in writers {
+        out.flush()?;
+        println!("wrote {} ({rows} rows)", path.display());
+    }
+    Ok(())
+}

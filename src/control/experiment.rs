@@ -1,0 +1,622 @@
+//! The three classes of experiment behind one per-sample interface, and
+//! the plan that builds them: `tether run` builds one from its arguments
+//! and logs the plan; `tether replay` builds the same one from the log and
+//! feeds it the logged samples, so live and replayed runs share every line
+//! of the loop.
+
+use std::path::Path;
+
+use firmware_proto::BalanceSample;
+use serde::{Deserialize, Serialize};
+
+use super::{
+    Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory, ForceHold,
+    LoopConfig, LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Session, SessionConfig,
+    TrialEnd, step_toward,
+};
+use crate::compensation::PlatformKinematics;
+use crate::files::FileError;
+use crate::log::{EventDetail, EventKind, EventRecord, SampleRecord, StateRecord};
+use crate::model::{Equilibrium, LocustModel, forward_flight};
+use crate::sim::{PlatformPose, RigConfig, SimRigSpec, SimulatedRig};
+
+/// Which experiment, and its settings: everything a run needs besides the
+/// rig config and the files it names. Logged as TOML.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentPlan {
+    pub class: ExperimentClass,
+    pub trials: u32,
+    pub trial_time_s: f64,
+    pub rest_s: f64,
+    pub force_hold: ForceHoldSetting,
+    pub coupling_alpha: f64,
+    pub coupling_speed: f64,
+    /// Multiplies a protocol's recording times.
+    pub protocol_time_scale: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExperimentClass {
+    /// Class 3: closed-loop virtual free flight in trials.
+    ClosedLoop,
+    /// Class 1: a prescribed protocol of flow angles and speeds.
+    Protocol,
+    /// Class 2: a recorded flow played back.
+    Playback,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForceHoldSetting {
+    Linear,
+    ZeroOrder,
+}
+
+/// The plan and the texts it runs on: what a log carries, so that it
+/// replays without the files it was made from.
+#[derive(Clone, Debug)]
+pub struct ExperimentInputs {
+    pub plan: ExperimentPlan,
+    pub config_text: String,
+    /// Names the config in errors.
+    pub config_name: String,
+    /// The model as text, overriding the one the config names (replay).
+    pub model_text: Option<String>,
+    pub protocol_text: Option<String>,
+    pub playback_text: Option<String>,
+}
+
+/// The rig and model a plan runs on.
+pub struct RunSetup {
+    pub model: LocustModel,
+    pub model_text: String,
+    pub rig_config: RigConfig,
+    pub trim: Equilibrium,
+    pub sample_rate_hz: u32,
+    /// Samples after which the run ends even if the experiment has not.
+    pub sample_budget: u64,
+}
+
+impl ExperimentPlan {
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("trial_time_s", self.trial_time_s),
+            ("rest_s", self.rest_s),
+            ("protocol_time_scale", self.protocol_time_scale),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} must be positive and finite, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("coupling_alpha", self.coupling_alpha),
+            ("coupling_speed", self.coupling_speed),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("{name} must be in [0, 1], got {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Builds the experiment a plan describes, on the simulated rig its
+/// config describes.
+pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSetup), FileError> {
+    let plan = &inputs.plan;
+    let config_path = Path::new(&inputs.config_name);
+    plan.validate()
+        .map_err(|problem| FileError::invalid(config_path, "plan", problem))?;
+    let model_path = Path::new("model.toml (from the log)");
+    let spec = SimRigSpec::parse_with_model(
+        &inputs.config_text,
+        config_path,
+        inputs.model_text.as_deref().map(|text| (text, model_path)),
+    )?;
+    let model = spec.locust;
+    let trim = forward_flight(&model)
+        .map_err(|e| FileError::invalid(config_path, "sim.locust", e.to_string()))?;
+    let mut rig_config = spec.rig;
+    rig_config.initial_pose = PlatformPose {
+        pitch: trim.alpha,
+        surge: 0.0,
+        heave: 0.0,
+    };
+    rig_config.tunnel_speed = trim.speed;
+    let rate = rig_config.sample_rate_hz;
+    // The host's calibration: the balance's matrix and the true bias (a
+    // tare with the insect at rest belongs to the payload-calibration
+    // phase, which is still to be wired in).
+    let calibration = SimulatedRig::new(&model, rig_config.clone())
+        .sensor()
+        .calibration()
+        .clone();
+    let loop_config = LoopConfig {
+        force_hold: match plan.force_hold {
+            ForceHoldSetting::Linear => ForceHold::Linear,
+            ForceHoldSetting::ZeroOrder => ForceHold::ZeroOrder,
+        },
+        coupling: Coupling {
+            alpha: plan.coupling_alpha,
+            speed: plan.coupling_speed,
+        },
+        ..LoopConfig::trimmed_free_flight(
+            &model,
+            &trim,
+            rate,
+            calibration,
+            rig_config.payload,
+            rig_config.mount,
+        )
+    };
+    let session = Session::new(
+        LoopCore::new(loop_config.clone()),
+        SessionConfig {
+            trials: plan.trials,
+            trial_time_limit: plan.trial_time_s,
+            rest_time: plan.rest_s,
+            return_pitch_rate: 1.0,
+            return_pitch_acceleration: 1000.0,
+            return_speed_rate: 2.0,
+        },
+    );
+    let start = session.command();
+    let measure = OpenLoopMeasure {
+        core: LoopCore::new(loop_config),
+        detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
+        faulted: false,
+        last_flying: None,
+    };
+    let seconds_to_samples = |s: f64| (s * f64::from(rate)) as u64;
+    let missing =
+        |what: &str| FileError::invalid(config_path, "plan.class", format!("needs {what}"));
+    let (experiment, budget) = match plan.class {
+        ExperimentClass::ClosedLoop => (
+            Experiment::ClosedLoop(ClosedLoop {
+                session,
+                desired: (trim.alpha, trim.speed),
+                previous_phase: Phase::Running { trial: 0, since: 0 },
+                last_flying: None,
+            }),
+            seconds_to_samples(f64::from(plan.trials) * (plan.trial_time_s + plan.rest_s + 2.0)),
+        ),
+        ExperimentClass::Protocol => {
+            let text = inputs
+                .protocol_text
+                .as_deref()
+                .ok_or_else(|| missing("a protocol"))?;
+            let protocol = Protocol::parse(text, Path::new("protocol.toml"))?
+                .time_scaled(plan.protocol_time_scale);
+            let total: f64 = protocol.segments.iter().map(|s| s.duration + 5.0).sum();
+            (
+                Experiment::Prescribed(Prescribed {
+                    runner: ProtocolRunner::new(protocol, rate, start),
+                    measure,
+                    recording: None,
+                    segments_ended: 0,
+                }),
+                seconds_to_samples(total),
+            )
+        }
+        ExperimentClass::Playback => {
+            let text = inputs
+                .playback_text
+                .as_deref()
+                .ok_or_else(|| missing("a playback trajectory"))?;
+            let trajectory = FlowTrajectory::parse_csv(text, Path::new("playback.csv"))?;
+            let budget = seconds_to_samples(trajectory.duration() + 5.0);
+            (
+                Experiment::Playback(Playback {
+                    trajectory,
+                    measure,
+                    started: None,
+                    command: start,
+                    rate: f64::from(rate),
+                }),
+                budget,
+            )
+        }
+    };
+    Ok((
+        experiment,
+        RunSetup {
+            model,
+            model_text: spec.model_text,
+            rig_config,
+            trim,
+            sample_rate_hz: rate,
+            sample_budget: budget,
+        },
+    ))
+}
+
+/// One balance sample as the loop receives it, with the platform's state
+/// at that instant.
+#[derive(Clone, Copy, Debug)]
+pub struct SampleInput<'a> {
+    pub sample: u64,
+    pub raw: &'a BalanceSample,
+    /// The device sequence, widened over wraps.
+    pub sequence: u64,
+    pub host_receive_ns: u64,
+    pub kinematics: PlatformKinematics,
+    /// The flow the insect got: angle (rad), speed (m/s).
+    pub achieved: (f64, f64),
+}
+
+/// Up to four events a sample can cause, without allocating.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Events {
+    items: [Option<EventRecord>; 4],
+}
+
+impl Events {
+    fn push(&mut self, event: EventRecord) {
+        if let Some(slot) = self.items.iter_mut().find(|slot| slot.is_none()) {
+            *slot = Some(event);
+        }
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = &EventRecord> {
+        self.items.iter().flatten()
+    }
+}
+
+/// What the loop did with one sample.
+#[derive(Clone, Copy, Debug)]
+pub struct SampleOutcome {
+    pub command: PlatformCommand,
+    /// The experiment is over; the driver stops.
+    pub done: bool,
+    pub record: SampleRecord,
+    pub events: Events,
+}
+
+pub enum Experiment {
+    ClosedLoop(ClosedLoop),
+    Prescribed(Prescribed),
+    Playback(Playback),
+}
+
+impl Experiment {
+    /// The command in force before the first sample.
+    pub fn command(&self) -> PlatformCommand {
+        match self {
+            Self::ClosedLoop(c) => c.session.command(),
+            Self::Prescribed(p) => p.runner.command(),
+            Self::Playback(p) => p.command,
+        }
+    }
+
+    #[inline]
+    pub fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
+        let started = crate::clock::monotonic_ns();
+        let mut outcome = match self {
+            Self::ClosedLoop(c) => c.on_sample(input),
+            Self::Prescribed(p) => p.on_sample(input),
+            Self::Playback(p) => p.on_sample(input),
+        };
+        outcome.record.compute_ns = crate::clock::monotonic_ns()
+            .saturating_sub(started)
+            .min(u64::from(u32::MAX)) as u32;
+        outcome
+    }
+
+    /// Applies an event from outside the samples, as live or as logged.
+    pub fn apply_external(&mut self, event: &EventRecord) {
+        match (event.kind, event.detail) {
+            (EventKind::Operator, _) => self.stop(),
+            (EventKind::Fault { external: true }, EventDetail::TrialEnd(reason)) => {
+                self.stop_on_fault(reason)
+            }
+            _ => {}
+        }
+    }
+
+    /// An operator's stop: the session ends, the platform comes to rest.
+    pub fn stop(&mut self) {
+        match self {
+            Self::ClosedLoop(c) => c.session.stop(),
+            Self::Prescribed(p) => p.measure.faulted = true,
+            Self::Playback(p) => p.measure.faulted = true,
+        }
+    }
+
+    /// A fault from outside the samples: motion stops at once.
+    pub fn stop_on_fault(&mut self, reason: TrialEnd) {
+        match self {
+            Self::ClosedLoop(c) => c.session.stop_on_fault(reason),
+            Self::Prescribed(p) => p.measure.faulted = true,
+            Self::Playback(p) => p.measure.faulted = true,
+        }
+    }
+}
+
+/// A record of sample `input` with the loop's common part filled in.
+fn base_record(
+    input: &SampleInput<'_>,
+    forces: crate::model::LongitudinalForces,
+    flight: FlightStatus,
+    command: PlatformCommand,
+) -> SampleRecord {
+    SampleRecord {
+        sample: input.sample,
+        raw: *input.raw,
+        sequence: input.sequence,
+        host_receive_ns: input.host_receive_ns,
+        feedback: input.kinematics,
+        achieved: input.achieved,
+        forces,
+        flight,
+        state: None,
+        command,
+        cueing_error: None,
+        truth: None,
+        compute_ns: 0,
+        arrival_to_command_ns: 0,
+    }
+}
+
+/// An event when the flying flag changes.
+fn flight_change(
+    last: &mut Option<bool>,
+    flight: &FlightStatus,
+    sample: u64,
+) -> Option<EventRecord> {
+    let changed = *last != Some(flight.flying);
+    *last = Some(flight.flying);
+    changed.then_some(EventRecord {
+        sample,
+        kind: EventKind::Flight,
+        detail: EventDetail::Flight {
+            flying: flight.flying,
+        },
+    })
+}
+
+/// Class 3: the session of closed-loop trials.
+pub struct ClosedLoop {
+    pub session: Session,
+    /// The flow the equations asked for at the previous sample.
+    desired: (f64, f64),
+    previous_phase: Phase,
+    last_flying: Option<bool>,
+}
+
+impl ClosedLoop {
+    fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
+        let k = input.sample;
+        let step = self
+            .session
+            .step(&input.raw.counts, input.raw.status, &input.kinematics);
+        let mut events = Events::default();
+        if let Some(e) = flight_change(&mut self.last_flying, &step.flight_status, k) {
+            events.push(e);
+        }
+        let forces = match &step.flight {
+            Some((out, ..)) => out.forces,
+            None => self.session.measure(&input.raw.counts, &input.kinematics),
+        };
+        let mut record = base_record(input, forces, step.flight_status, step.command);
+        match step.flight {
+            Some((out, trial, since)) => {
+                if since == k {
+                    events.push(EventRecord {
+                        sample: k,
+                        kind: EventKind::TrialStart,
+                        detail: EventDetail::Text("trial start"),
+                    });
+                }
+                record.state = Some(StateRecord {
+                    trial,
+                    time: out.time,
+                    state: out.state,
+                    alpha: out.alpha,
+                    speed: out.speed,
+                    position: out.position,
+                    inside_envelope: out.inside_envelope,
+                    extrapolating: out.extrapolating,
+                });
+                // Cueing error: the flow the insect got against the flow
+                // the equations asked for at this sample.
+                record.cueing_error = Some((
+                    input.achieved.0 - self.desired.0,
+                    input.achieved.1 - self.desired.1,
+                ));
+                self.desired = (out.alpha, out.speed);
+            }
+            None => self.desired = (step.command.pose.pitch, step.command.tunnel_speed),
+        }
+        if std::mem::discriminant(&step.phase) != std::mem::discriminant(&self.previous_phase) {
+            if matches!(self.previous_phase, Phase::Running { .. })
+                && let Some(trial) = self.session.trials.last()
+            {
+                let fault = matches!(
+                    trial.end,
+                    TrialEnd::SensorFault | TrialEnd::NonFiniteMeasurement
+                );
+                events.push(EventRecord {
+                    sample: k,
+                    kind: if fault {
+                        EventKind::Fault { external: false }
+                    } else {
+                        EventKind::TrialEnd
+                    },
+                    detail: EventDetail::TrialEnd(trial.end),
+                });
+            }
+            events.push(EventRecord {
+                sample: k,
+                kind: EventKind::Phase,
+                detail: EventDetail::Phase(step.phase),
+            });
+            self.previous_phase = step.phase;
+        }
+        SampleOutcome {
+            command: step.command,
+            done: matches!(step.phase, Phase::Done | Phase::Fault { .. }),
+            record,
+            events,
+        }
+    }
+}
+
+/// What the open-loop classes share: each sample's force measured and
+/// flight tracked; a sensor fault stops the experiment.
+pub struct OpenLoopMeasure {
+    core: LoopCore,
+    detector: FlightDetector,
+    pub faulted: bool,
+    last_flying: Option<bool>,
+}
+
+impl OpenLoopMeasure {
+    fn measure(
+        &mut self,
+        input: &SampleInput<'_>,
+        command: PlatformCommand,
+        events: &mut Events,
+    ) -> SampleRecord {
+        let forces = self.core.measure(&input.raw.counts, &input.kinematics);
+        let flight = self.detector.update(forces.z);
+        if let Some(e) = flight_change(&mut self.last_flying, &flight, input.sample) {
+            events.push(e);
+        }
+        if !self.faulted && (input.raw.status.any_saturated() || input.raw.status.adc_fault()) {
+            self.faulted = true;
+            events.push(EventRecord {
+                sample: input.sample,
+                kind: EventKind::Fault { external: false },
+                detail: EventDetail::TrialEnd(TrialEnd::SensorFault),
+            });
+        }
+        base_record(input, forces, flight, command)
+    }
+}
+
+/// Class 1: a prescribed protocol; segments are marked by events.
+pub struct Prescribed {
+    pub runner: ProtocolRunner,
+    pub measure: OpenLoopMeasure,
+    /// The segment being recorded.
+    recording: Option<usize>,
+    segments_ended: usize,
+}
+
+impl Prescribed {
+    fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
+        let mut events = Events::default();
+        let (segment, command) = self.runner.step();
+        if let Some(started) = segment
+            && self.recording != Some(started)
+        {
+            events.push(EventRecord {
+                sample: input.sample,
+                kind: EventKind::Segment,
+                detail: EventDetail::Segment {
+                    index: started as u32,
+                    started: true,
+                    alpha: command.pose.pitch,
+                    speed: command.tunnel_speed,
+                },
+            });
+        }
+        self.recording = segment;
+        // A segment ends when the runner records it: stamped with the
+        // first sample after it, so [start, end) are its samples.
+        if self.runner.records.len() > self.segments_ended {
+            if let Some(done) = self.runner.records.last() {
+                events.push(EventRecord {
+                    sample: done.first_sample + done.samples,
+                    kind: EventKind::Segment,
+                    detail: EventDetail::Segment {
+                        index: done.index as u32,
+                        started: false,
+                        alpha: done.alpha,
+                        speed: done.speed,
+                    },
+                });
+            }
+            self.segments_ended = self.runner.records.len();
+        }
+        let record = self.measure.measure(input, command, &mut events);
+        SampleOutcome {
+            command,
+            done: self.runner.done() || self.measure.faulted,
+            record,
+            events,
+        }
+    }
+}
+
+/// Class 2: a recorded flow played back, open loop.
+pub struct Playback {
+    pub trajectory: FlowTrajectory,
+    pub measure: OpenLoopMeasure,
+    /// First sample of the playback, once the stage reached its start.
+    pub started: Option<u64>,
+    command: PlatformCommand,
+    rate: f64,
+}
+
+impl Playback {
+    fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
+        let k = input.sample;
+        let mut events = Events::default();
+        let record = self.measure.measure(input, self.command, &mut events);
+        if self.measure.faulted {
+            return SampleOutcome {
+                command: self.command,
+                done: true,
+                record,
+                events,
+            };
+        }
+        let finished = match self.started {
+            None => {
+                // Move to where the trajectory starts, at limited rates.
+                let (alpha, speed) = self
+                    .trajectory
+                    .at(0.0)
+                    .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
+                let dt = 1.0 / self.rate;
+                self.command.pose.pitch =
+                    step_toward(self.command.pose.pitch, alpha, 20f64.to_radians(), dt);
+                self.command.tunnel_speed = step_toward(self.command.tunnel_speed, speed, 0.5, dt);
+                if self.command.pose.pitch == alpha && self.command.tunnel_speed == speed {
+                    self.started = Some(k + 1);
+                    events.push(EventRecord {
+                        sample: k + 1,
+                        kind: EventKind::Segment,
+                        detail: EventDetail::Segment {
+                            index: 0,
+                            started: true,
+                            alpha,
+                            speed,
+                        },
+                    });
+                }
+                false
+            }
+            Some(start) => match self.trajectory.at((k + 1 - start) as f64 / self.rate) {
+                Some((alpha, speed)) => {
+                    self.command.pose.pitch = alpha;
+                    self.command.tunnel_speed = speed;
+                    false
+                }
+                None => true,
+            },
+        };
+        SampleOutcome {
+            command: self.command,
+            done: finished,
+            record: SampleRecord {
+                command: self.command,
+                ..record
+            },
+            events,
+        }
+    }
+}

@@ -1,0 +1,292 @@
+//! Reading a run log, whole or cut short.
+//!
+//! The top-level records are walked by hand (opcode, length, body), so a
+//! file a killed process left behind reads up to its last complete record
+//! and the reader can say at which byte it ends and how much follows.
+//! Chunks are decompressed into one reused buffer and their messages
+//! handed out as borrowed slices: replay decodes millions of messages, and
+//! the mcap crate's iterators copy each one.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mcap::records::Record;
+
+use super::topics;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LogReadError {
+    #[error("cannot read {path}: {cause}")]
+    Read {
+        path: PathBuf,
+        cause: std::io::Error,
+    },
+    #[error("{path}: not an MCAP file (bad magic at byte 0)")]
+    NotMcap { path: PathBuf },
+    #[error("{path}: bad record at byte {offset}: {problem}")]
+    Corrupt {
+        path: PathBuf,
+        offset: u64,
+        problem: String,
+    },
+    #[error("{path}: message {index} on {topic} at byte {offset}: {problem}")]
+    Decode {
+        path: PathBuf,
+        topic: String,
+        index: u64,
+        offset: u64,
+        problem: String,
+    },
+}
+
+/// Where a file cut short ends.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Truncation {
+    /// Bytes up to the end of the last complete record.
+    pub complete_bytes: u64,
+    /// Bytes after it: a partial record, lost.
+    pub trailing_bytes: u64,
+}
+
+#[derive(Clone, Debug)]
+pub struct Attachment {
+    pub name: String,
+    pub media_type: String,
+    pub data: Vec<u8>,
+}
+
+/// A log's header records and the index of its chunks; messages are read
+/// on demand with [`LogContents::for_each_message`].
+pub struct LogContents {
+    pub path: PathBuf,
+    data: Vec<u8>,
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    pub attachments: Vec<Attachment>,
+    /// Byte ranges of the chunk records, in file order.
+    chunks: Vec<(usize, usize)>,
+    /// `Some` when the file does not end in a complete MCAP footer.
+    pub truncation: Option<Truncation>,
+    pub bytes: u64,
+}
+
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+const OP_CHUNK: u8 = 0x06;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
+const OP_DATA_END: u8 = 0x0F;
+const OP_FOOTER: u8 = 0x02;
+
+/// One message as stored: which of our topics (an index into
+/// [`topics::ALL`]), its log time and its protobuf bytes.
+pub struct RawMessage<'a> {
+    pub topic: usize,
+    pub log_time: u64,
+    pub data: &'a [u8],
+    /// Offset of the chunk holding it, for error messages.
+    pub chunk_offset: u64,
+}
+
+/// Reads a log's header, metadata and attachments, and indexes its chunks.
+pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
+    let data = std::fs::read(path).map_err(|cause| LogReadError::Read {
+        path: path.to_owned(),
+        cause,
+    })?;
+    let corrupt = |offset: usize, problem: String| LogReadError::Corrupt {
+        path: path.to_owned(),
+        offset: offset as u64,
+        problem,
+    };
+    if data.len() < MAGIC.len() || &data[..MAGIC.len()] != MAGIC {
+        return Err(LogReadError::NotMcap {
+            path: path.to_owned(),
+        });
+    }
+    let mut contents = LogContents {
+        path: path.to_owned(),
+        bytes: data.len() as u64,
+        metadata: BTreeMap::new(),
+        attachments: Vec::new(),
+        chunks: Vec::new(),
+        truncation: None,
+        data: Vec::new(),
+    };
+    let mut offset = MAGIC.len();
+    let mut finished = false;
+    while offset < data.len() {
+        let Some((opcode, body_range)) = frame(&data, offset) else {
+            break;
+        };
+        let end = body_range.1;
+        match opcode {
+            OP_CHUNK => contents.chunks.push((offset, end)),
+            OP_FOOTER => {
+                finished =
+                    data.len() >= end + MAGIC.len() && &data[end..end + MAGIC.len()] == MAGIC;
+                offset = end;
+                break;
+            }
+            OP_DATA_END => {}
+            _ => match mcap::read::parse_record(opcode, &data[body_range.0..end]) {
+                Ok(Record::Metadata(m)) => {
+                    contents.metadata.insert(m.name, m.metadata);
+                }
+                Ok(Record::Attachment { header, data, .. }) => {
+                    contents.attachments.push(Attachment {
+                        name: header.name,
+                        media_type: header.media_type,
+                        data: data.into_owned(),
+                    })
+                }
+                Ok(_) => {}
+                Err(e) => return Err(corrupt(offset, e.to_string())),
+            },
+        }
+        offset = end;
+    }
+    if !finished {
+        contents.truncation = Some(Truncation {
+            complete_bytes: offset as u64,
+            trailing_bytes: (data.len() - offset) as u64,
+        });
+    }
+    contents.data = data;
+    Ok(contents)
+}
+
+/// The record at `offset`: its opcode and body byte range, or `None` if
+/// the file ends inside it.
+fn frame(data: &[u8], offset: usize) -> Option<(u8, (usize, usize))> {
+    let opcode = *data.get(offset)?;
+    let length = u64::from_le_bytes(data.get(offset + 1..offset + 9)?.try_into().ok()?);
+    let start = offset + 9;
+    let end = start.checked_add(usize::try_from(length).ok()?)?;
+    (end <= data.len()).then_some((opcode, (start, end)))
+}
+
+impl LogContents {
+    pub fn is_complete(&self) -> bool {
+        self.truncation.is_none()
+    }
+
+    /// A metadata value, if the log has it.
+    pub fn meta(&self, record: &str, key: &str) -> Option<&str> {
+        self.metadata.get(record)?.get(key).map(String::as_str)
+    }
+
+    pub fn attachment(&self, name: &str) -> Option<&Attachment> {
+        self.attachments.iter().find(|a| a.name == name)
+    }
+
+    /// Calls `visit` with every message on our topics, in file order.
+    /// Messages on channels of other topics are skipped. `visit` may stop
+    /// the walk by returning an error.
+    pub fn for_each_message<E: From<LogReadError>>(
+        &self,
+        mut visit: impl FnMut(RawMessage<'_>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let corrupt = |offset: usize, problem: String| LogReadError::Corrupt {
+            path: self.path.clone(),
+            offset: offset as u64,
+            problem,
+        };
+        // Channel id → topic index; channels are declared inside chunks.
+        let mut channels: BTreeMap<u16, Option<usize>> = BTreeMap::new();
+        let mut buffer: Vec<u8> = Vec::new();
+        for &(start, end) in &self.chunks {
+            let Some((_, (body_start, _))) = frame(&self.data, start) else {
+                continue;
+            };
+            let (header, compressed) =
+                match mcap::read::parse_record(OP_CHUNK, &self.data[body_start..end]) {
+                    Ok(Record::Chunk { header, data }) => (header, data),
+                    Ok(_) => unreachable!("the opcode was a chunk's"),
+                    Err(e) => return Err(corrupt(start, e.to_string()).into()),
+                };
+            let records: &[u8] = match header.compression.as_str() {
+                "" => &compressed,
+                "zstd" => {
+                    buffer.clear();
+                    let size = usize::try_from(header.uncompressed_size)
+                        .map_err(|_| corrupt(start, "chunk too large".into()))?;
+                    buffer.reserve(size);
+                    zstd::stream::copy_decode(&compressed[..], &mut buffer)
+                        .map_err(|e| corrupt(start, format!("zstd: {e}")))?;
+                    &buffer
+                }
+                other => {
+                    return Err(corrupt(start, format!("unsupported compression {other:?}")).into());
+                }
+            };
+            let mut at = 0;
+            while at < records.len() {
+                let Some((opcode, (body_start, body_end))) = frame(records, at) else {
+                    return Err(corrupt(start, "a record runs past its chunk".into()).into());
+                };
+                let body = &records[body_start..body_end];
+                match opcode {
+                    OP_MESSAGE => {
+                        if body.len() < 22 {
+                            return Err(corrupt(start, "short message record".into()).into());
+                        }
+                        let channel = u16::from_le_bytes([body[0], body[1]]);
+                        let log_time = u64::from_le_bytes(body[6..14].try_into().expect("8 bytes"));
+                        if let Some(Some(topic)) = channels.get(&channel) {
+                            visit(RawMessage {
+                                topic: *topic,
+                                log_time,
+                                data: &body[22..],
+                                chunk_offset: start as u64,
+                            })?;
+                        }
+                    }
+                    OP_CHANNEL => match mcap::read::parse_record(opcode, body) {
+                        Ok(Record::Channel(c)) => {
+                            let topic = topics::ALL.iter().position(|(t, _)| *t == c.topic);
+                            channels.insert(c.id, topic);
+                        }
+                        Ok(_) => {}
+                        Err(e) => return Err(corrupt(start, e.to_string()).into()),
+                    },
+                    _ => {}
+                }
+                at = body_end;
+            }
+        }
+        Ok(())
+    }
+
+    /// Decodes every message of one topic.
+    pub fn decode_all<M: prost::Message + Default>(
+        &self,
+        topic: (&str, &str),
+    ) -> Result<Vec<M>, LogReadError> {
+        let wanted = topics::ALL
+            .iter()
+            .position(|t| *t == topic)
+            .expect("a topic of ours");
+        let mut out = Vec::new();
+        self.for_each_message(|m| {
+            if m.topic == wanted {
+                out.push(self.decode::<M>(&m, out.len() as u64)?);
+            }
+            Ok::<(), LogReadError>(())
+        })?;
+        Ok(out)
+    }
+
+    /// Decodes one message, naming it on failure.
+    pub fn decode<M: prost::Message + Default>(
+        &self,
+        message: &RawMessage<'_>,
+        index: u64,
+    ) -> Result<M, LogReadError> {
+        M::decode(message.data).map_err(|e| LogReadError::Decode {
+            path: self.path.clone(),
+            topic: topics::ALL[message.topic].0.to_string(),
+            index,
+            offset: message.chunk_offset,
+            problem: e.to_string(),
+        })
+    }
+}

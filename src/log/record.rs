@@ -1,0 +1,137 @@
+//! What the loop hands the log writer: plain `Copy` values, so a record
+//! crosses the lock-free queue without allocating, and the writer thread
+//! does all the encoding, formatting and statistics.
+
+use firmware_proto::BalanceSample;
+
+use crate::compensation::PlatformKinematics;
+use crate::control::{FlightStatus, Phase, PlatformCommand, TrialEnd};
+use crate::model::{BodyState, LongitudinalForces};
+use crate::sim::Fault;
+
+/// The virtual free-flight state after a sample of a running trial.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StateRecord {
+    pub trial: u32,
+    /// Model time at the end of the step, s.
+    pub time: f64,
+    pub state: BodyState,
+    pub alpha: f64,
+    pub speed: f64,
+    /// Earth-frame x (forward) and z (down) since the trial began, m.
+    pub position: [f64; 2],
+    pub inside_envelope: bool,
+    pub extrapolating: bool,
+}
+
+/// The simulated rig's ground truth for a sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TruthRecord {
+    pub wingbeat_phase: f64,
+    pub forces: LongitudinalForces,
+    pub alpha: f64,
+    pub speed: f64,
+}
+
+/// Everything the loop knew and did at one balance sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SampleRecord {
+    /// Index of the sample in the run (0, 1, 2, … with nothing skipped).
+    pub sample: u64,
+    /// The sample as received; `sequence` widened over wraps.
+    pub raw: BalanceSample,
+    pub sequence: u64,
+    pub host_receive_ns: u64,
+    /// The platform's motion the loop compensated with, and the flow the
+    /// insect got: loop inputs, which replay feeds back as logged.
+    pub feedback: PlatformKinematics,
+    pub achieved: (f64, f64),
+    pub forces: LongitudinalForces,
+    pub flight: FlightStatus,
+    pub state: Option<StateRecord>,
+    pub command: PlatformCommand,
+    /// Achieved flow minus the flow the equations asked for: angle, speed.
+    pub cueing_error: Option<(f64, f64)>,
+    pub truth: Option<TruthRecord>,
+    pub compute_ns: u32,
+    /// From the sample's arrival to its command leaving; 0 where the rig
+    /// runs on the sample clock in process.
+    pub arrival_to_command_ns: u64,
+}
+
+/// What an event says, in a form that needs no allocation to build.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum EventDetail {
+    None,
+    Text(&'static str),
+    TrialEnd(TrialEnd),
+    Phase(Phase),
+    /// A protocol segment starts or ends: its index, flow angle (rad) and
+    /// speed (m/s).
+    Segment {
+        index: u32,
+        started: bool,
+        alpha: f64,
+        speed: f64,
+    },
+    /// The simulated rig's injected fault (ground truth) and its end sample.
+    Injected {
+        fault: Fault,
+        end_sample: u64,
+    },
+    Flight {
+        flying: bool,
+    },
+    /// Records the queue refused so far.
+    Dropped(u64),
+}
+
+/// Why an event was logged; the kinds mirror `tether.v1.Event.Kind`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EventKind {
+    TrialStart,
+    TrialEnd,
+    Phase,
+    Segment,
+    /// A fault and its reaction. Faults the loop finds in a sample are its
+    /// own; those from outside the samples (a stalled stream, the
+    /// platform) are `external`, and replay re-applies them.
+    Fault {
+        external: bool,
+    },
+    /// An operator's command (Ctrl-C, `tether ctl`); replay re-applies it.
+    Operator,
+    InjectedFault,
+    LogOverflow,
+    Flight,
+    Note,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EventRecord {
+    /// For loop events, the sample that caused it. For events from outside
+    /// (`applies_before_sample`), the first sample processed after it.
+    pub sample: u64,
+    pub kind: EventKind,
+    pub detail: EventDetail,
+}
+
+impl EventRecord {
+    /// Events that came from outside the samples: replay re-applies them
+    /// before the sample they are stamped with.
+    pub fn applies_before_sample(&self) -> bool {
+        matches!(
+            self.kind,
+            EventKind::Operator | EventKind::Fault { external: true }
+        )
+    }
+}
+
+/// Samples dominate the queue, so its slots are sample-sized; boxing the
+/// large variant would allocate in the loop.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum LogRecord {
+    Sample(SampleRecord),
+    Event(EventRecord),
+}

@@ -1,0 +1,806 @@
+//! The log writer: a thread of its own that drains the loop's queue into
+//! a chunked, zstd-compressed MCAP file.
+//!
+//! It finishes a chunk at least every `flush_interval` (a chunk is the
+//! unit a reader can recover from a file cut short), counts every record
+//! the queue refused and logs that as an event, and on a failed write
+//! raises a flag the loop reads, so the experiment stops instead of
+//! running on unrecorded.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use super::record::{EventDetail, EventKind, EventRecord, LogRecord, SampleRecord};
+use super::schema as pb;
+use super::{FILE_DESCRIPTOR_SET, topics};
+use crate::control::TrialEnd;
+
+/// What a full queue does to the experiment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OverflowPolicy {
+    /// Stop the experiment: a gap in the data ruins it (the default).
+    Stop,
+    /// Count it, log it, and carry on.
+    Continue,
+}
+
+#[derive(Clone, Debug)]
+pub struct LogOptions {
+    /// Records the queue holds: 65 536 is 6.5 s of samples at 10 kHz.
+    pub queue_capacity: usize,
+    pub flush_interval: Duration,
+    pub overflow: OverflowPolicy,
+    /// zstd level (0: the library's default).
+    pub compression_level: u32,
+    /// Sleeps this long per record: a deliberately slow writer, for tests
+    /// of the overflow path.
+    pub throttle: Option<Duration>,
+}
+
+impl Default for LogOptions {
+    fn default() -> Self {
+        Self {
+            queue_capacity: 1 << 16,
+            flush_interval: Duration::from_millis(500),
+            overflow: OverflowPolicy::Stop,
+            compression_level: 0,
+            throttle: None,
+        }
+    }
+}
+
+/// What a log says about its run before the first sample.
+#[derive(Clone, Debug, Default)]
+pub struct LogHeader {
+    pub sample_rate_hz: u32,
+    /// Wall-clock time of sample 0, ns since the Unix epoch.
+    pub start_unix_ns: u64,
+    /// Metadata records: name and key-value pairs.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Attachments: name, media type, content.
+    pub attachments: Vec<(String, String, Vec<u8>)>,
+}
+
+/// Why the experiment must stop for its log.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogTrouble {
+    /// The queue was full (and the policy is to stop).
+    Overflow,
+    /// The writer could not write (a full disk, a failed device).
+    WriteFailed,
+}
+
+impl LogTrouble {
+    pub fn trial_end(self) -> TrialEnd {
+        TrialEnd::LogLost
+    }
+}
+
+#[derive(Default)]
+struct Shared {
+    dropped: AtomicU64,
+    failed: AtomicBool,
+    /// Metadata known only once the loop runs (its scheduling policy).
+    late_metadata: std::sync::Mutex<Vec<(String, BTreeMap<String, String>)>>,
+}
+
+/// The loop's end of the queue. Pushing never blocks or allocates.
+pub struct LogSink {
+    producer: rtrb::Producer<LogRecord>,
+    shared: Arc<Shared>,
+    policy: OverflowPolicy,
+    /// Wait for room instead of refusing: for producers on a simulated
+    /// clock (the in-process rig, replay), which have no deadline to miss.
+    wait_when_full: bool,
+}
+
+impl LogSink {
+    /// Queues a record. A refused record is counted (the writer logs the
+    /// count); the error says the experiment must stop.
+    #[inline]
+    pub fn push(&mut self, record: LogRecord) -> Result<(), LogTrouble> {
+        if self.shared.failed.load(Ordering::Relaxed) {
+            return Err(LogTrouble::WriteFailed);
+        }
+        let mut record = record;
+        while self.wait_when_full {
+            match self.producer.push(record) {
+                Ok(()) => return Ok(()),
+                Err(rtrb::PushError::Full(back)) => {
+                    if self.shared.failed.load(Ordering::Relaxed) {
+                        return Err(LogTrouble::WriteFailed);
+                    }
+                    record = back;
+                    std::thread::sleep(Duration::from_micros(100));
+                }
+            }
+        }
+        match self.producer.push(record) {
+            Ok(()) => Ok(()),
+            Err(_) => {
+                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+                match self.policy {
+                    OverflowPolicy::Stop => Err(LogTrouble::Overflow),
+                    OverflowPolicy::Continue => Ok(()),
+                }
+            }
+        }
+    }
+
+    /// Makes [`push`](Self::push) wait for room: only for producers that
+    /// run on a simulated clock, never for the real-time loop.
+    pub fn wait_when_full(&mut self, wait: bool) {
+        self.wait_when_full = wait;
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.shared.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Adds a metadata record. It takes a lock: call it before the loop
+    /// starts, never inside it.
+    pub fn add_metadata(&self, name: &str, pairs: BTreeMap<String, String>) {
+        if let Ok(mut late) = self.shared.late_metadata.lock() {
+            late.push((name.to_string(), pairs));
+        }
+    }
+}
+
+/// What the writer did, and the run-wide figures it gathered on the way.
+#[derive(Clone, Debug, Default)]
+pub struct WriterReport {
+    pub path: PathBuf,
+    pub messages: u64,
+    pub bytes: u64,
+    pub samples: u64,
+    /// Records the queue refused.
+    pub dropped: u64,
+    /// Samples missing from the sequence (lost or rejected on the wire).
+    pub wire_lost: u64,
+    /// Gaps of over 2 ms between consecutive arrivals, and the longest.
+    pub stalls: u64,
+    pub longest_stall_ns: u64,
+    pub error: Option<String>,
+    pub compute_ns: Vec<u32>,
+    pub arrival_to_command_ns: Vec<u32>,
+    /// Cueing error, angle (rad) and speed (m/s): sum of squares, largest
+    /// magnitude, count.
+    pub cueing: [(f64, f64); 2],
+    pub cueing_samples: u64,
+    pub saturated_in_trials: u64,
+}
+
+impl WriterReport {
+    pub fn cueing_rms(&self, axis: usize) -> f64 {
+        (self.cueing[axis].0 / self.cueing_samples.max(1) as f64).sqrt()
+    }
+}
+
+pub struct LogWriter {
+    thread: JoinHandle<WriterReport>,
+}
+
+/// Bucket edges of the per-second histograms, ns: powers of two from
+/// 256 ns to 134 ms.
+pub const HISTOGRAM_EDGES_NS: [u64; 20] = {
+    let mut edges = [0u64; 20];
+    let mut i = 0;
+    while i < 20 {
+        edges[i] = 256 << i;
+        i += 1;
+    }
+    edges
+};
+
+/// A sample is late when its command left over this long after arrival.
+const LATE_NS: u64 = 1_000_000;
+/// An arrival gap over this long is a stall of the host.
+const STALL_NS: u64 = 2_000_000;
+
+#[derive(Clone)]
+struct Histogram {
+    counts: [u64; HISTOGRAM_EDGES_NS.len() + 1],
+    max: u64,
+}
+
+impl Histogram {
+    fn new() -> Self {
+        Self {
+            counts: [0; HISTOGRAM_EDGES_NS.len() + 1],
+            max: 0,
+        }
+    }
+    fn add(&mut self, ns: u64) {
+        let bucket = HISTOGRAM_EDGES_NS.partition_point(|&edge| edge <= ns);
+        self.counts[bucket] += 1;
+        self.max = self.max.max(ns);
+    }
+    fn to_message(&self) -> pb::Histogram {
+        pb::Histogram {
+            edges_ns: HISTOGRAM_EDGES_NS.to_vec(),
+            counts: self.counts.to_vec(),
+            max_ns: self.max,
+        }
+    }
+}
+
+/// One second of loop health, as it accumulates.
+struct StatsWindow {
+    first_sample: u64,
+    samples: u64,
+    compute: Histogram,
+    latency: Histogram,
+    late: u64,
+    stalls: u64,
+    longest_stall_ns: u64,
+}
+
+impl StatsWindow {
+    fn new(first_sample: u64) -> Self {
+        Self {
+            first_sample,
+            samples: 0,
+            compute: Histogram::new(),
+            latency: Histogram::new(),
+            late: 0,
+            stalls: 0,
+            longest_stall_ns: 0,
+        }
+    }
+}
+
+struct Channels {
+    ids: [u16; topics::ALL.len()],
+}
+
+impl Channels {
+    fn id(&self, topic: (&str, &str)) -> u16 {
+        let index = topics::ALL
+            .iter()
+            .position(|t| *t == topic)
+            .expect("every topic is in topics::ALL");
+        self.ids[index]
+    }
+}
+
+struct Encoder {
+    mcap: mcap::Writer<BufWriter<File>>,
+    channels: Channels,
+    sequence: u32,
+    buffer: Vec<u8>,
+    start_unix_ns: u64,
+    period_ns: f64,
+    messages: u64,
+}
+
+impl Encoder {
+    fn log_time(&self, sample: u64) -> u64 {
+        self.start_unix_ns + (sample as f64 * self.period_ns).round() as u64
+    }
+
+    fn write<M: prost::Message>(
+        &mut self,
+        topic: (&str, &str),
+        sample: u64,
+        message: &M,
+    ) -> mcap::McapResult<()> {
+        self.buffer.clear();
+        message
+            .encode(&mut self.buffer)
+            .expect("a Vec grows to fit any message");
+        let time = self.log_time(sample);
+        self.sequence = self.sequence.wrapping_add(1);
+        self.messages += 1;
+        self.mcap.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: self.channels.id(topic),
+                sequence: self.sequence,
+                log_time: time,
+                publish_time: time,
+            },
+            &self.buffer,
+        )
+    }
+
+    fn sample(&mut self, r: &SampleRecord) -> mcap::McapResult<()> {
+        let k = r.sample;
+        self.write(
+            topics::RAW,
+            k,
+            &pb::RawSample {
+                sample: k,
+                sequence: r.sequence,
+                device_time_us: r.raw.device_time_us,
+                host_receive_ns: r.host_receive_ns,
+                counts: r.raw.counts.to_vec(),
+                status: u32::from(r.raw.status.0),
+            },
+        )?;
+        self.write(
+            topics::FEEDBACK,
+            k,
+            &pb::PlatformFeedback {
+                sample: k,
+                pitch_rad: r.feedback.pitch,
+                pitch_rate_rad_per_s: r.feedback.pitch_rate,
+                pitch_acceleration_rad_per_s2: r.feedback.pitch_acceleration,
+                acceleration_x_m_per_s2: r.feedback.linear_acceleration.x,
+                acceleration_y_m_per_s2: r.feedback.linear_acceleration.y,
+                acceleration_z_m_per_s2: r.feedback.linear_acceleration.z,
+                achieved_alpha_rad: r.achieved.0,
+                achieved_speed_m_per_s: r.achieved.1,
+            },
+        )?;
+        self.write(
+            topics::WRENCH,
+            k,
+            &pb::Wrench {
+                sample: k,
+                x_n: r.forces.x,
+                z_n: r.forces.z,
+                m_n_m: r.forces.m,
+            },
+        )?;
+        self.write(
+            topics::FLIGHT,
+            k,
+            &pb::Flight {
+                sample: k,
+                wingbeat_hz: r.flight.frequency_hz,
+                amplitude_n: r.flight.amplitude,
+                flying: r.flight.flying,
+            },
+        )?;
+        if let Some(s) = &r.state {
+            self.write(
+                topics::STATE,
+                k,
+                &pb::State {
+                    sample: k,
+                    time_s: s.time,
+                    trial: s.trial,
+                    u_m_per_s: s.state[0],
+                    w_m_per_s: s.state[1],
+                    q_rad_per_s: s.state[2],
+                    theta_rad: s.state[3],
+                    alpha_rad: s.alpha,
+                    speed_m_per_s: s.speed,
+                    x_m: s.position[0],
+                    z_m: s.position[1],
+                    inside_envelope: s.inside_envelope,
+                    extrapolating: s.extrapolating,
+                },
+            )?;
+        }
+        self.write(
+            topics::COMMAND,
+            k,
+            &pb::PlatformCommand {
+                sample: k,
+                pitch_rad: r.command.pose.pitch,
+                surge_m: r.command.pose.surge,
+                heave_m: r.command.pose.heave,
+                tunnel_m_per_s: r.command.tunnel_speed,
+                horizon_theta_rad: r.command.horizon_theta,
+            },
+        )?;
+        if let Some((alpha, speed)) = r.cueing_error {
+            self.write(
+                topics::CUEING,
+                k,
+                &pb::CueingError {
+                    sample: k,
+                    alpha_rad: alpha,
+                    speed_m_per_s: speed,
+                },
+            )?;
+        }
+        if let Some(t) = &r.truth {
+            self.write(
+                topics::TRUTH,
+                k,
+                &pb::Truth {
+                    sample: k,
+                    wingbeat_phase_rad: t.wingbeat_phase,
+                    x_n: t.forces.x,
+                    z_n: t.forces.z,
+                    m_n_m: t.forces.m,
+                    alpha_rad: t.alpha,
+                    speed_m_per_s: t.speed,
+                },
+            )?;
+        }
+        Ok(())
+    }
+
+    fn event(&mut self, e: &EventRecord) -> mcap::McapResult<()> {
+        let (kind, code) = event_kind_and_code(e);
+        self.write(
+            topics::EVENTS,
+            e.sample,
+            &pb::Event {
+                sample: e.sample,
+                kind: kind as i32,
+                code,
+                text: describe(e),
+                external: e.applies_before_sample(),
+            },
+        )
+    }
+
+    fn stats(&mut self, w: &StatsWindow, wire_lost: u64, dropped: u64) -> mcap::McapResult<()> {
+        self.write(
+            topics::STATS,
+            w.first_sample,
+            &pb::LoopStats {
+                first_sample: w.first_sample,
+                samples: w.samples,
+                compute: Some(w.compute.to_message()),
+                arrival_to_command: Some(w.latency.to_message()),
+                late: w.late,
+                stalls: w.stalls,
+                longest_stall_ns: w.longest_stall_ns,
+                wire_lost,
+                log_dropped: dropped,
+            },
+        )
+    }
+}
+
+/// The reason codes of `TrialEnd`, as events carry them.
+pub fn trial_end_code(end: TrialEnd) -> i64 {
+    match end {
+        TrialEnd::LeftEnvelope => 1,
+        TrialEnd::TimeLimit => 2,
+        TrialEnd::NonFiniteMeasurement => 3,
+        TrialEnd::StoppedFlying => 4,
+        TrialEnd::SensorFault => 5,
+        TrialEnd::StreamStall => 6,
+        TrialEnd::PlatformFault => 7,
+        TrialEnd::LogLost => 8,
+        TrialEnd::Operator => 9,
+    }
+}
+
+/// The inverse of [`trial_end_code`].
+pub fn trial_end_from_code(code: i64) -> Option<TrialEnd> {
+    [
+        TrialEnd::LeftEnvelope,
+        TrialEnd::TimeLimit,
+        TrialEnd::NonFiniteMeasurement,
+        TrialEnd::StoppedFlying,
+        TrialEnd::SensorFault,
+        TrialEnd::StreamStall,
+        TrialEnd::PlatformFault,
+        TrialEnd::LogLost,
+        TrialEnd::Operator,
+    ]
+    .into_iter()
+    .find(|&end| trial_end_code(end) == code)
+}
+
+fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
+    use pb::event::Kind;
+    let kind = match e.kind {
+        EventKind::TrialStart => Kind::TrialStart,
+        EventKind::TrialEnd => Kind::TrialEnd,
+        EventKind::Phase => Kind::Phase,
+        EventKind::Segment => Kind::Segment,
+        EventKind::Fault { .. } => Kind::Fault,
+        EventKind::Operator => Kind::Operator,
+        EventKind::InjectedFault => Kind::InjectedFault,
+        EventKind::LogOverflow => Kind::LogOverflow,
+        EventKind::Flight => Kind::Flight,
+        EventKind::Note => Kind::Note,
+    };
+    let code = match e.detail {
+        EventDetail::TrialEnd(end) => trial_end_code(end),
+        EventDetail::Segment { index, .. } => i64::from(index),
+        EventDetail::Dropped(n) => n as i64,
+        EventDetail::Flight { flying } => i64::from(flying),
+        EventDetail::Injected { end_sample, .. } => end_sample as i64,
+        EventDetail::Phase(_) | EventDetail::Text(_) | EventDetail::None => 0,
+    };
+    (kind, code)
+}
+
+fn describe(e: &EventRecord) -> String {
+    match e.detail {
+        EventDetail::None => String::new(),
+        EventDetail::Text(text) => text.to_string(),
+        EventDetail::TrialEnd(end) => format!("{end:?}"),
+        EventDetail::Phase(phase) => format!("{phase:?}"),
+        EventDetail::Segment {
+            index,
+            started,
+            alpha,
+            speed,
+        } => format!(
+            "segment {index} {}: alpha {:.3} deg, U {speed:.3} m/s",
+            if started { "start" } else { "end" },
+            alpha.to_degrees()
+        ),
+        EventDetail::Injected { fault, end_sample } => {
+            format!("{fault:?} until sample {end_sample}")
+        }
+        EventDetail::Flight { flying } => {
+            if flying { "flying" } else { "stopped flying" }.to_string()
+        }
+        EventDetail::Dropped(n) => format!("{n} log records refused by a full queue so far"),
+    }
+}
+
+fn create_mcap(
+    path: &Path,
+    header: &LogHeader,
+    options: &LogOptions,
+) -> Result<(mcap::Writer<BufWriter<File>>, Channels), String> {
+    let file = File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?;
+    let fail = |e: mcap::McapError| format!("cannot write {}: {e}", path.display());
+    let mut mcap = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_level(options.compression_level)
+        // One core is the loop's: compression stays on this thread.
+        .compression_threads(0)
+        .chunk_size(Some(4 << 20))
+        .profile("")
+        .library(format!("tether {}", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::with_capacity(1 << 20, file))
+        .map_err(fail)?;
+    let mut ids = [0u16; topics::ALL.len()];
+    for (slot, (topic, schema)) in ids.iter_mut().zip(topics::ALL) {
+        let schema_id = mcap
+            .add_schema(schema, "protobuf", FILE_DESCRIPTOR_SET)
+            .map_err(fail)?;
+        *slot = mcap
+            .add_channel(schema_id, topic, "protobuf", &BTreeMap::new())
+            .map_err(fail)?;
+    }
+    for (name, pairs) in &header.metadata {
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: name.clone(),
+            metadata: pairs.clone(),
+        })
+        .map_err(fail)?;
+    }
+    for (name, media_type, data) in &header.attachments {
+        mcap.attach(&mcap::Attachment {
+            log_time: header.start_unix_ns,
+            create_time: header.start_unix_ns,
+            name: name.clone(),
+            media_type: media_type.clone(),
+            data: std::borrow::Cow::Borrowed(data),
+        })
+        .map_err(fail)?;
+    }
+    mcap.flush().map_err(fail)?;
+    Ok((mcap, Channels { ids }))
+}
+
+impl LogWriter {
+    /// Creates the file, writes the header and starts the writer thread.
+    pub fn start(
+        path: &Path,
+        header: LogHeader,
+        options: LogOptions,
+    ) -> Result<(Self, LogSink), String> {
+        let (mcap, channels) = create_mcap(path, &header, &options)?;
+        let (producer, consumer) = rtrb::RingBuffer::new(options.queue_capacity.max(2));
+        let shared = Arc::new(Shared::default());
+        let encoder = Encoder {
+            mcap,
+            channels,
+            sequence: 0,
+            buffer: Vec::with_capacity(256),
+            start_unix_ns: header.start_unix_ns,
+            period_ns: 1e9 / f64::from(header.sample_rate_hz.max(1)),
+            messages: 0,
+        };
+        let policy = options.overflow;
+        let thread_shared = Arc::clone(&shared);
+        let path = path.to_owned();
+        let rate = u64::from(header.sample_rate_hz.max(1));
+        let thread = std::thread::Builder::new()
+            .name("tether-log".into())
+            .spawn(move || drain(encoder, consumer, &thread_shared, &options, rate, path))
+            .map_err(|e| format!("cannot start the log writer thread: {e}"))?;
+        Ok((
+            Self { thread },
+            LogSink {
+                producer,
+                shared,
+                policy,
+                wait_when_full: false,
+            },
+        ))
+    }
+
+    /// Closes the queue, lets the writer drain it and finish the file.
+    pub fn finish(self, sink: LogSink) -> WriterReport {
+        drop(sink);
+        self.thread.join().unwrap_or_else(|_| WriterReport {
+            error: Some("the log writer thread panicked".into()),
+            ..WriterReport::default()
+        })
+    }
+}
+
+/// The writer thread: drain, encode, flush on time; on a failed write,
+/// raise the flag and keep draining so the loop never blocks.
+fn drain(
+    mut encoder: Encoder,
+    mut consumer: rtrb::Consumer<LogRecord>,
+    shared: &Shared,
+    options: &LogOptions,
+    rate: u64,
+    path: PathBuf,
+) -> WriterReport {
+    let mut report = WriterReport {
+        path,
+        ..WriterReport::default()
+    };
+    let mut window = StatsWindow::new(0);
+    let mut last_flush = Instant::now();
+    let mut dropped_logged = 0u64;
+    let mut next_sample = 0u64;
+    let mut last_sequence: Option<u64> = None;
+    let mut last_arrival: Option<u64> = None;
+    let mut failure: Option<String> = None;
+    let shown = report.path.display().to_string();
+    let fail = |error: mcap::McapError, failure: &mut Option<String>| {
+        if failure.is_none() {
+            *failure = Some(format!("cannot write {shown}: {error}"));
+            shared.failed.store(true, Ordering::Relaxed);
+        }
+    };
+    loop {
+        let record = match consumer.pop() {
+            Ok(record) => record,
+            Err(_) => {
+                if consumer.is_abandoned() && consumer.is_empty() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_micros(500));
+                if failure.is_none() && last_flush.elapsed() >= options.flush_interval {
+                    if let Err(e) = encoder.mcap.flush() {
+                        fail(e, &mut failure);
+                    }
+                    last_flush = Instant::now();
+                }
+                continue;
+            }
+        };
+        if let Some(late) = shared
+            .late_metadata
+            .lock()
+            .ok()
+            .map(|mut m| std::mem::take(&mut *m))
+        {
+            for (name, metadata) in late {
+                if failure.is_none()
+                    && let Err(e) = encoder
+                        .mcap
+                        .write_metadata(&mcap::records::Metadata { name, metadata })
+                {
+                    fail(e, &mut failure);
+                }
+            }
+        }
+        if let Some(pause) = options.throttle {
+            std::thread::sleep(pause);
+        }
+        // Refused records are never silent: the count goes into the log
+        // as soon as the writer sees it grow.
+        let dropped = shared.dropped.load(Ordering::Relaxed);
+        if dropped > dropped_logged && failure.is_none() {
+            let event = EventRecord {
+                sample: next_sample,
+                kind: EventKind::LogOverflow,
+                detail: EventDetail::Dropped(dropped),
+            };
+            if let Err(e) = encoder.event(&event) {
+                fail(e, &mut failure);
+            }
+            dropped_logged = dropped;
+        }
+        if failure.is_some() {
+            continue;
+        }
+        let written = match &record {
+            LogRecord::Sample(r) => {
+                next_sample = r.sample + 1;
+                report.samples += 1;
+                if let Some(previous) = last_sequence {
+                    report.wire_lost += r.sequence.saturating_sub(previous + 1);
+                }
+                last_sequence = Some(r.sequence);
+                if r.host_receive_ns > 0 {
+                    if let Some(previous) = last_arrival {
+                        let gap = r.host_receive_ns.saturating_sub(previous);
+                        if gap > STALL_NS {
+                            window.stalls += 1;
+                            window.longest_stall_ns = window.longest_stall_ns.max(gap);
+                            report.stalls += 1;
+                            report.longest_stall_ns = report.longest_stall_ns.max(gap);
+                        }
+                    }
+                    last_arrival = Some(r.host_receive_ns);
+                }
+                gather(&mut report, &mut window, r);
+                let mut result = encoder.sample(r);
+                if result.is_ok() && window.samples >= rate {
+                    result = encoder.stats(&window, report.wire_lost, dropped);
+                    window = StatsWindow::new(r.sample + 1);
+                }
+                result
+            }
+            LogRecord::Event(e) => encoder.event(e),
+        };
+        if let Err(e) = written {
+            fail(e, &mut failure);
+            continue;
+        }
+        if last_flush.elapsed() >= options.flush_interval {
+            if let Err(e) = encoder.mcap.flush() {
+                fail(e, &mut failure);
+            }
+            last_flush = Instant::now();
+        }
+    }
+    report.dropped = shared.dropped.load(Ordering::Relaxed);
+    if failure.is_none() {
+        let mut finish = || -> mcap::McapResult<()> {
+            if report.dropped > dropped_logged {
+                encoder.event(&EventRecord {
+                    sample: next_sample,
+                    kind: EventKind::LogOverflow,
+                    detail: EventDetail::Dropped(report.dropped),
+                })?;
+            }
+            if window.samples > 0 {
+                encoder.stats(&window, report.wire_lost, report.dropped)?;
+            }
+            encoder.mcap.finish()?;
+            Ok(())
+        };
+        if let Err(e) = finish() {
+            fail(e, &mut failure);
+        }
+    }
+    report.messages = encoder.messages;
+    report.bytes = std::fs::metadata(&report.path).map_or(0, |m| m.len());
+    report.error = failure;
+    report
+}
+
+/// The run-wide and per-second figures a sample adds to.
+fn gather(report: &mut WriterReport, window: &mut StatsWindow, r: &SampleRecord) {
+    window.samples += 1;
+    window.compute.add(u64::from(r.compute_ns));
+    report.compute_ns.push(r.compute_ns);
+    if r.arrival_to_command_ns > 0 {
+        window.latency.add(r.arrival_to_command_ns);
+        if r.arrival_to_command_ns > LATE_NS {
+            window.late += 1;
+        }
+        report
+            .arrival_to_command_ns
+            .push(r.arrival_to_command_ns.min(u64::from(u32::MAX)) as u32);
+    }
+    if let Some((alpha, speed)) = r.cueing_error {
+        report.cueing_samples += 1;
+        for (axis, error) in [alpha, speed].into_iter().enumerate() {
+            report.cueing[axis].0 += error * error;
+            report.cueing[axis].1 = report.cueing[axis].1.max(error.abs());
+        }
+    }
+    if r.state.is_some() && r.raw.status.any_saturated() {
+        report.saturated_in_trials += 1;
+    }
+}
