@@ -2,8 +2,8 @@
 //! optional CPU pinning. Each is tried, and refusal is reported, never
 //! fatal: the loop runs either way and the log says how it ran.
 //!
-//! The one `unsafe` block of the crate is here, for `sched_setscheduler`,
-//! which neither std nor nix wraps.
+//! The crate's `unsafe` blocks are here: `sched_setscheduler`, which
+//! neither std nor nix wraps, and restoring SIGPIPE's default action.
 
 use nix::sched::{CpuSet, sched_setaffinity};
 use nix::sys::mman::{MlockAllFlags, mlockall};
@@ -72,6 +72,16 @@ pub fn enter_realtime(priority: i32, cpu: Option<usize>) -> RealtimeReport {
         memory_locked,
         pinned,
     }
+}
+
+/// Restores SIGPIPE's default action, which Rust's runtime sets to ignore:
+/// `tether inspect LOG | head` then ends quietly, as Unix tools do, instead
+/// of failing on the closed pipe.
+pub fn restore_default_sigpipe() {
+    use nix::sys::signal::{SigHandler, Signal, signal};
+    // SAFETY: SIG_DFL installs no Rust code as a handler, so nothing can
+    // run in signal context; it is called once, before any thread starts.
+    let _ = unsafe { signal(Signal::SIGPIPE, SigHandler::SigDfl) };
 }
 
 #[cfg(test)]

@@ -44,5 +44,17 @@ fn sigint_ends_the_run_with_its_summary_and_log() {
     let raw: Vec<tether_rig::log::schema::RawSample> =
         log.decode_all(tether_rig::log::topics::RAW).unwrap();
     assert!(raw.len() > 100, "the log was not flushed");
+    // Replay re-applies the operator's stop at the sample it struck.
+    let replay = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .arg("replay")
+        .arg(dir.join("run.mcap"))
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&replay.stdout);
+    assert!(replay.status.success(), "{report}");
+    assert!(
+        report.contains("1 external events re-applied; 0 mismatches"),
+        "{report}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -98,6 +98,9 @@ pub struct RunArgs {
     /// Rest at the trim pose between trials, s.
     #[arg(long, default_value_t = 0.5)]
     pub rest: f64,
+    /// End the run after this many seconds of samples.
+    #[arg(long)]
+    pub duration: Option<f64>,
     #[arg(long, value_enum, default_value_t = HoldArg::Linear)]
     pub hold: HoldArg,
     /// Coupling of the flow angle: 0 holds it at trim, 1 is free flight.
@@ -297,6 +300,7 @@ pub struct SimArgs {
 }
 
 pub fn main() -> ExitCode {
+    crate::rt::restore_default_sigpipe();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(args) => commands::sim::run(args),

@@ -34,6 +34,10 @@ pub struct ExperimentPlan {
     pub coupling_speed: f64,
     /// Multiplies a protocol's recording times.
     pub protocol_time_scale: f64,
+    /// Ends the run after this much time on the sample clock, s, whatever
+    /// the experiment's own length.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -89,6 +93,11 @@ impl ExperimentPlan {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{name} must be positive and finite, got {v}"));
             }
+        }
+        if let Some(d) = self.duration_s
+            && !(d.is_finite() && d > 0.0)
+        {
+            return Err(format!("duration_s must be positive and finite, got {d}"));
         }
         for (name, v) in [
             ("coupling_alpha", self.coupling_alpha),
@@ -218,6 +227,10 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
                 budget,
             )
         }
+    };
+    let budget = match plan.duration_s {
+        Some(d) => budget.min(seconds_to_samples(d)),
+        None => budget,
     };
     Ok((
         experiment,

@@ -72,6 +72,7 @@ fn inputs_from_args(args: &RunArgs) -> Result<ExperimentInputs> {
         coupling_alpha: args.coupling_alpha,
         coupling_speed: args.coupling_speed,
         protocol_time_scale: args.time_scale,
+        duration_s: args.duration,
     };
     plan.validate().map_err(|e| anyhow!("bad arguments: {e}"))?;
     // The model as the config resolves it, so the log carries its text.

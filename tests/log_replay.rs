@@ -1,0 +1,177 @@
+//! The log's promise: `tether replay` re-runs a logged minute of
+//! closed-loop flight (noise, injected faults, a rest bout) and finds every
+//! state and command identical bit for bit, and a log with one count
+//! changed is caught at that sample.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use tether_rig::log::schema as pb;
+use tether_rig::log::{read_log, topics};
+
+fn tether(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn text(out: &std::process::Output) -> String {
+    format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// A minute on the simulated rig: sensor noise, turbulence, wing-beat
+/// wander, a rest bout at 20–22 s, a bias jump at 30 s, a pitch following
+/// error at 40 s and a saturated channel at 59 s (which ends the session).
+fn noisy_faulty_minute(dir: &Path) -> PathBuf {
+    let ideal = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap();
+    assert!(ideal.contains("rest_bouts_s = []"));
+    let config = ideal.replace("rest_bouts_s = []", "rest_bouts_s = [[20.0, 22.0]]")
+        + r#"
+[[sim.faults]]
+kind = "bias_jump"
+step = [1e-3, 0.0, -1e-3, 0.0, 2e-5, 0.0]
+at_s = 30.0
+
+[[sim.faults]]
+kind = "following_error"
+axis = "pitch"
+offset = 0.01
+duration_s = 0.5
+at_s = 40.0
+
+[[sim.faults]]
+kind = "saturate_channel"
+channel = 2
+duration_s = 0.1
+at_s = 59.0
+"#;
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join("faulty.toml");
+    std::fs::write(&path, config).unwrap();
+    let out = tether(&[
+        "run",
+        "--config",
+        path.to_str().unwrap(),
+        "--trials",
+        "100000",
+        "--duration",
+        "60",
+        "--out-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    dir.join("run.mcap")
+}
+
+/// A copy of `log` with one raw count of sample `sample` changed by one.
+fn with_one_count_changed(log: &Path, copy: &Path, sample: u64) {
+    let contents = read_log(log).unwrap();
+    let bytes = std::fs::read(log).unwrap();
+    let mut writer = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .create(std::io::BufWriter::new(
+            std::fs::File::create(copy).unwrap(),
+        ))
+        .unwrap();
+    for a in &contents.attachments {
+        writer
+            .attach(&mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name: a.name.clone(),
+                media_type: a.media_type.clone(),
+                data: std::borrow::Cow::Borrowed(&a.data),
+            })
+            .unwrap();
+    }
+    for (name, metadata) in &contents.metadata {
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: name.clone(),
+                metadata: metadata.clone(),
+            })
+            .unwrap();
+    }
+    let mut changed = 0;
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let mut message = message.unwrap();
+        if message.channel.topic == topics::RAW.0 {
+            let mut raw: pb::RawSample = prost::Message::decode(&message.data[..]).unwrap();
+            if raw.sample == sample {
+                raw.counts[2] += 1;
+                message.data = std::borrow::Cow::Owned(prost::Message::encode_to_vec(&raw));
+                changed += 1;
+            }
+        }
+        writer.write(&message).unwrap();
+    }
+    writer.finish().unwrap();
+    assert_eq!(changed, 1);
+}
+
+#[test]
+fn replay_reproduces_a_noisy_faulty_minute_bit_for_bit_and_catches_one_changed_count() {
+    let dir = std::env::temp_dir().join(format!("tether-replay-{}", std::process::id()));
+    let log = noisy_faulty_minute(&dir);
+
+    // What the log holds: nearly a minute, the rest bout, the faults.
+    let contents = read_log(&log).unwrap();
+    assert!(contents.is_complete());
+    let raw: Vec<pb::RawSample> = contents.decode_all(topics::RAW).unwrap();
+    let states: Vec<pb::State> = contents.decode_all(topics::STATE).unwrap();
+    let events: Vec<pb::Event> = contents.decode_all(topics::EVENTS).unwrap();
+    assert!(raw.len() > 590_000, "{} samples", raw.len());
+    let of_kind = |kind: pb::event::Kind| events.iter().filter(move |e| e.kind == kind as i32);
+    assert_eq!(of_kind(pb::event::Kind::InjectedFault).count(), 3);
+    let landings: Vec<u64> = of_kind(pb::event::Kind::Flight)
+        .filter(|e| e.code == 0)
+        .map(|e| e.sample)
+        .collect();
+    assert!(
+        landings.iter().any(|&k| (200_000..206_000).contains(&k)),
+        "the rest bout at 20 s is not in the log: {landings:?}"
+    );
+    assert!(
+        of_kind(pb::event::Kind::Fault).any(|e| e.text.contains("SensorFault")),
+        "the saturation ended the session"
+    );
+
+    let out = tether(&["replay", log.to_str().unwrap()]);
+    let report = text(&out);
+    assert!(out.status.success(), "{report}");
+    assert!(
+        report.contains(&format!(
+            "replay: {} samples, {} states",
+            raw.len(),
+            states.len()
+        )) && report.contains("0 mismatches"),
+        "{report}"
+    );
+
+    // One count changed, inside a trial after the bias jump: replay names
+    // that very sample.
+    let target = states
+        .iter()
+        .find(|s| s.sample > 300_500)
+        .expect("a trial after the bias jump")
+        .sample;
+    let copy = dir.join("changed.mcap");
+    with_one_count_changed(&log, &copy, target);
+    let out = tether(&["replay", copy.to_str().unwrap()]);
+    let report = text(&out);
+    assert!(!out.status.success(), "{report}");
+    assert!(
+        report.contains(&format!("MISMATCH at sample {target}:")),
+        "{report}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
