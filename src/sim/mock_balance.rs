@@ -268,17 +268,30 @@ pub fn serve_serial(
             // Wait for the setpoint computed from sample k - 1.
             let deadline = monotonic_ns() + 5_000_000_000;
             while inputs.last_setpoint.is_none_or(|s| u64::from(s) + 1 < k) {
-                let Ok(m) = platform_rx.recv_timeout(Duration::from_millis(100)) else {
-                    if monotonic_ns() > deadline {
+                let m = match platform_rx.recv_timeout(Duration::from_millis(100)) {
+                    Ok(m) => m,
+                    Err(mpsc::RecvTimeoutError::Disconnected) => {
+                        // The host closed the platform link: it has gone.
                         return Err(std::io::Error::new(
-                            std::io::ErrorKind::TimedOut,
+                            std::io::ErrorKind::BrokenPipe,
                             format!(
-                                "lockstep: no platform setpoint for sample {} within 5 s",
+                                "lockstep: the host closed the platform link after sample {}",
                                 k - 1
                             ),
                         ));
                     }
-                    continue;
+                    Err(mpsc::RecvTimeoutError::Timeout) => {
+                        if monotonic_ns() > deadline {
+                            return Err(std::io::Error::new(
+                                std::io::ErrorKind::TimedOut,
+                                format!(
+                                    "lockstep: no platform setpoint for sample {} within 5 s",
+                                    k - 1
+                                ),
+                            ));
+                        }
+                        continue;
+                    }
                 };
                 inputs.apply(&m, &mut report);
             }

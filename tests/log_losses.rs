@@ -1,0 +1,179 @@
+//! Losses are never silent: a `kill -9` costs at most the last flush
+//! interval and `tether inspect` says where the file ends; a writer that
+//! cannot keep up is counted, logged and (by default) stops the
+//! experiment. Both over the real-time serial path, where the loop cannot
+//! wait for the log.
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use tether_rig::log::schema as pb;
+use tether_rig::log::{read_log, topics};
+
+const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");
+
+fn run_over_the_mock(dir: &std::path::Path, extra: &[&str]) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_tether"));
+    command
+        .args([
+            "run",
+            "--transport",
+            "mock-serial",
+            "--config",
+            SIM_IDEAL,
+            "--trials",
+            "100000",
+            "--out-dir",
+        ])
+        .arg(dir)
+        .args(extra);
+    command
+}
+
+#[test]
+fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
+    let dir = std::env::temp_dir().join(format!("tether-kill9-{}", std::process::id()));
+    let mut child = run_over_the_mock(&dir, &["--duration", "120"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(20));
+    child.kill().unwrap(); // SIGKILL: no handler, no flush
+    let killed_ns = tether_rig::clock::monotonic_ns();
+    child.wait().unwrap();
+
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let truncation = log
+        .truncation
+        .clone()
+        .expect("a killed run leaves no footer");
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let last = raw.last().expect("samples were flushed before the kill");
+    // Both clocks are CLOCK_MONOTONIC: what the log lacks is the time from
+    // its last sample's arrival to the kill.
+    let lost_s = (killed_ns - last.host_receive_ns) as f64 / 1e9;
+    println!(
+        "kill -9 after 20 s: {} samples read, the last {lost_s:.3} s before the kill lost ({} trailing bytes)",
+        raw.len(),
+        truncation.trailing_bytes
+    );
+    assert!(raw.len() > 100_000, "{} samples", raw.len());
+    assert!(lost_s <= 1.0, "{lost_s} s lost");
+    assert!(raw.iter().enumerate().all(|(k, r)| r.sample == k as u64));
+
+    let inspect = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .arg("inspect")
+        .arg(dir.join("run.mcap"))
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&inspect.stdout);
+    assert!(inspect.status.success(), "{report}");
+    assert!(
+        report.contains(&format!(
+            "TRUNCATED: complete records end at byte {}",
+            truncation.complete_bytes
+        )) && report.contains(&format!("last sample read: {}", last.sample)),
+        "{report}"
+    );
+    // What survived still replays bit for bit.
+    let replay = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .arg("replay")
+        .arg(dir.join("run.mcap"))
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay.status.success() && report.contains("0 mismatches"),
+        "{report}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Refused records, from the log: the count the writer logged, and the
+/// samples missing from the sample sequence.
+fn losses(log: &std::path::Path) -> (i64, u64, Vec<pb::Event>) {
+    let log = read_log(log).unwrap();
+    assert!(log.is_complete());
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let refused = events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::LogOverflow as i32)
+        .map(|e| e.code)
+        .max()
+        .unwrap_or(0);
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let missing = raw.last().map_or(0, |r| r.sample + 1) - raw.len() as u64;
+    (refused, missing, events)
+}
+
+#[test]
+fn a_writer_that_cannot_keep_up_is_counted_logged_and_stops_the_experiment() {
+    let dir = std::env::temp_dir().join(format!("tether-overflow-{}", std::process::id()));
+    // 300 us a record: about 3300 records/s against 10 kHz of samples.
+    let slow = ["--log-throttle-us", "300", "--log-queue", "2048"];
+
+    let out = run_over_the_mock(
+        &dir,
+        &[&["--duration", "3", "--name", "stop"][..], &slow].concat(),
+    )
+    .output()
+    .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("LOG LOST after") && stdout.contains("STOPPED for its log"),
+        "{stdout}"
+    );
+    let (refused, missing, events) = losses(&dir.join("stop.mcap"));
+    assert!(refused > 0, "no overflow event: {events:?}");
+    // The queue filled within a second, and the run stopped there.
+    let stopped_at: u64 = stdout
+        .split("LOG LOST after ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert!(stopped_at < 10_000, "stopped after {stopped_at} samples");
+    println!(
+        "policy stop: {refused} records refused, stopped after {stopped_at} samples, {missing} samples missing"
+    );
+
+    // Policy "continue": the run goes on; every refusal is counted, and
+    // the samples missing from the log are among them.
+    let out = run_over_the_mock(
+        &dir,
+        &[
+            &[
+                "--duration",
+                "3",
+                "--name",
+                "go-on",
+                "--log-overflow",
+                "continue",
+            ][..],
+            &slow,
+        ]
+        .concat(),
+    )
+    .output()
+    .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(!stdout.contains("STOPPED for its log"), "{stdout}");
+    let (refused, missing, events) = losses(&dir.join("go-on.mcap"));
+    println!("policy continue: {refused} records refused, {missing} samples missing from the log");
+    assert!(
+        missing > 0 && missing <= refused as u64,
+        "{missing} vs {refused}"
+    );
+    assert!(
+        events
+            .iter()
+            .filter(|e| e.kind == pb::event::Kind::LogOverflow as i32)
+            .count()
+            > 1,
+        "the count is logged as it grows"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,70 @@
+"""Reads a tether run log with nothing of tether's: the PyPI packages
+`mcap` and `mcap-protobuf-support` decode every channel from the schemas
+the file carries. Checks the message counts against `tether inspect` and a
+few values against physics the log must obey.
+
+usage: read_log.py LOG INSPECT_OUTPUT
+"""
+
+import math
+import re
+import sys
+
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+
+def main(log_path, inspect_path):
+    expected = {}
+    for line in open(inspect_path, encoding="utf-8"):
+        m = re.match(r"channel (\S+)\s+(\S+)\s+(\d+) messages", line)
+        if m:
+            expected[m.group(1)] = (m.group(2), int(m.group(3)))
+    assert expected, "tether inspect listed no channels"
+
+    counts = {}
+    previous_time = {}
+    raw_samples = []
+    states = 0
+    events = []
+    with open(log_path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            topic = channel.topic
+            counts[topic] = counts.get(topic, 0) + 1
+            assert schema.name == expected[topic][0], (topic, schema.name)
+            # Log times never go backwards within a channel.
+            assert message.log_time >= previous_time.get(topic, 0), topic
+            previous_time[topic] = message.log_time
+            if topic == "/balance/raw":
+                assert len(decoded.counts) == 6
+                raw_samples.append(decoded.sample)
+            elif topic == "/flight/state":
+                # The flow angle and speed are those of (u, w).
+                alpha = math.atan2(decoded.w_m_per_s, decoded.u_m_per_s)
+                speed = math.hypot(decoded.u_m_per_s, decoded.w_m_per_s)
+                assert abs(alpha - decoded.alpha_rad) < 1e-12, decoded
+                assert abs(speed - decoded.speed_m_per_s) < 1e-12, decoded
+                assert math.radians(-5) - 1e-3 <= alpha <= math.radians(30) + 1e-3
+                states += 1
+            elif topic == "/events":
+                events.append((decoded.sample, decoded.text))
+        attachments = {a.name for a in reader.iter_attachments()}
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+
+    for topic, (_, n) in expected.items():
+        assert counts.get(topic, 0) == n, (topic, counts.get(topic, 0), n)
+    # Every sample from 0, none missing, in order.
+    assert raw_samples == list(range(len(raw_samples))), "sample indices are not 0, 1, 2, ..."
+    assert {"plan.toml", "rig-config.toml", "model.toml"} <= attachments, attachments
+    assert metadata["tether"]["git_revision"], metadata
+    assert any("trial start" in text for _, text in events), events
+    print(
+        f"python: decoded {sum(counts.values())} messages on {len(counts)} channels "
+        f"({len(raw_samples)} samples, {states} states, {len(events)} events); "
+        f"counts match tether inspect"
+    )
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2])
