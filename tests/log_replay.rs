@@ -107,7 +107,7 @@ fn with_one_count_changed(log: &Path, copy: &Path, sample: u64) {
         if message.channel.topic == topics::RAW.0 {
             let mut raw: pb::RawSample = prost::Message::decode(&message.data[..]).unwrap();
             if raw.sample == sample {
-                raw.counts[2] += 1;
+                raw.fz_counts += 1;
                 message.data = std::borrow::Cow::Owned(prost::Message::encode_to_vec(&raw));
                 changed += 1;
             }

@@ -300,8 +300,12 @@ pub struct SimArgs {
 }
 
 pub fn main() -> ExitCode {
-    crate::rt::restore_default_sigpipe();
     let cli = Cli::parse();
+    // Reports end quietly when piped into `head`. Never for the processes
+    // of a running rig: a closed stdout must not kill the controller.
+    if matches!(cli.command, Command::Inspect(_) | Command::Export(_)) {
+        crate::rt::restore_default_sigpipe();
+    }
     let result = match cli.command {
         Command::Sim(args) => commands::sim::run(args),
         Command::MockBalance(args) => commands::mock_balance::run(args),

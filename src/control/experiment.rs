@@ -305,12 +305,19 @@ impl Experiment {
 
     #[inline]
     pub fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
-        let started = crate::clock::monotonic_ns();
-        let mut outcome = match self {
+        match self {
             Self::ClosedLoop(c) => c.on_sample(input),
             Self::Prescribed(p) => p.on_sample(input),
             Self::Playback(p) => p.on_sample(input),
-        };
+        }
+    }
+
+    /// [`on_sample`](Self::on_sample), with its compute time in the
+    /// record: what the live loop calls (replay has no use for the clock).
+    #[inline]
+    pub fn on_sample_timed(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
+        let started = crate::clock::monotonic_ns();
+        let mut outcome = self.on_sample(input);
         outcome.record.compute_ns = crate::clock::monotonic_ns()
             .saturating_sub(started)
             .min(u64::from(u32::MAX)) as u32;

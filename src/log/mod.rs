@@ -10,6 +10,7 @@
 
 pub mod reader;
 pub mod record;
+pub mod replay;
 pub mod writer;
 
 pub use reader::{LogContents, LogReadError, read_log};

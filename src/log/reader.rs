@@ -73,8 +73,9 @@ const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 const OP_CHUNK: u8 = 0x06;
 const OP_CHANNEL: u8 = 0x04;
 const OP_MESSAGE: u8 = 0x05;
-const OP_DATA_END: u8 = 0x0F;
 const OP_FOOTER: u8 = 0x02;
+const OP_ATTACHMENT: u8 = 0x09;
+const OP_METADATA: u8 = 0x0C;
 
 /// One message as stored: which of our topics (an index into
 /// [`topics::ALL`]), its log time and its protobuf bytes.
@@ -126,21 +127,25 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
                 offset = end;
                 break;
             }
-            OP_DATA_END => {}
-            _ => match mcap::read::parse_record(opcode, &data[body_range.0..end]) {
-                Ok(Record::Metadata(m)) => {
-                    contents.metadata.insert(m.name, m.metadata);
+            OP_METADATA | OP_ATTACHMENT => {
+                match mcap::read::parse_record(opcode, &data[body_range.0..end]) {
+                    Ok(Record::Metadata(m)) => {
+                        contents.metadata.insert(m.name, m.metadata);
+                    }
+                    Ok(Record::Attachment { header, data, .. }) => {
+                        contents.attachments.push(Attachment {
+                            name: header.name,
+                            media_type: header.media_type,
+                            data: data.into_owned(),
+                        })
+                    }
+                    Ok(_) => {}
+                    Err(e) => return Err(corrupt(offset, e.to_string())),
                 }
-                Ok(Record::Attachment { header, data, .. }) => {
-                    contents.attachments.push(Attachment {
-                        name: header.name,
-                        media_type: header.media_type,
-                        data: data.into_owned(),
-                    })
-                }
-                Ok(_) => {}
-                Err(e) => return Err(corrupt(offset, e.to_string())),
-            },
+            }
+            // Indexes, statistics, schemas and channels outside chunks:
+            // what we need of them is read from inside the chunks.
+            _ => {}
         }
         offset = end;
     }
@@ -181,77 +186,143 @@ impl LogContents {
     /// Calls `visit` with every message on our topics, in file order.
     /// Messages on channels of other topics are skipped. `visit` may stop
     /// the walk by returning an error.
+    ///
+    /// Chunks are decompressed on a second thread, one chunk ahead of the
+    /// walk: on two cores, replay's decoding and re-running overlap with
+    /// zstd instead of waiting for it.
     pub fn for_each_message<E: From<LogReadError>>(
         &self,
         mut visit: impl FnMut(RawMessage<'_>) -> Result<(), E>,
     ) -> Result<(), E> {
-        let corrupt = |offset: usize, problem: String| LogReadError::Corrupt {
+        let (full_tx, full_rx) =
+            std::sync::mpsc::sync_channel::<Result<(u64, Vec<u8>), LogReadError>>(2);
+        let (empty_tx, empty_rx) = std::sync::mpsc::channel::<Vec<u8>>();
+        std::thread::scope(|scope| {
+            scope.spawn(move || {
+                let mut decompressor = zstd::bulk::Decompressor::new().ok();
+                for &(start, end) in &self.chunks {
+                    let mut buffer = empty_rx.try_recv().unwrap_or_default();
+                    let chunk =
+                        self.decompress_chunk(start, end, &mut buffer, decompressor.as_mut());
+                    let failed = chunk.is_err();
+                    if full_tx
+                        .send(chunk.map(|()| (start as u64, buffer)))
+                        .is_err()
+                        || failed
+                    {
+                        return;
+                    }
+                }
+            });
+            // Channel id → topic index; channels are declared inside chunks.
+            let mut channels: Vec<Option<usize>> = Vec::new();
+            for chunk in full_rx {
+                let (start, records) = chunk?;
+                let walked = self.walk_chunk(start, &records, &mut channels, &mut visit);
+                // The buffer goes back for the next chunk; if the walk
+                // stopped, dropping the receiver stops the decompressor.
+                let _ = empty_tx.send(records);
+                walked?;
+            }
+            Ok(())
+        })
+    }
+
+    /// The records of the chunk at `start..end`, decompressed into `buffer`.
+    fn decompress_chunk(
+        &self,
+        start: usize,
+        end: usize,
+        buffer: &mut Vec<u8>,
+        decompressor: Option<&mut zstd::bulk::Decompressor<'static>>,
+    ) -> Result<(), LogReadError> {
+        let corrupt = |problem: String| LogReadError::Corrupt {
             path: self.path.clone(),
-            offset: offset as u64,
+            offset: start as u64,
             problem,
         };
-        // Channel id → topic index; channels are declared inside chunks.
-        let mut channels: BTreeMap<u16, Option<usize>> = BTreeMap::new();
-        let mut buffer: Vec<u8> = Vec::new();
-        for &(start, end) in &self.chunks {
-            let Some((_, (body_start, _))) = frame(&self.data, start) else {
-                continue;
+        let Some((_, (body_start, _))) = frame(&self.data, start) else {
+            return Err(corrupt("a chunk runs past the end of the file".into()));
+        };
+        let (header, compressed) =
+            match mcap::read::parse_record(OP_CHUNK, &self.data[body_start..end]) {
+                Ok(Record::Chunk { header, data }) => (header, data),
+                Ok(_) => unreachable!("the opcode was a chunk's"),
+                Err(e) => return Err(corrupt(e.to_string())),
             };
-            let (header, compressed) =
-                match mcap::read::parse_record(OP_CHUNK, &self.data[body_start..end]) {
-                    Ok(Record::Chunk { header, data }) => (header, data),
-                    Ok(_) => unreachable!("the opcode was a chunk's"),
-                    Err(e) => return Err(corrupt(start, e.to_string()).into()),
-                };
-            let records: &[u8] = match header.compression.as_str() {
-                "" => &compressed,
-                "zstd" => {
-                    buffer.clear();
-                    let size = usize::try_from(header.uncompressed_size)
-                        .map_err(|_| corrupt(start, "chunk too large".into()))?;
-                    buffer.reserve(size);
-                    zstd::stream::copy_decode(&compressed[..], &mut buffer)
-                        .map_err(|e| corrupt(start, format!("zstd: {e}")))?;
-                    &buffer
+        let size = usize::try_from(header.uncompressed_size)
+            .map_err(|_| corrupt("chunk too large".into()))?;
+        buffer.clear();
+        match header.compression.as_str() {
+            "" => buffer.extend_from_slice(&compressed),
+            "zstd" => {
+                buffer.reserve(size);
+                let written = match decompressor {
+                    Some(d) => d.decompress_to_buffer(&compressed[..], buffer),
+                    None => zstd::bulk::decompress_to_buffer(&compressed[..], buffer),
                 }
-                other => {
-                    return Err(corrupt(start, format!("unsupported compression {other:?}")).into());
+                .map_err(|e| corrupt(format!("zstd: {e}")))?;
+                if written != size {
+                    return Err(corrupt(format!(
+                        "zstd gave {written} bytes, the chunk header says {size}"
+                    )));
                 }
-            };
-            let mut at = 0;
-            while at < records.len() {
-                let Some((opcode, (body_start, body_end))) = frame(records, at) else {
-                    return Err(corrupt(start, "a record runs past its chunk".into()).into());
-                };
-                let body = &records[body_start..body_end];
-                match opcode {
-                    OP_MESSAGE => {
-                        if body.len() < 22 {
-                            return Err(corrupt(start, "short message record".into()).into());
-                        }
-                        let channel = u16::from_le_bytes([body[0], body[1]]);
-                        let log_time = u64::from_le_bytes(body[6..14].try_into().expect("8 bytes"));
-                        if let Some(Some(topic)) = channels.get(&channel) {
-                            visit(RawMessage {
-                                topic: *topic,
-                                log_time,
-                                data: &body[22..],
-                                chunk_offset: start as u64,
-                            })?;
-                        }
-                    }
-                    OP_CHANNEL => match mcap::read::parse_record(opcode, body) {
-                        Ok(Record::Channel(c)) => {
-                            let topic = topics::ALL.iter().position(|(t, _)| *t == c.topic);
-                            channels.insert(c.id, topic);
-                        }
-                        Ok(_) => {}
-                        Err(e) => return Err(corrupt(start, e.to_string()).into()),
-                    },
-                    _ => {}
-                }
-                at = body_end;
             }
+            other => return Err(corrupt(format!("unsupported compression {other:?}"))),
+        }
+        Ok(())
+    }
+
+    /// Hands `visit` the messages of one decompressed chunk.
+    fn walk_chunk<E: From<LogReadError>>(
+        &self,
+        start: u64,
+        records: &[u8],
+        channels: &mut Vec<Option<usize>>,
+        visit: &mut impl FnMut(RawMessage<'_>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let corrupt = |problem: &str| LogReadError::Corrupt {
+            path: self.path.clone(),
+            offset: start,
+            problem: problem.to_string(),
+        };
+        let mut at = 0;
+        while at < records.len() {
+            let Some((opcode, (body_start, body_end))) = frame(records, at) else {
+                return Err(corrupt("a record runs past its chunk").into());
+            };
+            let body = &records[body_start..body_end];
+            match opcode {
+                OP_MESSAGE => {
+                    if body.len() < 22 {
+                        return Err(corrupt("short message record").into());
+                    }
+                    let channel = u16::from_le_bytes([body[0], body[1]]);
+                    let log_time = u64::from_le_bytes(body[6..14].try_into().expect("8 bytes"));
+                    if let Some(Some(topic)) = channels.get(usize::from(channel)) {
+                        visit(RawMessage {
+                            topic: *topic,
+                            log_time,
+                            data: &body[22..],
+                            chunk_offset: start,
+                        })?;
+                    }
+                }
+                OP_CHANNEL => match mcap::read::parse_record(opcode, body) {
+                    Ok(Record::Channel(c)) => {
+                        let topic = topics::ALL.iter().position(|(t, _)| *t == c.topic);
+                        let id = usize::from(c.id);
+                        if channels.len() <= id {
+                            channels.resize(id + 1, None);
+                        }
+                        channels[id] = topic;
+                    }
+                    Ok(_) => {}
+                    Err(e) => return Err(corrupt(&e.to_string()).into()),
+                },
+                _ => {}
+            }
+            at = body_end;
         }
         Ok(())
     }

@@ -318,8 +318,13 @@ impl Encoder {
                 sequence: r.sequence,
                 device_time_us: r.raw.device_time_us,
                 host_receive_ns: r.host_receive_ns,
-                counts: r.raw.counts.to_vec(),
                 status: u32::from(r.raw.status.0),
+                fx_counts: r.raw.counts[0],
+                fy_counts: r.raw.counts[1],
+                fz_counts: r.raw.counts[2],
+                mx_counts: r.raw.counts[3],
+                my_counts: r.raw.counts[4],
+                mz_counts: r.raw.counts[5],
             },
         )?;
         self.write(

@@ -37,7 +37,7 @@ def main(log_path, inspect_path):
             assert message.log_time >= previous_time.get(topic, 0), topic
             previous_time[topic] = message.log_time
             if topic == "/balance/raw":
-                assert len(decoded.counts) == 6
+                assert decoded.fz_counts != 0, decoded
                 raw_samples.append(decoded.sample)
             elif topic == "/flight/state":
                 # The flow angle and speed are those of (u, w).

@@ -35,44 +35,27 @@ pub fn unit_of(field: &str) -> Option<&'static str> {
         .map(|(_, unit)| *unit)
 }
 
-/// A column: the field, and for a repeated field the element.
+/// A column: a scalar field and its header.
 struct Column {
     field: FieldDescriptor,
-    element: Option<usize>,
     header: String,
 }
 
 fn columns(message: &prost_reflect::MessageDescriptor) -> Vec<Column> {
-    let mut out = Vec::new();
-    for field in message.fields() {
-        let name = field.name().to_string();
-        let header = |suffix: &str| match unit_of(&name) {
-            Some(unit) => format!("{name}{suffix} ({unit})"),
-            None => format!("{name}{suffix}"),
-        };
-        if matches!(field.kind(), Kind::Message(_)) {
-            // Nested histograms stay in the log; their totals are in the
-            // scalar fields beside them.
-            continue;
-        }
-        if field.is_list() {
-            // Raw counts: Fx, Fy, Fz, Mx, My, Mz.
-            for (i, axis) in ["fx", "fy", "fz", "mx", "my", "mz"].iter().enumerate() {
-                out.push(Column {
-                    field: field.clone(),
-                    element: Some(i),
-                    header: header(&format!("_{axis}")),
-                });
-            }
-        } else {
-            out.push(Column {
-                field: field.clone(),
-                element: None,
-                header: header(""),
-            });
-        }
-    }
-    out
+    message
+        .fields()
+        // Nested histograms stay in the log; their totals are in the
+        // scalar fields beside them.
+        .filter(|field| !matches!(field.kind(), Kind::Message(_)) && !field.is_list())
+        .map(|field| {
+            let name = field.name();
+            let header = match unit_of(name) {
+                Some(unit) => format!("{name} ({unit})"),
+                None => name.to_string(),
+            };
+            Column { field, header }
+        })
+        .collect()
 }
 
 fn cell(value: &Value) -> String {
@@ -135,12 +118,7 @@ pub fn run(args: ExportArgs) -> Result<()> {
         })?;
         write!(out, "{}", m.log_time)?;
         for column in cols.iter() {
-            let value = message.get_field(&column.field);
-            let text = match (column.element, value.as_ref()) {
-                (Some(i), Value::List(items)) => items.get(i).map(cell).unwrap_or_default(),
-                (_, v) => cell(v),
-            };
-            write!(out, ",{text}")?;
+            write!(out, ",{}", cell(&message.get_field(&column.field)))?;
         }
         writeln!(out)?;
         *rows += 1;

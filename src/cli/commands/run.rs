@@ -397,7 +397,7 @@ fn drive_in_process(
             kinematics: truth.kinematics,
             achieved: (truth.alpha, truth.speed),
         };
-        let mut outcome = experiment.on_sample(&input);
+        let mut outcome = experiment.on_sample_timed(&input);
         outcome.record.truth = Some(TruthRecord {
             wingbeat_phase: truth.locust.phase,
             forces: truth.locust.forces,
@@ -557,7 +557,7 @@ fn drive_mock_serial(
                             kinematics: stage.apply(f64::from(position[0])),
                             achieved: (f64::from(position[0]), f64::from(tunnel)),
                         };
-                        let outcome = experiment.on_sample(&input);
+                        let outcome = experiment.on_sample_timed(&input);
                         in_force = outcome.command;
                         platform.command(received.sample.sequence, &outcome.command)?;
                         pending.push(outcome);

@@ -1,0 +1,337 @@
+//! Replay: the loop re-run on a log's own samples.
+//!
+//! The experiment is rebuilt from the plan, config and model the log
+//! carries and fed each logged raw sample with the platform motion and
+//! flow logged beside it; operator commands and external faults are
+//! re-applied at the samples they struck. Every state and command must
+//! then equal the logged ones bit for bit: the loop is a pure function of
+//! its samples, and this is the check that it stays one.
+
+use std::path::PathBuf;
+
+use firmware_proto::{BalanceSample, SampleStatus};
+
+use super::schema as pb;
+use super::writer::trial_end_from_code;
+use super::{EventDetail, EventKind, EventRecord, LogContents, LogReadError, StateRecord, topics};
+use crate::compensation::PlatformKinematics;
+use crate::control::{
+    Experiment, ExperimentInputs, ExperimentPlan, PlatformCommand, SampleInput, build_experiment,
+};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Log(#[from] LogReadError),
+    #[error("{path}: {problem}")]
+    Inputs { path: PathBuf, problem: String },
+    #[error("sample {sample}: {problem}")]
+    BadSample { sample: u64, problem: String },
+    #[error(
+        "sample {sample} is missing from the log (the next is {next}): refused by a full queue or lost, so the run cannot be replayed past it"
+    )]
+    Missing { sample: u64, next: u64 },
+    #[error("MISMATCH at sample {sample}: {what}")]
+    Mismatch { sample: u64, what: String },
+}
+
+/// The inputs a log carries, as `tether run` logged them.
+pub fn inputs_from_log(log: &LogContents) -> Result<ExperimentInputs, ReplayError> {
+    let inputs = |problem: String| ReplayError::Inputs {
+        path: log.path.clone(),
+        problem,
+    };
+    let text = |name: &str| -> Result<Option<String>, ReplayError> {
+        log.attachment(name)
+            .map(|a| {
+                String::from_utf8(a.data.clone())
+                    .map_err(|_| inputs(format!("attachment {name} is not UTF-8")))
+            })
+            .transpose()
+    };
+    let required = |name: &str| -> Result<String, ReplayError> {
+        text(name)?.ok_or_else(|| {
+            inputs(format!(
+                "no attachment {name}; was the log written by tether run?"
+            ))
+        })
+    };
+    let plan_text = required("plan.toml")?;
+    let plan: ExperimentPlan =
+        toml::from_str(&plan_text).map_err(|e| inputs(format!("attachment plan.toml: {e}")))?;
+    Ok(ExperimentInputs {
+        plan,
+        config_text: required("rig-config.toml")?,
+        config_name: format!("{} (attachment rig-config.toml)", log.path.display()),
+        model_text: Some(required("model.toml")?),
+        protocol_text: text("protocol.toml")?,
+        playback_text: text("playback.csv")?,
+    })
+}
+
+/// One logged sample as the loop received it, and what the live loop made
+/// of it.
+#[derive(Default)]
+pub struct LoggedSample {
+    pub sample: u64,
+    pub raw: Option<pb::RawSample>,
+    pub feedback: Option<pb::PlatformFeedback>,
+    pub state: Option<pb::State>,
+}
+
+/// What replay found.
+#[derive(Debug, Default)]
+pub struct ReplayReport {
+    pub samples: u64,
+    pub states: u64,
+    pub commands: u64,
+    pub external_events: u64,
+}
+
+/// The balance sample and platform state a logged sample gave the loop.
+fn decoded(
+    raw: &pb::RawSample,
+    feedback: &pb::PlatformFeedback,
+) -> Result<(BalanceSample, PlatformKinematics, (f64, f64)), ReplayError> {
+    let bad = |problem: String| ReplayError::BadSample {
+        sample: raw.sample,
+        problem,
+    };
+    let counts = [
+        raw.fx_counts,
+        raw.fy_counts,
+        raw.fz_counts,
+        raw.mx_counts,
+        raw.my_counts,
+        raw.mz_counts,
+    ];
+    let status =
+        u8::try_from(raw.status).map_err(|_| bad(format!("status {} out of range", raw.status)))?;
+    let sample = BalanceSample {
+        // The wire's 32 bits of the widened sequence.
+        sequence: raw.sequence as u32,
+        device_time_us: raw.device_time_us,
+        counts,
+        status: SampleStatus(status),
+    };
+    let kinematics = PlatformKinematics {
+        pitch: feedback.pitch_rad,
+        pitch_rate: feedback.pitch_rate_rad_per_s,
+        pitch_acceleration: feedback.pitch_acceleration_rad_per_s2,
+        linear_acceleration: nalgebra::Vector3::new(
+            feedback.acceleration_x_m_per_s2,
+            feedback.acceleration_y_m_per_s2,
+            feedback.acceleration_z_m_per_s2,
+        ),
+    };
+    Ok((
+        sample,
+        kinematics,
+        (feedback.achieved_alpha_rad, feedback.achieved_speed_m_per_s),
+    ))
+}
+
+/// Runs one logged sample through the experiment.
+pub fn replay_sample(
+    experiment: &mut Experiment,
+    raw: &pb::RawSample,
+    feedback: &pb::PlatformFeedback,
+) -> Result<crate::control::SampleOutcome, ReplayError> {
+    let (balance_sample, kinematics, achieved) = decoded(raw, feedback)?;
+    Ok(experiment.on_sample(&SampleInput {
+        sample: raw.sample,
+        raw: &balance_sample,
+        sequence: raw.sequence,
+        host_receive_ns: raw.host_receive_ns,
+        kinematics,
+        achieved,
+    }))
+}
+
+fn same(a: f64, b: f64) -> bool {
+    a.to_bits() == b.to_bits()
+}
+
+/// The first field where a replayed state differs from the logged one.
+fn state_mismatch(replayed: &StateRecord, logged: &pb::State) -> Option<String> {
+    let fields = [
+        ("time_s", replayed.time, logged.time_s),
+        ("u", replayed.state[0], logged.u_m_per_s),
+        ("w", replayed.state[1], logged.w_m_per_s),
+        ("q", replayed.state[2], logged.q_rad_per_s),
+        ("theta", replayed.state[3], logged.theta_rad),
+        ("alpha", replayed.alpha, logged.alpha_rad),
+        ("U", replayed.speed, logged.speed_m_per_s),
+        ("x", replayed.position[0], logged.x_m),
+        ("z", replayed.position[1], logged.z_m),
+    ];
+    if replayed.trial != logged.trial {
+        return Some(format!("trial {} against {}", replayed.trial, logged.trial));
+    }
+    if replayed.inside_envelope != logged.inside_envelope
+        || replayed.extrapolating != logged.extrapolating
+    {
+        return Some("envelope flags".to_string());
+    }
+    fields
+        .iter()
+        .find(|(_, a, b)| !same(*a, *b))
+        .map(|(name, a, b)| format!("{name} {a:e} against logged {b:e}"))
+}
+
+fn command_mismatch(replayed: &PlatformCommand, logged: &pb::PlatformCommand) -> Option<String> {
+    [
+        ("pitch", replayed.pose.pitch, logged.pitch_rad),
+        ("surge", replayed.pose.surge, logged.surge_m),
+        ("heave", replayed.pose.heave, logged.heave_m),
+        ("tunnel", replayed.tunnel_speed, logged.tunnel_m_per_s),
+        ("horizon", replayed.horizon_theta, logged.horizon_theta_rad),
+    ]
+    .iter()
+    .find(|(_, a, b)| !same(*a, *b))
+    .map(|(name, a, b)| format!("command {name} {a:e} against logged {b:e}"))
+}
+
+/// An external event as logged, in the form the experiment applies.
+fn external_event(e: &pb::Event) -> Option<EventRecord> {
+    if !e.external {
+        return None;
+    }
+    let kind = pb::event::Kind::try_from(e.kind).ok()?;
+    match kind {
+        pb::event::Kind::Operator => Some(EventRecord {
+            sample: e.sample,
+            kind: EventKind::Operator,
+            detail: EventDetail::Text("stop"),
+        }),
+        pb::event::Kind::Fault => Some(EventRecord {
+            sample: e.sample,
+            kind: EventKind::Fault { external: true },
+            detail: EventDetail::TrialEnd(trial_end_from_code(e.code)?),
+        }),
+        _ => None,
+    }
+}
+
+/// Walks a log's samples in order: each raw sample with its feedback, the
+/// logged state and command, and the external events before it. `step`
+/// gets the sample, the logged state and the logged command.
+pub fn walk_samples(
+    log: &LogContents,
+    mut on_event: impl FnMut(EventRecord),
+    mut step: impl FnMut(&LoggedSample, &pb::PlatformCommand) -> Result<(), ReplayError>,
+) -> Result<(), ReplayError> {
+    let index_of = |t: (&str, &str)| topics::ALL.iter().position(|x| *x == t);
+    let (raw_i, feedback_i, state_i, command_i, events_i) = (
+        index_of(topics::RAW),
+        index_of(topics::FEEDBACK),
+        index_of(topics::STATE),
+        index_of(topics::COMMAND),
+        index_of(topics::EVENTS),
+    );
+    let mut current = LoggedSample::default();
+    let mut counts = [0u64; topics::ALL.len()];
+    log.for_each_message(|m| -> Result<(), ReplayError> {
+        let n = counts[m.topic];
+        counts[m.topic] += 1;
+        let topic = Some(m.topic);
+        if topic == raw_i {
+            let raw: pb::RawSample = log.decode(&m, n)?;
+            current = LoggedSample {
+                sample: raw.sample,
+                raw: Some(raw),
+                feedback: None,
+                state: None,
+            };
+        } else if topic == feedback_i {
+            current.feedback = Some(log.decode(&m, n)?);
+        } else if topic == state_i {
+            current.state = Some(log.decode(&m, n)?);
+        } else if topic == command_i {
+            let command: pb::PlatformCommand = log.decode(&m, n)?;
+            if command.sample != current.sample || current.raw.is_none() {
+                return Err(ReplayError::BadSample {
+                    sample: command.sample,
+                    problem: "its command has no raw sample before it".into(),
+                });
+            }
+            step(&current, &command)?;
+        } else if topic == events_i {
+            let event: pb::Event = log.decode(&m, n)?;
+            if let Some(e) = external_event(&event) {
+                on_event(e);
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Re-runs the loop on the log's samples and compares bit for bit; the
+/// error names the first sample that differs.
+pub fn verify(
+    log: &LogContents,
+    mut progress: impl FnMut(u64),
+) -> Result<ReplayReport, ReplayError> {
+    let inputs = inputs_from_log(log)?;
+    let (mut experiment, _) = build_experiment(&inputs).map_err(|e| ReplayError::Inputs {
+        path: log.path.clone(),
+        problem: e.to_string(),
+    })?;
+    let mut report = ReplayReport::default();
+    let externals = std::cell::RefCell::new(Vec::<EventRecord>::new());
+    let mut next_sample = 0u64;
+    walk_samples(
+        log,
+        |e| externals.borrow_mut().push(e),
+        |logged, command| {
+            let raw = logged.raw.as_ref().expect("walk_samples checks it");
+            let feedback = logged.feedback.as_ref().ok_or(ReplayError::BadSample {
+                sample: logged.sample,
+                problem: "no platform feedback logged".into(),
+            })?;
+            if raw.sample != next_sample {
+                return Err(ReplayError::Missing {
+                    sample: next_sample,
+                    next: raw.sample,
+                });
+            }
+            for event in externals.borrow_mut().drain(..) {
+                if event.sample <= raw.sample {
+                    experiment.apply_external(&event);
+                    report.external_events += 1;
+                }
+            }
+            let outcome = replay_sample(&mut experiment, raw, feedback)?;
+            let mismatch = |what: String| ReplayError::Mismatch {
+                sample: raw.sample,
+                what,
+            };
+            match (&outcome.record.state, &logged.state) {
+                (Some(replayed), Some(state)) => {
+                    if let Some(problem) = state_mismatch(replayed, state) {
+                        return Err(mismatch(format!("state {problem}")));
+                    }
+                    report.states += 1;
+                }
+                (None, None) => {}
+                (Some(_), None) => {
+                    return Err(mismatch("replay flew a trial, the log has no state".into()));
+                }
+                (None, Some(_)) => {
+                    return Err(mismatch("the log has a state, replay flew no trial".into()));
+                }
+            }
+            if let Some(problem) = command_mismatch(&outcome.command, command) {
+                return Err(mismatch(problem));
+            }
+            report.commands += 1;
+            report.samples += 1;
+            next_sample += 1;
+            if report.samples.is_multiple_of(65_536) {
+                progress(report.samples);
+            }
+            Ok(())
+        },
+    )?;
+    Ok(report)
+}

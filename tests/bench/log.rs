@@ -1,0 +1,208 @@
+//! The log's speed and size: `cargo bench --bench log`.
+//!
+//! - writer throughput on one core: the mcap crate alone with 64-byte
+//!   messages (the reference figure), and tether's writer thread with real
+//!   sample records from the simulated rig, side by side;
+//! - file size per minute at the full 10 kHz rate;
+//! - replay speed: a 10-minute 10 kHz log verified bit for bit, as a
+//!   multiple of real time.
+//!
+//! Medians of repeated passes in one process; the machine is shared, so
+//! the spread is printed too.
+
+use std::time::Instant;
+
+use tether_rig::control::{
+    ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, SampleInput,
+    build_experiment,
+};
+use tether_rig::log::{LogHeader, LogOptions, LogRecord, LogWriter, SampleRecord, read_log};
+use tether_rig::sim::SimulatedRig;
+
+const RATE: f64 = 10_000.0;
+
+fn median_and_spread(mut values: Vec<f64>) -> (f64, f64, f64) {
+    values.sort_by(f64::total_cmp);
+    (
+        values[values.len() / 2],
+        values[0],
+        values[values.len() - 1],
+    )
+}
+
+/// Real records: the closed loop on the simulated rig (sensor noise,
+/// turbulence, wander), as `tether run` makes them.
+fn sample_records(samples: u64) -> Vec<SampleRecord> {
+    let inputs = ExperimentInputs {
+        plan: ExperimentPlan {
+            class: ExperimentClass::ClosedLoop,
+            trials: 1_000_000,
+            trial_time_s: 5.0,
+            rest_s: 0.5,
+            force_hold: ForceHoldSetting::Linear,
+            coupling_alpha: 1.0,
+            coupling_speed: 1.0,
+            protocol_time_scale: 1.0,
+            duration_s: None,
+        },
+        config_text: std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/rig-config/sim-ideal.toml"
+        ))
+        .unwrap(),
+        config_name: "rig-config/sim-ideal.toml".into(),
+        model_text: None,
+        protocol_text: None,
+        playback_text: None,
+    };
+    let (mut experiment, setup) = build_experiment(&inputs).unwrap();
+    let mut rig = SimulatedRig::new(&setup.model, setup.rig_config.clone());
+    let mut command = experiment.command();
+    (0..samples)
+        .map(|k| {
+            let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+            let outcome = experiment.on_sample(&SampleInput {
+                sample: k,
+                raw: &sample,
+                sequence: truth.sequence,
+                host_receive_ns: 0,
+                kinematics: truth.kinematics,
+                achieved: (truth.alpha, truth.speed),
+            });
+            command = outcome.command;
+            outcome.record
+        })
+        .collect()
+}
+
+fn mcap_crate_alone(messages: u64, path: &std::path::Path) -> f64 {
+    let mut writer = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_threads(0)
+        .create(std::io::BufWriter::new(
+            std::fs::File::create(path).unwrap(),
+        ))
+        .unwrap();
+    let schema = writer.add_schema("bench", "protobuf", b"").unwrap();
+    let channel = writer
+        .add_channel(schema, "/bench", "protobuf", &Default::default())
+        .unwrap();
+    let mut payload = [0u8; 64];
+    let start = Instant::now();
+    for i in 0..messages {
+        payload[..8].copy_from_slice(&i.to_le_bytes());
+        payload[8..16].copy_from_slice(&(i as f64).sin().to_le_bytes());
+        writer
+            .write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: channel,
+                    sequence: i as u32,
+                    log_time: i * 100_000,
+                    publish_time: i * 100_000,
+                },
+                &payload,
+            )
+            .unwrap();
+    }
+    writer.finish().unwrap();
+    messages as f64 / start.elapsed().as_secs_f64()
+}
+
+fn main() {
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("bench-log");
+    std::fs::create_dir_all(&dir).unwrap();
+
+    // 1. Writer throughput, side by side.
+    let crate_rates: Vec<f64> = (0..5)
+        .map(|_| mcap_crate_alone(1_000_000, &dir.join("crate.mcap")))
+        .collect();
+    let (crate_median, lo, hi) = median_and_spread(crate_rates);
+    println!(
+        "mcap crate alone, 64-byte messages, zstd on one thread: median {:.2} M msg/s (range {:.2}..{:.2})",
+        crate_median / 1e6,
+        lo / 1e6,
+        hi / 1e6
+    );
+    let minute = 600_000;
+    let records = sample_records(minute);
+    let mut rates = Vec::new();
+    let mut messages_per_sample = 0.0;
+    let mut bytes = 0;
+    for _ in 0..3 {
+        let header = LogHeader {
+            sample_rate_hz: RATE as u32,
+            ..LogHeader::default()
+        };
+        let path = dir.join("writer.mcap");
+        let (writer, mut sink) = LogWriter::start(&path, header, LogOptions::default()).unwrap();
+        sink.wait_when_full(true);
+        let start = Instant::now();
+        for record in &records {
+            sink.push(LogRecord::Sample(*record)).unwrap();
+        }
+        let report = writer.finish(sink);
+        let seconds = start.elapsed().as_secs_f64();
+        assert!(report.error.is_none());
+        rates.push(report.messages as f64 / seconds);
+        messages_per_sample = report.messages as f64 / records.len() as f64;
+        bytes = report.bytes;
+    }
+    let (writer_median, lo, hi) = median_and_spread(rates);
+    println!(
+        "tether writer thread, real sample records ({messages_per_sample:.2} messages a sample): median {:.2} M msg/s (range {:.2}..{:.2}), {:.0} k samples/s = {:.1}x the 10 kHz rate; {:.2}x the crate alone",
+        writer_median / 1e6,
+        lo / 1e6,
+        hi / 1e6,
+        writer_median / messages_per_sample / 1e3,
+        writer_median / messages_per_sample / RATE,
+        writer_median / crate_median
+    );
+    // 2. Size: that minute at 10 kHz.
+    println!(
+        "file size: {:.1} MB per minute at 10 kHz ({:.0} bytes a sample)",
+        bytes as f64 / 1e6,
+        bytes as f64 / minute as f64
+    );
+
+    // 3. Replay: ten minutes at 10 kHz through `tether run`, then verified.
+    let log = dir.join("ten-minutes.mcap");
+    if !log.exists() {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args([
+                "run",
+                "--config",
+                concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+                "--trials",
+                "1000000",
+                "--duration",
+                "600",
+                "--name",
+                "ten-minutes",
+                "--out-dir",
+            ])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+    }
+    let start = Instant::now();
+    let contents = read_log(&log).unwrap();
+    let read_s = start.elapsed().as_secs_f64();
+    let mut times = Vec::new();
+    let mut samples = 0;
+    for _ in 0..3 {
+        let start = Instant::now();
+        let report = tether_rig::log::replay::verify(&contents, |_| {}).unwrap();
+        times.push(start.elapsed().as_secs_f64());
+        samples = report.samples;
+    }
+    let (median, lo, hi) = median_and_spread(times);
+    let real_time = samples as f64 / RATE;
+    println!(
+        "replay verify, {:.0} s at 10 kHz ({samples} samples, {:.0} MB): median {median:.2} s (range {lo:.2}..{hi:.2}) = {:.0}x real time, {:.0} ns a sample; reading the file {read_s:.2} s more",
+        real_time,
+        contents.bytes as f64 / 1e6,
+        real_time / median,
+        median / samples as f64 * 1e9
+    );
+}
