@@ -62,6 +62,39 @@ fn figure_8_writes_csv_and_png_consistent_with_the_library() {
             csv.display()
         );
     }
+    // The log holds the same states as the CSVs, one trial a run, on the
+    // channel a rig's log uses; the CSVs are in run order by their names.
+    let log = tether_rig::log::read_log(&dir.join("sim-fig8.mcap")).unwrap();
+    let states: Vec<tether_rig::log::schema::State> =
+        log.decode_all(tether_rig::log::topics::STATE).unwrap();
+    let mut csvs = csvs;
+    csvs.sort();
+    for (trial, csv) in csvs.iter().enumerate() {
+        let rows: Vec<Vec<f64>> = std::fs::read_to_string(csv)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        let logged: Vec<_> = states.iter().filter(|s| s.trial == trial as u32).collect();
+        assert_eq!(rows.len(), logged.len(), "{}", csv.display());
+        // The CSV prints 13 significant digits; the log keeps every bit.
+        for (row, state) in rows.iter().zip(logged) {
+            let logged = [
+                state.u_m_per_s,
+                state.w_m_per_s,
+                state.q_rad_per_s,
+                state.theta_rad,
+            ];
+            for (printed, exact) in row[2..6].iter().zip(logged) {
+                assert!(
+                    (printed - exact).abs() <= 1e-12 * exact.abs().max(1.0),
+                    "{}: {printed} against {exact}",
+                    csv.display()
+                );
+            }
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

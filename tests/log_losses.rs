@@ -177,3 +177,47 @@ fn a_writer_that_cannot_keep_up_is_counted_logged_and_stops_the_experiment() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_failed_write_stops_the_experiment_and_a_full_disk_refuses_to_start() {
+    let dir = std::env::temp_dir().join(format!("tether-write-fail-{}", std::process::id()));
+    // The disk fills 3 MB in (about a second of samples).
+    let out = run_over_the_mock(
+        &dir,
+        &["--duration", "5", "--log-fail-after-bytes", "3000000"],
+    )
+    .output()
+    .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("LOG WRITE FAILED") && stdout.contains("No space left on device"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("STOPPED for its log"), "{stdout}");
+    // What reached the disk is readable, and ends well before the 5 s.
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    assert!(
+        !raw.is_empty() && raw.len() < 40_000,
+        "{} samples",
+        raw.len()
+    );
+
+    // A disk that is full from the start: a clear error naming the file,
+    // before any motion.
+    std::os::unix::fs::symlink("/dev/full", dir.join("full.mcap")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--config", SIM_IDEAL, "--name", "full", "--out-dir"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("full.mcap") && stderr.contains("No space left on device"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

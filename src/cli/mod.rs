@@ -139,6 +139,10 @@ pub struct RunArgs {
     /// Slow the log writer by this much per record (tests of overflow).
     #[arg(long, default_value_t = 0, hide = true)]
     pub log_throttle_us: u64,
+    /// Make log writes fail after this many bytes, as a full disk would
+    /// (tests of the write-failure path).
+    #[arg(long, hide = true)]
+    pub log_fail_after_bytes: Option<u64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]

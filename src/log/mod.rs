@@ -18,7 +18,8 @@ pub use record::{
     EventDetail, EventKind, EventRecord, LogRecord, SampleRecord, StateRecord, TruthRecord,
 };
 pub use writer::{
-    LogHeader, LogOptions, LogSink, LogTrouble, LogWriter, OverflowPolicy, WriterReport,
+    LogHeader, LogOptions, LogSink, LogTrouble, LogWriter, OverflowPolicy, StateTrajectory,
+    WriterReport, write_state_log,
 };
 
 /// The generated message types of `tether.proto`.

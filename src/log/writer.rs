@@ -20,6 +20,7 @@ use super::record::{EventDetail, EventKind, EventRecord, LogRecord, SampleRecord
 use super::schema as pb;
 use super::{FILE_DESCRIPTOR_SET, topics};
 use crate::control::TrialEnd;
+use crate::model::{BodyState, Envelope, flow_angle_and_speed};
 
 /// What a full queue does to the experiment.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -41,6 +42,9 @@ pub struct LogOptions {
     /// Sleeps this long per record: a deliberately slow writer, for tests
     /// of the overflow path.
     pub throttle: Option<Duration>,
+    /// Fails every write once this many bytes are written: a disk that
+    /// fills mid-run, for tests of the write-failure path.
+    pub fail_after_bytes: Option<u64>,
 }
 
 impl Default for LogOptions {
@@ -51,6 +55,7 @@ impl Default for LogOptions {
             overflow: OverflowPolicy::Stop,
             compression_level: 0,
             throttle: None,
+            fail_after_bytes: None,
         }
     }
 }
@@ -269,8 +274,36 @@ impl Channels {
     }
 }
 
+/// The log file, with an optional byte budget after which writes fail
+/// as on a full disk.
+struct LogFile {
+    file: File,
+    budget: Option<u64>,
+}
+
+impl std::io::Write for LogFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if let Some(budget) = &mut self.budget {
+            if *budget < buf.len() as u64 {
+                return Err(std::io::Error::from_raw_os_error(libc::ENOSPC));
+            }
+            *budget -= buf.len() as u64;
+        }
+        self.file.write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl std::io::Seek for LogFile {
+    fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.file.seek(to)
+    }
+}
+
 struct Encoder {
-    mcap: mcap::Writer<BufWriter<File>>,
+    mcap: mcap::Writer<BufWriter<LogFile>>,
     channels: Channels,
     sequence: u32,
     buffer: Vec<u8>,
@@ -290,11 +323,20 @@ impl Encoder {
         sample: u64,
         message: &M,
     ) -> mcap::McapResult<()> {
+        let time = self.log_time(sample);
+        self.write_at(topic, time, message)
+    }
+
+    fn write_at<M: prost::Message>(
+        &mut self,
+        topic: (&str, &str),
+        time: u64,
+        message: &M,
+    ) -> mcap::McapResult<()> {
         self.buffer.clear();
         message
             .encode(&mut self.buffer)
             .expect("a Vec grows to fit any message");
-        let time = self.log_time(sample);
         self.sequence = self.sequence.wrapping_add(1);
         self.messages += 1;
         self.mcap.write_to_known_channel(
@@ -541,13 +583,27 @@ fn describe(e: &EventRecord) -> String {
     }
 }
 
+/// An error and its causes, as one line: mcap's own messages are generic.
+fn with_cause(error: &dyn std::error::Error) -> String {
+    let mut text = error.to_string();
+    let mut cause = error.source();
+    while let Some(c) = cause {
+        text.push_str(&format!(": {c}"));
+        cause = c.source();
+    }
+    text
+}
+
 fn create_mcap(
     path: &Path,
     header: &LogHeader,
     options: &LogOptions,
-) -> Result<(mcap::Writer<BufWriter<File>>, Channels), String> {
-    let file = File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?;
-    let fail = |e: mcap::McapError| format!("cannot write {}: {e}", path.display());
+) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
+    let file = LogFile {
+        file: File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?,
+        budget: options.fail_after_bytes,
+    };
+    let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
     let mut mcap = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_level(options.compression_level)
@@ -586,6 +642,77 @@ fn create_mcap(
     }
     mcap.flush().map_err(fail)?;
     Ok((mcap, Channels { ids }))
+}
+
+/// One offline trajectory for [`write_state_log`]: times since release
+/// (s) and states.
+pub struct StateTrajectory<'a> {
+    pub times: &'a [f64],
+    pub states: &'a [BodyState],
+}
+
+/// Writes offline trajectories (`tether sim`) as a log with the run's
+/// state channel, trial `i` for trajectory `i`, so that sim and rig logs
+/// are read by the same tools. Returns the messages written.
+pub fn write_state_log(
+    path: &Path,
+    header: &LogHeader,
+    trajectories: &[StateTrajectory<'_>],
+) -> Result<u64, String> {
+    let (mcap, channels) = create_mcap(path, header, &LogOptions::default())?;
+    let mut encoder = Encoder {
+        mcap,
+        channels,
+        sequence: 0,
+        buffer: Vec::with_capacity(256),
+        start_unix_ns: header.start_unix_ns,
+        period_ns: 0.0,
+        messages: 0,
+    };
+    let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
+    let (free, fitted) = (Envelope::free_flight(), Envelope::fitted());
+    let mut sample = 0u64;
+    for (trial, run) in trajectories.iter().enumerate() {
+        let mut position = [0.0f64; 2];
+        let mut previous: Option<(f64, [f64; 2])> = None;
+        for (&t, state) in run.times.iter().zip(run.states) {
+            let [u, w, _, theta] = *state;
+            let (sin, cos) = theta.sin_cos();
+            let velocity = [u * cos + w * sin, -u * sin + w * cos];
+            if let Some((t_prev, v_prev)) = previous {
+                for axis in 0..2 {
+                    position[axis] += 0.5 * (t - t_prev) * (v_prev[axis] + velocity[axis]);
+                }
+            }
+            previous = Some((t, velocity));
+            let (alpha, speed) = flow_angle_and_speed(state);
+            let time = header.start_unix_ns + (t.max(0.0) * 1e9).round() as u64;
+            encoder
+                .write_at(
+                    topics::STATE,
+                    time,
+                    &pb::State {
+                        sample,
+                        time_s: t,
+                        trial: trial as u32,
+                        u_m_per_s: u,
+                        w_m_per_s: w,
+                        q_rad_per_s: state[2],
+                        theta_rad: theta,
+                        alpha_rad: alpha,
+                        speed_m_per_s: speed,
+                        x_m: position[0],
+                        z_m: position[1],
+                        inside_envelope: free.contains(state),
+                        extrapolating: !fitted.contains(state),
+                    },
+                )
+                .map_err(fail)?;
+            sample += 1;
+        }
+    }
+    encoder.mcap.finish().map_err(fail)?;
+    Ok(encoder.messages)
 }
 
 impl LogWriter {
@@ -660,7 +787,7 @@ fn drain(
     let shown = report.path.display().to_string();
     let fail = |error: mcap::McapError, failure: &mut Option<String>| {
         if failure.is_none() {
-            *failure = Some(format!("cannot write {shown}: {error}"));
+            *failure = Some(format!("cannot write {shown}: {}", with_cause(&error)));
             shared.failed.store(true, Ordering::Relaxed);
         }
     };

@@ -20,6 +20,12 @@ fn stride(len: usize, points: usize) -> usize {
 pub fn state_figure(log: &Path, png: &Path) -> Result<()> {
     let contents = read_log(log)?;
     let states: Vec<pb::State> = contents.decode_all(topics::STATE)?;
+    // A rig's state is logged at the end of each sample's step; `tether
+    // sim`'s (no sample rate) at its output times since release.
+    let step_s = contents
+        .meta("run", "sample_rate_hz")
+        .and_then(|r| r.parse::<f64>().ok())
+        .map_or(0.0, |rate| 1.0 / rate);
     let mut trials: Vec<(Vec<f64>, Vec<[f64; 4]>)> = Vec::new();
     let mut first_time = Vec::new();
     let step = stride(states.len(), 20_000);
@@ -29,7 +35,7 @@ pub fn state_figure(log: &Path, png: &Path) -> Result<()> {
             trials.push((Vec::new(), Vec::new()));
             first_time.push(None);
         }
-        let t0 = *first_time[trial].get_or_insert(s.time_s - 1.0 / 10_000.0);
+        let t0 = *first_time[trial].get_or_insert(s.time_s - step_s);
         trials[trial].0.push(s.time_s - t0);
         trials[trial]
             .1
@@ -61,10 +67,14 @@ pub fn state_figure(log: &Path, png: &Path) -> Result<()> {
 }
 
 /// The measured wrench against run time, and against the true wing-beat
-/// phase where the simulated rig logged it.
+/// phase where the simulated rig logged it; `false` if the log has no
+/// phase (or, from `tether sim`, no forces at all).
 pub fn force_figures(log: &Path, by_time: &Path, by_phase: &Path) -> Result<bool> {
     let contents = read_log(log)?;
     let wrench: Vec<pb::Wrench> = contents.decode_all(topics::WRENCH)?;
+    if wrench.is_empty() {
+        return Ok(false);
+    }
     let truth: Vec<pb::Truth> = contents.decode_all(topics::TRUTH)?;
     let rate: f64 = contents
         .meta("run", "sample_rate_hz")
@@ -166,10 +176,11 @@ pub fn run(args: PlotArgs) -> Result<()> {
     println!("wrote {}", states.display());
     let by_time = dir.join(format!("{stem}-forces.png"));
     let by_phase = dir.join(format!("{stem}-forces-phase.png"));
-    let phased = force_figures(&args.log, &by_time, &by_phase)?;
-    println!("wrote {}", by_time.display());
-    if phased {
-        println!("wrote {}", by_phase.display());
+    force_figures(&args.log, &by_time, &by_phase)?;
+    for path in [by_time, by_phase] {
+        if path.exists() {
+            println!("wrote {}", path.display());
+        }
     }
     Ok(())
 }

@@ -207,6 +207,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             },
             throttle: (args.log_throttle_us > 0)
                 .then(|| Duration::from_micros(args.log_throttle_us)),
+            fail_after_bytes: args.log_fail_after_bytes,
             ..LogOptions::default()
         },
     };
@@ -282,15 +283,19 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
     let report = writer.finish(sink);
     let outcome = driven?;
     print_summary(&experiment, &report, rate, &outcome);
-    if let Some(error) = &report.error {
-        println!("LOG WRITE FAILED: {error}; motion was stopped");
+    match &report.error {
+        Some(error) => println!(
+            "LOG WRITE FAILED: {error}; motion was stopped; {} holds what was written before ({:.1} MB)",
+            log_path.display(),
+            report.bytes as f64 / 1e6
+        ),
+        None => println!(
+            "wrote {} ({} messages, {:.1} MB)",
+            log_path.display(),
+            report.messages,
+            report.bytes as f64 / 1e6
+        ),
     }
-    println!(
-        "wrote {} ({} messages, {:.1} MB)",
-        log_path.display(),
-        report.messages,
-        report.bytes as f64 / 1e6
-    );
     if inputs.plan.class == ExperimentClass::ClosedLoop && report.error.is_none() {
         let png = out_dir.join(format!("{}.png", execution.name));
         crate::cli::commands::plot_log::state_figure(&log_path, &png)?;

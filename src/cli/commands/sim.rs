@@ -78,6 +78,47 @@ pub fn run(args: SimArgs) -> Result<()> {
     let png = args.out_dir.join(format!("{stem}.png"));
     time_histories(&png, &title, &curves)?;
     println!("wrote {}", png.display());
+    // The same state channel as a rig's log: trial i is run i.
+    let log = args.out_dir.join(format!("{stem}.mcap"));
+    let start_unix_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let labels: std::collections::BTreeMap<String, String> = runs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (format!("trial_{i}"), r.label.clone()))
+        .chain([
+            ("title".to_string(), title.clone()),
+            (
+                "command_line".to_string(),
+                std::env::args().collect::<Vec<_>>().join(" "),
+            ),
+            (
+                "git_revision".to_string(),
+                crate::log::GIT_REVISION.to_string(),
+            ),
+        ])
+        .collect();
+    let trajectories: Vec<crate::log::StateTrajectory<'_>> = runs
+        .iter()
+        .zip(&since_release)
+        .map(|(run, times)| crate::log::StateTrajectory {
+            times,
+            states: &run.trajectory.states,
+        })
+        .collect();
+    crate::log::write_state_log(
+        &log,
+        &crate::log::LogHeader {
+            sample_rate_hz: 0,
+            start_unix_ns,
+            metadata: vec![("sim".to_string(), labels)],
+            attachments: Vec::new(),
+        },
+        &trajectories,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    println!("wrote {}", log.display());
     Ok(())
 }
 
