@@ -16,6 +16,7 @@ pub mod compensation;
 pub mod control;
 pub mod files;
 pub mod fit;
+pub mod live;
 pub mod log;
 pub mod model;
 pub mod ode;

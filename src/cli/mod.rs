@@ -34,8 +34,43 @@ pub enum Command {
     Export(ExportArgs),
     /// PNG figures of a run log's states and forces.
     Plot(PlotArgs),
+    /// Live state, mode, flight and loop health of a running `tether run`.
+    Monitor(MonitorArgs),
+    /// An operator command to a running `tether run`: hold, resume or stop.
+    Ctl(CtlArgs),
     /// Re-runs a log's loop on its logged samples and checks it bit for bit.
     Replay(ReplayArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct MonitorArgs {
+    /// The rig whose run to watch (`tether run --rig`).
+    #[arg(long, default_value = "sim")]
+    pub rig: String,
+    /// Stop after receiving this many states (default: until Ctrl-C).
+    #[arg(long)]
+    pub samples: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+}
+
+#[derive(Args, Debug)]
+pub struct CtlArgs {
+    #[arg(value_enum)]
+    pub command: CtlCommand,
+    #[arg(long, default_value = "sim")]
+    pub rig: String,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CtlCommand {
+    /// End the trial, return to trim and hold there.
+    Hold,
+    /// Let trials start again.
+    Resume,
+    /// End the session cleanly.
+    Stop,
 }
 
 #[derive(Args, Debug)]
@@ -133,6 +168,10 @@ pub struct RunArgs {
     /// What a full log queue does: stop the experiment, or count and go on.
     #[arg(long, value_enum, default_value_t = LogOverflowArg::Stop)]
     pub log_overflow: LogOverflowArg,
+    /// The rig's name for live state and operator commands (iceoryx2
+    /// services tether/<rig>/...).
+    #[arg(long, default_value = "sim")]
+    pub rig: String,
     /// Records the log queue holds.
     #[arg(long, default_value_t = 1 << 16)]
     pub log_queue: usize,
@@ -317,6 +356,8 @@ pub fn main() -> ExitCode {
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Export(args) => commands::export::run(args),
         Command::Plot(args) => commands::plot_log::run(args),
+        Command::Monitor(args) => commands::live::monitor(args),
+        Command::Ctl(args) => commands::live::ctl(args),
         Command::Replay(args) => commands::replay::run(args),
     };
     match result {

@@ -245,6 +245,33 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     ))
 }
 
+/// What an operator asks of a running experiment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OperatorCommand {
+    /// End the trial, return to trim and hold there.
+    Hold,
+    /// Let trials start again.
+    Resume,
+    /// End the session: return to rest, flush the log, exit.
+    Stop,
+}
+
+impl OperatorCommand {
+    pub fn code(self) -> u32 {
+        match self {
+            Self::Hold => 1,
+            Self::Resume => 2,
+            Self::Stop => 3,
+        }
+    }
+
+    pub fn from_code(code: u32) -> Option<Self> {
+        [Self::Hold, Self::Resume, Self::Stop]
+            .into_iter()
+            .find(|c| c.code() == code)
+    }
+}
+
 /// One balance sample as the loop receives it, with the platform's state
 /// at that instant.
 #[derive(Clone, Copy, Debug)]
@@ -327,7 +354,11 @@ impl Experiment {
     /// Applies an event from outside the samples, as live or as logged.
     pub fn apply_external(&mut self, event: &EventRecord) {
         match (event.kind, event.detail) {
-            (EventKind::Operator, _) => self.stop(),
+            (EventKind::Operator, EventDetail::Operator(command)) => match command {
+                OperatorCommand::Stop => self.stop(),
+                OperatorCommand::Hold => self.hold(true),
+                OperatorCommand::Resume => self.hold(false),
+            },
             (EventKind::Fault { external: true }, EventDetail::TrialEnd(reason)) => {
                 self.stop_on_fault(reason)
             }
@@ -341,6 +372,14 @@ impl Experiment {
             Self::ClosedLoop(c) => c.session.stop(),
             Self::Prescribed(p) => p.measure.faulted = true,
             Self::Playback(p) => p.measure.faulted = true,
+        }
+    }
+
+    /// An operator's hold (end the trial, return, wait) or its release.
+    /// Only closed-loop trials hold; a protocol or playback runs on.
+    pub fn hold(&mut self, held: bool) {
+        if let Self::ClosedLoop(c) = self {
+            c.session.hold(held);
         }
     }
 
@@ -415,11 +454,7 @@ impl ClosedLoop {
         if let Some(e) = flight_change(&mut self.last_flying, &step.flight_status, k) {
             events.push(e);
         }
-        let forces = match &step.flight {
-            Some((out, ..)) => out.forces,
-            None => self.session.measure(&input.raw.counts, &input.kinematics),
-        };
-        let mut record = base_record(input, forces, step.flight_status, step.command);
+        let mut record = base_record(input, step.forces, step.flight_status, step.command);
         match step.flight {
             Some((out, trial, since)) => {
                 if since == k {

@@ -17,8 +17,8 @@ mod session;
 
 pub use experiment::{
     ClosedLoop, Events, Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan,
-    ForceHoldSetting, OpenLoopMeasure, Playback, Prescribed, RunSetup, SampleInput, SampleOutcome,
-    build_experiment,
+    ForceHoldSetting, OpenLoopMeasure, OperatorCommand, Playback, Prescribed, RunSetup,
+    SampleInput, SampleOutcome, build_experiment,
 };
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::IdealStageEstimate;
@@ -254,6 +254,13 @@ impl LoopCore {
     #[inline]
     pub fn step(&mut self, counts: &[i32; 6], kinematics: &PlatformKinematics) -> LoopOutput {
         let forces = self.measure(counts, kinematics);
+        self.step_measured(forces)
+    }
+
+    /// Runs one sample whose force is already measured (by
+    /// [`measure`](Self::measure)).
+    #[inline]
+    pub fn step_measured(&mut self, forces: LongitudinalForces) -> LoopOutput {
         let c = &self.config;
         let t = c.start_time + self.sequence as f64 * self.dt;
         let finite = forces.x.is_finite() && forces.z.is_finite() && forces.m.is_finite();

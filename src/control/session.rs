@@ -87,6 +87,8 @@ pub enum Phase {
 pub struct SessionStep {
     pub phase: Phase,
     pub command: PlatformCommand,
+    /// The insect's force at this sample, body axes, as measured.
+    pub forces: crate::model::LongitudinalForces,
     /// The loop's output when a trial was running, with the trial's index
     /// and first sample.
     pub flight: Option<(LoopOutput, u32, u64)>,
@@ -105,6 +107,8 @@ pub struct Session {
     detector: FlightDetector,
     /// The commanded pitch rate, rad/s: where a return starts from.
     pitch_velocity: f64,
+    /// An operator's hold: no trial starts while it lasts.
+    held: bool,
     pub trials: Vec<TrialSummary>,
 }
 
@@ -127,6 +131,7 @@ impl Session {
             sample: 0,
             current: None,
             pitch_velocity: 0.0,
+            held: false,
             detector: FlightDetector::new(
                 FlightDetectorConfig::default(),
                 (1.0 / dt).round() as u32,
@@ -161,13 +166,21 @@ impl Session {
         self.phase = Phase::Done;
     }
 
-    /// The insect's force from raw counts, as the loop measures it.
-    pub fn measure(
-        &self,
-        counts: &[i32; 6],
-        kinematics: &PlatformKinematics,
-    ) -> crate::model::LongitudinalForces {
-        self.core.measure(counts, kinematics)
+    /// An operator's hold: a running trial ends now (as an operator's),
+    /// the platform returns to trim and rests there until released.
+    pub fn hold(&mut self, held: bool) {
+        self.held = held;
+        if held && let Phase::Running { trial, .. } = self.phase {
+            if let Some(mut summary) = self.current.take() {
+                summary.end = TrialEnd::Operator;
+                self.trials.push(summary);
+            }
+            self.phase = Phase::Returning { trial };
+        }
+    }
+
+    pub fn is_held(&self) -> bool {
+        self.held
     }
 
     /// The command before any sample: the trim pose.
@@ -184,13 +197,12 @@ impl Session {
         let k = self.sample;
         self.sample += 1;
         let mut flight = None;
-        let flight_status = self
-            .detector
-            .update(self.core.measure(counts, kinematics).z);
+        let forces = self.core.measure(counts, kinematics);
+        let flight_status = self.detector.update(forces.z);
         let sensor_fault = status.any_saturated() || status.adc_fault();
         match self.phase {
             Phase::Running { trial, since } => {
-                let out = self.core.step(counts, kinematics);
+                let out = self.core.step_measured(forces);
                 let summary = self.current.get_or_insert(TrialSummary {
                     index: trial,
                     first_sample: since,
@@ -250,7 +262,7 @@ impl Session {
             }
             Phase::Resting { trial, until } => {
                 // The next trial waits for the insect to fly.
-                if k >= until && flight_status.flying {
+                if k >= until && flight_status.flying && !self.held {
                     if trial + 1 >= self.config.trials {
                         self.phase = Phase::Done;
                     } else {
@@ -270,6 +282,7 @@ impl Session {
         SessionStep {
             phase: self.phase,
             command: self.command,
+            forces,
             flight,
             flight_status,
         }

@@ -5,7 +5,7 @@
 use firmware_proto::BalanceSample;
 
 use crate::compensation::PlatformKinematics;
-use crate::control::{FlightStatus, Phase, PlatformCommand, TrialEnd};
+use crate::control::{FlightStatus, OperatorCommand, Phase, PlatformCommand, TrialEnd};
 use crate::model::{BodyState, LongitudinalForces};
 use crate::sim::Fault;
 
@@ -84,6 +84,7 @@ pub enum EventDetail {
     },
     /// Records the queue refused so far.
     Dropped(u64),
+    Operator(OperatorCommand),
 }
 
 /// Why an event was logged; the kinds mirror `tether.v1.Event.Kind`.

@@ -16,7 +16,8 @@ use super::writer::trial_end_from_code;
 use super::{EventDetail, EventKind, EventRecord, LogContents, LogReadError, StateRecord, topics};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
-    Experiment, ExperimentInputs, ExperimentPlan, PlatformCommand, SampleInput, build_experiment,
+    Experiment, ExperimentInputs, ExperimentPlan, OperatorCommand, PlatformCommand, SampleInput,
+    build_experiment,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -202,7 +203,7 @@ fn external_event(e: &pb::Event) -> Option<EventRecord> {
         pb::event::Kind::Operator => Some(EventRecord {
             sample: e.sample,
             kind: EventKind::Operator,
-            detail: EventDetail::Text("stop"),
+            detail: EventDetail::Operator(OperatorCommand::from_code(u32::try_from(e.code).ok()?)?),
         }),
         pb::event::Kind::Fault => Some(EventRecord {
             sample: e.sample,

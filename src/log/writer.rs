@@ -191,6 +191,17 @@ pub struct LogWriter {
     thread: JoinHandle<WriterReport>,
 }
 
+/// Something else that sees every record the writer writes (the live
+/// publisher), on the writer's thread: never on the loop's.
+pub trait RecordTap {
+    /// `wire_lost` and `log_dropped` are the counts so far.
+    fn record(&mut self, record: &LogRecord, wire_lost: u64, log_dropped: u64);
+}
+
+/// Builds the tap on the writer thread (iceoryx2 ports stay on the
+/// thread that made them).
+pub type TapFactory = Box<dyn FnOnce() -> Option<Box<dyn RecordTap>> + Send>;
+
 /// Bucket edges of the per-second histograms, ns: powers of two from
 /// 256 ns to 134 ms.
 pub const HISTOGRAM_EDGES_NS: [u64; 20] = {
@@ -532,7 +543,8 @@ pub fn trial_end_from_code(code: i64) -> Option<TrialEnd> {
     .find(|&end| trial_end_code(end) == code)
 }
 
-fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
+/// An event's kind and machine-readable code, as the log stores them.
+pub fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
     use pb::event::Kind;
     let kind = match e.kind {
         EventKind::TrialStart => Kind::TrialStart,
@@ -552,6 +564,7 @@ fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
         EventDetail::Dropped(n) => n as i64,
         EventDetail::Flight { flying } => i64::from(flying),
         EventDetail::Injected { end_sample, .. } => end_sample as i64,
+        EventDetail::Operator(command) => i64::from(command.code()),
         EventDetail::Phase(_) | EventDetail::Text(_) | EventDetail::None => 0,
     };
     (kind, code)
@@ -580,6 +593,7 @@ fn describe(e: &EventRecord) -> String {
             if flying { "flying" } else { "stopped flying" }.to_string()
         }
         EventDetail::Dropped(n) => format!("{n} log records refused by a full queue so far"),
+        EventDetail::Operator(command) => format!("operator: {command:?}"),
     }
 }
 
@@ -721,6 +735,7 @@ impl LogWriter {
         path: &Path,
         header: LogHeader,
         options: LogOptions,
+        tap: Option<TapFactory>,
     ) -> Result<(Self, LogSink), String> {
         let (mcap, channels) = create_mcap(path, &header, &options)?;
         let (producer, consumer) = rtrb::RingBuffer::new(options.queue_capacity.max(2));
@@ -740,7 +755,10 @@ impl LogWriter {
         let rate = u64::from(header.sample_rate_hz.max(1));
         let thread = std::thread::Builder::new()
             .name("tether-log".into())
-            .spawn(move || drain(encoder, consumer, &thread_shared, &options, rate, path))
+            .spawn(move || {
+                let tap = tap.and_then(|make| make());
+                drain(encoder, consumer, &thread_shared, &options, rate, path, tap)
+            })
             .map_err(|e| format!("cannot start the log writer thread: {e}"))?;
         Ok((
             Self { thread },
@@ -772,6 +790,7 @@ fn drain(
     options: &LogOptions,
     rate: u64,
     path: PathBuf,
+    mut tap: Option<Box<dyn RecordTap>>,
 ) -> WriterReport {
     let mut report = WriterReport {
         path,
@@ -840,6 +859,9 @@ fn drain(
                 fail(e, &mut failure);
             }
             dropped_logged = dropped;
+        }
+        if let Some(tap) = &mut tap {
+            tap.record(&record, report.wire_lost, dropped);
         }
         if failure.is_some() {
             continue;

@@ -134,7 +134,8 @@ fn main() {
             ..LogHeader::default()
         };
         let path = dir.join("writer.mcap");
-        let (writer, mut sink) = LogWriter::start(&path, header, LogOptions::default()).unwrap();
+        let (writer, mut sink) =
+            LogWriter::start(&path, header, LogOptions::default(), None).unwrap();
         sink.wait_when_full(true);
         let start = Instant::now();
         for record in &records {

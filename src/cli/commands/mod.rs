@@ -1,5 +1,6 @@
 pub mod export;
 pub mod inspect;
+pub mod live;
 pub mod mock_balance;
 pub mod plot_log;
 pub mod replay;

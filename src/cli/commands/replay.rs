@@ -34,7 +34,7 @@ fn what_if(log: &LogContents, args: &ReplayArgs, out: &Path) -> Result<()> {
     let (mut experiment, setup) = build_experiment(&inputs)?;
     let header = log_header(&inputs, &setup, "replay of a log's samples (what-if)")?;
     let (writer, mut sink) =
-        LogWriter::start(out, header, LogOptions::default()).map_err(|e| anyhow!(e))?;
+        LogWriter::start(out, header, LogOptions::default(), None).map_err(|e| anyhow!(e))?;
     sink.wait_when_full(true);
     let externals = std::cell::RefCell::new(Vec::<EventRecord>::new());
     let mut done = false;
@@ -110,6 +110,7 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<PathBuf>
     execute(
         &inputs,
         &Execution {
+            rig: None,
             transport: TransportArg::InProcess,
             cpu: None,
             out_dir: out_dir.to_owned(),

@@ -17,13 +17,14 @@ use anyhow::{Context, Result, anyhow};
 
 use crate::balance::{BalanceSource, SerialBalance, extend_sequence_32};
 use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
+use crate::control::OperatorCommand;
 use crate::control::{
     Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting,
     IdealStageEstimate, Phase, PlatformCommand, RunSetup, SampleInput, TrialEnd, build_experiment,
 };
 use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
-    OverflowPolicy, TruthRecord, WriterReport,
+    OverflowPolicy, RecordTap, TapFactory, TruthRecord, WriterReport,
 };
 use crate::platform::{Platform, SerialPlatform, as_sent};
 use crate::sim::SimulatedRig;
@@ -34,8 +35,38 @@ const EMBEDDED_SIM: &str = include_str!("../../../rig-config/sim.toml");
 /// flushed and the summary printed.
 static STOP_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
-fn stop_requested() -> bool {
-    STOP_REQUESTED.load(std::sync::atomic::Ordering::Relaxed)
+/// What the operator asks now: Ctrl-C or SIGTERM, or `tether ctl`.
+fn operator_command(drive: &DriveOutcome) -> Option<OperatorCommand> {
+    if STOP_REQUESTED.load(std::sync::atomic::Ordering::Relaxed) && !drive.operator_stop {
+        return Some(OperatorCommand::Stop);
+    }
+    crate::live::take_operator_request()
+}
+
+/// Applies and logs an operator's command; `true` if it ends the run.
+fn obey(
+    command: OperatorCommand,
+    sink: &mut LogSink,
+    experiment: &mut Experiment,
+    sample: u64,
+    drive: &mut DriveOutcome,
+) -> bool {
+    match command {
+        OperatorCommand::Stop => {
+            drive.operator_stop = true;
+            println!("stopped by the operator");
+        }
+        OperatorCommand::Hold => println!("held by the operator at sample {sample}"),
+        OperatorCommand::Resume => println!("resumed by the operator at sample {sample}"),
+    }
+    external(
+        sink,
+        experiment,
+        sample,
+        EventKind::Operator,
+        EventDetail::Operator(command),
+    );
+    command == OperatorCommand::Stop
 }
 
 /// The plan and texts a run's arguments describe.
@@ -182,6 +213,9 @@ pub fn log_header(
 /// How and where a run executes: what `tether run`'s arguments say, and
 /// what a replay to the platform sets.
 pub struct Execution {
+    /// Publishes live state and takes operator commands on the services
+    /// of this rig name (`None`: neither).
+    pub rig: Option<String>,
     pub transport: TransportArg,
     pub cpu: Option<usize>,
     pub out_dir: PathBuf,
@@ -195,6 +229,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let _ = ctrlc::set_handler(|| STOP_REQUESTED.store(true, std::sync::atomic::Ordering::Relaxed));
     let inputs = inputs_from_args(&args)?;
     let execution = Execution {
+        rig: Some(args.rig.clone()),
         transport: args.transport,
         cpu: args.cpu,
         out_dir: args.out_dir.clone(),
@@ -251,8 +286,56 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         .with_context(|| format!("cannot create {}", out_dir.display()))?;
     let log_path = out_dir.join(format!("{}.mcap", execution.name));
     let header = log_header(inputs, &setup, transport)?;
-    let (writer, mut sink) =
-        LogWriter::start(&log_path, header, execution.log.clone()).map_err(|e| anyhow!(e))?;
+    let tap: Option<TapFactory> = execution.rig.clone().map(|rig| -> TapFactory {
+        crate::live::remove_dead_nodes();
+        Box::new(move || match crate::live::LiveTap::new(&rig) {
+            Ok(tap) => Some(Box::new(tap) as Box<dyn RecordTap>),
+            Err(e) => {
+                println!("live state not published: {e}");
+                None
+            }
+        })
+    });
+    let (writer, sink) =
+        LogWriter::start(&log_path, header, execution.log.clone(), tap).map_err(|e| anyhow!(e))?;
+    // Operator commands from `tether ctl`, for as long as the run lasts.
+    let listener_done = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| -> Result<()> {
+        if let Some(rig) = &execution.rig {
+            let done = &listener_done;
+            scope.spawn(move || {
+                if let Err(e) = crate::live::listen_for_commands(rig, done) {
+                    println!("operator commands not taken: {e}");
+                }
+            });
+            println!(
+                "live: state on tether/{rig}/state; `tether ctl --rig {rig} hold|resume|stop`"
+            );
+        }
+        let result = drive_and_report(
+            inputs,
+            execution,
+            &setup,
+            &mut experiment,
+            (writer, sink),
+            &log_path,
+        );
+        listener_done.store(true, std::sync::atomic::Ordering::Relaxed);
+        result
+    })?;
+    Ok(log_path)
+}
+
+/// Drives the experiment on the rig, closes the log and reports.
+fn drive_and_report(
+    inputs: &ExperimentInputs,
+    execution: &Execution,
+    setup: &RunSetup,
+    experiment: &mut Experiment,
+    (writer, mut sink): (LogWriter, LogSink),
+    log_path: &Path,
+) -> Result<()> {
+    let (rate, out_dir) = (setup.sample_rate_hz, &execution.out_dir);
     let driven = match execution.transport {
         TransportArg::InProcess => {
             sink.add_metadata(
@@ -265,24 +348,18 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
             );
             // The simulated clock waits for the log; a real rig cannot.
             sink.wait_when_full(true);
-            drive_in_process(&mut experiment, &setup, &mut sink)
+            drive_in_process(experiment, setup, &mut sink)
         }
         TransportArg::MockSerial => {
             let config_copy = out_dir.join(format!("{}.rig.toml", execution.name));
             std::fs::write(&config_copy, &inputs.config_text)
                 .with_context(|| format!("cannot write {}", config_copy.display()))?;
-            drive_mock_serial(
-                &mut experiment,
-                &setup,
-                &config_copy,
-                execution.cpu,
-                &mut sink,
-            )
+            drive_mock_serial(experiment, setup, &config_copy, execution.cpu, &mut sink)
         }
     };
     let report = writer.finish(sink);
     let outcome = driven?;
-    print_summary(&experiment, &report, rate, &outcome);
+    print_summary(experiment, &report, rate, &outcome);
     match &report.error {
         Some(error) => println!(
             "LOG WRITE FAILED: {error}; motion was stopped; {} holds what was written before ({:.1} MB)",
@@ -298,10 +375,10 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
     }
     if inputs.plan.class == ExperimentClass::ClosedLoop && report.error.is_none() {
         let png = out_dir.join(format!("{}.png", execution.name));
-        crate::cli::commands::plot_log::state_figure(&log_path, &png)?;
+        crate::cli::commands::plot_log::state_figure(log_path, &png)?;
         println!("wrote {}", png.display());
     }
-    Ok(log_path)
+    Ok(())
 }
 
 /// How a drive ended, beyond what the experiment knows.
@@ -370,16 +447,9 @@ fn drive_in_process(
     let mut drive = DriveOutcome::default();
     let mut injected_seen = 0;
     for k in 0..setup.sample_budget {
-        if stop_requested() && !drive.operator_stop {
-            drive.operator_stop = true;
-            println!("stopped by the operator");
-            external(
-                sink,
-                experiment,
-                k,
-                EventKind::Operator,
-                EventDetail::Text("stop"),
-            );
+        if let Some(command) = operator_command(&drive) {
+            // A stop lets the session wind down on the samples that follow.
+            obey(command, sink, experiment, k, &mut drive);
         }
         let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
         // The mock's ground truth: each injected fault as it begins.
@@ -517,10 +587,9 @@ fn drive_mock_serial(
                 // (counter, sample it was first seen at)
                 let mut last_heartbeat: (u32, u64) = (u32::MAX, 0);
                 'run: while k < limit && Instant::now() < deadline {
-                    if stop_requested() {
-                        drive.operator_stop = true;
-                        println!("stopped by the operator");
-                        external(sink, experiment, k, EventKind::Operator, EventDetail::Text("stop"));
+                    if let Some(command) = operator_command(&drive)
+                        && obey(command, sink, experiment, k, &mut drive)
+                    {
                         break;
                     }
                     batch.clear();
