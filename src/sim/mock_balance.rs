@@ -5,7 +5,8 @@
 //! does; after a stall the backlog goes out at once, as a device FIFO
 //! drains, so a stall costs latency, never a sample. In lockstep, sample
 //! k+1 is made only once the platform setpoint computed from sample k has
-//! arrived, which makes a closed loop deterministic whatever the OS does.
+//! arrived (and not before its due time), which makes a closed loop
+//! deterministic whatever the OS does.
 
 use std::io::{Read, Write};
 use std::path::PathBuf;
@@ -295,12 +296,13 @@ pub fn serve_serial(
                 };
                 inputs.apply(&m, &mut report);
             }
-        } else {
-            if monotonic_ns() > next_due_ns + 1_000_000 {
-                report.sent_late += 1;
-            }
-            sleep_until_ns(next_due_ns);
         }
+        // Paced at the sample rate either way: in lockstep a sample waits
+        // for its setpoint as well, never for less than its period.
+        if monotonic_ns() > next_due_ns + 1_000_000 {
+            report.sent_late += 1;
+        }
+        sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
         let (sample, _truth) = rig.step(inputs.pose, inputs.tunnel);
         rig.emit(&sample, &mut pending);
