@@ -173,5 +173,58 @@ fn replay_reproduces_a_noisy_faulty_minute_bit_for_bit_and_catches_one_changed_c
         report.contains(&format!("MISMATCH at sample {target}:")),
         "{report}"
     );
+    // What-if: the same samples through locust R's model, to a new log
+    // that itself replays bit for bit.
+    let whatif = dir.join("whatif.mcap");
+    let model_r = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/models/locust-R.toml"
+    );
+    let out = tether(&[
+        "replay",
+        log.to_str().unwrap(),
+        "--model",
+        model_r,
+        "--out",
+        whatif.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    let other = read_log(&whatif).unwrap();
+    let other_states: Vec<pb::State> = other.decode_all(topics::STATE).unwrap();
+    assert!(!other_states.is_empty());
+    assert_ne!(
+        other_states.len(),
+        states.len(),
+        "another model flies other trials from the same samples"
+    );
+    let out = tether(&["replay", whatif.to_str().unwrap()]);
+    assert!(
+        out.status.success() && text(&out).contains("0 mismatches"),
+        "{}",
+        text(&out)
+    );
+
+    // Class 2 from the log: the first trial's flow played to the platform.
+    let out = tether(&["replay", log.to_str().unwrap(), "--to-platform"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let played = read_log(&dir.join("run-playback.mcap")).unwrap();
+    let feedback: Vec<pb::PlatformFeedback> = played.decode_all(topics::FEEDBACK).unwrap();
+    let events: Vec<pb::Event> = played.decode_all(topics::EVENTS).unwrap();
+    let start = events
+        .iter()
+        .find(|e| e.kind == pb::event::Kind::Segment as i32)
+        .expect("the playback's start is marked")
+        .sample;
+    let first_trial: Vec<&pb::State> = states.iter().filter(|s| s.trial == 0).collect();
+    // Sample start + i was given the flow of the trial's state i (the
+    // ideal stage follows at once).
+    for (i, state) in first_trial.iter().enumerate().step_by(97) {
+        let f = &feedback[(start + i as u64) as usize];
+        assert!(
+            (f.achieved_alpha_rad - state.alpha_rad).abs() < 1e-9
+                && (f.achieved_speed_m_per_s - state.speed_m_per_s).abs() < 1e-9,
+            "playback sample {i}: {f:?} against {state:?}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
