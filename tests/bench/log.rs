@@ -166,8 +166,9 @@ fn main() {
     );
 
     // 3. Replay: ten minutes at 10 kHz through `tether run`, then verified.
+    // Made afresh each time: a log of an older schema would not decode.
     let log = dir.join("ten-minutes.mcap");
-    if !log.exists() {
+    {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
             .args([
                 "run",
