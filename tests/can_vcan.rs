@@ -246,3 +246,76 @@ fn the_mock_balance_process_streams_the_simulated_rig_over_can_fd() {
         pitch_seen.len()
     );
 }
+
+/// `tether run` on the same seeded rig over CAN FD and over the serial
+/// path: the sample stream is the same, so every state and command must
+/// be too, bit for bit.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn a_closed_loop_over_can_fd_equals_the_serial_one_bit_for_bit() {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::{read_log, topics};
+    let dir = std::env::temp_dir().join("tether-can-vs-serial");
+    std::fs::create_dir_all(&dir).unwrap();
+    // The ideal rig with all its noise: both runs draw the same stream.
+    let config = dir.join("rig.toml");
+    std::fs::write(&config, include_str!("../rig-config/sim-ideal.toml")).unwrap();
+    let run = |transport: &str| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["run", "--transport", transport, "--trials", "1", "--config"])
+            .arg(&config)
+            .args(["--rig", transport, "--name", transport, "--out-dir"])
+            .arg(&dir)
+            .output()
+            .expect("start tether run in the VM");
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "{transport}: {stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            stdout.contains("lost or rejected 0"),
+            "{transport}: {stdout}"
+        );
+        let log = read_log(&dir.join(format!("{transport}.mcap"))).unwrap();
+        let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+        let commands: Vec<pb::PlatformCommand> = log.decode_all(topics::COMMAND).unwrap();
+        let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+        (states, commands, raw)
+    };
+    let (serial_states, serial_commands, serial_raw) = run("mock-serial");
+    let (can_states, can_commands, can_raw) = run("mock-can");
+    // The counts, not the clocks: host receive times differ, of course.
+    let counts = |r: &pb::RawSample| {
+        (
+            r.sample,
+            r.sequence,
+            r.status,
+            [
+                r.fx_counts,
+                r.fy_counts,
+                r.fz_counts,
+                r.mx_counts,
+                r.my_counts,
+                r.mz_counts,
+            ],
+        )
+    };
+    assert_eq!(serial_raw.len(), can_raw.len());
+    assert!(serial_raw.iter().map(counts).eq(can_raw.iter().map(counts)));
+    // Compared as encoded bytes: every double bit for bit.
+    fn encoded<M: prost::Message>(messages: &[M]) -> Vec<Vec<u8>> {
+        messages.iter().map(M::encode_to_vec).collect()
+    }
+    assert!(!serial_states.is_empty());
+    assert_eq!(encoded(&serial_states), encoded(&can_states));
+    assert_eq!(encoded(&serial_commands), encoded(&can_commands));
+    println!(
+        "CAN FD against serial: {} samples, {} states and {} commands identical",
+        serial_raw.len(),
+        serial_states.len(),
+        serial_commands.len()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -232,6 +232,13 @@ impl BalanceSource for CanBalance {
     fn stats(&self) -> &StreamStats {
         &self.accounting.stats
     }
+
+    fn send(&mut self, message: &firmware_proto::Message) -> Result<(), BalanceError> {
+        crate::platform::send_fd_message(&self.socket, message).map_err(|cause| BalanceError::Io {
+            path: self.interface.clone(),
+            cause,
+        })
+    }
 }
 
 /// Sends balance samples on a CAN interface: the balance side, for the

@@ -33,6 +33,8 @@ pub trait BalanceSource {
         deliver: &mut dyn FnMut(ReceivedSample, SampleOrder),
     ) -> Result<usize, BalanceError>;
     fn stats(&self) -> &StreamStats;
+    /// Sends a command to the balance (start or stop the stream, a rate).
+    fn send(&mut self, message: &Message) -> Result<(), BalanceError>;
 }
 
 pub struct SerialBalance {
@@ -99,21 +101,6 @@ impl SerialBalance {
     pub fn identity(&self) -> Option<&BalanceIdentity> {
         self.identity.as_ref()
     }
-
-    pub fn send(&mut self, message: &Message) -> Result<(), BalanceError> {
-        let mut frame = [0u8; MAX_FRAME_LEN];
-        // Host-built messages always fit; a failure is a protocol bug.
-        let len = encode_frame(message, &mut frame).map_err(|e| BalanceError::Io {
-            path: self.path.clone(),
-            cause: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
-        })?;
-        self.port
-            .write_all(&frame[..len])
-            .map_err(|cause| BalanceError::Io {
-                path: self.path.clone(),
-                cause,
-            })
-    }
 }
 
 impl BalanceSource for SerialBalance {
@@ -170,6 +157,21 @@ impl BalanceSource for SerialBalance {
             },
         );
         Ok(delivered)
+    }
+
+    fn send(&mut self, message: &Message) -> Result<(), BalanceError> {
+        let mut frame = [0u8; MAX_FRAME_LEN];
+        // Host-built messages always fit; a failure is a protocol bug.
+        let len = encode_frame(message, &mut frame).map_err(|e| BalanceError::Io {
+            path: self.path.clone(),
+            cause: std::io::Error::other(format!("cannot frame {message:?}: {e:?}")),
+        })?;
+        self.port
+            .write_all(&frame[..len])
+            .map_err(|cause| BalanceError::Io {
+                path: self.path.clone(),
+                cause,
+            })
     }
 
     fn stats(&self) -> &StreamStats {

@@ -148,6 +148,9 @@ pub struct RunArgs {
     /// balance as a separate process over real ptys (lockstep).
     #[arg(long, value_enum, default_value_t = TransportArg::InProcess)]
     pub transport: TransportArg,
+    /// The SocketCAN interface for `--transport mock-can`.
+    #[arg(long, default_value = "vcan0")]
+    pub can_interface: String,
     /// Pin the loop thread to this CPU.
     #[arg(long)]
     pub cpu: Option<usize>,
@@ -194,6 +197,8 @@ pub enum LogOverflowArg {
 pub enum TransportArg {
     InProcess,
     MockSerial,
+    /// The mock over SocketCAN (CAN FD), on `--can-interface`.
+    MockCan,
 }
 
 #[derive(Args, Debug)]

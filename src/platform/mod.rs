@@ -2,6 +2,10 @@
 //! serial and CAN drivers of the wire protocol, the CiA 402 driver (later)
 //! and the in-process simulation plug in unchanged.
 
+mod can;
+
+pub use can::{CanPlatform, send_fd_message};
+
 use std::io::{Read, Write};
 use std::time::Duration;
 
@@ -91,20 +95,37 @@ pub fn as_sent(command: &PlatformCommand) -> ([f32; 3], f32) {
     )
 }
 
-impl Platform for SerialPlatform {
-    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
-        let (position, tunnel) = as_sent(command);
-        // The tunnel first: a lockstep device advances on the setpoint.
-        if self.last_tunnel != Some(tunnel) {
-            self.send(&Message::TunnelSetpoint(TunnelSetpoint {
-                speed_m_per_s: tunnel,
-            }))?;
-            self.last_tunnel = Some(tunnel);
-        }
-        self.send(&Message::PlatformSetpoint(PlatformSetpoint {
+/// The messages of a command, in the order they go out: the tunnel's
+/// setpoint first (only when it changed), because a lockstep device
+/// advances on the platform's.
+pub fn setpoint_messages(
+    sequence: u32,
+    command: &PlatformCommand,
+    last_tunnel: &mut Option<f32>,
+) -> (Option<Message>, Message) {
+    let (position, tunnel) = as_sent(command);
+    let tunnel_message = (*last_tunnel != Some(tunnel)).then(|| {
+        *last_tunnel = Some(tunnel);
+        Message::TunnelSetpoint(TunnelSetpoint {
+            speed_m_per_s: tunnel,
+        })
+    });
+    (
+        tunnel_message,
+        Message::PlatformSetpoint(PlatformSetpoint {
             sample_sequence: sequence,
             position,
-        }))
+        }),
+    )
+}
+
+impl Platform for SerialPlatform {
+    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
+        let (tunnel, setpoint) = setpoint_messages(sequence, command, &mut self.last_tunnel);
+        if let Some(tunnel) = tunnel {
+            self.send(&tunnel)?;
+        }
+        self.send(&setpoint)
     }
 
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {

@@ -283,13 +283,7 @@ pub fn serve_serial(
                     }
                     Err(mpsc::RecvTimeoutError::Timeout) => {
                         if monotonic_ns() > deadline {
-                            return Err(std::io::Error::new(
-                                std::io::ErrorKind::TimedOut,
-                                format!(
-                                    "lockstep: no platform setpoint for sample {} within 5 s",
-                                    k - 1
-                                ),
-                            ));
+                            return Err(no_setpoint(k - 1));
                         }
                         continue;
                     }
@@ -361,8 +355,16 @@ pub fn serve_serial(
     })
 }
 
-/// Serves the simulated rig on a SocketCAN interface, free-running: the
-/// balance's samples in the given layout and its commands on
+/// A lockstep device that waited 5 s for the setpoint of `sample`.
+fn no_setpoint(sample: u64) -> std::io::Error {
+    std::io::Error::new(
+        std::io::ErrorKind::TimedOut,
+        format!("lockstep: no platform setpoint for sample {sample} within 5 s"),
+    )
+}
+
+/// Serves the simulated rig on a SocketCAN interface (free-running, or in
+/// lockstep as on the serial path): the balance's samples in the given layout and its commands on
 /// `BALANCE_COMMAND`, and the platform as CAN FD messages (setpoints in,
 /// feedback at 1 kHz and heartbeat at 100 Hz out).
 pub fn serve_can(
@@ -370,10 +372,9 @@ pub fn serve_can(
     interface: &str,
     layout: crate::balance::CanLayout,
 ) -> std::io::Result<MockOutcome> {
-    use firmware_proto::can::{decode_fd_message, encode_fd_message, id};
+    use firmware_proto::can::{decode_fd_message, id};
     use socketcan::{
-        CanAnyFrame, CanFdFrame, CanFdSocket, CanFilter, EmbeddedFrame, Frame, Socket,
-        SocketOptions, StandardId,
+        CanAnyFrame, CanFdSocket, CanFilter, EmbeddedFrame, Frame, Socket, SocketOptions,
     };
 
     let writer = crate::balance::CanSampleWriter::open(interface, layout)?;
@@ -386,16 +387,7 @@ pub fn serve_can(
     ];
     socket.set_filters(&inbound.map(|i| CanFilter::new(u32::from(i), 0x7ff)))?;
     socket.set_nonblocking(true)?;
-    let send = |message: &Message| -> std::io::Result<()> {
-        let mut data = [0u8; 64];
-        let (can_id, len) = encode_fd_message(message, &mut data)
-            .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
-        let standard = StandardId::new(can_id)
-            .ok_or_else(|| std::io::Error::other("CAN ID beyond 11 bits"))?;
-        let frame = CanFdFrame::new(standard, &data[..len])
-            .ok_or_else(|| std::io::Error::other("CAN FD frame"))?;
-        socket.write_frame_insist(&frame)
-    };
+    let send = |message: &Message| crate::platform::send_fd_message(&socket, message);
     let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
     let period_ns = (1e9 * rig.sample_interval()) as u64;
     let rate = u64::from(rig.config().sample_rate_hz.max(1));
@@ -429,6 +421,26 @@ pub fn serve_can(
         if !streaming {
             std::thread::sleep(Duration::from_millis(1));
             continue;
+        }
+        if options.lockstep && k > 0 {
+            // Wait for the setpoint computed from sample k - 1.
+            let deadline = monotonic_ns() + 5_000_000_000;
+            while inputs.last_setpoint.is_none_or(|s| u64::from(s) + 1 < k) {
+                match socket.read_frame() {
+                    Ok(CanAnyFrame::Fd(f)) => {
+                        if let Ok(message) = decode_fd_message(f.raw_id() as u16, f.data()) {
+                            inputs.apply(&message, &mut report);
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(_) => {
+                        if monotonic_ns() > deadline {
+                            return Err(no_setpoint(k - 1));
+                        }
+                        std::thread::sleep(Duration::from_micros(20));
+                    }
+                }
+            }
         }
         if monotonic_ns() > next_due_ns + 1_000_000 {
             report.sent_late += 1;

@@ -170,6 +170,10 @@ export PATH=/bin HOME=/root TMPDIR=/tmp
 mount -t proc proc /proc
 mount -t sysfs sys /sys
 mount -t devtmpfs dev /dev
+# Pseudo-terminals (the serial path) and shared memory (iceoryx2).
+mkdir -p /dev/pts /dev/shm
+mount -t devpts devpts /dev/pts
+mount -t tmpfs shm /dev/shm
 # Raw output: no \\n -> \\r\\n on the serial line, so the host sees bytes as written.
 stty -F /dev/console -opost 2>/dev/null
 echo "TETHER_VCAN_INIT uptime=\$(cut -d' ' -f1 /proc/uptime)"

@@ -112,6 +112,7 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<PathBuf>
         &Execution {
             rig: None,
             transport: TransportArg::InProcess,
+            can_interface: String::new(),
             cpu: None,
             out_dir: out_dir.to_owned(),
             name: name.to_string(),

@@ -217,6 +217,8 @@ pub struct Execution {
     /// of this rig name (`None`: neither).
     pub rig: Option<String>,
     pub transport: TransportArg,
+    /// The SocketCAN interface of `TransportArg::MockCan`.
+    pub can_interface: String,
     pub cpu: Option<usize>,
     pub out_dir: PathBuf,
     pub name: String,
@@ -231,6 +233,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let execution = Execution {
         rig: Some(args.rig.clone()),
         transport: args.transport,
+        can_interface: args.can_interface.clone(),
         cpu: args.cpu,
         out_dir: args.out_dir.clone(),
         name: args.name.clone(),
@@ -257,6 +260,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
     let transport = match execution.transport {
         TransportArg::InProcess => "in process",
         TransportArg::MockSerial => "mock process over ptys, lockstep",
+        TransportArg::MockCan => "mock process over CAN FD, lockstep",
     };
     let what = match inputs.plan.class {
         ExperimentClass::ClosedLoop => format!(
@@ -350,11 +354,22 @@ fn drive_and_report(
             sink.wait_when_full(true);
             drive_in_process(experiment, setup, &mut sink)
         }
-        TransportArg::MockSerial => {
+        TransportArg::MockSerial | TransportArg::MockCan => {
             let config_copy = out_dir.join(format!("{}.rig.toml", execution.name));
             std::fs::write(&config_copy, &inputs.config_text)
                 .with_context(|| format!("cannot write {}", config_copy.display()))?;
-            drive_mock_serial(experiment, setup, &config_copy, execution.cpu, &mut sink)
+            let link = match execution.transport {
+                TransportArg::MockCan => MockLink::Can(execution.can_interface.clone()),
+                _ => MockLink::Serial,
+            };
+            drive_mock(
+                experiment,
+                setup,
+                &config_copy,
+                &link,
+                execution.cpu,
+                &mut sink,
+            )
         }
     };
     let report = writer.finish(sink);
@@ -511,12 +526,21 @@ const HEARTBEAT_WATCHDOG_SAMPLES: u64 = 300;
 /// How long the loop waits for a sample before it stops motion.
 const STREAM_WATCHDOG: Duration = Duration::from_millis(500);
 
-/// Runs the loop against the mock over ptys, on a thread of its own,
-/// real-time where the machine allows.
-fn drive_mock_serial(
+/// Where the mock process serves the rig.
+pub enum MockLink {
+    /// On two new ptys (balance and platform).
+    Serial,
+    /// On this SocketCAN interface, CAN FD.
+    Can(String),
+}
+
+/// Runs the loop against the mock as a separate process, over ptys or
+/// CAN, on a thread of its own, real-time where the machine allows.
+fn drive_mock(
     experiment: &mut Experiment,
     setup: &RunSetup,
     config: &Path,
+    link: &MockLink,
     cpu: Option<usize>,
     sink: &mut LogSink,
 ) -> Result<DriveOutcome> {
@@ -526,13 +550,16 @@ fn drive_mock_serial(
         .context("cannot find the tether binary to start the mock balance")?;
     let seconds = format!("{}", limit as f64 / f64::from(rate) + 1.0);
     let mut command = Command::new(exe);
+    command.arg("mock-balance");
+    match link {
+        MockLink::Serial => command.arg("--serial"),
+        MockLink::Can(interface) => command.args(["--can", interface]),
+    };
     // Lockstep: the ideal stage's motion is then exactly the commands in
     // force, which the loop knows. A free-running rig needs the stage's
     // measured motion from its feedback, which is still to come.
     command
         .args([
-            "mock-balance",
-            "--serial",
             "--lockstep",
             "--trim-equilibrium",
             "--duration",
@@ -558,10 +585,34 @@ fn drive_mock_serial(
             .map(str::to_string)
             .ok_or_else(|| anyhow!("unexpected mock output {line:?}"))
     };
-    let balance_path = announced("serial: ")?;
-    let platform_path = announced("platform: ")?;
-    let mut balance = SerialBalance::open(&balance_path, 3_000_000)?;
-    let mut platform = SerialPlatform::open(&platform_path, 3_000_000)?;
+    let (mut balance, mut platform): (Box<dyn BalanceSource + Send>, Box<dyn Platform + Send>) =
+        match link {
+            MockLink::Serial => {
+                let balance_path = announced("serial: ")?;
+                let platform_path = announced("platform: ")?;
+                (
+                    Box::new(SerialBalance::open(&balance_path, 3_000_000)?),
+                    Box::new(SerialPlatform::open(&platform_path, 3_000_000)?),
+                )
+            }
+            MockLink::Can(interface) => {
+                announced("can: ")?;
+                let fd = firmware_proto::can::BusTiming {
+                    nominal_bps: 1_000_000,
+                    data_bps: Some(8_000_000),
+                };
+                (
+                    Box::new(crate::balance::CanBalance::open(
+                        interface,
+                        crate::balance::CanLayout::Fd,
+                        fd,
+                        rate,
+                        0.9,
+                    )?),
+                    Box::new(crate::platform::CanPlatform::open(interface)?),
+                )
+            }
+        };
     let mut stage = IdealStageEstimate::new(1.0 / f64::from(rate), setup.trim.alpha);
     let outcome = std::thread::scope(|scope| {
         scope
@@ -572,9 +623,11 @@ fn drive_mock_serial(
                     "scheduling",
                     [("loop".to_string(), realtime.to_string())].into(),
                 );
-                balance.send(&firmware_proto::Message::BalanceCommand(
+                let start_stream = firmware_proto::Message::BalanceCommand(
                     firmware_proto::BalanceCommand::StartStream,
-                ))?;
+                );
+                balance.send(&start_stream)?;
+                let mut last_start_sent = Instant::now();
                 let mut drive = DriveOutcome::default();
                 let mut in_force: PlatformCommand = experiment.command();
                 let mut k: u64 = 0;
@@ -594,6 +647,11 @@ fn drive_mock_serial(
                     }
                     batch.clear();
                     balance.poll(Duration::from_millis(10), &mut |s, _| batch.push(s))?;
+                    if batch.is_empty() && k == 0 && last_start_sent.elapsed() > Duration::from_millis(100) {
+                        // A device may not have been listening yet.
+                        balance.send(&start_stream)?;
+                        last_start_sent = Instant::now();
+                    }
                     if batch.is_empty() {
                         // The stream watchdog: in lockstep the next sample
                         // comes straight after our command, so silence means
