@@ -358,3 +358,41 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `rig-config/sim-serial.toml` runs the mock as a child over ptys by its
+/// `[run]` section; a controller whose stdout is closed early (piped into
+/// `head`) flies on and finishes its log instead of dying on a print.
+#[test]
+fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
+    use std::io::BufRead;
+    let dir = std::env::temp_dir().join(format!("tether-run-sim-serial-{}", std::process::id()));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-serial.toml"),
+            "--trials",
+            "1",
+            "--rig",
+            &format!("sim-serial-{}", std::process::id()),
+            "--out-dir",
+        ])
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    // The reader is dropped here: every later print hits a closed pipe.
+    assert!(first.contains("mock process over ptys"), "{first}");
+    assert!(child.wait().unwrap().success());
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    assert!(log.is_complete());
+    assert_eq!(
+        log.meta("tether", "transport"),
+        Some("mock process over ptys, lockstep")
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

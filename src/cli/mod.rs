@@ -2,6 +2,16 @@
 //! file under `commands/`; only [`main`] turns results into exit codes.
 //! Arguments are validated before any file or port is touched.
 
+/// `println!` that never panics: a controller whose stdout was closed
+/// (piped into `head`, a closed terminal) must keep flying and stop
+/// safely, not die on a failed print.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 mod commands;
 
 use std::path::PathBuf;
@@ -145,12 +155,14 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 1.0)]
     pub coupling_speed: f64,
     /// Where the rig is: the simulated rig in this process, or the mock
-    /// balance as a separate process over real ptys (lockstep).
-    #[arg(long, value_enum, default_value_t = TransportArg::InProcess)]
-    pub transport: TransportArg,
-    /// The SocketCAN interface for `--transport mock-can`.
-    #[arg(long, default_value = "vcan0")]
-    pub can_interface: String,
+    /// balance as a separate process over real ptys or CAN (lockstep).
+    /// Default: the config's `run.transport`, else in process.
+    #[arg(long, value_enum)]
+    pub transport: Option<TransportArg>,
+    /// The SocketCAN interface for `--transport mock-can` (default: the
+    /// config's `run.can_interface`, else vcan0).
+    #[arg(long)]
+    pub can_interface: Option<String>,
     /// Pin the loop thread to this CPU.
     #[arg(long)]
     pub cpu: Option<usize>,

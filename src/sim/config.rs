@@ -24,6 +24,29 @@ pub type RigConfigError = crate::files::FileError;
 struct RawFile {
     balance: RawBalance,
     sim: RawSim,
+    #[serde(default)]
+    run: RunSection,
+}
+
+/// How `tether run` reaches the simulated rig, unless its command line
+/// says otherwise.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    pub transport: Option<ConfigTransport>,
+    /// The SocketCAN interface of the `mock-can` transport.
+    pub can_interface: Option<String>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ConfigTransport {
+    /// The simulated rig in the controller's process, on the sample clock.
+    InProcess,
+    /// The mock as a child process over ptys (the real serial drivers).
+    MockSerial,
+    /// The mock as a child process over CAN FD.
+    MockCan,
 }
 
 #[derive(Deserialize)]
@@ -129,6 +152,7 @@ pub struct SimRigSpec {
     /// The model file's text, so a log carries the model it flew.
     pub model_text: String,
     pub rig: RigConfig,
+    pub run: RunSection,
 }
 
 impl SimRigSpec {
@@ -330,6 +354,7 @@ impl SimRigSpec {
             locust,
             model_text,
             rig,
+            run: raw.run,
         })
     }
 }

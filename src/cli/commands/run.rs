@@ -54,10 +54,10 @@ fn obey(
     match command {
         OperatorCommand::Stop => {
             drive.operator_stop = true;
-            println!("stopped by the operator");
+            say!("stopped by the operator");
         }
-        OperatorCommand::Hold => println!("held by the operator at sample {sample}"),
-        OperatorCommand::Resume => println!("resumed by the operator at sample {sample}"),
+        OperatorCommand::Hold => say!("held by the operator at sample {sample}"),
+        OperatorCommand::Resume => say!("resumed by the operator at sample {sample}"),
     }
     external(
         sink,
@@ -230,10 +230,22 @@ pub fn run(args: RunArgs) -> Result<()> {
     // call (in tests) harmless.
     let _ = ctrlc::set_handler(|| STOP_REQUESTED.store(true, std::sync::atomic::Ordering::Relaxed));
     let inputs = inputs_from_args(&args)?;
+    // The config's [run] section, unless the command line overrides it.
+    let section =
+        crate::sim::SimRigSpec::parse(&inputs.config_text, Path::new(&inputs.config_name))?.run;
+    let transport = args.transport.unwrap_or(match section.transport {
+        Some(crate::sim::ConfigTransport::MockSerial) => TransportArg::MockSerial,
+        Some(crate::sim::ConfigTransport::MockCan) => TransportArg::MockCan,
+        Some(crate::sim::ConfigTransport::InProcess) | None => TransportArg::InProcess,
+    });
     let execution = Execution {
         rig: Some(args.rig.clone()),
-        transport: args.transport,
-        can_interface: args.can_interface.clone(),
+        transport,
+        can_interface: args
+            .can_interface
+            .clone()
+            .or(section.can_interface)
+            .unwrap_or_else(|| "vcan0".to_string()),
         cpu: args.cpu,
         out_dir: args.out_dir.clone(),
         name: args.name.clone(),
@@ -270,7 +282,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         ExperimentClass::Protocol => "class 1 protocol".to_string(),
         ExperimentClass::Playback => "class 2 playback".to_string(),
     };
-    println!(
+    say!(
         "tether run: {what} with locust {} on the simulated rig ({} actuators, {rate} Hz, {transport})",
         setup.model.name,
         if setup.rig_config.ideal_actuators {
@@ -279,7 +291,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
             "realistic"
         },
     );
-    println!(
+    say!(
         "trim: forward-flight equilibrium alpha {:.2} deg, U {:.3} m/s, theta {:.2} deg",
         setup.trim.alpha.to_degrees(),
         setup.trim.speed,
@@ -295,7 +307,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         Box::new(move || match crate::live::LiveTap::new(&rig) {
             Ok(tap) => Some(Box::new(tap) as Box<dyn RecordTap>),
             Err(e) => {
-                println!("live state not published: {e}");
+                say!("live state not published: {e}");
                 None
             }
         })
@@ -309,12 +321,10 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
             let done = &listener_done;
             scope.spawn(move || {
                 if let Err(e) = crate::live::listen_for_commands(rig, done) {
-                    println!("operator commands not taken: {e}");
+                    say!("operator commands not taken: {e}");
                 }
             });
-            println!(
-                "live: state on tether/{rig}/state; `tether ctl --rig {rig} hold|resume|stop`"
-            );
+            say!("live: state on tether/{rig}/state; `tether ctl --rig {rig} hold|resume|stop`");
         }
         let result = drive_and_report(
             inputs,
@@ -376,12 +386,12 @@ fn drive_and_report(
     let outcome = driven?;
     print_summary(experiment, &report, rate, &outcome);
     match &report.error {
-        Some(error) => println!(
+        Some(error) => say!(
             "LOG WRITE FAILED: {error}; motion was stopped; {} holds what was written before ({:.1} MB)",
             log_path.display(),
             report.bytes as f64 / 1e6
         ),
-        None => println!(
+        None => say!(
             "wrote {} ({} messages, {:.1} MB)",
             log_path.display(),
             report.messages,
@@ -391,7 +401,7 @@ fn drive_and_report(
     if inputs.plan.class == ExperimentClass::ClosedLoop && report.error.is_none() {
         let png = out_dir.join(format!("{}.png", execution.name));
         crate::cli::commands::plot_log::state_figure(log_path, &png)?;
-        println!("wrote {}", png.display());
+        say!("wrote {}", png.display());
     }
     Ok(())
 }
@@ -618,7 +628,7 @@ fn drive_mock(
         scope
             .spawn(|| -> Result<DriveOutcome> {
                 let realtime = crate::rt::enter_realtime(80, cpu);
-                println!("loop thread: {realtime}");
+                say!("loop thread: {realtime}");
                 sink.add_metadata(
                     "scheduling",
                     [("loop".to_string(), realtime.to_string())].into(),
@@ -657,7 +667,7 @@ fn drive_mock(
                         // comes straight after our command, so silence means
                         // the device or its link has failed.
                         if last_sample_at.elapsed() > STREAM_WATCHDOG {
-                            println!(
+                            say!(
                                 "STREAM STALL: no balance sample for {} ms after {k} samples: motion stopped",
                                 STREAM_WATCHDOG.as_millis()
                             );
@@ -706,7 +716,7 @@ fn drive_mock(
                         log_outcome(sink, experiment, outcome.record, &outcome.events, &mut drive);
                     }
                     if drive.log_stopped {
-                        println!("LOG LOST after {k} samples: motion stopped");
+                        say!("LOG LOST after {k} samples: motion stopped");
                         break 'run;
                     }
                     // The platform watchdog: a drive fault, or a heartbeat
@@ -717,7 +727,7 @@ fn drive_mock(
                             last_heartbeat = (heartbeat.counter, k);
                         }
                         if heartbeat.state == firmware_proto::DriveState::Fault {
-                            println!("PLATFORM FAULT (code {:#06x}) after {k} samples: motion stopped", heartbeat.fault_code);
+                            say!("PLATFORM FAULT (code {:#06x}) after {k} samples: motion stopped", heartbeat.fault_code);
                             external(
                                 sink,
                                 experiment,
@@ -729,7 +739,7 @@ fn drive_mock(
                         }
                     }
                     if k.saturating_sub(last_heartbeat.1) > HEARTBEAT_WATCHDOG_SAMPLES {
-                        println!(
+                        say!(
                             "PLATFORM HEARTBEAT LOST: none for {HEARTBEAT_WATCHDOG_SAMPLES} samples after {k} samples: motion stopped"
                         );
                         external(
@@ -770,18 +780,22 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             match session.phase() {
                 Phase::Done => {}
                 Phase::Fault { sample } => {
-                    println!("STOPPED ON A FAULT at sample {sample}: motion frozen, session ended")
+                    say!("STOPPED ON A FAULT at sample {sample}: motion frozen, session ended")
                 }
                 other => {
-                    println!("the run ended with the session {other:?} (sample budget spent)")
+                    say!("the run ended with the session {other:?} (sample budget spent)")
                 }
             }
-            println!(
+            say!(
                 "{:<6} {:>10} {:>16} {:>18} {:>18}",
-                "trial", "duration", "ended by", "alpha range (deg)", "U range (m/s)"
+                "trial",
+                "duration",
+                "ended by",
+                "alpha range (deg)",
+                "U range (m/s)"
             );
             for t in &session.trials {
-                println!(
+                say!(
                     "{:<6} {:>9.4}s {:>16} {:>8.2} .. {:>6.2} {:>8.3} .. {:>6.3}",
                     t.index + 1,
                     t.duration,
@@ -792,7 +806,7 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                     t.speed_range.1
                 );
             }
-            println!(
+            say!(
                 "cueing error: alpha RMS {:.3} deg, max {:.3} deg; U RMS {:.4} m/s, max {:.4} m/s",
                 report.cueing_rms(0).to_degrees(),
                 report.cueing[0].1.to_degrees(),
@@ -801,12 +815,17 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             );
         }
         Experiment::Prescribed(prescribed) => {
-            println!(
+            say!(
                 "{:<4} {:<14} {:>10} {:>10} {:>12} {:>10}",
-                "seg", "label", "alpha (deg)", "U (m/s)", "first sample", "duration"
+                "seg",
+                "label",
+                "alpha (deg)",
+                "U (m/s)",
+                "first sample",
+                "duration"
             );
             for r in &prescribed.runner.records {
-                println!(
+                say!(
                     "{:<4} {:<14} {:>10.1} {:>10.2} {:>12} {:>9.3}s",
                     r.index,
                     r.label,
@@ -817,10 +836,10 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                 );
             }
             if prescribed.measure.faulted {
-                println!("STOPPED ON A FAULT");
+                say!("STOPPED ON A FAULT");
             }
         }
-        Experiment::Playback(playback) => println!(
+        Experiment::Playback(playback) => say!(
             "played {} s from sample {}{}",
             playback.trajectory.duration(),
             playback.started.map_or("-".to_string(), |s| s.to_string()),
@@ -833,7 +852,7 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
     }
     let mut compute = report.compute_ns.clone();
     compute.sort_unstable();
-    println!(
+    say!(
         "loop compute per sample: p50 {:.2} us, p99 {:.2} us, max {:.2} us over {} samples; lost or rejected {}; saturated samples in trials {}",
         percentile(&compute, 0.5) / 1e3,
         percentile(&compute, 0.99) / 1e3,
@@ -845,7 +864,7 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
     if !report.arrival_to_command_ns.is_empty() {
         let mut latency = report.arrival_to_command_ns.clone();
         latency.sort_unstable();
-        println!(
+        say!(
             "sample arrival to command: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us; stalls {} (longest {:.1} ms)",
             percentile(&latency, 0.5) / 1e3,
             percentile(&latency, 0.99) / 1e3,
@@ -855,7 +874,7 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             report.longest_stall_ns as f64 / 1e6
         );
     }
-    println!(
+    say!(
         "log: {} samples, {} records refused by a full queue{}",
         report.samples,
         report.dropped,
