@@ -70,6 +70,8 @@ pub struct LogContents {
 }
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+/// The largest chunk we accept: the writer makes 4 MiB ones.
+const MAX_CHUNK_BYTES: usize = 1 << 30;
 const OP_CHUNK: u8 = 0x06;
 const OP_CHANNEL: u8 = 0x04;
 const OP_MESSAGE: u8 = 0x05;
@@ -250,8 +252,19 @@ impl LogContents {
                 Ok(_) => unreachable!("the opcode was a chunk's"),
                 Err(e) => return Err(corrupt(e.to_string())),
             };
+        // A damaged header must not make us allocate without bound: zstd
+        // expands by at most ~2^17 over its input, and our chunks are small.
         let size = usize::try_from(header.uncompressed_size)
-            .map_err(|_| corrupt("chunk too large".into()))?;
+            .ok()
+            .filter(|&size| {
+                size <= MAX_CHUNK_BYTES && size <= compressed.len().saturating_mul(1 << 17)
+            })
+            .ok_or_else(|| {
+                corrupt(format!(
+                    "chunk header claims {} uncompressed bytes",
+                    header.uncompressed_size
+                ))
+            })?;
         buffer.clear();
         match header.compression.as_str() {
             "" => buffer.extend_from_slice(&compressed),
@@ -269,6 +282,17 @@ impl LogContents {
                 }
             }
             other => return Err(corrupt(format!("unsupported compression {other:?}"))),
+        }
+        // The writer stores the CRC-32 of the uncompressed records (0:
+        // none): a flipped bit inside a chunk is an error, not a value.
+        if header.uncompressed_crc != 0 {
+            let crc = crc32fast::hash(buffer);
+            if crc != header.uncompressed_crc {
+                return Err(corrupt(format!(
+                    "chunk CRC-32 {crc:#010x} against {:#010x} in its header",
+                    header.uncompressed_crc
+                )));
+            }
         }
         Ok(())
     }

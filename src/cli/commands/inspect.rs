@@ -85,8 +85,8 @@ pub fn run(args: InspectArgs) -> Result<()> {
                 saturated += 1;
             }
             if let Some((sample, sequence)) = previous {
-                sample_gaps += raw.sample.saturating_sub(sample + 1);
-                sequence_gaps += raw.sequence.saturating_sub(sequence + 1);
+                sample_gaps += raw.sample.saturating_sub(sample.saturating_add(1));
+                sequence_gaps += raw.sequence.saturating_sub(sequence.saturating_add(1));
             }
             previous = Some((raw.sample, raw.sequence));
         } else if Some(m.topic) == event_topic {
@@ -140,7 +140,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
                     println!(
                         "flight bout {flight_bouts}: samples {since}..{} ({:.3} s)",
                         e.sample,
-                        (e.sample - since) as f64 / rate
+                        e.sample.saturating_sub(since) as f64 / rate
                     );
                 }
             }
@@ -158,7 +158,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
         flight_bouts += 1;
         println!(
             "flight bout {flight_bouts}: samples {since}..{last_sample} ({:.3} s, to the end)",
-            (last_sample + 1 - since) as f64 / rate
+            last_sample.saturating_add(1).saturating_sub(since) as f64 / rate
         );
     }
     // Loop health over the whole log, from the per-second histograms.
