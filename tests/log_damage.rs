@@ -61,7 +61,7 @@ fn cut_or_flipped_logs_give_errors_or_say_they_are_partial_and_never_panic() {
     let dir = std::env::temp_dir().join(format!("tether-damage-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let original = small_log(&dir);
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(0xdead_106);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(0x0dea_d106);
     let damaged = dir.join("damaged.mcap");
     let (mut errors, mut partial, mut whole, mut inspect_failures) = (0, 0, 0, 0);
     for case in 0..2 * CASES {
