@@ -138,3 +138,49 @@ fn a_monitor_sees_the_run_and_ctl_holds_resumes_and_stops_it_even_after_a_kill_9
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Two rigs on one host: a stop sent to one never reaches the other,
+/// which flies on, seen by its own monitor, until stopped in turn.
+#[test]
+fn two_rigs_on_one_host_do_not_cross_talk() {
+    let (a, b) = (
+        format!("left-{}", std::process::id()),
+        format!("right-{}", std::process::id()),
+    );
+    let dir_a = std::env::temp_dir().join(format!("tether-live-{a}"));
+    let dir_b = std::env::temp_dir().join(format!("tether-live-{b}"));
+    let run_a = start_run(&a, &dir_a);
+    let run_b = start_run(&b, &dir_b);
+    std::thread::sleep(Duration::from_secs(2));
+    let (ok, report) = tether(&["ctl", "--rig", &a, "stop"]);
+    assert!(ok, "{report}");
+    let out_a = run_a.wait_with_output().unwrap();
+    assert!(String::from_utf8_lossy(&out_a.stdout).contains("stopped by the operator"));
+    // B flies on, unstopped: its monitor still receives states.
+    let (ok, report) = tether(&[
+        "monitor",
+        "--rig",
+        &b,
+        "--samples",
+        "500",
+        "--seconds",
+        "10",
+    ]);
+    assert!(ok && report.contains("received"), "{report}");
+    let (ok, report) = tether(&["ctl", "--rig", &b, "stop"]);
+    assert!(ok, "{report}");
+    let out_b = run_b.wait_with_output().unwrap();
+    assert!(out_b.status.success());
+    let stops = |dir: &std::path::Path| {
+        let log = read_log(&dir.join("run.mcap")).unwrap();
+        let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+        events
+            .iter()
+            .filter(|e| e.kind == pb::event::Kind::Operator as i32)
+            .count()
+    };
+    // Each log holds exactly its own stop.
+    assert_eq!((stops(&dir_a), stops(&dir_b)), (1, 1));
+    let _ = std::fs::remove_dir_all(&dir_a);
+    let _ = std::fs::remove_dir_all(&dir_b);
+}
