@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory, ForceHold,
-    LoopConfig, LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Session, SessionConfig,
-    TrialEnd, step_toward,
+    LoopConfig, LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Ramp, Session,
+    SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
@@ -222,6 +222,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
                     measure,
                     started: None,
                     command: start,
+                    pitch_ramp: Ramp::default(),
                     rate: f64::from(rate),
                 }),
                 budget,
@@ -613,6 +614,9 @@ pub struct Playback {
     /// First sample of the playback, once the stage reached its start.
     pub started: Option<u64>,
     command: PlatformCommand,
+    /// The approach to the trajectory's start: rate and acceleration
+    /// limited.
+    pitch_ramp: Ramp,
     rate: f64,
 }
 
@@ -637,8 +641,13 @@ impl Playback {
                     .at(0.0)
                     .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
                 let dt = 1.0 / self.rate;
-                self.command.pose.pitch =
-                    step_toward(self.command.pose.pitch, alpha, 20f64.to_radians(), dt);
+                self.command.pose.pitch = self.pitch_ramp.step(
+                    self.command.pose.pitch,
+                    alpha,
+                    20f64.to_radians(),
+                    500f64.to_radians(),
+                    dt,
+                );
                 self.command.tunnel_speed = step_toward(self.command.tunnel_speed, speed, 0.5, dt);
                 if self.command.pose.pitch == alpha && self.command.tunnel_speed == speed {
                     self.started = Some(k + 1);

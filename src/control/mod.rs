@@ -115,6 +115,38 @@ pub fn step_toward(from: f64, to: f64, rate: f64, dt: f64) -> f64 {
     from + (to - from).clamp(-rate * dt, rate * dt)
 }
 
+/// A move of a stage axis toward a target within a rate and an
+/// acceleration limit: a trapezoidal velocity profile that brakes in time
+/// to stop on the target, so the stage (and the payload on the balance)
+/// never sees a step in velocity.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Ramp {
+    /// The axis's commanded velocity, per second.
+    pub velocity: f64,
+}
+
+impl Ramp {
+    /// One sample from `from` toward `to`; exactly `to` once there.
+    #[inline]
+    pub fn step(&mut self, from: f64, to: f64, rate: f64, acceleration: f64, dt: f64) -> f64 {
+        let error = to - from;
+        let dv = acceleration * dt;
+        // The fastest speed from which the axis still stops on the
+        // target, one sample's braking in hand.
+        let stoppable =
+            (2.0 * acceleration * (error.abs() - self.velocity.abs() * dt).max(0.0)).sqrt();
+        let wanted = error.signum() * stoppable.min(rate);
+        self.velocity += (wanted - self.velocity).clamp(-dv, dv);
+        let next = from + self.velocity * dt;
+        let overshoots = (to - next) * error < 0.0;
+        if error == 0.0 || overshoots || (error.abs() <= dv * dt && self.velocity.abs() <= dv) {
+            self.velocity = 0.0;
+            return to;
+        }
+        next
+    }
+}
+
 /// What the platform should do after a sample.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PlatformCommand {

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use super::{PlatformCommand, step_toward};
+use super::{PlatformCommand, Ramp, step_toward};
 use crate::files::FileError;
 use crate::sim::PlatformPose;
 
@@ -25,6 +25,8 @@ pub struct Protocol {
     pub name: String,
     pub segments: Vec<Segment>,
     pub transition_pitch_rate: f64,
+    /// Pitch acceleration allowed between segments, rad/s².
+    pub transition_pitch_acceleration: f64,
     pub transition_speed_rate: f64,
 }
 
@@ -33,8 +35,15 @@ pub struct Protocol {
 struct RawProtocol {
     name: String,
     transition_pitch_rate_deg_per_s: f64,
+    /// Optional: 500 deg/s² unless given.
+    #[serde(default = "default_pitch_acceleration")]
+    transition_pitch_acceleration_deg_per_s2: f64,
     transition_speed_rate_m_per_s2: f64,
     segments: Vec<RawSegment>,
+}
+
+fn default_pitch_acceleration() -> f64 {
+    500.0
 }
 
 #[derive(Deserialize)]
@@ -96,6 +105,11 @@ impl Protocol {
                 raw.transition_pitch_rate_deg_per_s,
             )?
             .to_radians(),
+            transition_pitch_acceleration: positive(
+                "transition_pitch_acceleration_deg_per_s2",
+                raw.transition_pitch_acceleration_deg_per_s2,
+            )?
+            .to_radians(),
             transition_speed_rate: positive(
                 "transition_speed_rate_m_per_s2",
                 raw.transition_speed_rate_m_per_s2,
@@ -132,6 +146,7 @@ pub struct ProtocolRunner {
     /// `Some(first sample)` while recording the current segment.
     recording_since: Option<u64>,
     command: PlatformCommand,
+    pitch_ramp: Ramp,
     sample: u64,
     pub records: Vec<SegmentRecord>,
 }
@@ -144,6 +159,7 @@ impl ProtocolRunner {
             index: 0,
             recording_since: None,
             command: start,
+            pitch_ramp: Ramp::default(),
             sample: 0,
             records: Vec::new(),
         }
@@ -187,10 +203,11 @@ impl ProtocolRunner {
                 let dt = self.dt;
                 let c = &mut self.command;
                 c.pose = PlatformPose {
-                    pitch: step_toward(
+                    pitch: self.pitch_ramp.step(
                         c.pose.pitch,
                         segment.alpha,
                         self.protocol.transition_pitch_rate,
+                        self.protocol.transition_pitch_acceleration,
                         dt,
                     ),
                     ..c.pose
@@ -216,6 +233,42 @@ impl ProtocolRunner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Between segments the pitch never exceeds its rate or acceleration
+    /// limit, never overshoots, and lands exactly on the segment's angle.
+    #[test]
+    fn transitions_respect_the_rate_and_acceleration_limits() {
+        let (rate, acceleration, dt) = (20f64.to_radians(), 500f64.to_radians(), 1e-4);
+        for (from, to) in [(0.0, 14f64.to_radians()), (0.3, 0.1), (0.2, 0.2 + 1e-6)] {
+            let mut ramp = Ramp::default();
+            let (mut x, mut v_prev, mut steps) = (from, 0.0f64, 0);
+            while x != to {
+                let next = ramp.step(x, to, rate, acceleration, dt);
+                let v = (next - x) / dt;
+                assert!(v.abs() <= rate * (1.0 + 1e-9), "rate {v} at step {steps}");
+                assert!(
+                    (v - v_prev).abs() <= acceleration * dt * (1.0 + 1e-6) || next == to,
+                    "acceleration {} at step {steps}",
+                    (v - v_prev) / dt
+                );
+                assert!((next - from) * (to - from) >= 0.0 && (to - next) * (to - from) >= 0.0);
+                (x, v_prev) = (next, v);
+                steps += 1;
+                assert!(steps < 1_000_000, "never arrived");
+            }
+            // The trapezoid's duration, to within a few samples.
+            let d = (to - from).abs();
+            let expected = if d > rate * rate / acceleration {
+                d / rate + rate / acceleration
+            } else {
+                2.0 * (d / acceleration).sqrt()
+            };
+            assert!(
+                (steps as f64 * dt - expected).abs() < 0.01 * expected + 5.0 * dt,
+                "{steps} steps against {expected} s"
+            );
+        }
+    }
 
     #[test]
     fn the_seed_protocols_load_and_a_bad_one_names_its_key() {
