@@ -106,7 +106,17 @@ pub fn run(args: ExportArgs) -> Result<()> {
         writeln!(out, "{}", header.join(","))?;
         writers.push((descriptor, cols, out, path, 0u64));
     }
+    let progress = indicatif::ProgressBar::new_spinner();
+    progress.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} export: {pos} messages, {per_sec}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+    );
+    let mut exported = 0u64;
     log.for_each_message(|m| -> Result<()> {
+        exported += 1;
+        if exported.is_multiple_of(65_536) {
+            progress.set_position(exported);
+        }
         let (descriptor, cols, out, _, rows) = &mut writers[m.topic];
         let message = DynamicMessage::decode(descriptor.clone(), m.data).map_err(|e| {
             anyhow!(
@@ -124,6 +134,7 @@ pub fn run(args: ExportArgs) -> Result<()> {
         *rows += 1;
         Ok(())
     })?;
+    progress.finish_and_clear();
     for (_, _, mut out, path, rows) in writers {
         out.flush()?;
         println!("wrote {} ({rows} rows)", path.display());
