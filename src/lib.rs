@@ -14,6 +14,7 @@ pub mod cli;
 pub mod clock;
 pub mod compensation;
 pub mod control;
+pub mod cueing;
 pub mod files;
 pub mod fit;
 pub mod live;

@@ -18,7 +18,7 @@ use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
 use crate::log::{EventDetail, EventKind, EventRecord, SampleRecord, StateRecord};
 use crate::model::{Equilibrium, LocustModel, forward_flight};
-use crate::sim::{PlatformPose, RigConfig, SimRigSpec, SimulatedRig};
+use crate::sim::{PlatformPose, RigConfig, SimRigSpec, SimulatedPlatform, SimulatedRig};
 
 /// Which experiment, and its settings: everything a run needs besides the
 /// rig config and the files it names. Logged as TOML.
@@ -151,6 +151,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             alpha: plan.coupling_alpha,
             speed: plan.coupling_speed,
         },
+        cueing: SimulatedPlatform::cueing(rig_config.ideal_actuators, rate),
         ..LoopConfig::trimmed_free_flight(
             &model,
             &trim,
@@ -167,7 +168,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             trial_time_limit: plan.trial_time_s,
             rest_time: plan.rest_s,
             return_pitch_rate: 1.0,
-            return_pitch_acceleration: 1000.0,
+            return_pitch_acceleration: 2500.0,
             return_speed_rate: 2.0,
         },
     );

@@ -27,8 +27,11 @@ pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 
 pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
 
+pub use crate::cueing::PlatformCommand;
+
 use crate::balance::{Calibration, SensorMount};
 use crate::compensation::{PayloadModel, PlatformKinematics};
+use crate::cueing::{Cueing, CueingConfig, DesiredFlow};
 use crate::model::{
     BodyState, Envelope, HeldForces, LongitudinalForces, RigidBody, flow_angle_and_speed,
 };
@@ -77,6 +80,8 @@ pub struct LoopConfig {
     pub initial_state: BodyState,
     /// Model time of sample 0, s (the simulation's t0).
     pub start_time: f64,
+    /// The rig's stages as the cueing drives them.
+    pub cueing: CueingConfig,
 }
 
 impl LoopConfig {
@@ -104,6 +109,7 @@ impl LoopConfig {
             envelope: Envelope::free_flight(),
             initial_state: trim.state(),
             start_time: 0.0,
+            cueing: CueingConfig::ideal(sample_rate_hz),
         }
     }
 }
@@ -147,15 +153,6 @@ impl Ramp {
     }
 }
 
-/// What the platform should do after a sample.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PlatformCommand {
-    pub pose: PlatformPose,
-    pub tunnel_speed: f64,
-    /// Pitch attitude for a visual horizon, rad.
-    pub horizon_theta: f64,
-}
-
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LoopOutput {
     pub sequence: u64,
@@ -185,6 +182,7 @@ pub struct LoopCore {
     state: BodyState,
     position: [f64; 2],
     previous_forces: Option<LongitudinalForces>,
+    cueing: Cueing,
 }
 
 /// Earth-frame velocity (x forward, z down) of a body state, m/s.
@@ -218,14 +216,18 @@ impl crate::ode::OdeSystem<4> for ExtrapolatedForces {
 
 impl LoopCore {
     pub fn new(config: LoopConfig) -> Self {
-        Self {
+        let mut core = Self {
             dt: 1.0 / f64::from(config.sample_rate_hz.max(1)),
             sequence: 0,
             state: config.initial_state,
             position: [0.0; 2],
             previous_forces: None,
+            cueing: Cueing::new(config.cueing, PlatformPose::default(), 0.0),
             config,
-        }
+        };
+        let rest = core.initial_command();
+        core.cueing = Cueing::new(core.config.cueing, rest.pose, rest.tunnel_speed);
+        core
     }
 
     pub fn state(&self) -> BodyState {
@@ -244,22 +246,45 @@ impl LoopCore {
         self.previous_forces = None;
     }
 
-    /// The command for the state the loop starts from (before sample 0).
+    /// The command for the state the loop starts from (before sample 0):
+    /// the stages at rest there.
     pub fn initial_command(&self) -> PlatformCommand {
-        self.cue(&self.config.initial_state)
-    }
-
-    fn cue(&self, state: &BodyState) -> PlatformCommand {
-        let (alpha, speed) = flow_angle_and_speed(state);
-        let c = &self.config;
+        let desired = self.desired_flow(&self.config.initial_state, None);
         PlatformCommand {
             pose: PlatformPose {
-                pitch: c.reference_alpha + c.coupling.alpha * (alpha - c.reference_alpha),
+                pitch: desired.alpha,
                 surge: 0.0,
                 heave: 0.0,
             },
-            tunnel_speed: c.reference_speed + c.coupling.speed * (speed - c.reference_speed),
-            horizon_theta: state[3],
+            tunnel_speed: desired.speed,
+            horizon_theta: desired.theta,
+        }
+    }
+
+    /// The cueing, with its model of the stages.
+    pub fn cueing(&self) -> &Cueing {
+        &self.cueing
+    }
+
+    pub fn cueing_mut(&mut self) -> &mut Cueing {
+        &mut self.cueing
+    }
+
+    /// The flow `state` asks for, through the channels' couplings; its
+    /// angle's rate from the equations of motion under `forces`.
+    fn desired_flow(&self, state: &BodyState, forces: Option<&LongitudinalForces>) -> DesiredFlow {
+        let (alpha, speed) = flow_angle_and_speed(state);
+        let c = &self.config;
+        let alpha_rate = forces.map_or(0.0, |forces| {
+            let [u, w, _, _] = *state;
+            let rate = c.body.derivative(state, forces);
+            (u * rate[1] - w * rate[0]) / (u * u + w * w)
+        });
+        DesiredFlow {
+            alpha: c.reference_alpha + c.coupling.alpha * (alpha - c.reference_alpha),
+            alpha_rate: c.coupling.alpha * alpha_rate,
+            speed: c.reference_speed + c.coupling.speed * (speed - c.reference_speed),
+            theta: state[3],
         }
     }
 
@@ -333,6 +358,13 @@ impl LoopCore {
         }
         self.sequence += 1;
         let (alpha, speed) = flow_angle_and_speed(&self.state);
+        let desired = self.desired_flow(&self.state, finite.then_some(&forces));
+        let home = PlatformPose {
+            pitch: self.config.reference_alpha,
+            surge: 0.0,
+            heave: 0.0,
+        };
+        let command = self.cueing.cue(&desired, &home);
         LoopOutput {
             sequence: self.sequence - 1,
             time: t + self.dt,
@@ -340,7 +372,7 @@ impl LoopCore {
             state: self.state,
             alpha,
             speed,
-            command: self.cue(&self.state),
+            command,
             inside_envelope: self.config.envelope.contains(&self.state),
             extrapolating: !Envelope::fitted().contains(&self.state),
             position: self.position,

@@ -10,7 +10,7 @@ use firmware_proto::SampleStatus;
 
 use super::{
     FlightDetector, FlightDetectorConfig, FlightStatus, LoopCore, LoopOutput, PlatformCommand,
-    step_toward,
+    Ramp, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::sim::PlatformPose;
@@ -95,6 +95,9 @@ pub struct SessionStep {
     pub flight_status: FlightStatus,
 }
 
+/// How close to trim the fan's modelled speed must be before a trial, m/s.
+const FAN_TOLERANCE: f64 = 0.005;
+
 pub struct Session {
     core: LoopCore,
     config: SessionConfig,
@@ -107,6 +110,10 @@ pub struct Session {
     detector: FlightDetector,
     /// The commanded pitch rate, rad/s: where a return starts from.
     pitch_velocity: f64,
+    /// The surge's return, from its velocity when the trial ended.
+    surge_ramp: Ramp,
+    /// Where a return has the stages (their commands lead this).
+    planned: PlatformPose,
     /// An operator's hold: no trial starts while it lasts.
     held: bool,
     pub trials: Vec<TrialSummary>,
@@ -131,6 +138,8 @@ impl Session {
             sample: 0,
             current: None,
             pitch_velocity: 0.0,
+            surge_ramp: Ramp::default(),
+            planned: trim.pose,
             held: false,
             detector: FlightDetector::new(
                 FlightDetectorConfig::default(),
@@ -175,6 +184,7 @@ impl Session {
                 summary.end = TrialEnd::Operator;
                 self.trials.push(summary);
             }
+            self.start_return();
             self.phase = Phase::Returning { trial };
         }
     }
@@ -200,6 +210,7 @@ impl Session {
         let forces = self.core.measure(counts, kinematics);
         let flight_status = self.detector.update(forces.z);
         let sensor_fault = status.any_saturated() || status.adc_fault();
+        let mut cued = false;
         match self.phase {
             Phase::Running { trial, since } => {
                 let out = self.core.step_measured(forces);
@@ -238,19 +249,23 @@ impl Session {
                     if let Some(done) = self.current.take() {
                         self.trials.push(done);
                     }
-                    // The reaction: on a sensor fault, stop at once (the
-                    // command freezes); otherwise brake from the stage's
-                    // present velocity and ramp home, starting now.
-                    if end == TrialEnd::SensorFault {
+                    // The reaction: on a sensor fault or a non-finite
+                    // value, stop at once (the command freezes). Otherwise
+                    // this sample's command stands, and from the next the
+                    // stages brake from the motion it continues and ramp
+                    // home: a state outside the envelope moves the insect
+                    // no further than the one sample it took to see it.
+                    if matches!(end, TrialEnd::SensorFault | TrialEnd::NonFiniteMeasurement) {
                         self.phase = Phase::Fault { sample: k };
                     } else {
+                        self.command = out.command;
+                        cued = true;
+                        self.start_return();
                         self.phase = Phase::Returning { trial };
-                        self.ramp_to_trim();
                     }
                 } else {
-                    self.pitch_velocity =
-                        (out.command.pose.pitch - self.command.pose.pitch) / self.dt;
                     self.command = out.command;
+                    cued = true;
                 }
                 flight = Some((out, trial, since));
             }
@@ -261,8 +276,16 @@ impl Session {
                 }
             }
             Phase::Resting { trial, until } => {
-                // The next trial waits for the insect to fly.
-                if k >= until && flight_status.flying && !self.held {
+                // The next trial waits for the insect to fly and for the
+                // stages (the fan is slow) to be at rest at trim.
+                if k >= until
+                    && flight_status.flying
+                    && !self.held
+                    && self
+                        .core
+                        .cueing()
+                        .fan_settled_at(self.trim.tunnel_speed, FAN_TOLERANCE)
+                {
                     if trial + 1 >= self.config.trials {
                         self.phase = Phase::Done;
                     } else {
@@ -279,6 +302,9 @@ impl Session {
         if sensor_fault && !matches!(self.phase, Phase::Fault { .. } | Phase::Done) {
             self.phase = Phase::Fault { sample: k };
         }
+        if !cued {
+            self.core.cueing_mut().follow(&self.command);
+        }
         SessionStep {
             phase: self.phase,
             command: self.command,
@@ -286,6 +312,21 @@ impl Session {
             flight,
             flight_status,
         }
+    }
+
+    /// A return begins from where the stages were planned to be and how
+    /// they were planned to move (their commands lead that), the fan's
+    /// command from where the fan is.
+    fn start_return(&mut self) {
+        let motion = self.core.cueing().planned_motion();
+        self.pitch_velocity = motion.pitch_rate;
+        self.surge_ramp.velocity = motion.surge_velocity;
+        self.planned = PlatformPose {
+            pitch: motion.pitch,
+            surge: motion.surge,
+            heave: self.command.pose.heave,
+        };
+        self.command.tunnel_speed = motion.fan_speed;
     }
 
     /// Moves the command one sample toward the trim pose at the return
@@ -296,9 +337,11 @@ impl Session {
         // never stops dead (an ideal stage would, with an inertial impulse
         // the balance clips).
         const RETURN_NATURAL_FREQUENCY: f64 = 30.0;
+        const RETURN_SURGE_RATE: f64 = 0.05;
+        const RETURN_SURGE_ACCELERATION: f64 = 10.0;
         let wn = RETURN_NATURAL_FREQUENCY;
         let a_max = self.config.return_pitch_acceleration;
-        let error = self.trim.pose.pitch - self.command.pose.pitch;
+        let error = self.trim.pose.pitch - self.planned.pitch;
         let over_rate = self.pitch_velocity.abs() > self.config.return_pitch_rate;
         // Above the return rate (a trial can end at 20 rad/s), brake into
         // it; the rate is reached through the acceleration limit, never by
@@ -309,18 +352,33 @@ impl Session {
             (wn * wn * error - 2.0 * wn * self.pitch_velocity).clamp(-a_max, a_max)
         };
         self.pitch_velocity += accel * self.dt;
-        let mut pitch = self.command.pose.pitch + self.pitch_velocity * self.dt;
+        let mut pitch = self.planned.pitch + self.pitch_velocity * self.dt;
         if error.abs() < 1e-7 && self.pitch_velocity.abs() < 1e-5 {
             pitch = self.trim.pose.pitch;
             self.pitch_velocity = 0.0;
         }
         let dt = self.dt;
-        let c = &mut self.command;
-        c.pose = PlatformPose {
+        let surge_velocity = self.surge_ramp.velocity;
+        self.planned = PlatformPose {
             pitch,
-            surge: step_toward(c.pose.surge, self.trim.pose.surge, 0.05, dt),
-            heave: step_toward(c.pose.heave, self.trim.pose.heave, 0.05, dt),
+            surge: self.surge_ramp.step(
+                self.planned.surge,
+                self.trim.pose.surge,
+                RETURN_SURGE_RATE,
+                RETURN_SURGE_ACCELERATION,
+                dt,
+            ),
+            heave: step_toward(self.planned.heave, self.trim.pose.heave, 0.05, dt),
         };
+        // The stages are driven through the cueing's model of them, as in
+        // a trial: a return's commands lead its plan as a trial's did.
+        let surge_acceleration = (self.surge_ramp.velocity - surge_velocity) / dt;
+        let c = &mut self.command;
+        c.pose = self.core.cueing().drive_stages(
+            &self.planned,
+            (self.pitch_velocity, accel),
+            (self.surge_ramp.velocity, surge_acceleration),
+        );
         c.tunnel_speed = step_toward(
             c.tunnel_speed,
             self.trim.tunnel_speed,

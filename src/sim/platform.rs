@@ -44,6 +44,18 @@ impl ServoConfig {
             acceleration_limit: 20_000.0,
         }
     }
+    /// What the controller's cueing knows of this stage.
+    pub fn model(&self) -> crate::cueing::StageModel {
+        crate::cueing::StageModel {
+            bandwidth_hz: self.bandwidth_hz,
+            damping: self.damping,
+            delay_s: self.delay_s,
+            position_min: self.position_min,
+            position_max: self.position_max,
+            acceleration_limit: self.acceleration_limit,
+        }
+    }
+
     /// A small fast linear stage: 40 Hz, ±20 mm, 1 m/s, 50 m/s².
     pub fn linear_stage() -> Self {
         Self {
@@ -211,7 +223,32 @@ impl SimulatedPlatform {
             pitch: ServoAxis::new(ServoConfig::pitch_stage(), dt, initial.pitch),
             surge: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.surge),
             heave: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.heave),
-            tunnel: TunnelFan::new(0.7, 8.0, tunnel_speed),
+            tunnel: TunnelFan::new(
+                Self::REALISTIC_FAN.time_constant_s,
+                Self::REALISTIC_FAN.max_speed,
+                tunnel_speed,
+            ),
+        }
+    }
+
+    /// The realistic fan: 0.7 s lag, 8 m/s at most.
+    pub const REALISTIC_FAN: crate::cueing::FanModel = crate::cueing::FanModel {
+        time_constant_s: 0.7,
+        max_speed: 8.0,
+    };
+
+    /// The cueing for this platform: the controller's model of the
+    /// realistic stages, or every axis ideal.
+    pub fn cueing(ideal: bool, sample_rate_hz: u32) -> crate::cueing::CueingConfig {
+        let ideal_config = crate::cueing::CueingConfig::ideal(sample_rate_hz);
+        if ideal {
+            return ideal_config;
+        }
+        crate::cueing::CueingConfig {
+            pitch: Some(ServoConfig::pitch_stage().model()),
+            fan: Some(Self::REALISTIC_FAN),
+            surge: Some(ServoConfig::linear_stage().model()),
+            ..ideal_config
         }
     }
 

@@ -1,0 +1,433 @@
+//! Cueing: how the rig's stages give the insect the relative flow the
+//! equations ask for (DESIGN.md, "Cueing").
+//!
+//! The flow angle goes to the pitch stage and the speed is split: its slow
+//! part to the tunnel fan, its fast part to the surge stage, whose stroke is
+//! a few centimetres. Real actuators lag, and a closed loop through a lag
+//! is a different (here: unstable) system, so each axis is driven through
+//! the inverse of its known dynamics, with the desired motion extrapolated
+//! over the axis's transport delay. With ideal actuators the cueing is the
+//! identity and the loop is exactly free flight.
+//!
+//! The surge's washout needs no compromise of the flow: the fan is asked
+//! for a little more speed when the surge is forward of centre, and the
+//! surge's velocity is always the desired speed minus the fan's modelled
+//! speed, so the sum stays what the equations asked for.
+//!
+//! Sans-I/O and allocation-free: one call per sample on the loop thread.
+
+use crate::sim::PlatformPose;
+
+/// The controller's model of one stage: a second-order servo with a
+/// transport delay, within a stroke.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StageModel {
+    pub bandwidth_hz: f64,
+    pub damping: f64,
+    pub delay_s: f64,
+    pub position_min: f64,
+    pub position_max: f64,
+    /// The drive's acceleration limit; the cueing brakes at half of it.
+    pub acceleration_limit: f64,
+}
+
+impl StageModel {
+    /// The command that makes the servo's output follow a motion with
+    /// this position, velocity and acceleration once its delay has passed:
+    /// `y + 2ζ/ωn·ẏ + ÿ/ωn²`, all extrapolated over the delay.
+    #[inline]
+    fn inverse(&self, position: f64, velocity: f64, acceleration: f64) -> f64 {
+        let wn = 2.0 * std::f64::consts::PI * self.bandwidth_hz;
+        let h = self.delay_s;
+        let y = position + velocity * h + 0.5 * acceleration * h * h;
+        let ydot = velocity + acceleration * h;
+        (y + 2.0 * self.damping / wn * ydot + acceleration / (wn * wn))
+            .clamp(self.position_min, self.position_max)
+    }
+}
+
+/// The controller's model of the tunnel fan: a first-order lag.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FanModel {
+    pub time_constant_s: f64,
+    pub max_speed: f64,
+}
+
+/// How the rig is cued. `None` for an axis means it follows its command
+/// exactly and at once.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CueingConfig {
+    pub sample_rate_hz: u32,
+    pub pitch: Option<StageModel>,
+    /// The fan; a lagging fan needs the surge stage.
+    pub fan: Option<FanModel>,
+    pub surge: Option<StageModel>,
+    /// Where the speed splits between fan and surge, Hz: the surge takes
+    /// what is faster, within its stroke.
+    pub split_hz: f64,
+}
+
+impl CueingConfig {
+    /// Every axis ideal: pitch is alpha, the tunnel is U, surge stays home.
+    pub fn ideal(sample_rate_hz: u32) -> Self {
+        Self {
+            sample_rate_hz,
+            pitch: None,
+            fan: None,
+            surge: None,
+            split_hz: 5.0,
+        }
+    }
+}
+
+/// The flow the equations ask for at the next sample, with its rates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DesiredFlow {
+    pub alpha: f64,
+    pub alpha_rate: f64,
+    pub speed: f64,
+    /// Pitch attitude for a visual horizon, rad.
+    pub theta: f64,
+}
+
+/// The stages' motion as the cueing planned it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlannedMotion {
+    /// rad and rad/s
+    pub pitch: f64,
+    pub pitch_rate: f64,
+    /// m and m/s
+    pub surge: f64,
+    pub surge_velocity: f64,
+    /// The fan's modelled speed, m/s.
+    pub fan_speed: f64,
+}
+
+/// What the platform should do after a sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlatformCommand {
+    pub pose: PlatformPose,
+    pub tunnel_speed: f64,
+    pub horizon_theta: f64,
+}
+
+#[derive(Clone, Debug)]
+pub struct Cueing {
+    config: CueingConfig,
+    dt: f64,
+    /// The fan's modelled speed at the next sample, m/s.
+    fan_speed: f64,
+    /// The slow part of the desired speed: what the fan is asked to track.
+    slow_speed: Option<f64>,
+    /// The surge's planned motion: position (m) and velocity (m/s).
+    surge_position: f64,
+    surge_velocity: f64,
+    /// Last sample's desired alpha rate, for its acceleration.
+    previous_alpha_rate: Option<f64>,
+    /// Where the pitch stage should be, rad (its command leads this), and
+    /// its rate over the last sample, rad/s: what the stage did, if it
+    /// tracked.
+    planned_pitch: f64,
+    planned_pitch_rate: f64,
+}
+
+impl Cueing {
+    /// Starts at rest with the stages at `pose` and the fan settled at
+    /// `tunnel_speed`.
+    pub fn new(config: CueingConfig, pose: PlatformPose, tunnel_speed: f64) -> Self {
+        Self {
+            dt: 1.0 / f64::from(config.sample_rate_hz.max(1)),
+            config,
+            fan_speed: tunnel_speed,
+            slow_speed: None,
+            surge_position: pose.surge,
+            surge_velocity: 0.0,
+            previous_alpha_rate: None,
+            planned_pitch: pose.pitch,
+            planned_pitch_rate: 0.0,
+        }
+    }
+
+    pub fn config(&self) -> &CueingConfig {
+        &self.config
+    }
+
+    /// The fan's modelled speed, m/s.
+    pub fn fan_speed(&self) -> f64 {
+        self.fan_speed
+    }
+
+    /// The motion the stages were last asked for: where a return starts
+    /// from.
+    pub fn planned_motion(&self) -> PlannedMotion {
+        PlannedMotion {
+            pitch: self.planned_pitch,
+            pitch_rate: self.planned_pitch_rate,
+            surge: self.surge_position,
+            surge_velocity: self.surge_velocity,
+            fan_speed: self.fan_speed,
+        }
+    }
+
+    /// Commands that move the stages along a planned motion: `pose`, with
+    /// (velocity, acceleration) of pitch and of surge.
+    pub fn drive_stages(
+        &self,
+        pose: &PlatformPose,
+        pitch: (f64, f64),
+        surge: (f64, f64),
+    ) -> PlatformPose {
+        let drive = |stage: Option<StageModel>, position: f64, (velocity, acceleration)| {
+            stage.map_or(position, |stage| {
+                stage.inverse(position, velocity, acceleration)
+            })
+        };
+        PlatformPose {
+            pitch: drive(self.config.pitch, pose.pitch, pitch),
+            surge: drive(self.config.surge, pose.surge, surge),
+            heave: pose.heave,
+        }
+    }
+
+    /// Whether the fan's modelled speed is within `tolerance` (m/s) of
+    /// `speed`: a trial must not start on a fan still running down.
+    pub fn fan_settled_at(&self, speed: f64, tolerance: f64) -> bool {
+        (self.fan_speed - speed).abs() <= tolerance
+    }
+
+    /// A command some other part of the loop sent (a return, a hold):
+    /// the fan model follows it, and the next [`cue`](Self::cue) starts
+    /// from rest where it left the stages.
+    pub fn follow(&mut self, command: &PlatformCommand) {
+        self.step_fan(command.tunnel_speed);
+        self.slow_speed = None;
+        self.previous_alpha_rate = None;
+        self.surge_position = command.pose.surge;
+        self.surge_velocity = 0.0;
+        self.planned_pitch = command.pose.pitch;
+        self.planned_pitch_rate = 0.0;
+    }
+
+    fn step_fan(&mut self, command: f64) {
+        self.fan_speed = match self.config.fan {
+            Some(fan) => {
+                let command = command.clamp(0.0, fan.max_speed);
+                let blend = 1.0 - (-self.dt / fan.time_constant_s).exp();
+                self.fan_speed + (command - self.fan_speed) * blend
+            }
+            None => command,
+        };
+    }
+
+    /// The command for the next sample interval.
+    #[inline]
+    pub fn cue(&mut self, desired: &DesiredFlow, home: &PlatformPose) -> PlatformCommand {
+        let dt = self.dt;
+        let pitch = match self.config.pitch {
+            None => desired.alpha,
+            Some(stage) => {
+                let acceleration = self
+                    .previous_alpha_rate
+                    .map_or(0.0, |previous| (desired.alpha_rate - previous) / dt);
+                stage.inverse(desired.alpha, desired.alpha_rate, acceleration)
+            }
+        };
+        self.previous_alpha_rate = Some(desired.alpha_rate);
+        self.planned_pitch_rate = (desired.alpha - self.planned_pitch) / dt;
+        self.planned_pitch = desired.alpha;
+        let (tunnel_speed, surge) = match (self.config.fan, self.config.surge) {
+            (Some(fan), Some(surge)) => self.split_speed(desired.speed, &fan, &surge),
+            // A lagging fan without a surge stage, or an ideal fan: the
+            // tunnel takes the whole speed.
+            _ => {
+                self.step_fan(desired.speed);
+                (desired.speed, home.surge)
+            }
+        };
+        PlatformCommand {
+            pose: PlatformPose {
+                pitch,
+                surge,
+                heave: home.heave,
+            },
+            tunnel_speed,
+            horizon_theta: desired.theta,
+        }
+    }
+
+    /// Fan and surge commands for a desired speed.
+    fn split_speed(&mut self, speed: f64, fan: &FanModel, surge: &StageModel) -> (f64, f64) {
+        let dt = self.dt;
+        // The slow part, a first-order low pass; the fan is driven through
+        // its inverse (lead by its time constant) so that it tracks it.
+        // From rest, the slow part starts where the fan is, so the fan's
+        // command runs on smoothly and the surge takes up the difference.
+        let previous_slow = self.slow_speed.unwrap_or(self.fan_speed);
+        let blend = 1.0 - (-dt * 2.0 * std::f64::consts::PI * self.config.split_hz).exp();
+        let slow = previous_slow + (speed - previous_slow) * blend;
+        self.slow_speed = Some(slow);
+        let slow_rate = (slow - previous_slow) / dt;
+        // Washout: a surge forward of centre asks the fan for more, so the
+        // surge's velocity turns back. Critically damped with the fan's
+        // lag: x'' + x'/τ + (k/τ)·x = forcing, k = 1/(4τ).
+        let tau = fan.time_constant_s;
+        let washout = self.surge_position / (4.0 * tau);
+        let tunnel = (slow + tau * slow_rate + washout).clamp(0.0, fan.max_speed);
+        self.step_fan(tunnel);
+        // Whatever the fan will not deliver at the next sample, the surge
+        // adds.
+        // Planned within 90% of the stroke, never faster than it can brake
+        // to a stop before the end: the servo must not reach the end stop,
+        // whose impact the balance would feel. What that refuses is
+        // cueing error, and is logged as such.
+        let centre = 0.5 * (surge.position_min + surge.position_max);
+        let half = 0.45 * (surge.position_max - surge.position_min);
+        let braking = 0.5 * surge.acceleration_limit;
+        let x = self.surge_position;
+        let room = |distance: f64| (2.0 * braking * distance.max(0.0)).sqrt();
+        let velocity =
+            (speed - self.fan_speed).clamp(-room(x - (centre - half)), room(centre + half - x));
+        let acceleration = (velocity - self.surge_velocity) / dt;
+        self.surge_velocity = velocity;
+        self.surge_position = (x + velocity * dt).clamp(centre - half, centre + half);
+        let command = surge.inverse(self.surge_position, velocity, acceleration);
+        (tunnel, command)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::{ServoAxis, ServoConfig, TunnelFan};
+
+    /// RMS error of the simulated pitch stage following a 20 Hz, 5°
+    /// wing-beat-like alpha, commanded directly or through the cueing.
+    fn pitch_tracking_rms(compensated: bool) -> f64 {
+        let rate = 10_000;
+        let dt = 1.0 / f64::from(rate);
+        let servo = ServoConfig::pitch_stage();
+        let mut config = CueingConfig::ideal(rate);
+        config.pitch = compensated.then(|| servo.model());
+        let home = PlatformPose {
+            pitch: 0.2,
+            ..PlatformPose::default()
+        };
+        let mut cueing = Cueing::new(config, home, 3.0);
+        let mut axis = ServoAxis::new(servo, dt, 0.2);
+        let omega = 2.0 * std::f64::consts::PI * 20.0;
+        let amplitude = 5f64.to_radians();
+        let mut sum = 0.0;
+        let mut n = 0;
+        for k in 0..4000 {
+            // The motion wanted at sample k+1, as the loop knows it then.
+            let t = f64::from(k + 1) * dt;
+            let desired = DesiredFlow {
+                alpha: 0.2 + amplitude * (omega * t).sin(),
+                alpha_rate: amplitude * omega * (omega * t).cos(),
+                speed: 3.0,
+                theta: 0.0,
+            };
+            let command = cueing.cue(&desired, &home);
+            axis.step(dt, command.pose.pitch);
+            if k >= 1000 {
+                sum += (axis.position() - desired.alpha).powi(2);
+                n += 1;
+            }
+        }
+        (sum / f64::from(n)).sqrt()
+    }
+
+    #[test]
+    fn inverting_the_pitch_stage_cuts_its_tracking_error_tenfold() {
+        let direct = pitch_tracking_rms(false);
+        let compensated = pitch_tracking_rms(true);
+        println!(
+            "pitch stage on a 20 Hz, 5 deg motion: RMS error {:.4} deg direct, {:.4} deg through its inverse",
+            direct.to_degrees(),
+            compensated.to_degrees()
+        );
+        // A 100 Hz, ζ 0.7 stage with 0.5 ms delay lags a 20 Hz motion by
+        // ~20°: an error of 2·sin(10°) ≈ 0.35 of the amplitude at the
+        // peak, ~0.24 RMS.
+        assert!(
+            direct > 0.2 * 5f64.to_radians(),
+            "direct {:.4} deg",
+            direct.to_degrees()
+        );
+        assert!(
+            compensated < direct / 10.0,
+            "direct {:.4} deg, compensated {:.4} deg",
+            direct.to_degrees(),
+            compensated.to_degrees()
+        );
+    }
+
+    #[test]
+    fn fan_and_surge_together_deliver_the_speed_and_the_surge_washes_out() {
+        let rate = 10_000;
+        let dt = 1.0 / f64::from(rate);
+        let surge_servo = ServoConfig::linear_stage();
+        let config = CueingConfig {
+            fan: Some(FanModel {
+                time_constant_s: 0.7,
+                max_speed: 8.0,
+            }),
+            surge: Some(surge_servo.model()),
+            ..CueingConfig::ideal(rate)
+        };
+        let home = PlatformPose::default();
+        let mut cueing = Cueing::new(config, home, 3.0);
+        let mut fan = TunnelFan::new(0.7, 8.0, 3.0);
+        let mut surge = ServoAxis::new(surge_servo, dt, 0.0);
+        // A ramp of 0.5 m/s over 0.3 s with a 20 Hz, 0.05 m/s ripple: a
+        // trial's speed, which the fan alone would lag by 0.7 s.
+        let wanted = |t: f64| {
+            3.0 + 0.5 * (t / 0.3).min(1.0) + 0.05 * (2.0 * std::f64::consts::PI * 20.0 * t).sin()
+        };
+        let (mut worst, mut worst_surge) = (0.0f64, 0.0f64);
+        for k in 0..60_000 {
+            let t = f64::from(k + 1) * dt;
+            let desired = DesiredFlow {
+                alpha: 0.0,
+                alpha_rate: 0.0,
+                speed: wanted(t),
+                theta: 0.0,
+            };
+            let command = cueing.cue(&desired, &home);
+            fan.step(dt, command.tunnel_speed);
+            surge.step(dt, command.pose.surge);
+            let delivered = fan.speed() + surge.velocity();
+            if k > 100 {
+                worst = worst.max((delivered - desired.speed).abs());
+            }
+            worst_surge = worst_surge.max(surge.position().abs());
+        }
+        println!(
+            "fan and surge: worst speed error {worst:.2e} m/s, surge reached {:.1} mm, {:.3} mm after 6 s",
+            worst_surge * 1e3,
+            surge.position().abs() * 1e3
+        );
+        // The fan alone would be 0.5·e^{-0.3/0.7} ≈ 0.33 m/s short at the
+        // ramp's end.
+        assert!(worst < 0.01, "worst speed error {worst} m/s");
+        assert!(worst_surge < 0.02, "surge reached {worst_surge} m");
+        // After 6 s the surge is back near centre.
+        assert!(surge.position().abs() < 1e-3, "{}", surge.position());
+    }
+
+    #[test]
+    fn ideal_axes_pass_the_flow_through() {
+        let mut cueing = Cueing::new(CueingConfig::ideal(10_000), PlatformPose::default(), 3.0);
+        let desired = DesiredFlow {
+            alpha: 0.21,
+            alpha_rate: 3.0,
+            speed: 3.3,
+            theta: 0.05,
+        };
+        let command = cueing.cue(&desired, &PlatformPose::default());
+        assert_eq!(command.pose.pitch, 0.21);
+        assert_eq!(command.tunnel_speed, 3.3);
+        assert_eq!(command.pose.surge, 0.0);
+        assert_eq!(command.horizon_theta, 0.05);
+    }
+}
