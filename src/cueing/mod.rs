@@ -307,7 +307,7 @@ mod tests {
         let dt = 1.0 / f64::from(rate);
         let servo = ServoConfig::pitch_stage();
         let mut config = CueingConfig::ideal(rate);
-        config.pitch = compensated.then(|| servo.model());
+        config.pitch = compensated.then(|| servo.model(rate));
         let home = PlatformPose {
             pitch: 0.2,
             ..PlatformPose::default()
@@ -372,7 +372,7 @@ mod tests {
                 time_constant_s: 0.7,
                 max_speed: 8.0,
             }),
-            surge: Some(surge_servo.model()),
+            surge: Some(surge_servo.model(rate)),
             ..CueingConfig::ideal(rate)
         };
         let home = PlatformPose::default();

@@ -44,12 +44,17 @@ impl ServoConfig {
             acceleration_limit: 20_000.0,
         }
     }
-    /// What the controller's cueing knows of this stage.
-    pub fn model(&self) -> crate::cueing::StageModel {
+    /// What the controller's cueing knows of this stage stepped at
+    /// `sample_rate_hz`, as an identification would find it: the servo's
+    /// update acts on its target with the position of the sample before,
+    /// so its effective delay is one sample shorter than its delay line.
+    pub fn model(&self, sample_rate_hz: u32) -> crate::cueing::StageModel {
+        let dt = 1.0 / f64::from(sample_rate_hz.max(1));
+        let delay_samples = (self.delay_s / dt).round();
         crate::cueing::StageModel {
             bandwidth_hz: self.bandwidth_hz,
             damping: self.damping,
-            delay_s: self.delay_s,
+            delay_s: ((delay_samples - 1.0) * dt).max(0.0),
             position_min: self.position_min,
             position_max: self.position_max,
             acceleration_limit: self.acceleration_limit,
@@ -245,9 +250,9 @@ impl SimulatedPlatform {
             return ideal_config;
         }
         crate::cueing::CueingConfig {
-            pitch: Some(ServoConfig::pitch_stage().model()),
+            pitch: Some(ServoConfig::pitch_stage().model(sample_rate_hz)),
             fan: Some(Self::REALISTIC_FAN),
-            surge: Some(ServoConfig::linear_stage().model()),
+            surge: Some(ServoConfig::linear_stage().model(sample_rate_hz)),
             ..ideal_config
         }
     }
