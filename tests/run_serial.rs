@@ -396,3 +396,65 @@ fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Realistic stages over the serial path: the loop estimates the stages'
+/// motion from the commands it sent, through its model of them, and flies
+/// the same first trial as the in-process rig, whose compensation uses the
+/// simulated stages' true motion.
+#[test]
+fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
+    let dir = std::env::temp_dir().join(format!("tether-run-realistic-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
+        .unwrap();
+    // The controller's model runs on the nominal sample clock.
+    assert!(sim.contains("clock_ppm = 20.0"));
+    let config = sim.replace("clock_ppm = 20.0", "clock_ppm = 0.0");
+    let over_serial = one_trial_over_the_mock(&dir, &config);
+    let stdout = String::from_utf8_lossy(&over_serial.stdout);
+    assert!(over_serial.status.success(), "{stdout}");
+    assert!(stdout.contains("saturated samples in trials 0"), "{stdout}");
+    let serial_log = read_log(&dir.join("run.mcap")).unwrap();
+    let in_process_dir = dir.join("in-process");
+    let in_process = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--transport",
+            "in-process",
+            "--trials",
+            "1",
+            "--config",
+        ])
+        .arg(dir.join("rig.toml"))
+        .arg("--out-dir")
+        .arg(&in_process_dir)
+        .output()
+        .unwrap();
+    assert!(in_process.status.success());
+    let in_process_log = read_log(&in_process_dir.join("run.mcap")).unwrap();
+    let alpha = |log: &tether_rig::log::LogContents| -> Vec<f64> {
+        let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+        states
+            .iter()
+            .filter(|s| s.trial == 0)
+            .map(|s| s.alpha_rad)
+            .collect()
+    };
+    let (serial, reference) = (alpha(&serial_log), alpha(&in_process_log));
+    let range = reference.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+        - reference.iter().copied().fold(f64::INFINITY, f64::min);
+    let worst = serial
+        .iter()
+        .zip(&reference)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    println!(
+        "realistic stages: serial trial 1 of {} samples against in-process {}; alpha within {worst:.2e} rad ({:.2e} of its range)",
+        serial.len(),
+        reference.len(),
+        worst / range
+    );
+    assert!(serial.len().abs_diff(reference.len()) <= 10);
+    assert!(worst < 0.005 * range, "{worst} rad of {range}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -21,7 +21,7 @@ pub use experiment::{
     SampleInput, SampleOutcome, build_experiment,
 };
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
-pub use kinematics::IdealStageEstimate;
+pub use kinematics::{IdealStageEstimate, StageEstimate};
 pub use playback::FlowTrajectory;
 pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 

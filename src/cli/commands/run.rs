@@ -3,9 +3,11 @@
 //!
 //! The rig is the simulated one: in this process on the sample clock, or
 //! as a separate `tether mock-balance` process over real ptys in lockstep
-//! (the real serial balance and platform drivers). The platform's motion
-//! for compensation is the ideal stage's, estimated from the commands
-//! sent; a realistic stage needs its feedback (still to come).
+//! (the real serial balance and platform drivers). Over a link, the
+//! platform's motion for compensation and the flow the insect got are
+//! estimated from the commands sent, through the model of the stages
+//! (`StageEstimate`). The platform's own feedback frames are read for its
+//! watchdog but not yet used or logged.
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
@@ -19,8 +21,8 @@ use crate::balance::{BalanceSource, SerialBalance, extend_sequence_32};
 use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
 use crate::control::OperatorCommand;
 use crate::control::{
-    Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting,
-    IdealStageEstimate, Phase, PlatformCommand, RunSetup, SampleInput, TrialEnd, build_experiment,
+    Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, Phase,
+    PlatformCommand, RunSetup, SampleInput, StageEstimate, TrialEnd, build_experiment,
 };
 use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
@@ -565,9 +567,9 @@ fn drive_mock(
         MockLink::Serial => command.arg("--serial"),
         MockLink::Can(interface) => command.args(["--can", interface]),
     };
-    // Lockstep: the ideal stage's motion is then exactly the commands in
-    // force, which the loop knows. A free-running rig needs the stage's
-    // measured motion from its feedback, which is still to come.
+    // Lockstep: the stages' motion is then exactly what their model makes
+    // of the commands in force, which the loop knows. A free-running rig
+    // would need the stages' measured motion from their feedback.
     command
         .args([
             "--lockstep",
@@ -623,7 +625,12 @@ fn drive_mock(
                 )
             }
         };
-    let mut stage = IdealStageEstimate::new(1.0 / f64::from(rate), setup.trim.alpha);
+    let mut stage = StageEstimate::new(
+        setup.rig_config.ideal_actuators,
+        1.0 / f64::from(rate),
+        setup.rig_config.initial_pose,
+        setup.rig_config.tunnel_speed,
+    );
     let outcome = std::thread::scope(|scope| {
         scope
             .spawn(|| -> Result<DriveOutcome> {
@@ -689,6 +696,7 @@ fn drive_mock(
                     pending.clear();
                     for received in &batch {
                         let (position, tunnel) = as_sent(&in_force);
+                        let (kinematics, achieved) = stage.apply(position, tunnel);
                         let wide = extend_sequence_32(sequence, received.sample.sequence);
                         sequence = Some(wide);
                         let input = SampleInput {
@@ -696,8 +704,8 @@ fn drive_mock(
                             raw: &received.sample,
                             sequence: wide,
                             host_receive_ns: received.host_receive_ns,
-                            kinematics: stage.apply(f64::from(position[0])),
-                            achieved: (f64::from(position[0]), f64::from(tunnel)),
+                            kinematics,
+                            achieved,
                         };
                         let outcome = experiment.on_sample_timed(&input);
                         in_force = outcome.command;
