@@ -155,7 +155,8 @@ fn two_rigs_on_one_host_do_not_cross_talk() {
     let (ok, report) = tether(&["ctl", "--rig", &a, "stop"]);
     assert!(ok, "{report}");
     let out_a = run_a.wait_with_output().unwrap();
-    assert!(String::from_utf8_lossy(&out_a.stdout).contains("stopped by the operator"));
+    let run_a_said = String::from_utf8_lossy(&out_a.stdout);
+    assert!(run_a_said.contains("stopped by the operator"), "{run_a_said}");
     // B flies on, unstopped: its monitor still receives states.
     let (ok, report) = tether(&[
         "monitor",
@@ -168,8 +169,9 @@ fn two_rigs_on_one_host_do_not_cross_talk() {
     ]);
     assert!(ok && report.contains("received"), "{report}");
     let (ok, report) = tether(&["ctl", "--rig", &b, "stop"]);
-    assert!(ok, "{report}");
     let out_b = run_b.wait_with_output().unwrap();
+    let run_b_said = String::from_utf8_lossy(&out_b.stdout);
+    assert!(ok, "{report}\nrun B said:\n{run_b_said}");
     assert!(out_b.status.success());
     let stops = |dir: &std::path::Path| {
         let log = read_log(&dir.join("run.mcap")).unwrap();

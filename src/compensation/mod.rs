@@ -12,7 +12,7 @@
 //! with y vanish), so a pitch-only motion loads it through `m`, its
 //! centre of mass and `I_yy` alone.
 
-use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::balance::{Wrench, pitch_rotation};
 
@@ -83,7 +83,7 @@ pub struct PayloadFit {
     pub rms_moment_residual: f64,
 }
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Clone, Copy, Debug, thiserror::Error, PartialEq)]
 pub enum PayloadFitError {
     #[error(
         "payload identification needs static holds at 3 or more distinct pitch angles, got {0}"
@@ -102,55 +102,68 @@ pub enum PayloadFitError {
 /// With `p = m c` the model is linear: `F_i = m g_s(θ_i) + b_F` and
 /// `M_i = p × g_s(θ_i) + b_M`, ten unknowns, six equations a hold.
 /// Gravity stays in the sensor's x–z plane, which still separates every
-/// unknown once three distinct angles are held.
+/// unknown once three distinct angles are held. Solved from the 10×10
+/// normal equations, so it allocates nothing and can run on the loop
+/// thread at the end of the payload-calibration phase.
 pub fn identify_payload(holds: &[StaticHold], gravity: f64) -> Result<PayloadFit, PayloadFitError> {
-    let mut angles: Vec<f64> = holds.iter().map(|h| h.pitch).collect();
-    angles.sort_by(f64::total_cmp);
-    angles.dedup_by(|a, b| (*a - *b).abs() < 1e-3);
-    if angles.len() < 3 {
-        return Err(PayloadFitError::TooFewAngles(angles.len()));
-    }
-    let rows = 6 * holds.len();
-    let mut a = DMatrix::<f64>::zeros(rows, 10);
-    let mut b = DVector::<f64>::zeros(rows);
+    let mut distinct = 0;
     for (i, hold) in holds.iter().enumerate() {
+        if holds[..i]
+            .iter()
+            .all(|h| (h.pitch - hold.pitch).abs() >= 1e-3)
+        {
+            distinct += 1;
+        }
+    }
+    if distinct < 3 {
+        return Err(PayloadFitError::TooFewAngles(distinct));
+    }
+    let rows = |hold: &StaticHold| {
         let g = pitch_rotation(hold.pitch).transpose() * Vector3::new(0.0, 0.0, gravity);
         // p × g = -[g]× p
         let cross_g: Matrix3<f64> = -g.cross_matrix();
+        let mut a = SMatrix::<f64, 6, 10>::zeros();
+        let mut b = SVector::<f64, 6>::zeros();
         for r in 0..3 {
-            a[(6 * i + r, 0)] = g[r];
-            a[(6 * i + r, 4 + r)] = 1.0;
-            b[6 * i + r] = hold.wrench.force[r];
+            a[(r, 0)] = g[r];
+            a[(r, 4 + r)] = 1.0;
+            b[r] = hold.wrench.force[r];
             for c in 0..3 {
-                a[(6 * i + 3 + r, 1 + c)] = cross_g[(r, c)];
+                a[(3 + r, 1 + c)] = cross_g[(r, c)];
             }
-            a[(6 * i + 3 + r, 7 + r)] = 1.0;
-            b[6 * i + 3 + r] = hold.wrench.moment[r];
+            a[(3 + r, 7 + r)] = 1.0;
+            b[3 + r] = hold.wrench.moment[r];
         }
+        (a, b)
+    };
+    let mut normal = SMatrix::<f64, 10, 10>::zeros();
+    let mut rhs = SVector::<f64, 10>::zeros();
+    for hold in holds {
+        let (a, b) = rows(hold);
+        normal += a.transpose() * a;
+        rhs += a.transpose() * b;
     }
-    let svd = a.clone().svd(true, true);
-    let smallest = svd
-        .singular_values
-        .iter()
-        .copied()
-        .fold(f64::INFINITY, f64::min);
-    let largest = svd.singular_values.iter().copied().fold(0.0, f64::max);
-    if smallest <= largest * 1e-10 {
+    let svd = normal.svd(true, true);
+    let smallest = svd.singular_values.min();
+    let largest = svd.singular_values.max();
+    // The normal equations square the condition number.
+    if smallest <= largest * 1e-20 {
         return Err(PayloadFitError::IllConditioned);
     }
     let x = svd
-        .solve(&b, 0.0)
+        .solve(&rhs, 0.0)
         .map_err(|_| PayloadFitError::IllConditioned)?;
     let mass = x[0];
     if mass.is_nan() || mass <= 0.0 {
         return Err(PayloadFitError::NonPositiveMass(mass));
     }
-    let residual = &a * &x - &b;
     let (mut force_sq, mut moment_sq) = (0.0, 0.0);
-    for i in 0..holds.len() {
+    for hold in holds {
+        let (a, b) = rows(hold);
+        let residual = a * x - b;
         for r in 0..3 {
-            force_sq += residual[6 * i + r].powi(2);
-            moment_sq += residual[6 * i + 3 + r].powi(2);
+            force_sq += residual[r].powi(2);
+            moment_sq += residual[3 + r].powi(2);
         }
     }
     let n = holds.len() as f64;

@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory, ForceHold,
-    LoopConfig, LoopCore, Phase, PlatformCommand, Protocol, ProtocolRunner, Ramp, Session,
-    SessionConfig, TrialEnd, step_toward,
+    LoopConfig, LoopCore, PayloadCalibration, Phase, PlatformCommand, Protocol, ProtocolRunner,
+    Ramp, Session, SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
@@ -125,6 +125,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
         inputs.model_text.as_deref().map(|text| (text, model_path)),
     )?;
     let model = spec.locust;
+    let payload_calibration = spec.payload_calibration;
     let trim = forward_flight(&model)
         .map_err(|e| FileError::invalid(config_path, "sim.locust", e.to_string()))?;
     let mut rig_config = spec.rig;
@@ -135,9 +136,10 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     };
     rig_config.tunnel_speed = trim.speed;
     let rate = rig_config.sample_rate_hz;
-    // The host's calibration: the balance's matrix and the true bias (a
-    // tare with the insect at rest belongs to the payload-calibration
-    // phase, which is still to be wired in).
+    // The host's calibration: the balance's matrix and its bias. A
+    // closed-loop session with a payload-calibration phase measures the
+    // bias and the payload itself; otherwise both are taken as known (the
+    // simulated truth, as if calibrated before the run).
     let calibration = SimulatedRig::new(&model, rig_config.clone())
         .sensor()
         .calibration()
@@ -161,8 +163,12 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             rig_config.mount,
         )
     };
+    let mut session_loop = loop_config.clone();
+    if payload_calibration.is_some() {
+        session_loop.calibration.bias = nalgebra::Vector6::zeros();
+    }
     let session = Session::new(
-        LoopCore::new(loop_config.clone()),
+        LoopCore::new(session_loop),
         SessionConfig {
             trials: plan.trials,
             trial_time_limit: plan.trial_time_s,
@@ -172,7 +178,17 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             return_speed_rate: 2.0,
         },
     );
+    let session = match &payload_calibration {
+        Some(plan) => session.with_payload_calibration(PayloadCalibration::new(
+            plan,
+            trim.alpha,
+            rate,
+            model.gravity,
+        )),
+        None => session,
+    };
     let start = session.command();
+    let first_phase = session.phase();
     let measure = OpenLoopMeasure {
         core: LoopCore::new(loop_config),
         detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
@@ -187,7 +203,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             Experiment::ClosedLoop(ClosedLoop {
                 session,
                 desired: (trim.alpha, trim.speed),
-                previous_phase: Phase::Running { trial: 0, since: 0 },
+                previous_phase: first_phase,
                 last_flying: None,
             }),
             seconds_to_samples(f64::from(plan.trials) * (plan.trial_time_s + plan.rest_s + 2.0)),
@@ -316,6 +332,9 @@ pub struct SampleOutcome {
     pub events: Events,
 }
 
+// One per run, owned by the loop thread: its size costs nothing, and a
+// box would add an indirection to every sample.
+#[allow(clippy::large_enum_variant)]
 pub enum Experiment {
     ClosedLoop(ClosedLoop),
     Prescribed(Prescribed),
@@ -502,6 +521,18 @@ impl ClosedLoop {
                         EventKind::TrialEnd
                     },
                     detail: EventDetail::TrialEnd(trial.end),
+                });
+            }
+            if matches!(self.previous_phase, Phase::Calibrating { .. })
+                && let Some(result) = self.session.payload_calibration()
+            {
+                events.push(EventRecord {
+                    sample: k,
+                    kind: match result {
+                        Ok(_) => EventKind::Note,
+                        Err(_) => EventKind::Fault { external: false },
+                    },
+                    detail: EventDetail::PayloadCalibration(result),
                 });
             }
             events.push(EventRecord {

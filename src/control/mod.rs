@@ -8,6 +8,7 @@
 //! bit for bit). Nothing here allocates, locks or does I/O: the loop
 //! thread, replay and tests drive the same core.
 
+mod calibration;
 mod experiment;
 mod flight;
 mod kinematics;
@@ -15,6 +16,7 @@ mod playback;
 mod protocol;
 mod session;
 
+pub use calibration::{CalibrationProgress, MAX_HOLDS, PayloadCalibration, PayloadCalibrationPlan};
 pub use experiment::{
     ClosedLoop, Events, Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan,
     ForceHoldSetting, OpenLoopMeasure, OperatorCommand, Playback, Prescribed, RunSetup,
@@ -259,6 +261,20 @@ impl LoopCore {
             tunnel_speed: desired.speed,
             horizon_theta: desired.theta,
         }
+    }
+
+    /// The balance's wrench before any bias, sensor frame.
+    pub fn raw_wrench(&self, counts: &[i32; 6]) -> nalgebra::Vector6<f64> {
+        self.config.calibration.raw_wrench(counts)
+    }
+
+    /// The payload-calibration phase's result replaces the balance's bias
+    /// and the payload's mass and centre of mass (its pitch inertia stays
+    /// as configured: static holds cannot see it).
+    pub fn apply_payload_fit(&mut self, fit: &crate::compensation::PayloadFit) {
+        self.config.calibration.bias = fit.bias.to_vector();
+        self.config.payload.mass = fit.mass;
+        self.config.payload.centre_of_mass = fit.centre_of_mass;
     }
 
     /// The cueing, with its model of the stages.

@@ -8,11 +8,12 @@
 
 use firmware_proto::SampleStatus;
 
+use super::calibration::{CalibrationProgress, PayloadCalibration};
 use super::{
     FlightDetector, FlightDetectorConfig, FlightStatus, LoopCore, LoopOutput, PlatformCommand,
     Ramp, step_toward,
 };
-use crate::compensation::PlatformKinematics;
+use crate::compensation::{PayloadFit, PayloadFitError, PlatformKinematics};
 use crate::sim::PlatformPose;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -63,6 +64,13 @@ pub struct TrialSummary {
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Phase {
+    /// The payload-calibration phase: holds at pitch angles, the insect
+    /// not flying (`hold` is the one under way).
+    Calibrating {
+        hold: u32,
+    },
+    /// Calibrated and at rest at trim: the first trial waits for flight.
+    Armed,
     Running {
         trial: u32,
         since: u64,
@@ -98,6 +106,11 @@ pub struct SessionStep {
 /// How close to trim the fan's modelled speed must be before a trial, m/s.
 const FAN_TOLERANCE: f64 = 0.005;
 
+/// How long the insect must have flown before a trial starts, s. (Flight
+/// seen from the very first sample counts as steady: the detector starts
+/// from flying.)
+const STEADY_FLIGHT_S: f64 = 0.5;
+
 pub struct Session {
     core: LoopCore,
     config: SessionConfig,
@@ -114,6 +127,12 @@ pub struct Session {
     surge_ramp: Ramp,
     /// Where a return has the stages (their commands lead this).
     planned: PlatformPose,
+    /// Boxed: it is large, and only the first seconds of a session use it.
+    calibration: Option<Box<PayloadCalibration>>,
+    /// The sample since which the insect has flown without a break.
+    flying_since: Option<u64>,
+    steady_flight_samples: u64,
+    payload_calibration: Option<Result<PayloadFit, PayloadFitError>>,
     /// An operator's hold: no trial starts while it lasts.
     held: bool,
     pub trials: Vec<TrialSummary>,
@@ -140,6 +159,10 @@ impl Session {
             pitch_velocity: 0.0,
             surge_ramp: Ramp::default(),
             planned: trim.pose,
+            calibration: None,
+            flying_since: None,
+            steady_flight_samples: (STEADY_FLIGHT_S / dt).round() as u64,
+            payload_calibration: None,
             held: false,
             detector: FlightDetector::new(
                 FlightDetectorConfig::default(),
@@ -151,6 +174,21 @@ impl Session {
 
     pub fn phase(&self) -> Phase {
         self.phase
+    }
+
+    /// The session starts with the payload-calibration phase: the balance's
+    /// bias and the payload's mass and centre of mass come from it.
+    pub fn with_payload_calibration(mut self, calibration: PayloadCalibration) -> Self {
+        if self.phase != Phase::Done {
+            self.phase = Phase::Calibrating { hold: 0 };
+        }
+        self.calibration = Some(Box::new(calibration));
+        self
+    }
+
+    /// What the payload-calibration phase found, once it has finished.
+    pub fn payload_calibration(&self) -> Option<Result<PayloadFit, PayloadFitError>> {
+        self.payload_calibration
     }
 
     /// A fault seen outside the samples (a stalled stream, a platform
@@ -211,7 +249,35 @@ impl Session {
         let flight_status = self.detector.update(forces.z);
         let sensor_fault = status.any_saturated() || status.adc_fault();
         let mut cued = false;
+        // A trial starts only on steady flight: not on the first beats of
+        // a bout.
+        if !flight_status.flying {
+            self.flying_since = None;
+        } else if self.flying_since.is_none() {
+            self.flying_since = Some(k);
+        }
+        let steady_flight = self
+            .flying_since
+            .is_some_and(|since| since == 0 || k - since >= self.steady_flight_samples);
         match self.phase {
+            Phase::Calibrating { .. } => {
+                self.calibrate(k, counts, kinematics, flight_status.flying)
+            }
+            Phase::Armed => {
+                if steady_flight
+                    && !self.held
+                    && self
+                        .core
+                        .cueing()
+                        .fan_settled_at(self.trim.tunnel_speed, FAN_TOLERANCE)
+                {
+                    self.core.reset();
+                    self.phase = Phase::Running {
+                        trial: 0,
+                        since: k + 1,
+                    };
+                }
+            }
             Phase::Running { trial, since } => {
                 let out = self.core.step_measured(forces);
                 let summary = self.current.get_or_insert(TrialSummary {
@@ -279,7 +345,7 @@ impl Session {
                 // The next trial waits for the insect to fly and for the
                 // stages (the fan is slow) to be at rest at trim.
                 if k >= until
-                    && flight_status.flying
+                    && steady_flight
                     && !self.held
                     && self
                         .core
@@ -311,6 +377,54 @@ impl Session {
             forces,
             flight,
             flight_status,
+        }
+    }
+
+    /// One sample of the payload-calibration phase.
+    fn calibrate(
+        &mut self,
+        k: u64,
+        counts: &[i32; 6],
+        kinematics: &PlatformKinematics,
+        flying: bool,
+    ) {
+        let Some(calibration) = &mut self.calibration else {
+            self.phase = Phase::Armed;
+            return;
+        };
+        match calibration.step(&self.core.raw_wrench(counts), kinematics, flying) {
+            CalibrationProgress::Moving {
+                pitch,
+                velocity,
+                acceleration,
+            } => {
+                self.planned = PlatformPose {
+                    pitch,
+                    ..self.trim.pose
+                };
+                self.command = PlatformCommand {
+                    pose: self.core.cueing().drive_stages(
+                        &self.planned,
+                        (velocity, acceleration),
+                        (0.0, 0.0),
+                    ),
+                    ..self.trim
+                };
+                self.phase = Phase::Calibrating {
+                    hold: calibration.hold_index() as u32,
+                };
+            }
+            CalibrationProgress::Done(result) => {
+                self.payload_calibration = Some(result);
+                self.command = self.trim;
+                self.phase = match result {
+                    Ok(fit) => {
+                        self.core.apply_payload_fit(&fit);
+                        Phase::Armed
+                    }
+                    Err(_) => Phase::Fault { sample: k },
+                };
+            }
         }
     }
 

@@ -18,6 +18,9 @@
 
 use crate::sim::PlatformPose;
 
+/// Where the desired flow angle's acceleration is cut off, Hz.
+const ACCELERATION_CUTOFF_HZ: f64 = 200.0;
+
 /// The controller's model of one stage: a second-order servo with a
 /// transport delay, within a stroke.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -124,6 +127,8 @@ pub struct Cueing {
     surge_velocity: f64,
     /// Last sample's desired alpha rate, for its acceleration.
     previous_alpha_rate: Option<f64>,
+    /// The desired alpha's acceleration, low-passed, rad/s².
+    alpha_acceleration: f64,
     /// Where the pitch stage should be, rad (its command leads this), and
     /// its rate over the last sample, rad/s: what the stage did, if it
     /// tracked.
@@ -143,6 +148,7 @@ impl Cueing {
             surge_position: pose.surge,
             surge_velocity: 0.0,
             previous_alpha_rate: None,
+            alpha_acceleration: 0.0,
             planned_pitch: pose.pitch,
             planned_pitch_rate: 0.0,
         }
@@ -202,6 +208,7 @@ impl Cueing {
         self.step_fan(command.tunnel_speed);
         self.slow_speed = None;
         self.previous_alpha_rate = None;
+        self.alpha_acceleration = 0.0;
         self.surge_position = command.pose.surge;
         self.surge_velocity = 0.0;
         self.planned_pitch = command.pose.pitch;
@@ -226,10 +233,18 @@ impl Cueing {
         let pitch = match self.config.pitch {
             None => desired.alpha,
             Some(stage) => {
-                let acceleration = self
+                // The rate carries the measured force straight through, so
+                // its difference would close a fast loop: stage
+                // acceleration → the payload's imperfectly compensated
+                // inertial load → force → rate → command. The acceleration
+                // is low-passed well above the wing beat's harmonics and
+                // well below that loop.
+                let raw = self
                     .previous_alpha_rate
                     .map_or(0.0, |previous| (desired.alpha_rate - previous) / dt);
-                stage.inverse(desired.alpha, desired.alpha_rate, acceleration)
+                let blend = 1.0 - (-dt * 2.0 * std::f64::consts::PI * ACCELERATION_CUTOFF_HZ).exp();
+                self.alpha_acceleration += (raw - self.alpha_acceleration) * blend;
+                stage.inverse(desired.alpha, desired.alpha_rate, self.alpha_acceleration)
             }
         };
         self.previous_alpha_rate = Some(desired.alpha_rate);

@@ -54,6 +54,8 @@ pub const MODE_RETURNING: u32 = 2;
 pub const MODE_RESTING: u32 = 3;
 pub const MODE_DONE: u32 = 4;
 pub const MODE_FAULT: u32 = 5;
+pub const MODE_CALIBRATING: u32 = 6;
+pub const MODE_ARMED: u32 = 7;
 
 pub fn mode_name(mode: u32) -> &'static str {
     match mode {
@@ -62,12 +64,16 @@ pub fn mode_name(mode: u32) -> &'static str {
         MODE_RESTING => "resting",
         MODE_DONE => "done",
         MODE_FAULT => "FAULT",
+        MODE_CALIBRATING => "calibrating",
+        MODE_ARMED => "armed",
         _ => "-",
     }
 }
 
 fn mode_of(phase: &Phase) -> u32 {
     match phase {
+        Phase::Calibrating { .. } => MODE_CALIBRATING,
+        Phase::Armed => MODE_ARMED,
         Phase::Running { .. } => MODE_RUNNING,
         Phase::Returning { .. } => MODE_RETURNING,
         Phase::Resting { .. } => MODE_RESTING,

@@ -4,7 +4,7 @@
 
 use firmware_proto::BalanceSample;
 
-use crate::compensation::PlatformKinematics;
+use crate::compensation::{PayloadFit, PayloadFitError, PlatformKinematics};
 use crate::control::{FlightStatus, OperatorCommand, Phase, PlatformCommand, TrialEnd};
 use crate::model::{BodyState, LongitudinalForces};
 use crate::sim::Fault;
@@ -84,6 +84,8 @@ pub enum EventDetail {
     },
     /// Records the queue refused so far.
     Dropped(u64),
+    /// What the payload-calibration phase found.
+    PayloadCalibration(Result<PayloadFit, PayloadFitError>),
     Operator(OperatorCommand),
 }
 

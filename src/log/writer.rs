@@ -565,7 +565,10 @@ pub fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
         EventDetail::Flight { flying } => i64::from(flying),
         EventDetail::Injected { end_sample, .. } => end_sample as i64,
         EventDetail::Operator(command) => i64::from(command.code()),
-        EventDetail::Phase(_) | EventDetail::Text(_) | EventDetail::None => 0,
+        EventDetail::Phase(_)
+        | EventDetail::Text(_)
+        | EventDetail::None
+        | EventDetail::PayloadCalibration(_) => 0,
     };
     (kind, code)
 }
@@ -594,6 +597,22 @@ fn describe(e: &EventRecord) -> String {
         }
         EventDetail::Dropped(n) => format!("{n} log records refused by a full queue so far"),
         EventDetail::Operator(command) => format!("operator: {command:?}"),
+        EventDetail::PayloadCalibration(Ok(fit)) => format!(
+            "payload calibrated: mass {:.4} g, centre of mass ({:.2}, {:.2}, {:.2}) mm, bias force ({:.3e}, {:.3e}, {:.3e}) N, moment ({:.3e}, {:.3e}, {:.3e}) N m; residual RMS {:.2e} N, {:.2e} N m",
+            fit.mass * 1e3,
+            fit.centre_of_mass.x * 1e3,
+            fit.centre_of_mass.y * 1e3,
+            fit.centre_of_mass.z * 1e3,
+            fit.bias.force.x,
+            fit.bias.force.y,
+            fit.bias.force.z,
+            fit.bias.moment.x,
+            fit.bias.moment.y,
+            fit.bias.moment.z,
+            fit.rms_force_residual,
+            fit.rms_moment_residual,
+        ),
+        EventDetail::PayloadCalibration(Err(e)) => format!("payload calibration failed: {e}"),
     }
 }
 

@@ -13,6 +13,7 @@ use super::faults::ScheduledFault;
 use super::locust::LocustSimConfig;
 use super::rig::RigConfig;
 use crate::balance::SensorMount;
+use crate::control::PayloadCalibrationPlan;
 use crate::model::{LocustModel, builtin_model_text, load_builtin};
 
 /// Errors reading a rig config (or the model it names): they name the
@@ -26,6 +27,7 @@ struct RawFile {
     sim: RawSim,
     #[serde(default)]
     run: RunSection,
+    payload_calibration: Option<PayloadCalibrationPlan>,
 }
 
 /// How `tether run` reaches the simulated rig, unless its command line
@@ -153,6 +155,9 @@ pub struct SimRigSpec {
     pub model_text: String,
     pub rig: RigConfig,
     pub run: RunSection,
+    /// The controller's payload-calibration phase; without it the
+    /// balance's bias and the payload are taken as known.
+    pub payload_calibration: Option<PayloadCalibrationPlan>,
 }
 
 impl SimRigSpec {
@@ -350,11 +355,19 @@ impl SimRigSpec {
                     .map_err(|e| invalid(&format!("sim.faults[{i}]"), e))
             })
             .collect::<Result<_, _>>()?;
+        if let Some((key, problem)) = raw
+            .payload_calibration
+            .as_ref()
+            .and_then(PayloadCalibrationPlan::problem)
+        {
+            return Err(invalid(&format!("payload_calibration.{key}"), problem));
+        }
         Ok(Self {
             locust,
             model_text,
             rig,
             run: raw.run,
+            payload_calibration: raw.payload_calibration,
         })
     }
 }
