@@ -4,11 +4,13 @@
 //! Each stage of the data flow has its own module: [`model`] holds the
 //! physics (force model, equations of motion, equilibria), [`ode`] the
 //! integrators, [`offline`] the `tether sim` scenarios, [`plot`] the
-//! figures and [`cli`] the command line.
+//! figures, [`analysis`] the stability analysis and [`cli`] the command
+//! line.
 
 // Index loops over small fixed arrays read like the equations they code.
 #![allow(clippy::needless_range_loop)]
 
+pub mod analysis;
 pub mod balance;
 pub mod cli;
 pub mod clock;

@@ -50,6 +50,79 @@ pub enum Command {
     Ctl(CtlArgs),
     /// Re-runs a log's loop on its logged samples and checks it bit for bit.
     Replay(ReplayArgs),
+    /// Equilibria, LTI modes, NLTI fixed points, NLTP periodic orbits and
+    /// their Floquet multipliers, continued in a parameter (§4.8, §5.3, §6.4).
+    Analyze(AnalyzeArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ContinuationArg {
+    /// Pitch-rate damping M_q, N m s/rad (default range: 0 to -200 I_yy).
+    #[value(name = "m-q", alias = "M_q", alias = "mq")]
+    MQ,
+    /// X_q, N s/rad (needs --to).
+    #[value(name = "x-q", alias = "X_q", alias = "xq")]
+    XQ,
+    /// Z_q, N s/rad (needs --to).
+    #[value(name = "z-q", alias = "Z_q", alias = "zq")]
+    ZQ,
+    /// A speed feedback X += -k (u - u_e), k in N s/m (default range: 0 to 20 m).
+    SpeedGain,
+    /// No continuation.
+    None,
+}
+
+#[derive(Args, Debug)]
+pub struct AnalyzeArgs {
+    /// Built-in locust(s) from Table 2: R, G or B. Repeat or comma-separate.
+    #[arg(long, value_delimiter = ',')]
+    pub locust: Vec<String>,
+    /// Model file(s) in the `rig-config/models` format (e.g. from `tether fit`).
+    #[arg(long)]
+    pub model: Vec<PathBuf>,
+    /// The parameter to continue the orbit near forward flight in.
+    #[arg(long, value_enum, default_value_t = ContinuationArg::MQ)]
+    pub continuation: ContinuationArg,
+    /// Start of the continuation range, SI (default 0, the model as fitted).
+    #[arg(long, allow_negative_numbers = true)]
+    pub from: Option<f64>,
+    /// End of the continuation range, SI.
+    #[arg(long, allow_negative_numbers = true)]
+    pub to: Option<f64>,
+    #[arg(long, default_value_t = 40)]
+    pub steps: usize,
+    /// Release times over one wing beat for the time-in-envelope sweep (0: none).
+    #[arg(long, default_value_t = 64)]
+    pub sweep_t0: usize,
+    /// Perturbations of u for the sweep, m/s.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,0.001,-0.001,0.01,-0.01"
+    )]
+    pub sweep_du: Vec<f64>,
+    /// Longest sweep run, s.
+    #[arg(long, default_value_t = 5.0)]
+    pub sweep_duration: f64,
+    /// Newton tolerance on |P(x) - x| (state units).
+    #[arg(long, default_value_t = 1e-10)]
+    pub tolerance: f64,
+    /// Relative tolerance of the shooting integrator (extrapolation).
+    #[arg(long, default_value_t = 1e-12)]
+    pub rtol: f64,
+    /// Directory for the JSON report and figures.
+    #[arg(long, default_value = "logs")]
+    pub out_dir: PathBuf,
+    /// JSON report (default: <out-dir>/analyze.json).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Directory for the PNG figures (default: the out dir).
+    #[arg(long)]
+    pub figures: Option<PathBuf>,
+    /// Skip the figures.
+    #[arg(long, conflicts_with = "figures")]
+    pub no_figures: bool,
 }
 
 #[derive(Args, Debug)]
@@ -376,6 +449,7 @@ pub fn main() -> ExitCode {
         Command::Monitor(args) => commands::live::monitor(args),
         Command::Ctl(args) => commands::live::ctl(args),
         Command::Replay(args) => commands::replay::run(args),
+        Command::Analyze(args) => commands::analyze::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

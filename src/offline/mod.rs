@@ -3,7 +3,7 @@
 
 mod figures;
 
-pub use figures::{FigureSpec, most_persistent_t0, seed_figure};
+pub use figures::{FigureSpec, default_integrator, most_persistent_t0, seed_figure};
 
 use std::io::Write;
 use std::path::Path;
@@ -132,7 +132,8 @@ pub fn simulate(scenario: &Scenario) -> Result<SimulationRun, SimError> {
 
 /// Persistence against release phase: for `points` values of t0 spread
 /// over one wing beat, how long the run stays inside the envelope (the
-/// seed's search for the most persistent t0, Fig. 12).
+/// seed's search for the most persistent t0, Fig. 12). The runs are
+/// independent, so they share out over all cores.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SweepPoint {
     pub t0: f64,
@@ -141,8 +142,10 @@ pub struct SweepPoint {
 }
 
 pub fn sweep_t0(base: &Scenario, points: usize) -> Result<Vec<SweepPoint>, SimError> {
+    use rayon::prelude::*;
     let period = base.model.wingbeat_period();
     (0..points)
+        .into_par_iter()
         .map(|i| {
             let mut scenario = base.clone();
             scenario.t0 = base.t0 + period * i as f64 / points as f64;

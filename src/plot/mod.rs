@@ -11,6 +11,9 @@ use plotters::prelude::*;
 
 use crate::model::BodyState;
 
+mod phase;
+pub use phase::{PhaseCurve, PhaseMarker, phase_portrait};
+
 #[derive(Debug, thiserror::Error)]
 #[error("cannot draw {path}: {message}")]
 pub struct PlotError {

@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 
 use crate::cli::{DynamicsArg, EnvelopeArg, MethodArg, SimArgs};
-use crate::model::{Dynamics, Envelope, LocustModel, flow_angle_and_speed, load_builtin};
+use crate::model::{Dynamics, Envelope, flow_angle_and_speed};
 use crate::ode::{AdaptiveOptions, Method, Output};
 use crate::offline::{
     Scenario, SimulationRun, most_persistent, seed_figure, simulate, sweep_t0, write_csv,
@@ -165,16 +165,7 @@ fn validate(args: &SimArgs) -> Result<()> {
 }
 
 fn scenarios_from_args(args: &SimArgs) -> Result<Vec<Scenario>> {
-    let mut models: Vec<LocustModel> = Vec::new();
-    for name in &args.locust {
-        models.push(load_builtin(name.trim())?);
-    }
-    for path in &args.model {
-        models.push(LocustModel::load(path)?);
-    }
-    if models.is_empty() {
-        models.push(load_builtin("G")?);
-    }
+    let models = super::load_models(&args.locust, &args.model)?;
     let dynamics: Vec<Dynamics> = if args.dynamics.is_empty() {
         vec![Dynamics::Nltp]
     } else {

@@ -1,0 +1,274 @@
+//! Natural-parameter continuation of a T-periodic orbit: the orbit and its
+//! multipliers as one model parameter varies, and where a multiplier
+//! crosses the unit circle.
+
+use serde::Serialize;
+
+use super::floquet::{FloquetSpectrum, PeriodicSystem, ShootingOptions, find_periodic_orbit};
+use super::linear::C64;
+
+/// A point of a continuation.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ContinuationPoint {
+    pub parameter: f64,
+    pub x0: [f64; 4],
+    pub multipliers: Vec<C64>,
+    pub moduli: Vec<f64>,
+    pub unstable_dimension: usize,
+    /// Whether this point was found afresh from the restart guess after
+    /// the branch before it ended, so it may lie on another branch.
+    pub restarted: bool,
+}
+
+/// Where the continued branch ends: Newton from the last orbit no longer
+/// converges, as at a fold where the orbit meets another and both vanish
+/// (a multiplier tends to +1 there).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BranchEnd {
+    /// Last parameter value with an orbit on the branch, bisected.
+    pub parameter: f64,
+    pub resolution: f64,
+    /// The multiplier nearest +1 at that last orbit.
+    pub multiplier: C64,
+    /// Whether a restart from the fixed point found an orbit beyond it.
+    pub restarted: bool,
+}
+
+/// Where the number of multipliers outside the unit circle changes.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Crossing {
+    /// Parameter value, bisected to `resolution`.
+    pub parameter: f64,
+    pub resolution: f64,
+    /// Unstable dimension just before and just after, in the direction of
+    /// the continuation.
+    pub unstable_before: usize,
+    pub unstable_after: usize,
+    /// "+1" (fold), "-1" (flip: period doubling) or "complex pair"
+    /// (Neimark–Sacker: a torus), from the multiplier nearest the circle.
+    pub through: String,
+    pub multiplier: C64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Continuation {
+    pub points: Vec<ContinuationPoint>,
+    pub crossings: Vec<Crossing>,
+    pub branch_ends: Vec<BranchEnd>,
+    /// The first parameter value from which the orbit is asymptotically
+    /// stable, if any in range.
+    pub first_stable: Option<f64>,
+    /// Where the range was not covered, if anywhere, and why.
+    pub stopped: Option<String>,
+}
+
+/// Continues the orbit through `(t0, x_start)` over `values`, with
+/// `system_at(p)` the system at parameter `p`. Where the branch ends the
+/// search restarts from `restart` (the fixed point the orbit was first
+/// found from), so that an orbit beyond a fold is still found.
+pub fn continue_orbit<S, F>(
+    system_at: F,
+    t0: f64,
+    x_start: [f64; 4],
+    restart: [f64; 4],
+    values: &[f64],
+    options: &ShootingOptions,
+) -> Continuation
+where
+    S: PeriodicSystem<4>,
+    F: Fn(f64) -> S,
+{
+    let solve = |p: f64, guess: [f64; 4]| {
+        let system = system_at(p);
+        find_periodic_orbit::<4, 20, _>(&system, t0, guess, options).map(|orbit| {
+            let spectrum = FloquetSpectrum::from_multipliers(orbit.multipliers(), orbit.period);
+            (orbit.x0, spectrum)
+        })
+    };
+    let span = match (values.first(), values.last()) {
+        (Some(a), Some(b)) => (b - a).abs(),
+        _ => 0.0,
+    };
+    let resolution = 1e-6 * span.max(f64::MIN_POSITIVE);
+    let mut points: Vec<ContinuationPoint> = Vec::new();
+    let mut branch_ends = Vec::new();
+    let mut stopped = None;
+    // Points since the last restart: the secant predictor must not
+    // extrapolate across branches.
+    let mut on_branch = 0usize;
+    // Parameter values with no orbit found, after the branch was lost.
+    let mut missing: Vec<f64> = Vec::new();
+    for (i, &p) in values.iter().enumerate() {
+        if i > 0 && on_branch == 0 {
+            // Off any branch: look afresh from the fixed point.
+            match solve(p, restart) {
+                Ok((x0, spectrum)) => {
+                    points.push(point(p, x0, &spectrum, true));
+                    on_branch = 1;
+                }
+                Err(_) => missing.push(p),
+            }
+            continue;
+        }
+        let guess = match (points.len(), on_branch) {
+            (0, _) => x_start,
+            (n, 1) => points[n - 1].x0,
+            (n, _) => {
+                let (a, b) = (&points[n - 2], &points[n - 1]);
+                let s = (p - b.parameter) / (b.parameter - a.parameter);
+                std::array::from_fn(|k| b.x0[k] + s * (b.x0[k] - a.x0[k]))
+            }
+        };
+        match solve(p, guess) {
+            Ok((x0, spectrum)) => {
+                points.push(point(p, x0, &spectrum, false));
+                on_branch += 1;
+                continue;
+            }
+            Err(e) if points.is_empty() => {
+                stopped = Some(format!("no orbit at the start, parameter {p:.6e}: {e}"));
+                break;
+            }
+            Err(_) => {}
+        }
+        // The branch ended between the last point and p: bisect for its
+        // end, continuing from the last orbit each time.
+        let Some(last) = points.last().cloned() else {
+            break;
+        };
+        let (mut good, mut bad) = (last.clone(), p);
+        while (bad - good.parameter).abs() > resolution {
+            let mid = 0.5 * (good.parameter + bad);
+            match solve(mid, good.x0) {
+                Ok((x0, spectrum)) => good = point(mid, x0, &spectrum, false),
+                Err(_) => bad = mid,
+            }
+        }
+        let restarted = solve(p, restart);
+        let near_one = good
+            .multipliers
+            .iter()
+            .min_by(|a, b| {
+                let d = |m: &C64| (m.re - 1.0).hypot(m.im);
+                d(a).total_cmp(&d(b))
+            })
+            .copied()
+            .unwrap_or(C64 {
+                re: f64::NAN,
+                im: f64::NAN,
+            });
+        branch_ends.push(BranchEnd {
+            parameter: good.parameter,
+            resolution: (bad - good.parameter).abs(),
+            multiplier: near_one,
+            restarted: restarted.is_ok(),
+        });
+        match restarted {
+            Ok((x0, spectrum)) => {
+                points.push(point(p, x0, &spectrum, true));
+                on_branch = 1;
+            }
+            Err(_) => {
+                missing.push(p);
+                on_branch = 0;
+            }
+        }
+    }
+    if !missing.is_empty() {
+        stopped = Some(format!(
+            "no orbit found from the last orbit or the fixed point at {} of the parameter values, from {:.6e} to {:.6e}",
+            missing.len(),
+            missing[0],
+            missing[missing.len() - 1]
+        ));
+    }
+    let mut crossings = Vec::new();
+    for w in points.windows(2) {
+        // Across a branch end the dimension may jump without a crossing.
+        if w[0].unstable_dimension == w[1].unstable_dimension || w[1].restarted {
+            continue;
+        }
+        // Bisect on the unstable dimension, each trial started from the
+        // nearer bracket's orbit.
+        let (mut lo, mut hi) = (w[0].clone(), w[1].clone());
+        while (hi.parameter - lo.parameter).abs() > resolution {
+            let mid = 0.5 * (lo.parameter + hi.parameter);
+            let guess = std::array::from_fn(|k| 0.5 * (lo.x0[k] + hi.x0[k]));
+            let Ok((x0, spectrum)) = solve(mid, guess) else {
+                break;
+            };
+            let m = point(mid, x0, &spectrum, false);
+            if m.unstable_dimension == lo.unstable_dimension {
+                lo = m;
+            } else {
+                hi = m;
+            }
+        }
+        let nearest = |p: &ContinuationPoint| {
+            p.multipliers
+                .iter()
+                .zip(&p.moduli)
+                .min_by(|a, b| (a.1 - 1.0).abs().total_cmp(&(b.1 - 1.0).abs()))
+                .map(|(mu, _)| *mu)
+        };
+        let Some(mu) = nearest(&hi).or_else(|| nearest(&lo)) else {
+            continue;
+        };
+        let through = if mu.im.abs() > 1e-6 * mu.re.abs().max(1e-12) {
+            "complex pair"
+        } else if mu.re > 0.0 {
+            "+1"
+        } else {
+            "-1"
+        };
+        crossings.push(Crossing {
+            parameter: 0.5 * (lo.parameter + hi.parameter),
+            resolution: (hi.parameter - lo.parameter).abs(),
+            unstable_before: w[0].unstable_dimension,
+            unstable_after: w[1].unstable_dimension,
+            through: through.to_string(),
+            multiplier: mu,
+        });
+    }
+    // The first stable point, refined to its crossing where there is one.
+    let first_stable = points
+        .iter()
+        .enumerate()
+        .find(|(_, p)| p.unstable_dimension == 0)
+        .map(|(i, p)| {
+            if i == 0 || p.restarted {
+                return p.parameter;
+            }
+            let before = points[i - 1].parameter;
+            crossings
+                .iter()
+                .find(|c| {
+                    c.unstable_after == 0
+                        && (c.parameter - before) * (c.parameter - p.parameter) <= 0.0
+                })
+                .map_or(p.parameter, |c| c.parameter)
+        });
+    Continuation {
+        points,
+        crossings,
+        branch_ends,
+        first_stable,
+        stopped,
+    }
+}
+
+fn point(
+    parameter: f64,
+    x0: [f64; 4],
+    spectrum: &FloquetSpectrum,
+    restarted: bool,
+) -> ContinuationPoint {
+    ContinuationPoint {
+        restarted,
+        parameter,
+        x0,
+        multipliers: spectrum.multipliers.iter().map(|&m| m.into()).collect(),
+        moduli: spectrum.multipliers.iter().map(|m| m.norm()).collect(),
+        unstable_dimension: spectrum.unstable_dimension,
+    }
+}
