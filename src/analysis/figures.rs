@@ -165,16 +165,29 @@ pub fn write_figures(
 
     if let Some(c) = &analysis.continuation {
         let points = &c.result.points;
+        // Plot the parameter in a unit whose numbers the axis can print.
+        let largest = c.from.abs().max(c.to.abs());
+        let exponent = if largest > 0.0 {
+            (largest.log10().floor() as i32).div_euclid(3) * 3
+        } else {
+            0
+        };
+        let scale = 10f64.powi(-exponent);
+        let axis = if exponent == 0 {
+            c.label.clone()
+        } else {
+            format!("{} x 1e{exponent}", c.label)
+        };
         let count = points.iter().map(|p| p.moduli.len()).max().unwrap_or(0);
         let series: Vec<Vec<(f64, f64)>> = (0..count)
             .map(|k| {
                 points
                     .iter()
-                    .filter_map(|p| p.moduli.get(k).map(|m| (p.parameter, *m)))
+                    .filter_map(|p| p.moduli.get(k).map(|m| (p.parameter * scale, *m)))
                     .collect()
             })
             .collect();
-        let unit: Vec<(f64, f64)> = [c.from, c.to].iter().map(|&p| (p, 1.0)).collect();
+        let unit: Vec<(f64, f64)> = [c.from, c.to].iter().map(|&p| (p * scale, 1.0)).collect();
         let labels: Vec<String> = (0..count).map(|k| format!("|mu_{}|", k + 1)).collect();
         let mut lines: Vec<Line<'_>> = series
             .iter()
@@ -200,7 +213,7 @@ pub fn write_figures(
                 "locust {}: Floquet multipliers of the orbit near {} against {}",
                 model.name, c.started_near, c.label
             ),
-            c.label.as_str(),
+            axis.as_str(),
             &[Panel {
                 y_label: "|multiplier|",
                 lines,
