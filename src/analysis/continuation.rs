@@ -272,3 +272,60 @@ fn point(
         unstable_dimension: spectrum.unstable_dimension,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ode::OdeSystem;
+
+    /// A forced oscillator with damping ratio `zeta` beside a damped free
+    /// one: its multipliers `exp((−ζω0 ± iω0√(1−ζ²)) T)` leave the unit
+    /// circle exactly where ζ turns negative.
+    struct Pair {
+        zeta: f64,
+    }
+
+    impl OdeSystem<4> for Pair {
+        fn derivative(&self, t: f64, y: &[f64; 4], d: &mut [f64; 4]) {
+            d[0] = y[1];
+            d[1] = -2.0 * self.zeta * 2.0 * y[1] - 4.0 * y[0] + 0.7 * (3.0 * t).cos();
+            d[2] = y[3];
+            d[3] = -0.4 * y[3] - y[2];
+        }
+    }
+
+    impl PeriodicSystem<4> for Pair {
+        fn period(&self) -> f64 {
+            2.0 * std::f64::consts::PI / 3.0
+        }
+        fn jacobian(&self, _t: f64, _y: &[f64; 4]) -> [[f64; 4]; 4] {
+            [
+                [0.0, 1.0, 0.0, 0.0],
+                [-4.0, -4.0 * self.zeta, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+                [0.0, 0.0, -1.0, -0.4],
+            ]
+        }
+    }
+
+    #[test]
+    fn a_complex_pair_crossing_is_found_where_the_damping_changes_sign() {
+        let values: Vec<f64> = (0..=15).map(|i| -0.05 + 0.01 * i as f64).collect();
+        let c = continue_orbit(
+            |zeta| Pair { zeta },
+            0.0,
+            [0.0; 4],
+            [0.0; 4],
+            &values,
+            &ShootingOptions::default(),
+        );
+        assert!(c.stopped.is_none() && c.branch_ends.is_empty(), "{c:?}");
+        assert_eq!(c.points.len(), values.len());
+        assert_eq!(c.crossings.len(), 1, "{:?}", c.crossings);
+        let x = &c.crossings[0];
+        assert!(x.parameter.abs() <= x.resolution, "{x:?}");
+        assert_eq!((x.unstable_before, x.unstable_after), (2, 0));
+        assert_eq!(x.through, "complex pair");
+        assert!(c.first_stable.is_some_and(|p| p.abs() <= x.resolution));
+    }
+}

@@ -625,6 +625,32 @@ mod tests {
     }
 
     #[test]
+    fn the_orbit_and_its_multipliers_do_not_depend_on_the_phase_it_is_found_at() {
+        // One closed curve: shot at phase 0 and at 0.3 T from the same
+        // guess, the second point is the first carried along the flow, and
+        // the monodromy matrices are similar (Φ(t1 + T, t1) = Φ(t1, t0)
+        // Φ(t0 + T, t0) Φ(t1, t0)⁻¹), so the multipliers agree.
+        let model = load_builtin("G").unwrap();
+        let system = ControlledFlight::new(FlightModel::nltp(&model));
+        let f2 = equilibria(&model).unwrap()[1].state();
+        let options = ShootingOptions::default();
+        let t1 = 0.3 * system.period();
+        let at_0 = find_periodic_orbit::<4, 20, _>(&system, 0.0, f2, &options).unwrap();
+        let at_t1 = find_periodic_orbit::<4, 20, _>(&system, t1, f2, &options).unwrap();
+        let carried = flow(&system, 0.0, &at_0.x0, t1, &options.integrator).unwrap();
+        for i in 0..4 {
+            assert!(
+                (carried[i] - at_t1.x0[i]).abs() < 1e-8,
+                "{carried:?} vs {:?}",
+                at_t1.x0
+            );
+        }
+        for (a, b) in at_0.multipliers().iter().zip(at_t1.multipliers()) {
+            assert!((a - b).norm() < 1e-8, "{a} vs {b}");
+        }
+    }
+
+    #[test]
     fn variational_multipliers_agree_with_finite_differences_of_the_flow() {
         // Acceptance 5: the monodromy matrix from the variational
         // equations against central differences of the stroboscopic map,
