@@ -83,12 +83,15 @@ pub struct AnalyzeArgs {
     /// The parameter to continue the orbit near forward flight in.
     #[arg(long, value_enum, default_value_t = ContinuationArg::MQ)]
     pub continuation: ContinuationArg,
-    /// Start of the continuation range, SI (default 0, the model as fitted).
+    /// Start of the continuation range, SI (default: the model's own value;
+    /// 0 for the speed gain).
     #[arg(long, allow_negative_numbers = true)]
     pub from: Option<f64>,
-    /// End of the continuation range, SI.
+    /// End of the continuation range, SI. A negative value in e-notation
+    /// needs `=`: `--to=-1e-3` (or write `--to -0.001`).
     #[arg(long, allow_negative_numbers = true)]
     pub to: Option<f64>,
+    /// Continuation steps (crossings are then bisected to 1e-6 of the range).
     #[arg(long, default_value_t = 40)]
     pub steps: usize,
     /// Release times over one wing beat for the time-in-envelope sweep (0: none).
