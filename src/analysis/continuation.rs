@@ -18,6 +18,9 @@ pub struct ContinuationPoint {
     /// Whether this point was found afresh from the restart guess after
     /// the branch before it ended, so it may lie on another branch.
     pub restarted: bool,
+    /// Whether the whole orbit lies inside the free-flight envelope
+    /// (filled in by the caller, which knows what the states mean).
+    pub inside_envelope: Option<bool>,
 }
 
 /// Where the continued branch ends: Newton from the last orbit no longer
@@ -32,6 +35,9 @@ pub struct BranchEnd {
     pub multiplier: C64,
     /// Whether a restart from the fixed point found an orbit beyond it.
     pub restarted: bool,
+    /// The other orbit that meets this branch at the fold, continued back
+    /// over the parameter values already passed (empty if none was found).
+    pub partner: Vec<ContinuationPoint>,
 }
 
 /// Where the number of multipliers outside the unit circle changes.
@@ -157,11 +163,42 @@ where
                 re: f64::NAN,
                 im: f64::NAN,
             });
+        // Near a fold the two orbits lie symmetric about the fold point,
+        // so the partner of the last orbit is about its mirror image there.
+        let mut partner: Vec<ContinuationPoint> = Vec::new();
+        let mirror: [f64; 4] = std::array::from_fn(|k| 2.0 * good.x0[k] - last.x0[k]);
+        let gap = (0..4).fold(0.0f64, |m, k| m.max((good.x0[k] - last.x0[k]).abs()));
+        for &q in values[..i].iter().rev() {
+            let guess = match partner.len() {
+                0 => mirror,
+                1 => partner[0].x0,
+                n => {
+                    let (a, b) = (&partner[n - 2], &partner[n - 1]);
+                    let s = (q - b.parameter) / (b.parameter - a.parameter);
+                    std::array::from_fn(|k| b.x0[k] + s * (b.x0[k] - a.x0[k]))
+                }
+            };
+            let Ok((x0, spectrum)) = solve(q, guess) else {
+                break;
+            };
+            // Newton may fall back onto the branch it came from.
+            let on_branch = points
+                .iter()
+                .find(|p| p.parameter == q && !p.restarted)
+                .is_some_and(|p| {
+                    (0..4).fold(0.0f64, |m, k| m.max((p.x0[k] - x0[k]).abs())) < 1e-3 * gap
+                });
+            if on_branch {
+                break;
+            }
+            partner.push(point(q, x0, &spectrum, false));
+        }
         branch_ends.push(BranchEnd {
             parameter: good.parameter,
             resolution: (bad - good.parameter).abs(),
             multiplier: near_one,
             restarted: restarted.is_ok(),
+            partner,
         });
         match restarted {
             Ok((x0, spectrum)) => {
@@ -265,6 +302,7 @@ fn point(
 ) -> ContinuationPoint {
     ContinuationPoint {
         restarted,
+        inside_envelope: None,
         parameter,
         x0,
         multipliers: spectrum.multipliers.iter().map(|&m| m.into()).collect(),
@@ -327,5 +365,76 @@ mod tests {
         assert_eq!((x.unstable_before, x.unstable_after), (2, 0));
         assert_eq!(x.through, "complex pair");
         assert!(c.first_stable.is_some_and(|p| p.abs() <= x.resolution));
+    }
+
+    /// `x' = p − x² + ε sin t` beside three decaying states: for p > 0 an
+    /// unstable orbit near −√p and a stable one near +√p, which meet in a
+    /// fold where the mean of x² is p, i.e. at p = ε²/2 to leading order.
+    struct Fold {
+        p: f64,
+    }
+
+    const EPSILON: f64 = 0.1;
+
+    impl OdeSystem<4> for Fold {
+        fn derivative(&self, t: f64, y: &[f64; 4], d: &mut [f64; 4]) {
+            d[0] = self.p - y[0] * y[0] + EPSILON * t.sin();
+            d[1] = -y[1];
+            d[2] = -2.0 * y[2] + y[3];
+            d[3] = -y[2] - 2.0 * y[3];
+        }
+    }
+
+    impl PeriodicSystem<4> for Fold {
+        fn period(&self) -> f64 {
+            2.0 * std::f64::consts::PI
+        }
+        fn jacobian(&self, _t: f64, y: &[f64; 4]) -> [[f64; 4]; 4] {
+            [
+                [-2.0 * y[0], 0.0, 0.0, 0.0],
+                [0.0, -1.0, 0.0, 0.0],
+                [0.0, 0.0, -2.0, 1.0],
+                [0.0, 0.0, -1.0, -2.0],
+            ]
+        }
+    }
+
+    #[test]
+    fn a_fold_ends_the_branch_and_its_stable_partner_is_followed_back() {
+        // From p = 0.1, where the unstable orbit's multiplier is e^(2√p 2π)
+        // ≈ 50, down through the fold; the orbit passes x ≈ −0.39 at t = 0.
+        let values: Vec<f64> = (0..=20).map(|i| 0.1 - 0.01 * i as f64).collect();
+        let c = continue_orbit(
+            |p| Fold { p },
+            0.0,
+            [-0.39, 0.0, 0.0, 0.0],
+            [-0.39, 0.0, 0.0, 0.0],
+            &values,
+            &ShootingOptions::default(),
+        );
+        assert_eq!(c.branch_ends.len(), 1, "{c:?}");
+        let end = &c.branch_ends[0];
+        assert!(
+            (end.parameter - EPSILON * EPSILON / 2.0).abs() < 1e-3,
+            "{end:?}"
+        );
+        assert!(
+            (end.multiplier.re - 1.0).hypot(end.multiplier.im) < 1e-2,
+            "{end:?}"
+        );
+        assert!(c.points.iter().all(|p| p.unstable_dimension == 1), "{c:?}");
+        // The partner is the stable orbit on the other side of the fold.
+        assert!(!end.partner.is_empty());
+        for p in &end.partner {
+            assert_eq!(p.unstable_dimension, 0, "{p:?}");
+            let unstable = c
+                .points
+                .iter()
+                .find(|b| b.parameter == p.parameter)
+                .unwrap();
+            assert!(p.x0[0] > unstable.x0[0], "{p:?} vs {unstable:?}");
+        }
+        assert_eq!(end.partner.last().map(|p| p.parameter), Some(0.1));
+        assert!(c.first_stable.is_none());
     }
 }

@@ -385,6 +385,36 @@ pub fn analyze(
             .and_then(|o| o.x0)
             .unwrap_or(fixed_points[0].state);
         let u_e = forward[0];
+        let mut result = continue_orbit(
+            |p| spec.parameter.system(model, u_e, p),
+            0.0,
+            start,
+            fixed_points[0].state,
+            &values,
+            &options.shooting,
+        );
+        // Whether each orbit flies inside the free-flight envelope: a
+        // stable orbit only helps the seed's argument if it is lifelike.
+        let envelope = Envelope::free_flight();
+        let inside = |p: &mut ContinuationPoint| {
+            let system = spec.parameter.system(model, u_e, p.parameter);
+            let period = system.period();
+            p.inside_envelope = integrate(
+                &system,
+                0.0,
+                p.x0,
+                period,
+                &options.shooting.integrator,
+                Output::Every(period / 100.0),
+                None,
+            )
+            .ok()
+            .map(|t| t.states.iter().all(|s| envelope.contains(s)));
+        };
+        result.points.par_iter_mut().for_each(inside);
+        for end in &mut result.branch_ends {
+            end.partner.par_iter_mut().for_each(inside);
+        }
         ContinuationReport {
             parameter: spec.parameter,
             label: spec.parameter.label().to_string(),
@@ -392,14 +422,7 @@ pub fn analyze(
             to: spec.to,
             steps: spec.steps,
             started_near: "F1".into(),
-            result: continue_orbit(
-                |p| spec.parameter.system(model, u_e, p),
-                0.0,
-                start,
-                fixed_points[0].state,
-                &values,
-                &options.shooting,
-            ),
+            result,
         }
     });
     let sweep = options

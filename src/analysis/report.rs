@@ -207,10 +207,14 @@ pub fn print_report(a: &LocustAnalysis) -> String {
             if i % every == 0 || i + 1 == r.points.len() {
                 let _ = writeln!(
                     o,
-                    "  {:>12.4e}  max |mu| {:.5}  unstable dimension {}{}",
+                    "  {:>12.4e}  max |mu| {:.5}  unstable dimension {}{}{}",
                     p.parameter,
                     p.moduli.iter().fold(0.0f64, |m, v| m.max(*v)),
                     p.unstable_dimension,
+                    match p.inside_envelope {
+                        Some(false) => "  (leaves the envelope)",
+                        _ => "",
+                    },
                     if p.restarted { "  (restarted)" } else { "" }
                 );
             }
@@ -228,6 +232,45 @@ pub fn print_report(a: &LocustAnalysis) -> String {
                     "no orbit found beyond it from the fixed point"
                 }
             );
+            if let (Some(first), Some(last)) = (e.partner.first(), e.partner.last()) {
+                let stable: Vec<f64> = e
+                    .partner
+                    .iter()
+                    .filter(|p| p.unstable_dimension == 0)
+                    .map(|p| p.parameter)
+                    .collect();
+                let lifelike: Vec<f64> = e
+                    .partner
+                    .iter()
+                    .filter(|p| p.unstable_dimension == 0 && p.inside_envelope == Some(true))
+                    .map(|p| p.parameter)
+                    .collect();
+                let _ = writeln!(
+                    o,
+                    "    the orbit it meets there, followed back from {:.4e} to {:.4e}: unstable dimension {} -> {}, max |mu| {:.5} -> {:.5}; {}",
+                    first.parameter,
+                    last.parameter,
+                    first.unstable_dimension,
+                    last.unstable_dimension,
+                    first.moduli.iter().fold(0.0f64, |m, v| m.max(*v)),
+                    last.moduli.iter().fold(0.0f64, |m, v| m.max(*v)),
+                    match (stable.first(), stable.last()) {
+                        (Some(a), Some(b)) => format!(
+                            "asymptotically orbitally stable at {} of its {} points, {a:.4e} to {b:.4e}",
+                            stable.len(),
+                            e.partner.len()
+                        ),
+                        _ => "never asymptotically orbitally stable".into(),
+                    }
+                );
+                if let (Some(a), Some(b)) = (lifelike.first(), lifelike.last()) {
+                    let _ = writeln!(
+                        o,
+                        "    stable and wholly inside the free-flight envelope at {} points, {a:.4e} to {b:.4e}",
+                        lifelike.len()
+                    );
+                }
+            }
         }
         if r.crossings.is_empty() {
             let _ = writeln!(o, "  no multiplier crosses the unit circle in range");
@@ -248,14 +291,14 @@ pub fn print_report(a: &LocustAnalysis) -> String {
             Some(p) => {
                 let _ = writeln!(
                     o,
-                    "  asymptotically orbitally stable from {} = {p:.6e}",
+                    "  the continued orbit is asymptotically orbitally stable from {} = {p:.6e}",
                     c.label
                 );
             }
             None => {
                 let _ = writeln!(
                     o,
-                    "  never asymptotically orbitally stable in [{:.4e}, {:.4e}]",
+                    "  the continued orbit is never asymptotically orbitally stable in [{:.4e}, {:.4e}]",
                     c.from.min(c.to),
                     c.from.max(c.to)
                 );
