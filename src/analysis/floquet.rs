@@ -55,10 +55,18 @@ impl<S: PeriodicSystem<N>, const N: usize, const M: usize> OdeSystem<M> for Vari
 }
 
 /// Tight defaults: the multipliers are asked to 1e-9, and the unstable
-/// models amplify errors by the multipliers each period.
+/// models amplify errors by the multipliers each period. One period takes
+/// tens of steps; a flow that needs thousands is heading for a
+/// singularity (a Newton trial far from any orbit), so it is cut short.
 pub fn default_integrator() -> AdaptiveOptions {
-    AdaptiveOptions::new(Method::Extrapolation, 1e-12, 1e-13)
+    AdaptiveOptions {
+        max_steps: MAX_STEPS_PER_PERIOD,
+        ..AdaptiveOptions::new(Method::Extrapolation, 1e-12, 1e-13)
+    }
 }
+
+/// Step budget of one period's flow.
+pub const MAX_STEPS_PER_PERIOD: usize = 20_000;
 
 /// `x(t0 + T)` and the monodromy matrix `Φ(t0 + T)` from `(t0, x0)`.
 pub fn flow_with_monodromy<const N: usize, const M: usize, S: PeriodicSystem<N>>(

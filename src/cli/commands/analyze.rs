@@ -5,11 +5,11 @@ use anyhow::{Context, Result, bail};
 
 use crate::analysis::{
     AnalysisOptions, ContinuationSpec, Parameter, ShootingOptions, SweepSpec, analyze,
-    print_report, write_figures,
+    default_integrator, print_report, write_figures,
 };
 use crate::cli::{AnalyzeArgs, ContinuationArg};
 use crate::model::{LocustModel, forward_flight};
-use crate::ode::{AdaptiveOptions, Method};
+use crate::ode::{AdaptiveOptions, Tolerances};
 
 /// Default M_q range end, as a pitch damping rate M_q / I_yy, 1/s: twice
 /// the short period's frequency of the seed's LTI models (~100 rad/s).
@@ -139,7 +139,13 @@ fn options_for(args: &AnalyzeArgs, model: &LocustModel) -> Result<AnalysisOption
     forward_flight(model).with_context(|| format!("locust {}", model.name))?;
     Ok(AnalysisOptions {
         shooting: ShootingOptions {
-            integrator: AdaptiveOptions::new(Method::Extrapolation, args.rtol, args.rtol * 0.1),
+            integrator: AdaptiveOptions {
+                tolerances: Tolerances {
+                    rtol: args.rtol,
+                    atol: args.rtol * 0.1,
+                },
+                ..default_integrator()
+            },
             tolerance: args.tolerance,
             ..ShootingOptions::default()
         },
