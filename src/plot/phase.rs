@@ -133,15 +133,12 @@ pub fn phase_portrait(
             filled: m.stable,
             stroke_width: 2,
         };
+        // The label sits beside the marker, in pixels, not on it.
+        let marker = EmptyElement::at(at)
+            + Circle::new((0, 0), 7, style)
+            + Text::new(m.label.clone(), (10, -22), (FONT, 18).into_font());
         chart
-            .draw_series(std::iter::once(Circle::new(at, 7, style)))
-            .map_err(|e| fail(&e))?;
-        chart
-            .draw_series(std::iter::once(Text::new(
-                m.label.clone(),
-                at,
-                (FONT, 18).into_font(),
-            )))
+            .draw_series(std::iter::once(marker))
             .map_err(|e| fail(&e))?;
     }
     root.present().map_err(|e| fail(&e))?;
