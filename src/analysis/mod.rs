@@ -674,6 +674,41 @@ mod tests {
     }
 
     #[test]
+    fn disturbances_of_locust_g_orbits_grow_or_decay_by_the_largest_multiplier() {
+        // Independent of the monodromy: disturb each orbit, fly the NLTP
+        // model on, and watch the stroboscopic distance. The stable orbit
+        // near F2 must draw the state back at |μ|max per beat, the orbit
+        // near F1 must shed it at its unstable multiplier.
+        let model = load_builtin("G").unwrap();
+        let system = ControlledFlight::new(FlightModel::nltp(&model));
+        let options = ShootingOptions::default();
+        let period = system.period();
+        for e in equilibria(&model).unwrap() {
+            let orbit = find_periodic_orbit::<4, 20, _>(&system, 0.0, e.state(), &options).unwrap();
+            let spectrum = FloquetSpectrum::from_multipliers(orbit.multipliers(), period);
+            let mut x = orbit.x0;
+            x[0] += 1e-7;
+            x[1] -= 1e-7;
+            let distance =
+                |x: &BodyState| (0..4).fold(0.0f64, |m, i| m.max((x[i] - orbit.x0[i]).abs()));
+            let mut d = Vec::new();
+            for _ in 0..30 {
+                x = flow(&system, 0.0, &x, period, &options.integrator).unwrap();
+                d.push(distance(&x));
+            }
+            // Over the last 10 beats the slowest mode dominates.
+            let rate = (d[29] / d[19]).powf(0.1);
+            let expected = spectrum.largest_modulus();
+            assert!(
+                (rate - expected).abs() < 0.02 * expected,
+                "{}: observed {rate} per beat, multiplier {expected}",
+                if e.forward_flight { "F1" } else { "F2" }
+            );
+            assert_eq!(spectrum.asymptotically_stable, !e.forward_flight);
+        }
+    }
+
+    #[test]
     fn variational_multipliers_agree_with_finite_differences_of_the_flow() {
         // Acceptance 5: the monodromy matrix from the variational
         // equations against central differences of the stroboscopic map,
