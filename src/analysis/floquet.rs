@@ -451,6 +451,10 @@ pub(crate) mod tests {
             find_periodic_orbit::<2, 6, _>(&system, t0, [0.0, 0.0], &ShootingOptions::default())
                 .unwrap();
         let exact = system.orbit(t0);
+        println!(
+            "forced linear oscillator: state error {:.1e}",
+            (0..2).fold(0.0f64, |m, i| m.max((orbit.x0[i] - exact[i]).abs()))
+        );
         for i in 0..2 {
             assert!(
                 (orbit.x0[i] - exact[i]).abs() < 1e-9,
@@ -473,6 +477,7 @@ pub(crate) mod tests {
                 .iter()
                 .map(|f| (f - mu).norm())
                 .fold(f64::INFINITY, f64::min);
+            println!("multiplier {mu}: error {nearest:.1e}");
             assert!(nearest < 1e-9, "multiplier {mu} not found in {found:?}");
         }
         let spectrum = FloquetSpectrum::from_multipliers(found, period);
