@@ -156,7 +156,10 @@ fn two_rigs_on_one_host_do_not_cross_talk() {
     assert!(ok, "{report}");
     let out_a = run_a.wait_with_output().unwrap();
     let run_a_said = String::from_utf8_lossy(&out_a.stdout);
-    assert!(run_a_said.contains("stopped by the operator"), "{run_a_said}");
+    assert!(
+        run_a_said.contains("stopped by the operator"),
+        "{run_a_said}"
+    );
     // B flies on, unstopped: its monitor still receives states.
     let (ok, report) = tether(&[
         "monitor",

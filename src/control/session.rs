@@ -103,6 +103,10 @@ pub struct SessionStep {
     pub flight_status: FlightStatus,
 }
 
+/// The most trial summaries a session keeps (an hour of short trials is a
+/// few thousand; reserving for a `--trials` of 10^8 would lock gigabytes).
+pub const MAX_TRIAL_SUMMARIES: usize = 1 << 16;
+
 /// How close to trim the fan's modelled speed must be before a trial, m/s.
 const FAN_TOLERANCE: f64 = 0.005;
 
@@ -135,7 +139,11 @@ pub struct Session {
     payload_calibration: Option<Result<PayloadFit, PayloadFitError>>,
     /// An operator's hold: no trial starts while it lasts.
     held: bool,
+    /// Every trial's summary, up to [`MAX_TRIAL_SUMMARIES`]: reserved up
+    /// front, so the loop never allocates for it.
     pub trials: Vec<TrialSummary>,
+    /// Trials past that bound: counted, their summaries not kept.
+    pub trials_not_kept: u64,
 }
 
 impl Session {
@@ -168,7 +176,8 @@ impl Session {
                 FlightDetectorConfig::default(),
                 (1.0 / dt).round() as u32,
             ),
-            trials: Vec::with_capacity(config.trials as usize),
+            trials: Vec::with_capacity((config.trials as usize).min(MAX_TRIAL_SUMMARIES)),
+            trials_not_kept: 0,
         }
     }
 
@@ -196,7 +205,7 @@ impl Session {
     pub fn stop_on_fault(&mut self, reason: TrialEnd) {
         if let Some(mut trial) = self.current.take() {
             trial.end = reason;
-            self.trials.push(trial);
+            self.record_trial(trial);
         }
         self.phase = Phase::Fault {
             sample: self.sample,
@@ -208,7 +217,7 @@ impl Session {
     pub fn stop(&mut self) {
         if let Some(mut trial) = self.current.take() {
             trial.end = TrialEnd::Operator;
-            self.trials.push(trial);
+            self.record_trial(trial);
         }
         self.phase = Phase::Done;
     }
@@ -220,7 +229,7 @@ impl Session {
         if held && let Phase::Running { trial, .. } = self.phase {
             if let Some(mut summary) = self.current.take() {
                 summary.end = TrialEnd::Operator;
-                self.trials.push(summary);
+                self.record_trial(summary);
             }
             self.start_return();
             self.phase = Phase::Returning { trial };
@@ -313,7 +322,7 @@ impl Session {
                 if let Some(end) = end {
                     summary.end = end;
                     if let Some(done) = self.current.take() {
-                        self.trials.push(done);
+                        self.record_trial(done);
                     }
                     // The reaction: on a sensor fault or a non-finite
                     // value, stop at once (the command freezes). Otherwise
@@ -425,6 +434,14 @@ impl Session {
                     Err(_) => Phase::Fault { sample: k },
                 };
             }
+        }
+    }
+
+    fn record_trial(&mut self, trial: TrialSummary) {
+        if self.trials.len() < self.trials.capacity() {
+            self.trials.push(trial);
+        } else {
+            self.trials_not_kept += 1;
         }
     }
 

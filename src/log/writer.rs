@@ -172,13 +172,51 @@ pub struct WriterReport {
     pub stalls: u64,
     pub longest_stall_ns: u64,
     pub error: Option<String>,
-    pub compute_ns: Vec<u32>,
-    pub arrival_to_command_ns: Vec<u32>,
+    pub compute_ns: Distribution,
+    pub arrival_to_command_ns: Distribution,
     /// Cueing error, angle (rad) and speed (m/s): sum of squares, largest
     /// magnitude, count.
     pub cueing: [(f64, f64); 2],
     pub cueing_samples: u64,
     pub saturated_in_trials: u64,
+}
+
+/// A run's distribution of a time, ns: a fixed-size HDR histogram (three
+/// significant digits, up to an hour), so an hour-long run's summary costs
+/// tens of kilobytes, not a vector of every sample.
+#[derive(Clone, Debug)]
+pub struct Distribution(hdrhistogram::Histogram<u64>);
+
+impl Default for Distribution {
+    fn default() -> Self {
+        Self(
+            hdrhistogram::Histogram::new_with_bounds(1, 3_600_000_000_000, 3)
+                .expect("constant, valid bounds"),
+        )
+    }
+}
+
+impl Distribution {
+    pub fn record(&mut self, ns: u64) {
+        self.0.saturating_record(ns.max(1));
+    }
+
+    pub fn len(&self) -> u64 {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// The value at quantile `q` (0..=1), ns; the exact maximum at 1.
+    pub fn quantile(&self, q: f64) -> f64 {
+        if q >= 1.0 {
+            self.0.max() as f64
+        } else {
+            self.0.value_at_quantile(q) as f64
+        }
+    }
 }
 
 impl WriterReport {
@@ -956,15 +994,13 @@ fn drain(
 fn gather(report: &mut WriterReport, window: &mut StatsWindow, r: &SampleRecord) {
     window.samples += 1;
     window.compute.add(u64::from(r.compute_ns));
-    report.compute_ns.push(r.compute_ns);
+    report.compute_ns.record(u64::from(r.compute_ns));
     if r.arrival_to_command_ns > 0 {
         window.latency.add(r.arrival_to_command_ns);
         if r.arrival_to_command_ns > LATE_NS {
             window.late += 1;
         }
-        report
-            .arrival_to_command_ns
-            .push(r.arrival_to_command_ns.min(u64::from(u32::MAX)) as u32);
+        report.arrival_to_command_ns.record(r.arrival_to_command_ns);
     }
     if let Some((alpha, speed)) = r.cueing_error {
         report.cueing_samples += 1;
@@ -975,5 +1011,28 @@ fn gather(report: &mut WriterReport, window: &mut StatsWindow, r: &SampleRecord)
     }
     if r.state.is_some() && r.raw.status.any_saturated() {
         report.saturated_in_trials += 1;
+    }
+}
+
+#[cfg(test)]
+mod distribution_tests {
+    use super::Distribution;
+
+    #[test]
+    fn quantiles_and_the_maximum_are_within_a_thousandth() {
+        let mut d = Distribution::default();
+        // 1 µs .. 1 ms in 1 µs steps, and one 140 ms stall.
+        for k in 1..=1000u64 {
+            d.record(k * 1000);
+        }
+        d.record(140_000_000);
+        assert_eq!(d.len(), 1001);
+        for (q, exact) in [(0.5, 501_000.0), (0.99, 991_000.0), (1.0, 140e6)] {
+            let got = d.quantile(q);
+            assert!(
+                (got / exact - 1.0).abs() < 1e-3,
+                "q {q}: {got} against {exact}"
+            );
+        }
     }
 }

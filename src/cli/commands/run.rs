@@ -775,12 +775,6 @@ fn drive_mock(
     Ok(outcome)
 }
 
-fn percentile<T: Copy + Ord + Into<u64>>(sorted: &[T], q: f64) -> f64 {
-    sorted
-        .get(((sorted.len().max(1) - 1) as f64 * q) as usize)
-        .map_or(0.0, |&v| v.into() as f64)
-}
-
 fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, drive: &DriveOutcome) {
     match experiment {
         Experiment::ClosedLoop(closed) => {
@@ -858,26 +852,24 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             }
         ),
     }
-    let mut compute = report.compute_ns.clone();
-    compute.sort_unstable();
+    let compute = &report.compute_ns;
     say!(
         "loop compute per sample: p50 {:.2} us, p99 {:.2} us, max {:.2} us over {} samples; lost or rejected {}; saturated samples in trials {}",
-        percentile(&compute, 0.5) / 1e3,
-        percentile(&compute, 0.99) / 1e3,
-        percentile(&compute, 1.0) / 1e3,
+        compute.quantile(0.5) / 1e3,
+        compute.quantile(0.99) / 1e3,
+        compute.quantile(1.0) / 1e3,
         compute.len(),
         report.wire_lost,
         report.saturated_in_trials
     );
     if !report.arrival_to_command_ns.is_empty() {
-        let mut latency = report.arrival_to_command_ns.clone();
-        latency.sort_unstable();
+        let latency = &report.arrival_to_command_ns;
         say!(
             "sample arrival to command: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us; stalls {} (longest {:.1} ms)",
-            percentile(&latency, 0.5) / 1e3,
-            percentile(&latency, 0.99) / 1e3,
-            percentile(&latency, 0.999) / 1e3,
-            percentile(&latency, 1.0) / 1e3,
+            latency.quantile(0.5) / 1e3,
+            latency.quantile(0.99) / 1e3,
+            latency.quantile(0.999) / 1e3,
+            latency.quantile(1.0) / 1e3,
             report.stalls,
             report.longest_stall_ns as f64 / 1e6
         );
@@ -905,17 +897,5 @@ pub fn trial_end_label(end: TrialEnd) -> &'static str {
         TrialEnd::PlatformFault => "PLATFORM FAULT",
         TrialEnd::LogLost => "LOG LOST",
         TrialEnd::Operator => "operator stop",
-    }
-}
-
-/// For tests of the summary's arithmetic.
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn percentile_picks_by_rank() {
-        let sorted: Vec<u32> = (1..=100).collect();
-        assert_eq!(super::percentile(&sorted, 0.5), 50.0);
-        assert_eq!(super::percentile(&sorted, 1.0), 100.0);
-        assert_eq!(super::percentile::<u32>(&[], 0.5), 0.0);
     }
 }

@@ -1,0 +1,131 @@
+//! Endurance: a closed-loop session at 10 kHz for an hour on the simulated
+//! rig, the mock over a pty, everything logged; then the log is replayed.
+//! `cargo bench --bench soak` (`TETHER_SOAK_SECONDS` to change the length;
+//! `.ci/run` runs two minutes; `TETHER_SOAK_BIN` and `TETHER_SOAK_DIR`
+//! name the binary and the log's folder). Prints lost samples, the controller's
+//! resident memory after warm-up and at the end, the log's size, the
+//! latency and stall figures, and the replay's verdict.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Resident memory of a process, bytes (`VmRSS`).
+fn resident_bytes(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+fn main() {
+    let seconds: f64 = std::env::var("TETHER_SOAK_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3600.0);
+    // An hour is long: `TETHER_SOAK_BIN` runs a copy of the binary, so a
+    // rebuild meanwhile cannot change what is measured.
+    let tether =
+        std::env::var("TETHER_SOAK_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_tether").into());
+    let dir = std::env::var("TETHER_SOAK_DIR").map_or_else(
+        |_| std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("soak"),
+        std::path::PathBuf::from,
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut child = Command::new(&tether)
+        .args([
+            "run",
+            "--transport",
+            "mock-serial",
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+            "--trials",
+            "100000000",
+            "--duration",
+            &seconds.to_string(),
+            "--rig",
+            &format!("soak-{}", std::process::id()),
+            "--out-dir",
+        ])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start tether run");
+    let pid = child.id();
+    // The summary arrives at the end; read it on a thread so the pipe
+    // never fills while memory is sampled.
+    let stdout = child.stdout.take().expect("piped");
+    let reader = std::thread::spawn(move || {
+        BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<_>>()
+    });
+    let started = Instant::now();
+    let warm_up = Duration::from_secs_f64((seconds * 0.05).clamp(5.0, 60.0));
+    let (mut after_warm_up, mut last, mut peak) = (None, None, 0u64);
+    while child.try_wait().expect("wait").is_none() {
+        std::thread::sleep(Duration::from_millis(500));
+        if let Some(rss) = resident_bytes(pid) {
+            peak = peak.max(rss);
+            if started.elapsed() >= warm_up && after_warm_up.is_none() {
+                after_warm_up = Some(rss);
+            }
+            last = Some(rss);
+        }
+    }
+    let status = child.wait().expect("wait");
+    let lines = reader.join().expect("reader");
+    assert!(status.success(), "{}", lines.join("\n"));
+    for line in lines.iter().filter(|l| {
+        l.starts_with("loop thread")
+            || l.starts_with("loop compute")
+            || l.starts_with("sample arrival")
+            || l.starts_with("log:")
+            || l.starts_with("wrote")
+    }) {
+        println!("{line}");
+    }
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    let (warm, end) = (after_warm_up.unwrap_or(0), last.unwrap_or(0));
+    println!(
+        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the end (growth {:+.3} MiB), peak {:.2} MiB",
+        mib(warm),
+        warm_up.as_secs_f64(),
+        mib(end),
+        mib(end) - mib(warm),
+        mib(peak)
+    );
+    let log_path = dir.join("run.mcap");
+    let size = std::fs::metadata(&log_path).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "log: {:.1} MB for {seconds} s ({:.1} MB per minute)",
+        size as f64 / 1e6,
+        size as f64 / 1e6 / (seconds / 60.0)
+    );
+    let inspect = Command::new(&tether)
+        .arg("inspect")
+        .arg(&log_path)
+        .output()
+        .expect("inspect");
+    for line in String::from_utf8_lossy(&inspect.stdout)
+        .lines()
+        .filter(|l| l.starts_with("gaps:") || l.starts_with("duration"))
+    {
+        println!("inspect: {line}");
+    }
+    let replay_started = Instant::now();
+    let replay = Command::new(&tether)
+        .arg("replay")
+        .arg(&log_path)
+        .output()
+        .expect("replay");
+    let verdict = String::from_utf8_lossy(&replay.stdout);
+    println!(
+        "replay ({:.1} s): {}",
+        replay_started.elapsed().as_secs_f64(),
+        verdict.lines().last().unwrap_or("(nothing)")
+    );
+    assert!(replay.status.success(), "{verdict}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
