@@ -1,6 +1,6 @@
 //! Virtual free flight on realistic stages: the cueing's lag compensation
 //! against the ideal rig (the reference) and against commanding the lagging
-//! stages directly.
+//! stages directly; and the envelope-exit reaction on those stages.
 
 use tether_rig::control::{LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialSummary};
 use tether_rig::cueing::CueingConfig;
@@ -20,6 +20,12 @@ struct Flown {
     done: bool,
     /// The first trial's flow angle, a sample at a time, rad.
     first_trial_alpha: Vec<f64>,
+    /// Each envelope exit: the first sample whose state was outside, the
+    /// sample whose phase turned to the return, the stage's pitch rate
+    /// then and 30 ms later (rad/s).
+    exits: Vec<(u64, u64, f64, f64)>,
+    /// Samples from reaching trim to the next trial's start.
+    rests: Vec<u64>,
 }
 
 fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
@@ -64,7 +70,12 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
     let mut saturated_samples = 0;
     let mut pitch_range = (f64::INFINITY, f64::NEG_INFINITY);
     let mut first_trial_alpha = Vec::new();
-    for _ in 0..20 * RATE {
+    let mut exits: Vec<(u64, u64, f64, f64)> = Vec::new();
+    let mut first_outside: Option<u64> = None;
+    let mut rests = Vec::new();
+    let mut rest_began: Option<u64> = None;
+    let mut previous_phase = session.phase();
+    for k in 0..u64::from(20 * RATE) {
         let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
         if sample.status.any_saturated() {
             saturated_samples += 1;
@@ -81,6 +92,29 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
             alpha_max = alpha_max.max(da.abs());
             speed_max = speed_max.max(du.abs());
             n += 1;
+        }
+        if let Some((out, ..)) = step.flight
+            && !out.inside_envelope
+        {
+            first_outside.get_or_insert(k);
+        }
+        match (previous_phase, step.phase) {
+            (Phase::Running { .. }, Phase::Returning { .. }) => {
+                if let Some(outside) = first_outside.take() {
+                    exits.push((outside, k, truth.kinematics.pitch_rate, f64::NAN));
+                }
+            }
+            (Phase::Returning { .. }, Phase::Resting { .. }) => rest_began = Some(k),
+            (Phase::Resting { .. }, Phase::Running { .. }) => {
+                rests.extend(rest_began.take().map(|began| k - began));
+            }
+            _ => {}
+        }
+        previous_phase = step.phase;
+        if let Some(exit) = exits.last_mut()
+            && k == exit.1 + u64::from(RATE) * 3 / 100
+        {
+            exit.3 = truth.kinematics.pitch_rate;
         }
         desired = step.flight.map(|(out, ..)| (out.alpha, out.speed));
         if let Some((out, 0, _)) = step.flight {
@@ -100,6 +134,8 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
         saturated_samples,
         pitch_range,
         first_trial_alpha,
+        exits,
+        rests,
     }
 }
 
@@ -131,6 +167,26 @@ fn realistic_stages_through_the_cueing_fly_the_trials_the_ideal_rig_flies() {
     assert_eq!(cued.trials.len(), 3);
     assert_eq!(cued.saturated_samples, 0);
     assert!(cued.pitch_range.0 > -40f64.to_radians() && cued.pitch_range.1 < 40f64.to_radians());
+    // Each envelope exit: the return begins on the very sample whose state
+    // left, the stage brakes from its exit rate (tens of rad/s) to a few
+    // within 30 ms, and the next trial waits out the rest.
+    println!(
+        "envelope exits (outside, reaction, pitch rate then and 30 ms on): {:?}",
+        cued.exits
+    );
+    assert_eq!(cued.exits.len(), 3);
+    for &(outside, reaction, rate_then, rate_later) in &cued.exits {
+        assert_eq!(outside, reaction);
+        assert!(
+            rate_later.abs() < 5.0 && rate_later.abs() < rate_then.abs(),
+            "{rate_then} then {rate_later}"
+        );
+    }
+    assert!(
+        cued.rests.len() == 2 && cued.rests.iter().all(|&r| r >= u64::from(RATE) / 5),
+        "{:?}",
+        cued.rests
+    );
     // The first trial starts from the same trim on the same wing beat as
     // the ideal rig's and flies the same trajectory: within 2% of its
     // alpha range for 0.4 s. (The model is unstable, so small differences
