@@ -34,6 +34,9 @@ pub struct FlightStatus {
     /// From the last full wing beat, Hz (0 before the first).
     pub frequency_hz: f64,
     pub amplitude: f64,
+    /// This sample is a wing beat's start: Z crossed its mean going down
+    /// (the seed's beat boundary, §4.2).
+    pub beat_start: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -47,6 +50,7 @@ pub struct FlightDetector {
     samples: u64,
     frequency: f64,
     flying: bool,
+    beat_start: bool,
     disagreeing_since: Option<u64>,
 }
 
@@ -62,6 +66,7 @@ impl FlightDetector {
             samples: 0,
             frequency: 0.0,
             flying: true,
+            beat_start: false,
             disagreeing_since: None,
         }
     }
@@ -82,7 +87,8 @@ impl FlightDetector {
         self.mean += (z - self.mean) * mean_rate;
         self.amplitude += ((z - self.mean).abs() - self.amplitude) * amplitude_rate;
         let above = z > self.mean;
-        if self.above && !above {
+        self.beat_start = self.above && !above;
+        if self.beat_start {
             if let Some(previous) = self.last_crossing {
                 self.frequency = 1.0 / ((k - previous) as f64 * self.dt);
             }
@@ -116,6 +122,7 @@ impl FlightDetector {
             flying: self.flying,
             frequency_hz: self.frequency,
             amplitude: self.amplitude,
+            beat_start: self.beat_start,
         }
     }
 }

@@ -265,9 +265,14 @@ impl Session {
         } else if self.flying_since.is_none() {
             self.flying_since = Some(k);
         }
-        let steady_flight = self
-            .flying_since
-            .is_some_and(|since| since == 0 || k - since >= self.steady_flight_samples);
+        // ... and at a wing beat's start, where Z is at its mean: the trim
+        // state's rates are then near their means too, so the stages start
+        // moving without an impulse (an ideal stage would take one, and
+        // the balance would clip it).
+        let steady_flight = flight_status.beat_start
+            && self
+                .flying_since
+                .is_some_and(|since| since == 0 || k - since >= self.steady_flight_samples);
         match self.phase {
             Phase::Calibrating { .. } => {
                 self.calibrate(k, counts, kinematics, flight_status.flying)

@@ -55,17 +55,28 @@ fn main() {
     // The summary arrives at the end; read it on a thread so the pipe
     // never fills while memory is sampled.
     let stdout = child.stdout.take().expect("piped");
+    // The summary marks the loop's end: memory after it is the figure's
+    // (which reads the whole log back), not the loop's.
+    let summarising = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let seen = summarising.clone();
     let reader = std::thread::spawn(move || {
-        BufReader::new(stdout)
-            .lines()
-            .map_while(Result::ok)
-            .collect::<Vec<_>>()
+        let mut lines = Vec::new();
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if line.starts_with("trial ") || line.starts_with("loop compute") {
+                seen.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+            lines.push(line);
+        }
+        lines
     });
     let started = Instant::now();
     let warm_up = Duration::from_secs_f64((seconds * 0.05).clamp(5.0, 60.0));
     let (mut after_warm_up, mut last, mut peak) = (None, None, 0u64);
     while child.try_wait().expect("wait").is_none() {
         std::thread::sleep(Duration::from_millis(500));
+        if summarising.load(std::sync::atomic::Ordering::Relaxed) {
+            continue;
+        }
         if let Some(rss) = resident_bytes(pid) {
             peak = peak.max(rss);
             if started.elapsed() >= warm_up && after_warm_up.is_none() {
@@ -77,6 +88,12 @@ fn main() {
     let status = child.wait().expect("wait");
     let lines = reader.join().expect("reader");
     assert!(status.success(), "{}", lines.join("\n"));
+    // A soak ends on its time, not on a fault.
+    assert!(
+        lines.iter().any(|l| l.contains("sample budget spent")),
+        "{}",
+        lines.join("\n")
+    );
     for line in lines.iter().filter(|l| {
         l.starts_with("loop thread")
             || l.starts_with("loop compute")
@@ -89,7 +106,7 @@ fn main() {
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
     let (warm, end) = (after_warm_up.unwrap_or(0), last.unwrap_or(0));
     println!(
-        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the end (growth {:+.3} MiB), peak {:.2} MiB",
+        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the loop's end (growth {:+.3} MiB), peak {:.2} MiB",
         mib(warm),
         warm_up.as_secs_f64(),
         mib(end),
