@@ -1,4 +1,5 @@
-//! `tether run` as an operator uses it: Ctrl-C ends a run cleanly.
+//! `tether run` as an operator uses it: Ctrl-C (SIGINT) or a service
+//! manager's SIGTERM ends a run cleanly.
 
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -8,12 +9,23 @@ use nix::unistd::Pid;
 
 #[test]
 fn sigint_ends_the_run_with_its_summary_and_log() {
-    let dir = std::env::temp_dir().join(format!("tether-run-sigint-{}", std::process::id()));
+    a_signal_ends_the_run_with_its_summary_and_log(Signal::SIGINT);
+}
+
+#[test]
+fn sigterm_ends_the_run_with_its_summary_and_log() {
+    a_signal_ends_the_run_with_its_summary_and_log(Signal::SIGTERM);
+}
+
+fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
+    let dir = std::env::temp_dir().join(format!("tether-run-{signal}-{}", std::process::id()));
     let child = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
             "--config",
             concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+            "--rig",
+            &format!("{signal}-{}", std::process::id()),
         ])
         .args(["--trials", "100000", "--trial-time", "0.5", "--out-dir"])
         .arg(&dir)
@@ -21,7 +33,7 @@ fn sigint_ends_the_run_with_its_summary_and_log() {
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
-    kill(Pid::from_raw(child.id() as i32), Signal::SIGINT).unwrap();
+    kill(Pid::from_raw(child.id() as i32), signal).unwrap();
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");

@@ -458,3 +458,42 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     assert!(worst < 0.005 * range, "{worst} rad of {range}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A device unplugged mid-trial: the stream stops, motion stops (a stream
+/// stall), the log is complete with every sample up to the unplug, no
+/// panic; and a new run afterwards starts and flies cleanly.
+#[test]
+fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
+    let dir = std::env::temp_dir().join(format!("tether-run-unplug-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ideal = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap();
+    let unplugging =
+        format!("{ideal}\n[[sim.faults]]\nkind = \"disconnect\"\nduration_s = 1.0\nat_s = 0.3\n");
+    let out = one_trial_over_the_mock(&dir, &unplugging);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("STREAM STALL") && stdout.contains("STOPPED ON A FAULT"),
+        "{stdout}"
+    );
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    assert!(log.is_complete());
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    assert_eq!(raw.len(), 3000, "every sample before the unplug at 0.3 s");
+    assert!(raw.windows(2).all(|w| w[1].sequence == w[0].sequence + 1));
+    // The next run, on the same rig, is not blocked by anything the first
+    // left behind.
+    let again = one_trial_over_the_mock(&dir, &ideal);
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    assert!(again.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("envelope exit") && !stdout.contains("FAULT"),
+        "{stdout}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
