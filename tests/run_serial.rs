@@ -11,6 +11,14 @@ use tether_rig::model::{Dynamics, Envelope, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
+fn sim_ideal() -> String {
+    std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap()
+}
+
 /// One trial of `tether run` over the mock process with this rig config.
 fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::process::Output {
     let config = dir.join("rig.toml");
@@ -35,11 +43,7 @@ fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::pro
 fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
     let dir = std::env::temp_dir().join(format!("tether-run-serial-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let ideal = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/rig-config/sim-ideal.toml"
-    ))
-    .unwrap();
+    let ideal = sim_ideal();
     let mut quiet = ideal.clone();
     for (from, to) in [
         ("clock_ppm = 20.0", "clock_ppm = 0.0"),
@@ -146,11 +150,7 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
 fn a_stalled_stream_stops_motion() {
     let dir = std::env::temp_dir().join(format!("tether-run-stall-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let ideal = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/rig-config/sim-ideal.toml"
-    ))
-    .unwrap();
+    let ideal = sim_ideal();
     let stalling =
         format!("{ideal}\n[[sim.faults]]\nkind = \"stall\"\nduration_s = 2.0\nat_s = 0.2\n");
     let out = one_trial_over_the_mock(&dir, &stalling);
@@ -466,11 +466,7 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
 fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
     let dir = std::env::temp_dir().join(format!("tether-run-unplug-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let ideal = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/rig-config/sim-ideal.toml"
-    ))
-    .unwrap();
+    let ideal = sim_ideal();
     let unplugging =
         format!("{ideal}\n[[sim.faults]]\nkind = \"disconnect\"\nduration_s = 1.0\nat_s = 0.3\n");
     let out = one_trial_over_the_mock(&dir, &unplugging);
