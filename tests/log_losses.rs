@@ -10,6 +10,13 @@ use std::time::Duration;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
+/// A rig name of this test's own: runs in parallel must not share one.
+fn unique_rig() -> String {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("test-{}-{n}", std::process::id())
+}
+
 const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");
 
 fn run_over_the_mock(dir: &std::path::Path, extra: &[&str]) -> Command {
@@ -17,6 +24,8 @@ fn run_over_the_mock(dir: &std::path::Path, extra: &[&str]) -> Command {
     command
         .args([
             "run",
+            "--rig",
+            unique_rig().as_str(),
             "--transport",
             "mock-serial",
             "--config",
@@ -208,7 +217,16 @@ fn a_failed_write_stops_the_experiment_and_a_full_disk_refuses_to_start() {
     // before any motion.
     std::os::unix::fs::symlink("/dev/full", dir.join("full.mcap")).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--config", SIM_IDEAL, "--name", "full", "--out-dir"])
+        .args([
+            "run",
+            "--rig",
+            unique_rig().as_str(),
+            "--config",
+            SIM_IDEAL,
+            "--name",
+            "full",
+            "--out-dir",
+        ])
         .arg(&dir)
         .output()
         .unwrap();

@@ -9,6 +9,13 @@ use std::process::Command;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
+/// A rig name of this test's own: runs in parallel must not share one.
+fn unique_rig() -> String {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("test-{}-{n}", std::process::id())
+}
+
 fn tether(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(args)
@@ -59,6 +66,8 @@ at_s = 59.0
     std::fs::write(&path, config).unwrap();
     let out = tether(&[
         "run",
+        "--rig",
+        unique_rig().as_str(),
         "--config",
         path.to_str().unwrap(),
         "--trials",

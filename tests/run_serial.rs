@@ -11,6 +11,13 @@ use tether_rig::model::{Dynamics, Envelope, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
+/// A rig name of this test's own: runs in parallel must not share one.
+fn unique_rig() -> String {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("test-{}-{n}", std::process::id())
+}
+
 fn sim_ideal() -> String {
     std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -26,6 +33,8 @@ fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::pro
     Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--rig",
+            unique_rig().as_str(),
             "--transport",
             "mock-serial",
             "--trials",
@@ -178,6 +187,8 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--rig",
+            unique_rig().as_str(),
             "--transport",
             "mock-serial",
             "--protocol",
@@ -319,7 +330,14 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
         .find(|p| p.extension().is_some_and(|x| x == "csv"))
         .unwrap();
     let out = Command::new(tether)
-        .args(["run", "--transport", "mock-serial", "--playback"])
+        .args([
+            "run",
+            "--rig",
+            unique_rig().as_str(),
+            "--transport",
+            "mock-serial",
+            "--playback",
+        ])
         .arg(&recorded)
         .args([
             "--config",
@@ -419,6 +437,8 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     let in_process = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--rig",
+            unique_rig().as_str(),
             "--transport",
             "in-process",
             "--trials",

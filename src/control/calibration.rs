@@ -33,6 +33,20 @@ pub struct PayloadCalibrationPlan {
 }
 
 impl PayloadCalibrationPlan {
+    /// How long a run should allow for the phase, s: its holds and moves,
+    /// and half a minute for the insect to rest and then to fly.
+    pub fn allowance_s(&self) -> f64 {
+        let travel: f64 = self
+            .angles_deg
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .sum::<f64>()
+            + 80.0;
+        self.angles_deg.len() as f64 * (self.settle_s + self.hold_s)
+            + travel / self.pitch_rate_deg_per_s
+            + 30.0
+    }
+
     /// The first problem with the plan, with its key.
     pub fn problem(&self) -> Option<(&'static str, String)> {
         let n = self.angles_deg.len();

@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory, ForceHold,
-    LoopConfig, LoopCore, PayloadCalibration, Phase, PlatformCommand, Protocol, ProtocolRunner,
-    Ramp, Session, SessionConfig, TrialEnd, step_toward,
+    LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase, PlatformCommand,
+    Protocol, ProtocolRunner, Ramp, Session, SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
@@ -206,7 +206,12 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
                 previous_phase: first_phase,
                 last_flying: None,
             }),
-            seconds_to_samples(f64::from(plan.trials) * (plan.trial_time_s + plan.rest_s + 2.0)),
+            seconds_to_samples(
+                f64::from(plan.trials) * (plan.trial_time_s + plan.rest_s + 2.0)
+                    + payload_calibration
+                        .as_ref()
+                        .map_or(0.0, PayloadCalibrationPlan::allowance_s),
+            ),
         ),
         ExperimentClass::Protocol => {
             let text = inputs

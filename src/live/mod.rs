@@ -146,6 +146,19 @@ fn open<T: ZeroCopySend + std::fmt::Debug + 'static>(
         .map_err(|e| failed(which)(&e))
 }
 
+/// Whether a live `tether run` already publishes this rig's state. Two
+/// runs on one rig would fight over its services (and, on a real rig, its
+/// hardware), so the second refuses to start. (Two started in the same
+/// instant can both pass; the check is for the operator's mistake.)
+pub fn rig_in_use(rig: &str) -> Result<bool, LiveError> {
+    use iceoryx2::service::port_factory::PortFactory;
+    quiet();
+    remove_dead_nodes();
+    let node = node()?;
+    let service = open::<LiveState>(&node, rig, "state")?;
+    Ok(service.dynamic_config().number_of_publishers() > 0)
+}
+
 /// Removes the shared-memory leftovers of dead processes (a run killed
 /// with `kill -9`); returns how many dead nodes were cleaned.
 pub fn remove_dead_nodes() -> usize {

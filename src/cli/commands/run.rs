@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result, anyhow, bail};
 
 use crate::balance::{BalanceSource, SerialBalance, extend_sequence_32};
 use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
@@ -303,6 +303,13 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
     std::fs::create_dir_all(out_dir)
         .with_context(|| format!("cannot create {}", out_dir.display()))?;
     let log_path = out_dir.join(format!("{}.mcap", execution.name));
+    if let Some(rig) = &execution.rig
+        && crate::live::rig_in_use(rig).map_err(|e| anyhow!(e))?
+    {
+        bail!(
+            "rig '{rig}' is already running: another tether run publishes tether/{rig}/state; give this run its own --rig"
+        );
+    }
     let header = log_header(inputs, &setup, transport)?;
     let tap: Option<TapFactory> = execution.rig.clone().map(|rig| -> TapFactory {
         crate::live::remove_dead_nodes();
