@@ -430,7 +430,11 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     let config = sim.replace("clock_ppm = 20.0", "clock_ppm = 0.0");
     let over_serial = one_trial_over_the_mock(&dir, &config);
     let stdout = String::from_utf8_lossy(&over_serial.stdout);
-    assert!(over_serial.status.success(), "{stdout}");
+    assert!(
+        over_serial.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&over_serial.stderr)
+    );
     assert!(stdout.contains("saturated samples in trials 0"), "{stdout}");
     let serial_log = read_log(&dir.join("run.mcap")).unwrap();
     let in_process_dir = dir.join("in-process");
