@@ -50,6 +50,44 @@ pub enum Command {
     Ctl(CtlArgs),
     /// Re-runs a log's loop on its logged samples and checks it bit for bit.
     Replay(ReplayArgs),
+    /// Identify a force model from class-1 logs (seed §4): model file, report, figures.
+    Fit(FitArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct FitArgs {
+    /// Logs of `tether run --protocol`: an angle series (with references)
+    /// and a speed series.
+    #[arg(required = true)]
+    pub logs: Vec<PathBuf>,
+    /// The insect's body mass, weighed, kg.
+    #[arg(long)]
+    pub mass_kg: f64,
+    /// The insect's pitching moment of inertia, measured, kg m^2.
+    #[arg(long)]
+    pub pitch_inertia_kg_m2: f64,
+    /// The model's name, and the stem of the files written.
+    #[arg(long, default_value = "fitted")]
+    pub name: String,
+    #[arg(long, default_value = "logs")]
+    pub out_dir: PathBuf,
+    /// Refit the linear periodic model without the outlier conditions.
+    #[arg(long)]
+    pub drop_outliers: bool,
+    /// Skip the §4.4 zeroth-coefficient correction (to see what it does).
+    #[arg(long)]
+    pub no_zeroth_correction: bool,
+    /// Harmonics of the fit carried forward (the seed's 8; 10 are fitted first).
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(1..=10))]
+    pub harmonics: u8,
+    #[arg(long, default_value_t = 7.0, allow_negative_numbers = true)]
+    pub alpha_ref_deg: f64,
+    #[arg(long, default_value_t = 3.5)]
+    pub speed_ref_m_per_s: f64,
+    /// Also write recording K's phase vector, forces and coefficient
+    /// statistics as CSV (for an independent check).
+    #[arg(long, value_name = "K")]
+    pub export_recording: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -376,6 +414,7 @@ pub fn main() -> ExitCode {
         Command::Monitor(args) => commands::live::monitor(args),
         Command::Ctl(args) => commands::live::ctl(args),
         Command::Replay(args) => commands::replay::run(args),
+        Command::Fit(args) => commands::fit::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

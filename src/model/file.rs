@@ -171,6 +171,10 @@ struct RawModel {
     #[serde(default)]
     extra_derivatives: RawExtra,
     table2: RawTable,
+    /// Where a fitted model came from (`tether fit`): logs, date, method.
+    /// Kept for the reader; the model does not depend on it.
+    #[allow(dead_code)]
+    fit: Option<toml::Table>,
 }
 
 #[derive(Deserialize)]

@@ -1,4 +1,5 @@
 pub mod export;
+pub mod fit;
 pub mod inspect;
 pub mod live;
 pub mod mock_balance;
