@@ -146,6 +146,23 @@ impl FourierFit {
     }
 }
 
+/// `cos kΦ`, `sin kΦ` for `k = 0..=upto` into `cos`, `sin`: one `sin_cos`
+/// and a rotation a harmonic.
+#[inline]
+pub fn harmonics_at(phase: f64, cos: &mut [f64], sin: &mut [f64], upto: usize) {
+    let (s1, c1) = phase.sin_cos();
+    cos[0] = 1.0;
+    sin[0] = 0.0;
+    let (mut s, mut c) = (s1, c1);
+    for k in 1..=upto {
+        cos[k] = c;
+        sin[k] = s;
+        let next = c * c1 - s * s1;
+        s = s * c1 + c * s1;
+        c = next;
+    }
+}
+
 /// Fits `values` against `phases` (rad) with `harmonics` harmonics.
 /// `None` when there are too few points or the design is singular.
 pub fn fit_fourier(phases: &[f64], values: &[f64], harmonics: usize) -> Option<FourierFit> {
@@ -158,7 +175,8 @@ pub fn fit_fourier(phases: &[f64], values: &[f64], harmonics: usize) -> Option<F
 ///
 /// One pass forms `XᵀX` from the sums of `cos kΦ` and `sin kΦ` for
 /// `k ≤ 2h` (products of harmonics are harmonics), 42 sums a sample
-/// instead of 231 products; a second pass forms the residuals.
+/// instead of 231 products, and the residual sum of squares from `yᵀy`
+/// (a second pass only for a nearly exact fit, where that cancels).
 pub fn fit_fourier_multi(
     phases: &[f64],
     responses: &[&[f64]],
@@ -177,21 +195,9 @@ pub fn fit_fourier_multi(
     let mut sum_cos = vec![0.0; k_max + 1];
     let mut sum_sin = vec![0.0; k_max + 1];
     let mut xty = vec![vec![0.0; p]; responses.len()];
+    let mut yty = vec![0.0; responses.len()];
     let mut cos = vec![0.0; k_max + 1];
     let mut sin = vec![0.0; k_max + 1];
-    let harmonics_at = |phase: f64, cos: &mut [f64], sin: &mut [f64], upto: usize| {
-        let (s1, c1) = phase.sin_cos();
-        cos[0] = 1.0;
-        sin[0] = 0.0;
-        let (mut s, mut c) = (s1, c1);
-        for k in 1..=upto {
-            cos[k] = c;
-            sin[k] = s;
-            let next = c * c1 - s * s1;
-            s = s * c1 + c * s1;
-            c = next;
-        }
-    };
     for i in 0..n {
         harmonics_at(phases[i], &mut cos, &mut sin, k_max);
         for k in 0..=k_max {
@@ -200,6 +206,7 @@ pub fn fit_fourier_multi(
         }
         for (r, y) in responses.iter().enumerate() {
             let y = y[i];
+            yty[r] += y * y;
             let out = &mut xty[r];
             out[0] += y;
             for m in 1..=h {
@@ -248,17 +255,33 @@ pub fn fit_fourier_multi(
             .collect();
         betas.push(b);
     }
+    // RSS = yᵀy − βᵀXᵀy at the solution. It cancels badly only when the
+    // fit is nearly exact; then the residuals are summed in a second pass.
     let mut rss = vec![vec![0.0; responses.len()]; harmonic_counts.len()];
-    for i in 0..n {
-        harmonics_at(phases[i], &mut cos, &mut sin, h);
-        for (c, &hc) in harmonic_counts.iter().enumerate() {
-            for (r, y) in responses.iter().enumerate() {
-                let beta = &betas[c][r];
-                let mut fitted = beta[0];
-                for m in 1..=hc {
-                    fitted += beta[2 * m - 1] * cos[m] + beta[2 * m] * sin[m];
+    let mut exact_pass = false;
+    for (c, &hc) in harmonic_counts.iter().enumerate() {
+        let pc = 1 + 2 * hc;
+        for r in 0..responses.len() {
+            let explained: f64 = (0..pc).map(|j| betas[c][r][j] * xty[r][j]).sum();
+            rss[c][r] = yty[r] - explained;
+            if rss[c][r].is_nan() || rss[c][r] <= 1e-6 * yty[r] {
+                exact_pass = true;
+            }
+        }
+    }
+    if exact_pass {
+        rss = vec![vec![0.0; responses.len()]; harmonic_counts.len()];
+        for i in 0..n {
+            harmonics_at(phases[i], &mut cos, &mut sin, h);
+            for (c, &hc) in harmonic_counts.iter().enumerate() {
+                for (r, y) in responses.iter().enumerate() {
+                    let beta = &betas[c][r];
+                    let mut fitted = beta[0];
+                    for m in 1..=hc {
+                        fitted += beta[2 * m - 1] * cos[m] + beta[2 * m] * sin[m];
+                    }
+                    rss[c][r] += (y[i] - fitted).powi(2);
                 }
-                rss[c][r] += (y[i] - fitted).powi(2);
             }
         }
     }

@@ -9,7 +9,7 @@
 //! `XᵀX` lets one pass over millions of samples serve several responses.
 
 use nalgebra::{DMatrix, DVector};
-use statrs::distribution::{ContinuousCDF, StudentsT};
+use statrs::distribution::{Continuous, ContinuousCDF, StudentsT};
 
 /// One response's fit.
 #[derive(Clone, Debug, PartialEq)]
@@ -29,7 +29,18 @@ pub fn t_critical_95(dof: usize) -> f64 {
 /// The `p` quantile of Student's t with `dof` degrees of freedom.
 pub fn t_quantile(p: f64, dof: usize) -> f64 {
     match StudentsT::new(0.0, 1.0, dof.max(1) as f64) {
-        Ok(t) => t.inverse_cdf(p),
+        Ok(t) => {
+            // statrs's generic inversion stops near 1e-7 relative; Newton
+            // on its (accurate) cdf takes the quantile to rounding.
+            let mut x = t.inverse_cdf(p);
+            for _ in 0..3 {
+                let density = t.pdf(x);
+                if density > 0.0 {
+                    x -= (t.cdf(x) - p) / density;
+                }
+            }
+            x
+        }
         Err(_) => f64::NAN,
     }
 }
@@ -179,7 +190,8 @@ mod tests {
         assert_eq!(fit.degrees_of_freedom, 4);
         // t(4) 97.5% point is 2.776445.
         let (lo, hi) = fit.confidence_interval_95(1);
-        assert!(((hi - lo) / 2.0 / fit.standard_errors[1] - 2.776445).abs() < 1e-5);
+        assert!(((hi - lo) / 2.0 / fit.standard_errors[1] - 2.776_445_105_2).abs() < 1e-9);
+        assert!((t_critical_95(29_125) - 1.960_045_439_2).abs() < 1e-9);
     }
 
     #[test]

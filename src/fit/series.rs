@@ -9,8 +9,8 @@ use super::fourier::{FourierFit, Polar, fit_fourier_multi, to_polar, wrap_angle}
 use super::ols::{OlsFit, ols, two_sided_p};
 use super::phase::{PhaseError, PhaseVector, phase_vector};
 use crate::model::{
-    Equilibrium, EquilibriumError, ExtraDerivatives, ForceModel, LocustModel, MAX_HARMONICS,
-    Parameter, Provenance, SeriesTable, forward_flight,
+    Equilibrium, EquilibriumError, ExtraDerivatives, LocustModel, MAX_HARMONICS, Parameter,
+    Provenance, SeriesTable, forward_flight,
 };
 
 /// Components in the order X, Z, M.
@@ -316,6 +316,61 @@ pub fn fit_recording(
     })
 }
 
+/// §4.2–4.3 for every recording, on as many threads as the machine has
+/// cores (the recordings are independent); this thread reports progress.
+fn fit_recordings(
+    recordings: &[Recording],
+    options: &FitOptions,
+    progress: Progress<'_>,
+) -> Result<Vec<RecordingFit>, FitError> {
+    let total = recordings.len();
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .clamp(1, 8)
+        .min(total.max(1));
+    let mut results: Vec<Option<Result<RecordingFit, FitError>>> =
+        (0..total).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let workers: Vec<_> = (1..threads)
+            .map(|t| {
+                scope.spawn(move || {
+                    (t..total)
+                        .step_by(threads)
+                        .map(|i| (i, fit_recording(i, &recordings[i], options)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for (done, i) in (0..total).step_by(threads).enumerate() {
+            progress("Fourier fits (§4.2)", done * threads, total);
+            results[i] = Some(fit_recording(i, &recordings[i], options));
+        }
+        for w in workers {
+            // Workers only compute, and errors are values; a worker that
+            // did panic leaves its recordings unfitted, reported below.
+            if let Ok(part) = w.join() {
+                for (i, r) in part {
+                    results[i] = Some(r);
+                }
+            }
+        }
+    });
+    progress("Fourier fits (§4.2)", total, total);
+    results
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            r.unwrap_or_else(|| {
+                Err(FitError::Singular {
+                    index: i,
+                    source_name: recordings[i].source.clone(),
+                    beats: 0,
+                })
+            })
+        })
+        .collect()
+}
+
 fn validate(options: &FitOptions) -> Result<(), FitError> {
     let bad = |s: String| Err(FitError::Options(s));
     if options.harmonics == 0
@@ -375,12 +430,7 @@ pub fn fit_series(
             hint: "the speed series is needed for X_U, Z_U and M_U",
         });
     }
-    let mut fits = Vec::with_capacity(recordings.len());
-    for (i, r) in recordings.iter().enumerate() {
-        progress("Fourier fits (§4.2)", i, recordings.len());
-        fits.push(fit_recording(i, r, options)?);
-    }
-    progress("Fourier fits (§4.2)", recordings.len(), recordings.len());
+    let mut fits = fit_recordings(recordings, options, progress)?;
 
     // §4.4: the paired reference's c_0 out, the references' mean c_0 in.
     let reference_c0 = [0, 1, 2].map(|c| {
@@ -668,10 +718,11 @@ fn verification_r2(
     reference_c0: &[f64; 3],
     correct: bool,
 ) -> ([(f64, f64); 3], usize) {
-    let full = ForceModel::periodic(model);
-    let mean = ForceModel::time_averaged(model);
+    let h = model.table.harmonics;
     let mut sums = [[Moments::default(); 2]; 3];
     let mut points = 0;
+    let mut cos = vec![0.0; h + 1];
+    let mut sin = vec![0.0; h + 1];
     for (r, f) in recordings.iter().zip(fits) {
         let correction: [f64; 3] = match (correct, r.kind, r.paired_reference) {
             (true, Kind::Angle, Some(p)) => {
@@ -679,15 +730,35 @@ fn verification_r2(
             }
             _ => [0.0; 3],
         };
-        let zero = mean.forces_at_phase(0.0, r.alpha, r.speed, 0.0);
-        let zero = [zero.x, zero.z, zero.m];
+        // Eq (4.10) at this recording's (alpha, U): one series a component,
+        // as (c sin φ, c cos φ) pairs.
+        let (da, du) = (r.alpha - model.alpha_ref, r.speed - model.speed_ref);
+        let combined: [Vec<(f64, f64)>; 3] = [0, 1, 2].map(|c| {
+            (0..=h)
+                .map(|n| {
+                    let term = |s: usize| {
+                        if n == 0 {
+                            (model.table.c[s][0], 0.0)
+                        } else {
+                            super::fourier::from_polar(model.table.c[s][n], model.table.phi[s][n])
+                        }
+                    };
+                    let (r0, a0, u0) = (term(c), term(c + 3), term(c + 6));
+                    (r0.0 + da * a0.0 + du * u0.0, r0.1 + da * a0.1 + du * u0.1)
+                })
+                .collect()
+        });
         for i in 0..f.phase.phase.len() {
-            let predicted = full.forces_at_phase(f.aligned_phase(i), r.alpha, r.speed, 0.0);
-            let predicted = [predicted.x, predicted.z, predicted.m];
+            super::fourier::harmonics_at(f.aligned_phase(i), &mut cos, &mut sin, h);
             for c in 0..3 {
+                let k = &combined[c];
+                let mut predicted = k[0].0;
+                for n in 1..=h {
+                    predicted += k[n].0 * cos[n] + k[n].1 * sin[n];
+                }
                 let observed = r.forces[c][f.phase.start() + i] - correction[c];
-                sums[c][0].add(observed, predicted[c]);
-                sums[c][1].add(observed, zero[c]);
+                sums[c][0].add(observed, predicted);
+                sums[c][1].add(observed, k[0].0);
             }
         }
         points += f.phase.phase.len();
@@ -698,12 +769,14 @@ fn verification_r2(
     )
 }
 
-/// Running co-moments (Welford), for r² over millions of points.
+/// Co-moments for r² over millions of points, summed about fixed shifts
+/// (the first pair seen) so the sums do not cancel: no division a point.
 #[derive(Clone, Copy, Default)]
 struct Moments {
     n: f64,
-    mean_x: f64,
-    mean_y: f64,
+    shift: Option<(f64, f64)>,
+    sx: f64,
+    sy: f64,
     sxx: f64,
     syy: f64,
     sxy: f64,
@@ -711,21 +784,28 @@ struct Moments {
 
 impl Moments {
     fn add(&mut self, x: f64, y: f64) {
+        let (kx, ky) = *self.shift.get_or_insert((x, y));
+        let (dx, dy) = (x - kx, y - ky);
         self.n += 1.0;
-        let dx = x - self.mean_x;
-        self.mean_x += dx / self.n;
-        let dy = y - self.mean_y;
-        self.mean_y += dy / self.n;
-        self.sxx += dx * (x - self.mean_x);
-        self.syy += dy * (y - self.mean_y);
-        self.sxy += dx * (y - self.mean_y);
+        self.sx += dx;
+        self.sy += dy;
+        self.sxx += dx * dx;
+        self.syy += dy * dy;
+        self.sxy += dx * dy;
     }
     fn r_squared(&self) -> f64 {
-        if self.sxx == 0.0 || self.syy == 0.0 {
+        let vxx = self.sxx - self.sx * self.sx / self.n;
+        let vyy = self.syy - self.sy * self.sy / self.n;
+        let vxy = self.sxy - self.sx * self.sy / self.n;
+        if vxx <= 0.0
+            || vyy <= 1e-12 * self.syy.max(f64::MIN_POSITIVE)
+            || vxx.is_nan()
+            || vyy.is_nan()
+        {
             // A constant prediction explains nothing.
             0.0
         } else {
-            self.sxy * self.sxy / (self.sxx * self.syy)
+            vxy * vxy / (vxx * vyy)
         }
     }
 }

@@ -9,22 +9,13 @@
 //! one JSON object for scripts.
 
 use std::hint::black_box;
-use std::time::Instant;
 
 use tether_rig::model::{FlightModel, ForceModel, forward_flight, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output, integrate};
 
-fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
-    let mut times: Vec<f64> = (0..repeats)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
+#[path = "common.rs"]
+mod common;
+use common::median_seconds;
 
 fn main() {
     let json = std::env::args().any(|a| a == "--json");
