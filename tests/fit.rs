@@ -25,40 +25,42 @@ use tether_rig::model::{LocustModel, SERIES_NAMES, forward_flight, load_builtin}
 
 const TIME_SCALE: &str = "0.2";
 
+/// Flies one protocol series with a rig config; the log's path.
+fn fly(series: &str, config: &Path, dir: &Path) -> PathBuf {
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--protocol"])
+        .arg(format!(
+            "{}/rig-config/protocols/{series}.toml",
+            env!("CARGO_MANIFEST_DIR")
+        ))
+        .args(["--time-scale", TIME_SCALE, "--config"])
+        .arg(config)
+        .arg("--out-dir")
+        .arg(dir)
+        .args(["--name", series])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir.join(format!("{series}.mcap"))
+}
+
 /// Flies both series with `config` once per test binary; the logs' paths.
 fn logs(config: &str, cell: &'static OnceLock<[PathBuf; 2]>) -> [PathBuf; 2] {
     cell.get_or_init(|| {
-        let stem = Path::new(config)
-            .file_stem()
-            .unwrap()
-            .to_string_lossy()
-            .to_string();
-        let dir = std::env::temp_dir().join(format!("tether-fit-{}-{stem}", std::process::id()));
-        let series = ["angle-series", "speed-series"];
-        series.map(|name| {
-            let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-                .args(["run", "--protocol"])
-                .arg(format!(
-                    "{}/rig-config/protocols/{name}.toml",
-                    env!("CARGO_MANIFEST_DIR")
-                ))
-                .args(["--time-scale", TIME_SCALE, "--config"])
-                .arg(format!(
-                    "{}/tests/data/{config}",
-                    env!("CARGO_MANIFEST_DIR")
-                ))
-                .arg("--out-dir")
-                .arg(&dir)
-                .args(["--name", name])
-                .output()
-                .unwrap();
-            assert!(
-                out.status.success(),
-                "{}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-            dir.join(format!("{name}.mcap"))
-        })
+        let dir = std::env::temp_dir().join(format!(
+            "tether-fit-{}-{}",
+            std::process::id(),
+            config.trim_end_matches(".toml")
+        ));
+        let path = PathBuf::from(format!(
+            "{}/tests/data/{config}",
+            env!("CARGO_MANIFEST_DIR")
+        ));
+        ["angle-series", "speed-series"].map(|series| fly(series, &path, &dir))
     })
     .clone()
 }
@@ -124,7 +126,7 @@ fn round_trip_recovers_table_2_and_table_4_of_locust_r() {
         "provenance"
     );
 
-    let recordings = recordings_from_logs(&[angle, speed]).unwrap();
+    let recordings = recordings_from_logs(&[angle, speed]).unwrap().recordings;
     let result = fit(&recordings, &options(&truth));
     let beats: usize = result.recordings.iter().map(|r| r.phase.beats()).sum();
     let model = &result.model;
@@ -248,7 +250,7 @@ fn round_trip_recovers_table_2_and_table_4_of_locust_r() {
 fn an_injected_outlier_speed_is_detected_and_can_be_dropped() {
     let truth = load_builtin("R").unwrap();
     let [angle, speed] = logs("fit-R.toml", &LOW_DRIFT);
-    let mut recordings = recordings_from_logs(&[angle, speed]).unwrap();
+    let mut recordings = recordings_from_logs(&[angle, speed]).unwrap().recordings;
     // One speed flown with a biased mean force, as locust G at 2.70 m/s.
     let target = recordings
         .iter()
@@ -297,7 +299,7 @@ fn an_injected_outlier_speed_is_detected_and_can_be_dropped() {
 fn the_zeroth_coefficient_correction_removes_most_of_a_slow_drift() {
     let truth = load_builtin("R").unwrap();
     let [angle, speed] = logs("fit-R-drift.toml", &DRIFT);
-    let recordings = recordings_from_logs(&[angle, speed]).unwrap();
+    let recordings = recordings_from_logs(&[angle, speed]).unwrap().recordings;
     let corrected = fit(&recordings, &options(&truth));
     let mut off = options(&truth);
     off.correct_zeroth = false;
@@ -377,4 +379,36 @@ fn a_log_that_is_not_a_protocol_run_is_an_error_naming_it() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("junk.mcap"), "{stderr}");
+}
+
+#[test]
+fn a_segment_in_which_the_insect_stopped_flying_is_left_out_and_said() {
+    let config = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/fit-R.toml"
+    ))
+    .unwrap()
+    .replace("rest_bouts_s = []", "rest_bouts_s = [[4.0, 5.0]]");
+    assert!(config.contains("[[4.0, 5.0]]"));
+    let dir = std::env::temp_dir().join(format!("tether-fit-stop-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config_path = dir.join("stop.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let log = fly("speed-series", &config_path, &dir);
+    let inputs = recordings_from_logs(&[log]).unwrap();
+    println!("{:?}", inputs.skipped);
+    // The speed series' first segment (3.00 m/s) spans 3–6 s of the run.
+    assert_eq!(inputs.skipped.len(), 1, "{:?}", inputs.skipped);
+    assert!(
+        inputs.skipped[0].contains("segment 0"),
+        "{:?}",
+        inputs.skipped
+    );
+    assert_eq!(inputs.recordings.len(), 6);
+    assert!(
+        inputs
+            .recordings
+            .iter()
+            .all(|r| (r.speed - 3.0).abs() > 1e-9)
+    );
 }

@@ -5,7 +5,9 @@
 //! A log with reference segments is an angle series: each angle segment
 //! is paired with the reference recorded next. A log without is a speed
 //! series. A segment with samples missing is an error, not a gap papered
-//! over: its phase vector would be wrong.
+//! over: its phase vector would be wrong. A segment in which the flight
+//! detector saw the insect stop (the seed's locusts stopped without
+//! warning, §3) is left out, and the report says so.
 
 use std::path::{Path, PathBuf};
 
@@ -24,8 +26,15 @@ pub enum LogInputError {
     Protocol(#[from] crate::files::FileError),
 }
 
+/// The recordings of logs, and the segments left out (with why).
+#[derive(Debug, Default)]
+pub struct LogRecordings {
+    pub recordings: Vec<Recording>,
+    pub skipped: Vec<String>,
+}
+
 /// The recordings of one class-1 log, in the order they were made.
-pub fn recordings_from_log(path: &Path) -> Result<Vec<Recording>, LogInputError> {
+pub fn recordings_from_log(path: &Path) -> Result<LogRecordings, LogInputError> {
     let bad = |problem: String| LogInputError::Content {
         path: path.to_owned(),
         problem,
@@ -90,6 +99,17 @@ pub fn recordings_from_log(path: &Path) -> Result<Vec<Recording>, LogInputError>
             forces[2][k] = w.m_n_m;
         }
     }
+    // Samples the flight detector marked as not flying.
+    let flight: Vec<pb::Flight> = log.decode_all(topics::FLIGHT)?;
+    let mut grounded = vec![false; span];
+    for f in &flight {
+        if let Ok(k) = usize::try_from(f.sample)
+            && k < span
+        {
+            grounded[k] = !f.flying;
+        }
+    }
+    let mut skipped = Vec::new();
     let has_references = segments
         .iter()
         .any(|s| is_reference(&protocol.segments[s.0].label));
@@ -105,6 +125,16 @@ pub fn recordings_from_log(path: &Path) -> Result<Vec<Recording>, LogInputError>
                 e - s,
                 topics::WRENCH.0
             )));
+        }
+        let stopped = grounded[s..e].iter().filter(|g| **g).count();
+        if stopped > 0 {
+            skipped.push(format!(
+                "{} segment {index} ({}): left out, the insect was not flying for {stopped} of its {} samples",
+                path.display(),
+                segment.label,
+                e - s
+            ));
+            continue;
         }
         let kind = if is_reference(&segment.label) {
             Kind::Reference
@@ -125,7 +155,10 @@ pub fn recordings_from_log(path: &Path) -> Result<Vec<Recording>, LogInputError>
         });
     }
     pair_references(&mut out, 0);
-    Ok(out)
+    Ok(LogRecordings {
+        recordings: out,
+        skipped,
+    })
 }
 
 fn is_reference(label: &str) -> bool {
@@ -149,13 +182,14 @@ pub fn pair_references(recordings: &mut [Recording], offset: usize) {
 }
 
 /// The recordings of several logs, pairs indexed into the joined list.
-pub fn recordings_from_logs(paths: &[PathBuf]) -> Result<Vec<Recording>, LogInputError> {
-    let mut all = Vec::new();
+pub fn recordings_from_logs(paths: &[PathBuf]) -> Result<LogRecordings, LogInputError> {
+    let mut all = LogRecordings::default();
     for path in paths {
-        let mut recordings = recordings_from_log(path)?;
-        let offset = all.len();
-        pair_references(&mut recordings, offset);
-        all.extend(recordings);
+        let mut one = recordings_from_log(path)?;
+        let offset = all.recordings.len();
+        pair_references(&mut one.recordings, offset);
+        all.recordings.extend(one.recordings);
+        all.skipped.extend(one.skipped);
     }
     Ok(all)
 }

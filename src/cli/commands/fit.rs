@@ -47,8 +47,12 @@ pub fn run(args: FitArgs) -> Result<()> {
     let spinner = indicatif::ProgressBar::new_spinner();
     spinner.set_message(format!("reading {} log(s)", args.logs.len()));
     spinner.enable_steady_tick(std::time::Duration::from_millis(200));
-    let recordings = recordings_from_logs(&args.logs)?;
+    let inputs = recordings_from_logs(&args.logs)?;
     spinner.finish_and_clear();
+    for note in &inputs.skipped {
+        say!("{note}");
+    }
+    let recordings = inputs.recordings;
     let bar = indicatif::ProgressBar::new(recordings.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg:32} [{bar:40}] {pos}/{len} {elapsed}")
@@ -60,10 +64,15 @@ pub fn run(args: FitArgs) -> Result<()> {
         bar.set_position(done as u64);
     })?;
     bar.finish_and_clear();
-    write_outputs(&args, &recordings, &fit)
+    write_outputs(&args, &recordings, &inputs.skipped, &fit)
 }
 
-fn write_outputs(args: &FitArgs, recordings: &[Recording], fit: &SeriesFit) -> Result<()> {
+fn write_outputs(
+    args: &FitArgs,
+    recordings: &[Recording],
+    skipped: &[String],
+    fit: &SeriesFit,
+) -> Result<()> {
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
     let logs: Vec<String> = args.logs.iter().map(|p| p.display().to_string()).collect();
@@ -77,6 +86,7 @@ fn write_outputs(args: &FitArgs, recordings: &[Recording], fit: &SeriesFit) -> R
             "not applied"
         }
     ));
+    notes.extend(skipped.iter().cloned());
     for &d in &fit.dropped {
         notes.push(format!(
             "dropped as an outlier condition: {}",
@@ -96,7 +106,10 @@ fn write_outputs(args: &FitArgs, recordings: &[Recording], fit: &SeriesFit) -> R
     LocustModel::parse(&text, &model_path).context("the fitted model does not load back")?;
     std::fs::write(&model_path, &text)
         .with_context(|| format!("cannot write {}", model_path.display()))?;
-    let report = report_text(fit, recordings, &logs, &date);
+    let mut report = report_text(fit, recordings, &logs, &date);
+    for note in skipped {
+        report.push_str(&format!("\n{note}"));
+    }
     let report_path = args.out_dir.join(format!("{}-report.txt", args.name));
     std::fs::write(&report_path, &report)
         .with_context(|| format!("cannot write {}", report_path.display()))?;
