@@ -412,3 +412,31 @@ fn a_segment_in_which_the_insect_stopped_flying_is_left_out_and_said() {
             .all(|r| (r.speed - 3.0).abs() > 1e-9)
     );
 }
+
+#[test]
+fn a_log_cut_short_loses_only_its_unfinished_segments() {
+    let [_, speed] = logs("fit-R.toml", &LOW_DRIFT);
+    let bytes = std::fs::read(&speed).unwrap();
+    let dir = speed.parent().unwrap();
+    for (k, fraction) in [0.1, 0.5, 0.9].into_iter().enumerate() {
+        let cut = dir.join(format!("cut-{k}.mcap"));
+        std::fs::write(&cut, &bytes[..(bytes.len() as f64 * fraction) as usize]).unwrap();
+        // Either fewer whole segments or an error naming the file; never a panic.
+        match recordings_from_logs(std::slice::from_ref(&cut)) {
+            Ok(inputs) => {
+                assert!(
+                    inputs.recordings.len() < 7,
+                    "{fraction}: {}",
+                    inputs.recordings.len()
+                );
+                assert!(
+                    inputs
+                        .recordings
+                        .iter()
+                        .all(|r| r.forces[1].len() == 30_000)
+                );
+            }
+            Err(e) => assert!(e.to_string().contains("cut-"), "{e}"),
+        }
+    }
+}
