@@ -379,6 +379,19 @@ fn a_log_that_is_not_a_protocol_run_is_an_error_naming_it() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("junk.mcap"), "{stderr}");
+    // A bad argument is refused before any log is read.
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .arg("fit")
+        .arg(dir.join("missing.mcap"))
+        .args(["--mass-kg=-1", "--pitch-inertia-kg-m2", "1e-7"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("--mass-kg"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("missing.mcap"), "{stderr}");
 }
 
 #[test]

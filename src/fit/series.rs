@@ -5,7 +5,7 @@
 //! and quasi-static equilibrium (§4.7, §4.8). Pure computation: the
 //! recordings come in as vectors, the model goes out as a struct.
 
-use super::fourier::{FourierFit, Polar, fit_fourier_multi, to_polar, wrap_angle};
+use super::fourier::{FourierFit, Polar, fit_fourier_multi, to_polar};
 use super::ols::{OlsFit, ols, two_sided_p};
 use super::phase::{PhaseError, PhaseVector, phase_vector};
 use crate::model::{
@@ -808,9 +808,4 @@ impl Moments {
             vxy * vxy / (vxx * vyy)
         }
     }
-}
-
-/// `φ` wrapped for comparison (re-exported for reports and tests).
-pub fn phase_difference(a: f64, b: f64) -> f64 {
-    wrap_angle(a - b)
 }

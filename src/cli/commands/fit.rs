@@ -38,6 +38,22 @@ fn utc_now() -> String {
 }
 
 pub fn run(args: FitArgs) -> Result<()> {
+    // Arguments first: nothing is read until they make sense.
+    for (flag, value) in [
+        ("--mass-kg", args.mass_kg),
+        ("--pitch-inertia-kg-m2", args.pitch_inertia_kg_m2),
+        ("--speed-ref-m-per-s", args.speed_ref_m_per_s),
+    ] {
+        if !(value.is_finite() && value > 0.0) {
+            bail!("{flag} must be positive and finite, found {value}");
+        }
+    }
+    if !(args.alpha_ref_deg.is_finite() && args.alpha_ref_deg.abs() < 90.0) {
+        bail!(
+            "--alpha-ref-deg must lie in (-90, 90), found {}",
+            args.alpha_ref_deg
+        );
+    }
     let mut options = FitOptions::seed(&args.name, args.mass_kg, args.pitch_inertia_kg_m2);
     options.alpha_ref = args.alpha_ref_deg.to_radians();
     options.speed_ref = args.speed_ref_m_per_s;
