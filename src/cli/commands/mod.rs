@@ -1,5 +1,6 @@
 pub mod analyze;
 pub mod export;
+pub mod fit;
 pub mod inspect;
 pub mod live;
 pub mod mock_balance;
