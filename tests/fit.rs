@@ -25,10 +25,17 @@ use tether_rig::model::{LocustModel, SERIES_NAMES, forward_flight, load_builtin}
 
 const TIME_SCALE: &str = "0.2";
 
+/// A rig name of this run's own: runs in parallel must not share one.
+fn unique_rig() -> String {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("fit-{}-{n}", std::process::id())
+}
+
 /// Flies one protocol series with a rig config; the log's path.
 fn fly(series: &str, config: &Path, dir: &Path) -> PathBuf {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--protocol"])
+        .args(["run", "--rig", &unique_rig(), "--protocol"])
         .arg(format!(
             "{}/rig-config/protocols/{series}.toml",
             env!("CARGO_MANIFEST_DIR")

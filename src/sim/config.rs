@@ -202,9 +202,15 @@ impl SimRigSpec {
             None => match builtin_model_text(&sim.locust) {
                 Some(builtin) => (load_builtin(&sim.locust)?, builtin.to_string()),
                 None => {
+                    // The model's own error names its file and key; this
+                    // says which config and key sent us there.
                     let relative = path.parent().unwrap_or(Path::new(".")).join(&sim.locust);
-                    let model_text = crate::files::read_text(&relative)?;
-                    (LocustModel::load(&relative)?, model_text)
+                    let referenced = |e: RigConfigError| invalid("sim.locust", e.to_string());
+                    let model_text = crate::files::read_text(&relative).map_err(referenced)?;
+                    (
+                        LocustModel::load(&relative).map_err(referenced)?,
+                        model_text,
+                    )
                 }
             },
         };
