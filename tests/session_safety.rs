@@ -104,11 +104,12 @@ fn a_locust_that_stops_flying_ends_the_trial_and_the_next_waits_for_flight() {
     // The rest began at 0.15 s; the detector's verdict follows within 0.4 s.
     assert!(first.duration > 0.15 && first.duration < 0.55, "{first:?}");
     // Back at trim and rested long before the locust flies again at 3 s:
-    // the next trial waits for flight, then starts within the detector's
-    // hold-off.
+    // the next trial waits for flight to be seen (the detector's hold-off,
+    // ~0.1–0.2 s), to be steady (0.5 s more), and for a wing beat to
+    // start (at most one 50 ms beat).
     let since = second_trial_started.expect("a second trial");
     let t = since as f64 * 1e-4;
-    assert!(t > 3.0 && t < 3.5, "second trial at {t} s");
+    assert!(t > 3.5 && t < 3.8, "second trial at {t} s");
     println!(
         "stopped flying: trial 1 ended after {:.3} s; trial 2 began at {:.3} s",
         first.duration,
