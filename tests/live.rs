@@ -17,6 +17,10 @@ fn start_run(rig: &str, dir: &std::path::Path) -> Child {
             "run",
             "--transport",
             "mock-serial",
+            // Not a test of the watchdog: under a loaded CI the mock can be
+            // starved past its 500 ms default.
+            "--stream-watchdog-ms",
+            "10000",
             "--config",
             SIM_IDEAL,
             "--trials",

@@ -28,6 +28,8 @@ fn run_over_the_mock(dir: &std::path::Path, extra: &[&str]) -> Command {
             unique_rig().as_str(),
             "--transport",
             "mock-serial",
+            "--stream-watchdog-ms",
+            "10000",
             "--config",
             SIM_IDEAL,
             "--trials",

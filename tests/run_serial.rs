@@ -191,6 +191,8 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
             unique_rig().as_str(),
             "--transport",
             "mock-serial",
+            "--stream-watchdog-ms",
+            "10000",
             "--protocol",
             protocol_path,
             "--time-scale",
@@ -336,6 +338,8 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
             unique_rig().as_str(),
             "--transport",
             "mock-serial",
+            "--stream-watchdog-ms",
+            "10000",
             "--playback",
         ])
         .arg(&recorded)

@@ -304,6 +304,11 @@ pub struct RunArgs {
     /// Records the log queue holds.
     #[arg(long, default_value_t = 1 << 16)]
     pub log_queue: usize,
+    /// Silence on the balance stream for longer than this stops motion, ms.
+    /// (Tests on a loaded machine, whose subject is not the watchdog,
+    /// raise it: there the simulated device is starved, not failed.)
+    #[arg(long, default_value_t = 500)]
+    pub stream_watchdog_ms: u64,
     /// Slow the log writer by this much per record (tests of overflow).
     #[arg(long, default_value_t = 0, hide = true)]
     pub log_throttle_us: u64,

@@ -225,6 +225,8 @@ pub struct Execution {
     pub out_dir: PathBuf,
     pub name: String,
     pub log: LogOptions,
+    /// Silence on the balance stream for longer than this stops motion.
+    pub stream_watchdog: Duration,
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
@@ -249,6 +251,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             .or(section.can_interface)
             .unwrap_or_else(|| "vcan0".to_string()),
         cpu: args.cpu,
+        stream_watchdog: Duration::from_millis(args.stream_watchdog_ms),
         out_dir: args.out_dir.clone(),
         name: args.name.clone(),
         log: LogOptions {
@@ -386,7 +389,7 @@ fn drive_and_report(
                 setup,
                 &config_copy,
                 &link,
-                execution.cpu,
+                (execution.cpu, execution.stream_watchdog),
                 &mut sink,
             )
         }
@@ -542,9 +545,6 @@ impl Drop for MockProcess {
 /// at 10 kHz, three beats of a 100 Hz heartbeat.
 const HEARTBEAT_WATCHDOG_SAMPLES: u64 = 300;
 
-/// How long the loop waits for a sample before it stops motion.
-const STREAM_WATCHDOG: Duration = Duration::from_millis(500);
-
 /// Where the mock process serves the rig.
 pub enum MockLink {
     /// On two new ptys (balance and platform).
@@ -560,7 +560,7 @@ fn drive_mock(
     setup: &RunSetup,
     config: &Path,
     link: &MockLink,
-    cpu: Option<usize>,
+    (cpu, stream_watchdog): (Option<usize>, Duration),
     sink: &mut LogSink,
 ) -> Result<DriveOutcome> {
     let rate = setup.sample_rate_hz;
@@ -680,10 +680,10 @@ fn drive_mock(
                         // The stream watchdog: in lockstep the next sample
                         // comes straight after our command, so silence means
                         // the device or its link has failed.
-                        if last_sample_at.elapsed() > STREAM_WATCHDOG {
+                        if last_sample_at.elapsed() > stream_watchdog {
                             say!(
                                 "STREAM STALL: no balance sample for {} ms after {k} samples: motion stopped",
-                                STREAM_WATCHDOG.as_millis()
+                                stream_watchdog.as_millis()
                             );
                             external(
                                 sink,
