@@ -92,6 +92,18 @@ impl CanBalance {
         check_can_rate(timing, sample_rate_hz, max_load)
             .map_err(|m| io(std::io::Error::other(m)))?;
         let socket = CanFdSocket::open(interface).map_err(io)?;
+        // A stall of the reading thread must cost latency, not samples: the
+        // receive buffer holds about a second of frames (a frame costs the
+        // kernel ~1 KB), past the ~0.4 s stalls seen on shared machines.
+        // Forced past rmem_max where allowed; otherwise as large as it may.
+        {
+            use nix::sys::socket::{setsockopt, sockopt};
+            const RECEIVE_BUFFER_BYTES: usize = 16 << 20;
+            let fd = std::os::fd::AsFd::as_fd(&socket);
+            if setsockopt(&fd, sockopt::RcvBufForce, &RECEIVE_BUFFER_BYTES).is_err() {
+                let _ = setsockopt(&fd, sockopt::RcvBuf, &RECEIVE_BUFFER_BYTES);
+            }
+        }
         let filters: Vec<CanFilter> = id::FROM_BALANCE
             .iter()
             .map(|i| CanFilter::new(u32::from(*i), 0x7ff))
