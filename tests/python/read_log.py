@@ -45,9 +45,9 @@ def main(log_path, inspect_path):
                 speed = math.hypot(decoded.u_m_per_s, decoded.w_m_per_s)
                 assert abs(alpha - decoded.alpha_rad) < 1e-12, decoded
                 assert abs(speed - decoded.speed_m_per_s) < 1e-12, decoded
-                # The state that leaves the envelope is logged: up to one sample of
-    # motion (~30 rad/s x 0.1 ms) past it.
-    assert math.radians(-5) - 5e-3 <= alpha <= math.radians(30) + 5e-3, alpha
+                            # The state that leaves the envelope is logged: up to one sample of
+                # motion (~30 rad/s x 0.1 ms) past it.
+                assert math.radians(-5) - 5e-3 <= alpha <= math.radians(30) + 5e-3, alpha
                 states += 1
             elif topic == "/events":
                 events.append((decoded.sample, decoded.text))
