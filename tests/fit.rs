@@ -23,14 +23,10 @@ use tether_rig::fit::report::nominal_optimism;
 use tether_rig::fit::series::{FitOptions, Kind, Recording, SeriesFit, fit_series};
 use tether_rig::model::{LocustModel, SERIES_NAMES, forward_flight, load_builtin};
 
-const TIME_SCALE: &str = "0.2";
+mod common;
+use common::unique_rig;
 
-/// A rig name of this run's own: runs in parallel must not share one.
-fn unique_rig() -> String {
-    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    format!("fit-{}-{n}", std::process::id())
-}
+const TIME_SCALE: &str = "0.2";
 
 /// Flies one protocol series with a rig config; the log's path.
 fn fly(series: &str, config: &Path, dir: &Path) -> PathBuf {

@@ -10,12 +10,8 @@ use std::time::Duration;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-/// A rig name of this test's own: runs in parallel must not share one.
-fn unique_rig() -> String {
-    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    format!("test-{}-{n}", std::process::id())
-}
+mod common;
+use common::unique_rig;
 
 const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");
 

@@ -11,12 +11,8 @@ use tether_rig::model::{Dynamics, Envelope, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
-/// A rig name of this test's own: runs in parallel must not share one.
-fn unique_rig() -> String {
-    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    format!("test-{}-{n}", std::process::id())
-}
+mod common;
+use common::unique_rig;
 
 fn sim_ideal() -> String {
     std::fs::read_to_string(concat!(

@@ -273,18 +273,20 @@ impl Session {
             && self
                 .flying_since
                 .is_some_and(|since| since == 0 || k - since >= self.steady_flight_samples);
+        // A trial may start: the insect flies steadily, no hold, and the
+        // stages (the fan is slow) are at rest at trim.
+        let ready_for_trial = steady_flight
+            && !self.held
+            && self
+                .core
+                .cueing()
+                .fan_settled_at(self.trim.tunnel_speed, FAN_TOLERANCE);
         match self.phase {
             Phase::Calibrating { .. } => {
                 self.calibrate(k, counts, kinematics, flight_status.flying)
             }
             Phase::Armed => {
-                if steady_flight
-                    && !self.held
-                    && self
-                        .core
-                        .cueing()
-                        .fan_settled_at(self.trim.tunnel_speed, FAN_TOLERANCE)
-                {
+                if ready_for_trial {
                     self.core.reset();
                     self.phase = Phase::Running {
                         trial: 0,
@@ -356,16 +358,7 @@ impl Session {
                 }
             }
             Phase::Resting { trial, until } => {
-                // The next trial waits for the insect to fly and for the
-                // stages (the fan is slow) to be at rest at trim.
-                if k >= until
-                    && steady_flight
-                    && !self.held
-                    && self
-                        .core
-                        .cueing()
-                        .fan_settled_at(self.trim.tunnel_speed, FAN_TOLERANCE)
-                {
+                if k >= until && ready_for_trial {
                     if trial + 1 >= self.config.trials {
                         self.phase = Phase::Done;
                     } else {
