@@ -150,6 +150,28 @@ const CASES: &[(&str, &str, &str)] = &[
         "payload_calibration.settle_s",
     ),
     ("hold_s = 1.0", "hold_s = 0.0", "payload_calibration.hold_s"),
+    ("gap_fill = \"hold\"", "gap_fill = \"guess\"", "gap_fill"),
+    (
+        "max_gap_s = 0.005",
+        "max_gap_s = -0.005",
+        "stream.max_gap_s",
+    ),
+    (
+        "max_gap_s = 0.005",
+        "max_gap_s = 0.5",
+        "stream.good_fraction_window_s",
+    ),
+    (
+        "min_good_fraction = 0.5",
+        "min_good_fraction = 50",
+        "stream.min_good_fraction",
+    ),
+    (
+        "good_fraction_window_s = 0.1",
+        "good_fraction_window_s = 0.0",
+        "stream.good_fraction_window_s",
+    ),
+    ("max_gap_s = 0.005", "max_gap_ms = 5", "max_gap_ms"),
     (
         "pitch_rate_deg_per_s = 60.0",
         "pitch_rate_deg_per_s = nan",

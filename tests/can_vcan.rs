@@ -287,21 +287,7 @@ fn a_closed_loop_over_can_fd_equals_the_serial_one_bit_for_bit() {
     let (serial_states, serial_commands, serial_raw) = run("mock-serial");
     let (can_states, can_commands, can_raw) = run("mock-can");
     // The counts, not the clocks: host receive times differ, of course.
-    let counts = |r: &pb::RawSample| {
-        (
-            r.sample,
-            r.sequence,
-            r.status,
-            [
-                r.fx_counts,
-                r.fy_counts,
-                r.fz_counts,
-                r.mx_counts,
-                r.my_counts,
-                r.mz_counts,
-            ],
-        )
-    };
+    let counts = |r: &pb::RawSample| (r.sample, r.sequence, r.status, r.counts());
     assert_eq!(serial_raw.len(), can_raw.len());
     assert!(serial_raw.iter().map(counts).eq(can_raw.iter().map(counts)));
     // Compared as encoded bytes: every double bit for bit.

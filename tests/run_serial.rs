@@ -12,7 +12,7 @@ use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
 mod common;
-use common::unique_rig;
+use common::{one_mock_at_a_time, unique_rig};
 
 fn sim_ideal() -> String {
     std::fs::read_to_string(concat!(
@@ -46,6 +46,7 @@ fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::pro
 
 #[test]
 fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
+    let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-serial-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let ideal = sim_ideal();
@@ -153,6 +154,7 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
 /// the loop, hearing nothing for longer than the watchdog, stops motion.
 #[test]
 fn a_stalled_stream_stops_motion() {
+    let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-stall-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let ideal = sim_ideal();
@@ -174,6 +176,7 @@ fn a_stalled_stream_stops_motion() {
 /// in order, each of its length and at its angle, recoverable from the log.
 #[test]
 fn an_angle_series_protocol_is_recorded_segment_by_segment() {
+    let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-protocol-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let protocol_path = concat!(
@@ -254,6 +257,7 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
 /// motion.
 #[test]
 fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
+    let _turn = one_mock_at_a_time();
     let ideal = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/rig-config/sim-ideal.toml"
@@ -302,6 +306,7 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
 /// recorded flow, interpolated to the sample time.
 #[test]
 fn a_recorded_flow_is_played_back_sample_by_sample() {
+    let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-playback-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let tether = env!("CARGO_BIN_EXE_tether");
@@ -382,6 +387,7 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
 /// `head`) flies on and finishes its log instead of dying on a print.
 #[test]
 fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
+    let _turn = one_mock_at_a_time();
     use std::io::BufRead;
     let dir = std::env::temp_dir().join(format!("tether-run-sim-serial-{}", std::process::id()));
     let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
@@ -421,6 +427,7 @@ fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
 /// simulated stages' true motion.
 #[test]
 fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
+    let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-realistic-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
@@ -488,6 +495,7 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
 /// panic; and a new run afterwards starts and flies cleanly.
 #[test]
 fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
+    let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-unplug-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let ideal = sim_ideal();
@@ -496,8 +504,12 @@ fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
     let out = one_trial_over_the_mock(&dir, &unplugging);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
+    // Silence past the watchdog, or (when the lockstep mock, behind its
+    // pace, makes the unplugged second in less than that) the gap in the
+    // sequence when it comes back: either stops motion.
     assert!(
-        stdout.contains("STREAM STALL") && stdout.contains("STOPPED ON A FAULT"),
+        (stdout.contains("STREAM STALL") || stdout.contains("STREAM GAP: 10000 samples lost"))
+            && stdout.contains("STOPPED ON A FAULT"),
         "{stdout}"
     );
     assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));

@@ -4,11 +4,13 @@
 
 mod calibration;
 mod can;
+mod gaps;
 mod serial;
 mod stream;
 
 pub use calibration::{Calibration, SensorMount, Wrench, pitch_rotation};
 pub use can::{CanBalance, CanLayout, CanSampleWriter, check_can_rate};
+pub use gaps::{GapFill, GapFiller, StreamPolicy, StreamVerdict};
 pub use serial::{BalanceError, BalanceSource, SerialBalance};
 pub use stream::{
     ReceivedSample, SampleOrder, SequenceTracker, SerialSampleDecoder, StreamAccounting,

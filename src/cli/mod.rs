@@ -316,6 +316,10 @@ pub struct RunArgs {
     /// (tests of the write-failure path).
     #[arg(long, hide = true)]
     pub log_fail_after_bytes: Option<u64>,
+    /// Have the mock balance write every sample it makes to this file, as
+    /// ground truth for tests of what the wire lost or corrupted.
+    #[arg(long, hide = true, value_name = "FILE")]
+    pub mock_truth: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -369,6 +373,11 @@ pub struct MockBalanceArgs {
     /// Make sample k+1 only after the platform setpoint from sample k.
     #[arg(long)]
     pub lockstep: bool,
+    /// Write every sample made, before any stream fault, to this file:
+    /// per sample the sequence (u32), six counts (i32) and the status
+    /// (u8), little-endian. The ground truth of what the host should see.
+    #[arg(long, value_name = "FILE")]
+    pub truth: Option<PathBuf>,
     /// Start the stages and tunnel at the locust's forward-flight
     /// equilibrium (a closed loop's trim) instead of its reference.
     #[arg(long)]

@@ -28,6 +28,21 @@ pub struct PlatformKinematics {
     pub linear_acceleration: Vector3<f64>,
 }
 
+impl PlatformKinematics {
+    /// The motion `fraction` of the way from `self` to `to`: what a filled
+    /// sample's interpolated counts were measured under.
+    pub fn lerp(&self, to: &Self, fraction: f64) -> Self {
+        let between = |a: f64, b: f64| a + (b - a) * fraction;
+        Self {
+            pitch: between(self.pitch, to.pitch),
+            pitch_rate: between(self.pitch_rate, to.pitch_rate),
+            pitch_acceleration: between(self.pitch_acceleration, to.pitch_acceleration),
+            linear_acceleration: self.linear_acceleration
+                + (to.linear_acceleration - self.linear_acceleration) * fraction,
+        }
+    }
+}
+
 /// Insect plus adapter, as the balance carries them.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PayloadModel {

@@ -81,6 +81,8 @@ pub struct RunSetup {
     pub sample_rate_hz: u32,
     /// Samples after which the run ends even if the experiment has not.
     pub sample_budget: u64,
+    /// What the loop does about samples that never arrive.
+    pub stream: crate::balance::StreamPolicy,
 }
 
 impl ExperimentPlan {
@@ -264,6 +266,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             trim,
             sample_rate_hz: rate,
             sample_budget: budget,
+            stream: spec.stream,
         },
     ))
 }
@@ -307,6 +310,8 @@ pub struct SampleInput<'a> {
     pub kinematics: PlatformKinematics,
     /// The flow the insect got: angle (rad), speed (m/s).
     pub achieved: (f64, f64),
+    /// Not received: stands in for a lost sample under the gap policy.
+    pub filled: bool,
 }
 
 /// Up to four events a sample can cause, without allocating.
@@ -430,6 +435,7 @@ fn base_record(
         sample: input.sample,
         raw: *input.raw,
         sequence: input.sequence,
+        filled: input.filled,
         host_receive_ns: input.host_receive_ns,
         feedback: input.kinematics,
         achieved: input.achieved,

@@ -42,6 +42,10 @@ pub enum TrialEnd {
     SensorFault,
     /// No sample within the stream watchdog: motion stops at once.
     StreamStall,
+    /// More samples lost in a row than the gap policy fills.
+    StreamGap,
+    /// Too few good samples per sample due (a CRC storm, a failing link).
+    StreamDegraded,
     /// The platform reported a drive fault or its heartbeat stopped.
     PlatformFault,
     /// The log could not keep up or could not write: motion stops, since

@@ -26,6 +26,20 @@ pub use writer::{
 pub mod schema {
     #![allow(clippy::all, missing_docs)]
     include!(concat!(env!("OUT_DIR"), "/tether.v1.rs"));
+
+    impl RawSample {
+        /// The six channels, Fx Fy Fz Mx My Mz, as the balance sent them.
+        pub fn counts(&self) -> [i32; 6] {
+            [
+                self.fx_counts,
+                self.fy_counts,
+                self.fz_counts,
+                self.mx_counts,
+                self.my_counts,
+                self.mz_counts,
+            ]
+        }
+    }
 }
 
 /// The FileDescriptorSet of `tether.proto`, as each MCAP schema embeds it.

@@ -41,6 +41,8 @@ pub struct SampleRecord {
     /// The sample as received; `sequence` widened over wraps.
     pub raw: BalanceSample,
     pub sequence: u64,
+    /// Not received: stands in for a lost sample under the gap policy.
+    pub filled: bool,
     pub host_receive_ns: u64,
     /// The platform's motion the loop compensated with, and the flow the
     /// insect got: loop inputs, which replay feeds back as logged.

@@ -98,14 +98,7 @@ fn decoded(
         sample: raw.sample,
         problem,
     };
-    let counts = [
-        raw.fx_counts,
-        raw.fy_counts,
-        raw.fz_counts,
-        raw.mx_counts,
-        raw.my_counts,
-        raw.mz_counts,
-    ];
+    let counts = raw.counts();
     let status =
         u8::try_from(raw.status).map_err(|_| bad(format!("status {} out of range", raw.status)))?;
     let sample = BalanceSample {
@@ -146,6 +139,7 @@ pub fn replay_sample(
         host_receive_ns: raw.host_receive_ns,
         kinematics,
         achieved,
+        filled: raw.filled,
     }))
 }
 

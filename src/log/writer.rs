@@ -166,8 +166,11 @@ pub struct WriterReport {
     pub samples: u64,
     /// Records the queue refused.
     pub dropped: u64,
-    /// Samples missing from the sequence (lost or rejected on the wire).
+    /// Samples lost or rejected on the wire: missing from the sequence, or
+    /// stood in for by the gap policy.
     pub wire_lost: u64,
+    /// Of those, the samples the gap policy filled.
+    pub filled: u64,
     /// Gaps of over 2 ms between consecutive arrivals, and the longest.
     pub stalls: u64,
     pub longest_stall_ns: u64,
@@ -416,6 +419,7 @@ impl Encoder {
                 mx_counts: r.raw.counts[3],
                 my_counts: r.raw.counts[4],
                 mz_counts: r.raw.counts[5],
+                filled: r.filled,
             },
         )?;
         self.write(
@@ -561,6 +565,8 @@ pub fn trial_end_code(end: TrialEnd) -> i64 {
         TrialEnd::PlatformFault => 7,
         TrialEnd::LogLost => 8,
         TrialEnd::Operator => 9,
+        TrialEnd::StreamGap => 10,
+        TrialEnd::StreamDegraded => 11,
     }
 }
 
@@ -576,6 +582,8 @@ pub fn trial_end_from_code(code: i64) -> Option<TrialEnd> {
         TrialEnd::PlatformFault,
         TrialEnd::LogLost,
         TrialEnd::Operator,
+        TrialEnd::StreamGap,
+        TrialEnd::StreamDegraded,
     ]
     .into_iter()
     .find(|&end| trial_end_code(end) == code)
@@ -929,6 +937,10 @@ fn drain(
                 report.samples += 1;
                 if let Some(previous) = last_sequence {
                     report.wire_lost += r.sequence.saturating_sub(previous + 1);
+                }
+                if r.filled {
+                    report.wire_lost += 1;
+                    report.filled += 1;
                 }
                 last_sequence = Some(r.sequence);
                 if r.host_receive_ns > 0 {

@@ -28,6 +28,8 @@ struct RawFile {
     #[serde(default)]
     run: RunSection,
     payload_calibration: Option<PayloadCalibrationPlan>,
+    #[serde(default)]
+    stream: crate::balance::StreamPolicy,
 }
 
 /// How `tether run` reaches the simulated rig, unless its command line
@@ -158,6 +160,8 @@ pub struct SimRigSpec {
     /// The controller's payload-calibration phase; without it the
     /// balance's bias and the payload are taken as known.
     pub payload_calibration: Option<PayloadCalibrationPlan>,
+    /// What the loop does about samples that never arrive.
+    pub stream: crate::balance::StreamPolicy,
 }
 
 impl SimRigSpec {
@@ -368,12 +372,16 @@ impl SimRigSpec {
         {
             return Err(invalid(&format!("payload_calibration.{key}"), problem));
         }
+        if let Some((key, problem)) = raw.stream.problem() {
+            return Err(invalid(key, problem));
+        }
         Ok(Self {
             locust,
             model_text,
             rig,
             run: raw.run,
             payload_calibration: raw.payload_calibration,
+            stream: raw.stream,
         })
     }
 }

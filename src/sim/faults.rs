@@ -157,6 +157,9 @@ pub struct FaultState {
     pending_duplicates: u32,
     pending_reorders: u32,
     held_frame: Option<Vec<u8>>,
+    /// The last frame's delimiter was corrupted: the next frame runs into
+    /// it and is lost with it.
+    delimiter_corrupted: bool,
     /// The ground truth, in order of onset.
     pub log: Vec<InjectedFault>,
 }
@@ -211,6 +214,7 @@ impl FaultState {
             pending_duplicates: 0,
             pending_reorders: 0,
             held_frame: None,
+            delimiter_corrupted: false,
             log: Vec::new(),
         }
     }
@@ -285,45 +289,52 @@ impl FaultState {
     }
 
     /// Encodes sample `k` into `out` with the stream faults in force.
-    pub fn emit(&mut self, k: u64, sample: &BalanceSample, out: &mut Vec<u8>) {
+    /// Whether its frame went into `out` intact: what a lockstep device
+    /// may expect an answer to.
+    pub fn emit(&mut self, k: u64, sample: &BalanceSample, out: &mut Vec<u8>) -> bool {
         if self.disconnected(k) {
-            return;
+            return false;
         }
         if self.pending_drops > 0 {
             self.pending_drops -= 1;
-            return;
+            return false;
         }
         let mut frame = [0u8; MAX_FRAME_LEN];
         let Ok(n) = encode_frame(&Message::BalanceSample(*sample), &mut frame) else {
-            return;
+            return false;
         };
         let mut bytes = frame[..n].to_vec();
         let corruption = self.active(k).find_map(|f| match f {
             Fault::CorruptBytes { probability, .. } => Some(*probability),
             _ => None,
         });
+        let mut intact = !std::mem::take(&mut self.delimiter_corrupted);
         if let Some(p) = corruption {
-            for b in bytes.iter_mut() {
+            let last = bytes.len().saturating_sub(1);
+            for (i, b) in bytes.iter_mut().enumerate() {
                 if self.rng.random::<f64>() < p {
                     *b ^= self.rng.random_range(1..=255u8);
+                    intact = false;
+                    self.delimiter_corrupted |= i == last;
                 }
             }
         }
         if let Some(held) = self.held_frame.take() {
             out.extend_from_slice(&bytes);
             out.extend_from_slice(&held);
-            return;
+            return intact;
         }
         if self.pending_reorders > 0 {
             self.pending_reorders -= 1;
             self.held_frame = Some(bytes);
-            return;
+            return false;
         }
         out.extend_from_slice(&bytes);
         if self.pending_duplicates > 0 {
             self.pending_duplicates -= 1;
             out.extend_from_slice(&bytes);
         }
+        intact
     }
 
     pub fn rate_hz(&self) -> f64 {

@@ -14,7 +14,7 @@ use std::sync::mpsc;
 use std::time::Duration;
 
 use firmware_proto::serial::{FrameDecoder, MAX_FRAME_LEN, encode_frame};
-use firmware_proto::{BalanceCommand, BalanceIdentity, Message, PROTOCOL_VERSION};
+use firmware_proto::{BalanceCommand, BalanceIdentity, BalanceSample, Message, PROTOCOL_VERSION};
 use serialport::{SerialPort, TTYPort};
 
 use super::platform::PlatformPose;
@@ -34,6 +34,63 @@ pub struct MockBalanceOptions {
     /// A stable name for the balance pty (a symlink, re-pointed when a
     /// disconnect fault replugs the device), as udev gives USB serial.
     pub link: Option<PathBuf>,
+    /// Every sample made, before stream faults, as ground truth.
+    pub truth: Option<PathBuf>,
+}
+
+/// The mock's record of every sample it made (the `--truth` file).
+pub struct TruthWriter(Option<std::io::BufWriter<std::fs::File>>);
+
+/// Bytes per sample in a truth file.
+pub const TRUTH_RECORD_LEN: usize = 4 + 6 * 4 + 1;
+
+/// The samples of a truth file (a cut last record is left out).
+pub fn parse_truth(bytes: &[u8]) -> Vec<BalanceSample> {
+    bytes
+        .chunks_exact(TRUTH_RECORD_LEN)
+        .map(|r| {
+            let word = |i: usize| [r[i], r[i + 1], r[i + 2], r[i + 3]];
+            BalanceSample {
+                sequence: u32::from_le_bytes(word(0)),
+                device_time_us: 0,
+                counts: std::array::from_fn(|c| i32::from_le_bytes(word(4 + 4 * c))),
+                status: firmware_proto::SampleStatus(r[TRUTH_RECORD_LEN - 1]),
+            }
+        })
+        .collect()
+}
+
+impl TruthWriter {
+    pub fn create(path: &Option<PathBuf>) -> std::io::Result<Self> {
+        path.as_ref()
+            .map(|p| std::fs::File::create(p).map(std::io::BufWriter::new))
+            .transpose()
+            .map(Self)
+    }
+
+    pub fn write(&mut self, sample: &BalanceSample) -> std::io::Result<()> {
+        let Some(out) = &mut self.0 else {
+            return Ok(());
+        };
+        out.write_all(&sample.sequence.to_le_bytes())?;
+        for c in sample.counts {
+            out.write_all(&c.to_le_bytes())?;
+        }
+        out.write_all(&[sample.status.0])?;
+        // The host kills the mock when its run ends: flush often enough
+        // that little truth is lost with it.
+        if sample.sequence.is_multiple_of(1024) {
+            out.flush()?;
+        }
+        Ok(())
+    }
+
+    pub fn finish(self) -> std::io::Result<()> {
+        match self.0 {
+            Some(mut out) => out.flush(),
+            None => Ok(()),
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -217,6 +274,7 @@ pub fn serve_serial(
     let _keep_platform_open = platform_slave;
 
     let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
+    let mut truth = TruthWriter::create(&options.truth)?;
     let mut report = MockReport::default();
     let mut streaming = options.autostart;
     let mut period_ns = (1e9 * rig.sample_interval()) as u64;
@@ -224,6 +282,11 @@ pub fn serve_serial(
     rig.set_device_clock_origin_us(next_due_ns / 1000);
     let mut inputs = PlatformInputs::new(&options.rig);
     let mut pending = Vec::new();
+    // The newest sample put into `pending` intact, and the newest written
+    // out intact: a lockstep device waits for the answer to the latter
+    // only, since the host never sees a frame it dropped or corrupted.
+    let mut pending_intact: Option<u64> = None;
+    let mut written_intact: Option<u64> = None;
     let mut unplugged = false;
     let mut k: u64 = 0;
     loop {
@@ -265,10 +328,13 @@ pub fn serve_serial(
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
-        if options.lockstep && k > 0 {
-            // Wait for the setpoint computed from sample k - 1.
+        if options.lockstep
+            && let Some(awaited) = written_intact
+        {
+            // Wait for the setpoint computed from the last sample the host
+            // got (k - 1, unless a fault lost it on the way).
             let deadline = monotonic_ns() + 5_000_000_000;
-            while inputs.last_setpoint.is_none_or(|s| u64::from(s) + 1 < k) {
+            while inputs.last_setpoint.is_none_or(|s| u64::from(s) < awaited) {
                 let m = match platform_rx.recv_timeout(Duration::from_millis(100)) {
                     Ok(m) => m,
                     Err(mpsc::RecvTimeoutError::Disconnected) => {
@@ -276,14 +342,13 @@ pub fn serve_serial(
                         return Err(std::io::Error::new(
                             std::io::ErrorKind::BrokenPipe,
                             format!(
-                                "lockstep: the host closed the platform link after sample {}",
-                                k - 1
+                                "lockstep: the host closed the platform link after sample {awaited}"
                             ),
                         ));
                     }
                     Err(mpsc::RecvTimeoutError::Timeout) => {
                         if monotonic_ns() > deadline {
-                            return Err(no_setpoint(k - 1));
+                            return Err(no_setpoint(awaited));
                         }
                         continue;
                     }
@@ -299,7 +364,10 @@ pub fn serve_serial(
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
         let (sample, _truth) = rig.step(inputs.pose, inputs.tunnel);
-        rig.emit(&sample, &mut pending);
+        truth.write(&sample)?;
+        if rig.emit(&sample, &mut pending) {
+            pending_intact = Some(k);
+        }
         report.samples_made += 1;
         // A disconnect unplugs the device: with a stable link it comes
         // back as a new pty under the same name.
@@ -323,7 +391,9 @@ pub fn serve_serial(
                         e
                     }
                 })?;
+                written_intact = pending_intact.or(written_intact);
             }
+            pending_intact = None;
             pending.clear();
         }
         let mut platform_send = |m: &Message| match send(&mut platform, m) {
@@ -349,6 +419,7 @@ pub fn serve_serial(
     balance.master.flush()?;
     // Let the reader drain the pty before its slave end closes.
     std::thread::sleep(Duration::from_millis(200));
+    truth.finish()?;
     Ok(MockOutcome {
         report,
         injected: rig.faults().log.clone(),
@@ -389,6 +460,7 @@ pub fn serve_can(
     socket.set_nonblocking(true)?;
     let send = |message: &Message| crate::platform::send_fd_message(&socket, message);
     let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
+    let mut truth = TruthWriter::create(&options.truth)?;
     let period_ns = (1e9 * rig.sample_interval()) as u64;
     let rate = u64::from(rig.config().sample_rate_hz.max(1));
     let mut report = MockReport::default();
@@ -448,6 +520,7 @@ pub fn serve_can(
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
         let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
+        truth.write(&sample)?;
         // Stream faults that make sense on a bus: drops and unplugs.
         if !rig.faults().disconnected(k) {
             writer.send(&sample)?;
@@ -463,6 +536,7 @@ pub fn serve_can(
         report.samples_made += 1;
         k += 1;
     }
+    truth.finish()?;
     Ok(MockOutcome {
         report,
         injected: rig.faults().log.clone(),

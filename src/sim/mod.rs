@@ -21,7 +21,10 @@ pub use faults::{
 };
 pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
-pub use mock_balance::{MockBalanceOptions, MockOutcome, MockReport, serve_can, serve_serial};
+pub use mock_balance::{
+    MockBalanceOptions, MockOutcome, MockReport, TRUTH_RECORD_LEN, parse_truth, serve_can,
+    serve_serial,
+};
 pub use platform::{PlatformPose, ServoAxis, ServoConfig, SimulatedPlatform, TunnelFan};
 pub use rig::{RigConfig, RigTruth, SimulatedRig};
 pub use sensor::{

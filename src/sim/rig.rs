@@ -230,9 +230,10 @@ impl SimulatedRig {
         (sample, truth)
     }
 
-    /// Encodes `sample` into `out` with the stream faults in force.
-    pub fn emit(&mut self, sample: &BalanceSample, out: &mut Vec<u8>) {
-        self.faults.emit(u64::from(sample.sequence), sample, out);
+    /// Encodes `sample` into `out` with the stream faults in force;
+    /// whether it went in intact.
+    pub fn emit(&mut self, sample: &BalanceSample, out: &mut Vec<u8>) -> bool {
+        self.faults.emit(u64::from(sample.sequence), sample, out)
     }
 
     /// What the platform reports about itself at the last sample stepped.

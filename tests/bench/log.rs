@@ -68,6 +68,7 @@ fn sample_records(samples: u64) -> Vec<SampleRecord> {
                 host_receive_ns: 0,
                 kinematics: truth.kinematics,
                 achieved: (truth.alpha, truth.speed),
+                filled: false,
             });
             command = outcome.command;
             outcome.record

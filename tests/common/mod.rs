@@ -7,3 +7,12 @@ pub fn unique_rig() -> String {
     let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     format!("test-{}-{n}", std::process::id())
 }
+
+/// One lockstep pair (host and mock balance) at a time within a test
+/// binary: the mock is not real-time, and several pairs on two cores
+/// starve each other's mock past its timeouts.
+#[allow(dead_code)]
+pub fn one_mock_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}

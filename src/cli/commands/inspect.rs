@@ -68,6 +68,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
     let mut events: Vec<pb::Event> = Vec::new();
     let mut stats: Vec<pb::LoopStats> = Vec::new();
     let mut saturated = 0u64;
+    let mut filled = 0u64;
     let raw_topic = topics::ALL.iter().position(|t| *t == topics::RAW);
     let event_topic = topics::ALL.iter().position(|t| *t == topics::EVENTS);
     let stats_topic = topics::ALL.iter().position(|t| *t == topics::STATS);
@@ -84,6 +85,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
             if raw.status & 0x3f != 0 {
                 saturated += 1;
             }
+            filled += u64::from(raw.filled);
             if let Some((sample, sequence)) = previous {
                 sample_gaps += raw.sample.saturating_sub(sample.saturating_add(1));
                 sequence_gaps += raw.sequence.saturating_sub(sequence.saturating_add(1));
@@ -120,7 +122,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
         .max()
         .unwrap_or(0);
     println!(
-        "gaps: {sample_gaps} samples missing from the log, {sequence_gaps} missing from the wire sequence, {refused} records refused by a full queue; {saturated} saturated samples"
+        "gaps: {sample_gaps} samples missing from the log, {sequence_gaps} missing from the wire sequence, {filled} lost on the wire and filled by the gap policy, {refused} records refused by a full queue; {saturated} saturated samples"
     );
     let kind_name = |k: i32| {
         pb::event::Kind::try_from(k)

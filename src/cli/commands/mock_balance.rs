@@ -83,6 +83,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         autostart: args.autostart,
         lockstep: args.lockstep,
         link: args.link.clone(),
+        truth: args.truth.clone(),
     };
     // The announcements are how a host finds the ports; a host that stops
     // listening afterwards must not bring the device down (no println!,

@@ -115,6 +115,7 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<PathBuf>
             can_interface: String::new(),
             cpu: None,
             stream_watchdog: std::time::Duration::from_millis(500),
+            mock_truth: None,
             out_dir: out_dir.to_owned(),
             name: name.to_string(),
             log: LogOptions::default(),

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 
-use crate::balance::{BalanceSource, SerialBalance, extend_sequence_32};
+use crate::balance::{BalanceSource, GapFiller, SerialBalance, StreamVerdict, extend_sequence_32};
 use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
 use crate::control::OperatorCommand;
 use crate::control::{
@@ -227,6 +227,8 @@ pub struct Execution {
     pub log: LogOptions,
     /// Silence on the balance stream for longer than this stops motion.
     pub stream_watchdog: Duration,
+    /// Where the mock balance writes its ground truth (tests).
+    pub mock_truth: Option<PathBuf>,
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
@@ -252,6 +254,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             .unwrap_or_else(|| "vcan0".to_string()),
         cpu: args.cpu,
         stream_watchdog: Duration::from_millis(args.stream_watchdog_ms),
+        mock_truth: args.mock_truth.clone(),
         out_dir: args.out_dir.clone(),
         name: args.name.clone(),
         log: LogOptions {
@@ -390,6 +393,7 @@ fn drive_and_report(
                 &config_copy,
                 &link,
                 (execution.cpu, execution.stream_watchdog),
+                execution.mock_truth.as_deref(),
                 &mut sink,
             )
         }
@@ -508,6 +512,7 @@ fn drive_in_process(
             host_receive_ns: 0,
             kinematics: truth.kinematics,
             achieved: (truth.alpha, truth.speed),
+            filled: false,
         };
         let mut outcome = experiment.on_sample_timed(&input);
         outcome.record.truth = Some(TruthRecord {
@@ -561,6 +566,7 @@ fn drive_mock(
     config: &Path,
     link: &MockLink,
     (cpu, stream_watchdog): (Option<usize>, Duration),
+    mock_truth: Option<&Path>,
     sink: &mut LogSink,
 ) -> Result<DriveOutcome> {
     let rate = setup.sample_rate_hz;
@@ -586,6 +592,9 @@ fn drive_mock(
             "--config",
         ])
         .arg(config);
+    if let Some(path) = mock_truth {
+        command.arg("--truth").arg(path);
+    }
     let mut child = command
         .stdout(Stdio::piped())
         .spawn()
@@ -658,6 +667,12 @@ fn drive_mock(
                 let mut batch = Vec::with_capacity(4096);
                 let mut pending = Vec::with_capacity(4096);
                 let mut sequence: Option<u64> = None;
+                let mut gaps = GapFiller::new(&setup.stream, rate);
+                let most_filled = (setup.stream.max_gap_s * f64::from(rate)) as usize + 1;
+                let mut fills: Vec<(u64, firmware_proto::BalanceSample, f64)> =
+                    Vec::with_capacity(most_filled);
+                let mut stage_steps = Vec::with_capacity(most_filled + 1);
+                let mut last_kinematics = crate::compensation::PlatformKinematics::default();
                 let deadline = Instant::now()
                     + Duration::from_secs_f64(limit as f64 / f64::from(rate) * 20.0 + 30.0);
                 let mut last_sample_at = Instant::now();
@@ -700,28 +715,77 @@ fn drive_mock(
                     // Every queued sample in order (catch-up), a command after
                     // each: the lockstep device waits for it.
                     let mut done = false;
+                    let mut stream_refused = false;
                     pending.clear();
-                    for received in &batch {
-                        let (position, tunnel) = as_sent(&in_force);
-                        let (kinematics, achieved) = stage.apply(position, tunnel);
+                    'samples: for received in &batch {
                         let wide = extend_sequence_32(sequence, received.sample.sequence);
                         sequence = Some(wide);
-                        let input = SampleInput {
-                            sample: k,
-                            raw: &received.sample,
-                            sequence: wide,
-                            host_receive_ns: received.host_receive_ns,
-                            kinematics,
-                            achieved,
-                        };
-                        let outcome = experiment.on_sample_timed(&input);
-                        in_force = outcome.command;
-                        platform.command(received.sample.sequence, &outcome.command)?;
-                        pending.push(outcome);
-                        k += 1;
-                        if outcome.done {
-                            done = true;
-                            break;
+                        // Lost samples first, filled under the gap policy:
+                        // the loop runs on the sample clock. Their commands
+                        // are never sent (they would arrive late); the
+                        // stages meanwhile ran on the last one sent.
+                        fills.clear();
+                        if let Err(verdict) =
+                            gaps.admit(wide, &received.sample, &mut |s, f, at| fills.push((s, f, at)))
+                        {
+                            let end = match verdict {
+                                StreamVerdict::GapTooLong { after, missing } => {
+                                    say!("STREAM GAP: {missing} samples lost after sequence {after}, more than the gap policy fills: motion stopped");
+                                    TrialEnd::StreamGap
+                                }
+                                StreamVerdict::TooFewGood { until, good, due } => {
+                                    say!("STREAM DEGRADED: {good} of {due} samples arrived good before sequence {until}: motion stopped");
+                                    TrialEnd::StreamDegraded
+                                }
+                            };
+                            external(sink, experiment, k, EventKind::Fault { external: true }, EventDetail::TrialEnd(end));
+                            stream_refused = true;
+                            break 'samples;
+                        }
+                        // The stages through the gap and at this sample,
+                        // all under the last command sent.
+                        stage_steps.clear();
+                        for _ in 0..=fills.len() {
+                            let (position, tunnel) = as_sent(&in_force);
+                            stage_steps.push(stage.apply(position, tunnel));
+                        }
+                        let (after, _) = stage_steps[fills.len()];
+                        let arrivals = fills
+                            .iter()
+                            .map(|(s, f, at)| (*s, f, Some(*at)))
+                            .chain(std::iter::once((wide, &received.sample, None)));
+                        for (i, (wide, raw, gap_fraction)) in arrivals.enumerate() {
+                            let (stage_kinematics, achieved) = stage_steps[i];
+                            let filled = gap_fraction.is_some();
+                            let kinematics = match gap_fraction {
+                                Some(at) => gaps
+                                    .fill()
+                                    .compensation_kinematics(&last_kinematics, &after, at),
+                                None => {
+                                    last_kinematics = stage_kinematics;
+                                    stage_kinematics
+                                }
+                            };
+                            let input = SampleInput {
+                                sample: k,
+                                raw,
+                                sequence: wide,
+                                host_receive_ns: received.host_receive_ns,
+                                kinematics,
+                                achieved,
+                                filled,
+                            };
+                            let outcome = experiment.on_sample_timed(&input);
+                            if !filled {
+                                in_force = outcome.command;
+                                platform.command(received.sample.sequence, &outcome.command)?;
+                            }
+                            pending.push(outcome);
+                            k += 1;
+                            if outcome.done {
+                                done = true;
+                                break 'samples;
+                            }
                         }
                     }
                     let sent = crate::clock::monotonic_ns();
@@ -732,6 +796,9 @@ fn drive_mock(
                     }
                     if drive.log_stopped {
                         say!("LOG LOST after {k} samples: motion stopped");
+                        break 'run;
+                    }
+                    if stream_refused {
                         break 'run;
                     }
                     // The platform watchdog: a drive fault, or a heartbeat
@@ -777,9 +844,15 @@ fn drive_mock(
             })
             .join()
             .map_err(|_| anyhow!("the loop thread panicked"))?
-    })?;
+    });
+    let mut mock = mock;
+    // A link that fails is often the device gone: say so, and how.
+    let outcome = outcome.map_err(|e| match mock.0.try_wait() {
+        Ok(Some(status)) => e.context(format!("the mock balance had exited ({status})")),
+        _ => e,
+    });
     drop(mock);
-    Ok(outcome)
+    outcome
 }
 
 fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, drive: &DriveOutcome) {
@@ -861,12 +934,13 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
     }
     let compute = &report.compute_ns;
     say!(
-        "loop compute per sample: p50 {:.2} us, p99 {:.2} us, max {:.2} us over {} samples; lost or rejected {}; saturated samples in trials {}",
+        "loop compute per sample: p50 {:.2} us, p99 {:.2} us, max {:.2} us over {} samples; lost or rejected {} (filled {}); saturated samples in trials {}",
         compute.quantile(0.5) / 1e3,
         compute.quantile(0.99) / 1e3,
         compute.quantile(1.0) / 1e3,
         compute.len(),
         report.wire_lost,
+        report.filled,
         report.saturated_in_trials
     );
     if !report.arrival_to_command_ns.is_empty() {
@@ -901,6 +975,8 @@ pub fn trial_end_label(end: TrialEnd) -> &'static str {
         TrialEnd::StoppedFlying => "stopped flying",
         TrialEnd::SensorFault => "SENSOR FAULT",
         TrialEnd::StreamStall => "STREAM STALL",
+        TrialEnd::StreamGap => "STREAM GAP",
+        TrialEnd::StreamDegraded => "STREAM DEGRADED",
         TrialEnd::PlatformFault => "PLATFORM FAULT",
         TrialEnd::LogLost => "LOG LOST",
         TrialEnd::Operator => "operator stop",
