@@ -10,9 +10,9 @@ use firmware_proto::BalanceSample;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory, ForceHold,
-    LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase, PlatformCommand,
-    Protocol, ProtocolRunner, Ramp, Session, SessionConfig, TrialEnd, step_toward,
+    BiasMonitor, Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory,
+    ForceHold, LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase,
+    PlatformCommand, Protocol, ProtocolRunner, Ramp, Session, SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
@@ -194,6 +194,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     let measure = OpenLoopMeasure {
         core: LoopCore::new(loop_config),
         detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
+        bias: BiasMonitor::new(rate),
         faulted: false,
         last_flying: None,
     };
@@ -204,6 +205,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
         ExperimentClass::ClosedLoop => (
             Experiment::ClosedLoop(ClosedLoop {
                 session,
+                bias: BiasMonitor::new(rate),
                 desired: (trim.alpha, trim.speed),
                 previous_phase: first_phase,
                 last_flying: None,
@@ -450,6 +452,15 @@ fn base_record(
     }
 }
 
+/// The warning a suspected bias jump logs; motion goes on.
+fn bias_warning(sample: u64, jump: super::BiasJump) -> EventRecord {
+    EventRecord {
+        sample,
+        kind: EventKind::Warning,
+        detail: EventDetail::BiasJump(jump),
+    }
+}
+
 /// An event when the flying flag changes.
 fn flight_change(
     last: &mut Option<bool>,
@@ -470,6 +481,7 @@ fn flight_change(
 /// Class 3: the session of closed-loop trials.
 pub struct ClosedLoop {
     pub session: Session,
+    bias: BiasMonitor,
     /// The flow the equations asked for at the previous sample.
     desired: (f64, f64),
     previous_phase: Phase,
@@ -487,6 +499,12 @@ impl ClosedLoop {
             events.push(e);
         }
         let mut record = base_record(input, step.forces, step.flight_status, step.command);
+        if let Some(jump) = self
+            .bias
+            .update(&step.forces, input.achieved, &step.flight_status)
+        {
+            events.push(bias_warning(k, jump));
+        }
         match step.flight {
             Some((out, trial, since)) => {
                 if since == k {
@@ -551,6 +569,10 @@ impl ClosedLoop {
                 kind: EventKind::Phase,
                 detail: EventDetail::Phase(step.phase),
             });
+            if matches!(self.previous_phase, Phase::Calibrating { .. }) {
+                // The calibration's bias replaces the one assumed so far.
+                self.bias.restart();
+            }
             self.previous_phase = step.phase;
         }
         SampleOutcome {
@@ -567,6 +589,7 @@ impl ClosedLoop {
 pub struct OpenLoopMeasure {
     core: LoopCore,
     detector: FlightDetector,
+    bias: BiasMonitor,
     pub faulted: bool,
     last_flying: Option<bool>,
 }
@@ -582,6 +605,9 @@ impl OpenLoopMeasure {
         let flight = self.detector.update(forces.z);
         if let Some(e) = flight_change(&mut self.last_flying, &flight, input.sample) {
             events.push(e);
+        }
+        if let Some(jump) = self.bias.update(&forces, input.achieved, &flight) {
+            events.push(bias_warning(input.sample, jump));
         }
         if !self.faulted && (input.raw.status.any_saturated() || input.raw.status.adc_fault()) {
             self.faulted = true;

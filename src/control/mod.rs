@@ -8,6 +8,7 @@
 //! bit for bit). Nothing here allocates, locks or does I/O: the loop
 //! thread, replay and tests drive the same core.
 
+mod bias;
 mod calibration;
 mod experiment;
 mod flight;
@@ -16,6 +17,7 @@ mod playback;
 mod protocol;
 mod session;
 
+pub use bias::{BiasJump, BiasMonitor};
 pub use calibration::{CalibrationProgress, MAX_HOLDS, PayloadCalibration, PayloadCalibrationPlan};
 pub use experiment::{
     ClosedLoop, Events, Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan,

@@ -88,6 +88,8 @@ pub enum EventDetail {
     Dropped(u64),
     /// What the payload-calibration phase found.
     PayloadCalibration(Result<PayloadFit, PayloadFitError>),
+    /// A suspected step in a balance channel's bias.
+    BiasJump(crate::control::BiasJump),
     Operator(OperatorCommand),
 }
 
@@ -110,6 +112,8 @@ pub enum EventKind {
     LogOverflow,
     Flight,
     Note,
+    /// Something the experimenter should know that does not stop motion.
+    Warning,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -603,6 +603,7 @@ pub fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
         EventKind::LogOverflow => Kind::LogOverflow,
         EventKind::Flight => Kind::Flight,
         EventKind::Note => Kind::Note,
+        EventKind::Warning => Kind::Warning,
     };
     let code = match e.detail {
         EventDetail::TrialEnd(end) => trial_end_code(end),
@@ -611,6 +612,7 @@ pub fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
         EventDetail::Flight { flying } => i64::from(flying),
         EventDetail::Injected { end_sample, .. } => end_sample as i64,
         EventDetail::Operator(command) => i64::from(command.code()),
+        EventDetail::BiasJump(jump) => i64::from(jump.channel),
         EventDetail::Phase(_)
         | EventDetail::Text(_)
         | EventDetail::None
@@ -659,6 +661,17 @@ fn describe(e: &EventRecord) -> String {
             fit.rms_moment_residual,
         ),
         EventDetail::PayloadCalibration(Err(e)) => format!("payload calibration failed: {e}"),
+        EventDetail::BiasJump(jump) => {
+            let (channel, unit) = match jump.channel {
+                0 => ("X", "N"),
+                1 => ("Z", "N"),
+                _ => ("M", "N m"),
+            };
+            format!(
+                "bias jump suspected: the mean {channel} stepped by {:+.3e} {unit} under a steady flow; check the balance",
+                jump.step
+            )
+        }
     }
 }
 

@@ -159,7 +159,12 @@ fn pty() -> std::io::Result<(TTYPort, TTYPort, String)> {
 }
 
 /// Reads frames from `port` on a thread and forwards the messages.
-fn spawn_reader(mut port: TTYPort, tx: mpsc::Sender<Message>) {
+fn spawn_reader(mut port: TTYPort, tx: mpsc::Sender<Message>) -> std::io::Result<()> {
+    // The reader blocks in poll until bytes come. (A clone inherits the
+    // writer's zero timeout, with which this thread spun a core whole:
+    // under load that starved the rest of the rig.)
+    port.set_timeout(Duration::from_millis(100))
+        .map_err(std::io::Error::other)?;
     std::thread::spawn(move || {
         let mut decoder = FrameDecoder::new();
         let mut buf = [0u8; 512];
@@ -180,6 +185,7 @@ fn spawn_reader(mut port: TTYPort, tx: mpsc::Sender<Message>) {
             }
         }
     });
+    Ok(())
 }
 
 fn send(port: &mut TTYPort, message: &Message) -> std::io::Result<()> {
@@ -268,7 +274,7 @@ pub fn serve_serial(
     spawn_reader(
         platform.try_clone_native().map_err(std::io::Error::other)?,
         platform_tx,
-    );
+    )?;
     announce("serial", &name);
     announce("platform", &platform_path);
     let _keep_platform_open = platform_slave;

@@ -1,0 +1,83 @@
+//! The fault matrix's bias-jump row, end to end on the simulated rig: a
+//! step in one balance channel's bias, injected at a known sample, is
+//! logged as a warning naming the channel and the step, and motion goes
+//! on. The same flight without the step, and with the insect stopping and
+//! starting again, logs none.
+
+use std::path::Path;
+use std::process::Command;
+
+use tether_rig::log::schema as pb;
+use tether_rig::log::{read_log, topics};
+
+mod common;
+use common::unique_rig;
+
+/// 12 s of trials held at the reference flow (coupling 0: the flow and the
+/// stages never move), in process, with `extra` appended to the config.
+fn warnings(dir: &Path, rest_bouts: &str, extra: &str) -> (Vec<pb::Event>, String) {
+    let ideal = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/sim-ideal.toml"
+    ))
+    .unwrap();
+    let config_text = ideal.replace("rest_bouts_s = []", rest_bouts) + extra;
+    std::fs::create_dir_all(dir).unwrap();
+    let config = dir.join("rig.toml");
+    std::fs::write(&config, config_text).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--rig", unique_rig().as_str()])
+        .args(["--trials", "1000", "--duration", "12"])
+        .args(["--coupling-alpha", "0", "--coupling-speed", "0"])
+        .arg("--config")
+        .arg(&config)
+        .arg("--out-dir")
+        .arg(dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}");
+    assert!(!stdout.contains("FAULT"), "{stdout}");
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let warnings = events
+        .into_iter()
+        .filter(|e| e.kind == pb::event::Kind::Warning as i32)
+        .collect();
+    (warnings, stdout)
+}
+
+#[test]
+fn a_bias_jump_is_warned_of_once_naming_its_channel() {
+    let dir = std::env::temp_dir().join(format!("tether-bias-jump-{}", std::process::id()));
+    // +2 mN on the sensor's Fz (body Z, the mount being level) at 6 s.
+    let (found, stdout) = warnings(
+        &dir,
+        "rest_bouts_s = []",
+        "\n[[sim.faults]]\nkind = \"bias_jump\"\nstep = [0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]\nat_s = 6.0\n",
+    );
+    assert_eq!(found.len(), 1, "{found:?}\n{stdout}");
+    let warning = &found[0];
+    assert_eq!(warning.code, 1, "channel Z: {warning:?}");
+    assert!(
+        warning.text.contains("stepped by +2.") && warning.text.contains("e-3 N"),
+        "{warning:?}"
+    );
+    // Within three windows of 0.25 s (plus a beat) of the step.
+    assert!(
+        (60_000..60_000 + 8_500).contains(&warning.sample),
+        "warned at sample {}",
+        warning.sample
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn steady_flight_and_a_rest_bout_are_not_bias_jumps() {
+    let dir = std::env::temp_dir().join(format!("tether-bias-none-{}", std::process::id()));
+    let (found, stdout) = warnings(&dir, "rest_bouts_s = []", "");
+    assert!(found.is_empty(), "{found:?}\n{stdout}");
+    let (found, stdout) = warnings(&dir, "rest_bouts_s = [[5.0, 7.0]]", "");
+    assert!(found.is_empty(), "{found:?}\n{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
