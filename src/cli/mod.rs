@@ -301,6 +301,14 @@ pub struct RunArgs {
     /// services tether/<rig>/...).
     #[arg(long, default_value = "sim")]
     pub rig: String,
+    /// Serve a live view to Foxglove on this address (default
+    /// 127.0.0.1:8765, loopback only); the config's `[run.live]` does too.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1)]
+    pub live: Option<Option<std::net::SocketAddr>>,
+    /// Samples a second the live view publishes (default: the config's
+    /// `run.live.rate_hz`, else 200).
+    #[arg(long)]
+    pub live_rate_hz: Option<f64>,
     /// Records the log queue holds.
     #[arg(long, default_value_t = 1 << 16)]
     pub log_queue: usize,

@@ -7,8 +7,12 @@
 //! every record anyway, publishes them ([`LiveTap`]), and a control thread
 //! turns commands into flags the loop reads between samples.
 //!
+//! The Foxglove live view ([`foxglove`]) hangs off the same writer thread.
+//!
 //! Every process first removes what dead nodes left behind, so a killed
 //! run never blocks the next.
+
+pub mod foxglove;
 
 use std::sync::atomic::{AtomicU32, Ordering};
 

@@ -18,8 +18,8 @@ pub use record::{
     EventDetail, EventKind, EventRecord, LogRecord, SampleRecord, StateRecord, TruthRecord,
 };
 pub use writer::{
-    LogHeader, LogOptions, LogSink, LogTrouble, LogWriter, OverflowPolicy, RecordTap,
-    StateTrajectory, TapFactory, WriterReport, write_state_log,
+    LogHeader, LogOptions, LogSink, LogTrouble, LogWriter, MessageOut, OverflowPolicy, RecordTap,
+    StateTrajectory, TapFactory, WriterReport, event_message, sample_messages, write_state_log,
 };
 
 /// The generated message types of `tether.proto`.

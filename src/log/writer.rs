@@ -234,6 +234,22 @@ pub struct LogWriter {
 pub trait RecordTap {
     /// `wire_lost` and `log_dropped` are the counts so far.
     fn record(&mut self, record: &LogRecord, wire_lost: u64, log_dropped: u64);
+    /// A second's loop statistics, as the log writes them.
+    fn stats(&mut self, _stats: &pb::LoopStats) {}
+}
+
+/// Several taps, each seeing every record in turn.
+impl RecordTap for Vec<Box<dyn RecordTap>> {
+    fn record(&mut self, record: &LogRecord, wire_lost: u64, log_dropped: u64) {
+        for tap in self.iter_mut() {
+            tap.record(record, wire_lost, log_dropped);
+        }
+    }
+    fn stats(&mut self, stats: &pb::LoopStats) {
+        for tap in self.iter_mut() {
+            tap.stats(stats);
+        }
+    }
 }
 
 /// Builds the tap on the writer thread (iceoryx2 ports stay on the
@@ -400,152 +416,186 @@ impl Encoder {
     }
 
     fn sample(&mut self, r: &SampleRecord) -> mcap::McapResult<()> {
-        let k = r.sample;
-        self.write(
-            topics::RAW,
-            k,
-            &pb::RawSample {
-                sample: k,
-                sequence: r.sequence,
-                device_time_us: r.raw.device_time_us,
-                host_receive_ns: r.host_receive_ns,
-                status: u32::from(r.raw.status.0),
-                fx_counts: r.raw.counts[0],
-                fy_counts: r.raw.counts[1],
-                fz_counts: r.raw.counts[2],
-                mx_counts: r.raw.counts[3],
-                my_counts: r.raw.counts[4],
-                mz_counts: r.raw.counts[5],
-            },
-        )?;
-        self.write(
-            topics::FEEDBACK,
-            k,
-            &pb::PlatformFeedback {
-                sample: k,
-                pitch_rad: r.feedback.pitch,
-                pitch_rate_rad_per_s: r.feedback.pitch_rate,
-                pitch_acceleration_rad_per_s2: r.feedback.pitch_acceleration,
-                acceleration_x_m_per_s2: r.feedback.linear_acceleration.x,
-                acceleration_y_m_per_s2: r.feedback.linear_acceleration.y,
-                acceleration_z_m_per_s2: r.feedback.linear_acceleration.z,
-                achieved_alpha_rad: r.achieved.0,
-                achieved_speed_m_per_s: r.achieved.1,
-            },
-        )?;
-        self.write(
-            topics::WRENCH,
-            k,
-            &pb::Wrench {
-                sample: k,
-                x_n: r.forces.x,
-                z_n: r.forces.z,
-                m_n_m: r.forces.m,
-            },
-        )?;
-        self.write(
-            topics::FLIGHT,
-            k,
-            &pb::Flight {
-                sample: k,
-                wingbeat_hz: r.flight.frequency_hz,
-                amplitude_n: r.flight.amplitude,
-                flying: r.flight.flying,
-            },
-        )?;
-        if let Some(s) = &r.state {
-            self.write(
-                topics::STATE,
-                k,
-                &pb::State {
-                    sample: k,
-                    time_s: s.time,
-                    trial: s.trial,
-                    u_m_per_s: s.state[0],
-                    w_m_per_s: s.state[1],
-                    q_rad_per_s: s.state[2],
-                    theta_rad: s.state[3],
-                    alpha_rad: s.alpha,
-                    speed_m_per_s: s.speed,
-                    x_m: s.position[0],
-                    z_m: s.position[1],
-                    inside_envelope: s.inside_envelope,
-                    extrapolating: s.extrapolating,
-                },
-            )?;
-        }
-        self.write(
-            topics::COMMAND,
-            k,
-            &pb::PlatformCommand {
-                sample: k,
-                pitch_rad: r.command.pose.pitch,
-                surge_m: r.command.pose.surge,
-                heave_m: r.command.pose.heave,
-                tunnel_m_per_s: r.command.tunnel_speed,
-                horizon_theta_rad: r.command.horizon_theta,
-            },
-        )?;
-        if let Some((alpha, speed)) = r.cueing_error {
-            self.write(
-                topics::CUEING,
-                k,
-                &pb::CueingError {
-                    sample: k,
-                    alpha_rad: alpha,
-                    speed_m_per_s: speed,
-                },
-            )?;
-        }
-        if let Some(t) = &r.truth {
-            self.write(
-                topics::TRUTH,
-                k,
-                &pb::Truth {
-                    sample: k,
-                    wingbeat_phase_rad: t.wingbeat_phase,
-                    x_n: t.forces.x,
-                    z_n: t.forces.z,
-                    m_n_m: t.forces.m,
-                    alpha_rad: t.alpha,
-                    speed_m_per_s: t.speed,
-                },
-            )?;
-        }
-        Ok(())
+        sample_messages(r, self)
     }
 
     fn event(&mut self, e: &EventRecord) -> mcap::McapResult<()> {
-        let (kind, code) = event_kind_and_code(e);
-        self.write(
-            topics::EVENTS,
-            e.sample,
-            &pb::Event {
-                sample: e.sample,
-                kind: kind as i32,
-                code,
-                text: describe(e),
-                external: e.applies_before_sample(),
-            },
-        )
+        self.write(topics::EVENTS, e.sample, &event_message(e))
     }
 
-    fn stats(&mut self, w: &StatsWindow, wire_lost: u64, dropped: u64) -> mcap::McapResult<()> {
-        self.write(
-            topics::STATS,
-            w.first_sample,
-            &pb::LoopStats {
-                first_sample: w.first_sample,
-                samples: w.samples,
-                compute: Some(w.compute.to_message()),
-                arrival_to_command: Some(w.latency.to_message()),
-                late: w.late,
-                stalls: w.stalls,
-                longest_stall_ns: w.longest_stall_ns,
-                wire_lost,
-                log_dropped: dropped,
+    fn stats(&mut self, stats: &pb::LoopStats) -> mcap::McapResult<()> {
+        self.write(topics::STATS, stats.first_sample, stats)
+    }
+}
+
+impl MessageOut for Encoder {
+    type Error = mcap::McapError;
+    fn put<M: prost::Message>(
+        &mut self,
+        topic: (&str, &str),
+        sample: u64,
+        message: &M,
+    ) -> mcap::McapResult<()> {
+        self.write(topic, sample, message)
+    }
+}
+
+/// Where [`sample_messages`] puts a sample's messages.
+pub trait MessageOut {
+    type Error;
+    /// One message on `topic`, stamped with the balance sample it is of.
+    fn put<M: prost::Message>(
+        &mut self,
+        topic: (&str, &str),
+        sample: u64,
+        message: &M,
+    ) -> Result<(), Self::Error>;
+}
+
+/// Hands a sample's messages, one for each of its channels, to `out`: the
+/// log and the live view go through this one function, so both carry the
+/// same channels and fields.
+pub fn sample_messages<O: MessageOut>(r: &SampleRecord, out: &mut O) -> Result<(), O::Error> {
+    let k = r.sample;
+    out.put(
+        topics::RAW,
+        k,
+        &pb::RawSample {
+            sample: k,
+            sequence: r.sequence,
+            device_time_us: r.raw.device_time_us,
+            host_receive_ns: r.host_receive_ns,
+            status: u32::from(r.raw.status.0),
+            fx_counts: r.raw.counts[0],
+            fy_counts: r.raw.counts[1],
+            fz_counts: r.raw.counts[2],
+            mx_counts: r.raw.counts[3],
+            my_counts: r.raw.counts[4],
+            mz_counts: r.raw.counts[5],
+        },
+    )?;
+    out.put(
+        topics::FEEDBACK,
+        k,
+        &pb::PlatformFeedback {
+            sample: k,
+            pitch_rad: r.feedback.pitch,
+            pitch_rate_rad_per_s: r.feedback.pitch_rate,
+            pitch_acceleration_rad_per_s2: r.feedback.pitch_acceleration,
+            acceleration_x_m_per_s2: r.feedback.linear_acceleration.x,
+            acceleration_y_m_per_s2: r.feedback.linear_acceleration.y,
+            acceleration_z_m_per_s2: r.feedback.linear_acceleration.z,
+            achieved_alpha_rad: r.achieved.0,
+            achieved_speed_m_per_s: r.achieved.1,
+        },
+    )?;
+    out.put(
+        topics::WRENCH,
+        k,
+        &pb::Wrench {
+            sample: k,
+            x_n: r.forces.x,
+            z_n: r.forces.z,
+            m_n_m: r.forces.m,
+        },
+    )?;
+    out.put(
+        topics::FLIGHT,
+        k,
+        &pb::Flight {
+            sample: k,
+            wingbeat_hz: r.flight.frequency_hz,
+            amplitude_n: r.flight.amplitude,
+            flying: r.flight.flying,
+        },
+    )?;
+    if let Some(s) = &r.state {
+        out.put(
+            topics::STATE,
+            k,
+            &pb::State {
+                sample: k,
+                time_s: s.time,
+                trial: s.trial,
+                u_m_per_s: s.state[0],
+                w_m_per_s: s.state[1],
+                q_rad_per_s: s.state[2],
+                theta_rad: s.state[3],
+                alpha_rad: s.alpha,
+                speed_m_per_s: s.speed,
+                x_m: s.position[0],
+                z_m: s.position[1],
+                inside_envelope: s.inside_envelope,
+                extrapolating: s.extrapolating,
             },
-        )
+        )?;
+    }
+    out.put(
+        topics::COMMAND,
+        k,
+        &pb::PlatformCommand {
+            sample: k,
+            pitch_rad: r.command.pose.pitch,
+            surge_m: r.command.pose.surge,
+            heave_m: r.command.pose.heave,
+            tunnel_m_per_s: r.command.tunnel_speed,
+            horizon_theta_rad: r.command.horizon_theta,
+        },
+    )?;
+    if let Some((alpha, speed)) = r.cueing_error {
+        out.put(
+            topics::CUEING,
+            k,
+            &pb::CueingError {
+                sample: k,
+                alpha_rad: alpha,
+                speed_m_per_s: speed,
+            },
+        )?;
+    }
+    if let Some(t) = &r.truth {
+        out.put(
+            topics::TRUTH,
+            k,
+            &pb::Truth {
+                sample: k,
+                wingbeat_phase_rad: t.wingbeat_phase,
+                x_n: t.forces.x,
+                z_n: t.forces.z,
+                m_n_m: t.forces.m,
+                alpha_rad: t.alpha,
+                speed_m_per_s: t.speed,
+            },
+        )?;
+    }
+    Ok(())
+}
+
+/// An event as the log stores it.
+pub fn event_message(e: &EventRecord) -> pb::Event {
+    let (kind, code) = event_kind_and_code(e);
+    pb::Event {
+        sample: e.sample,
+        kind: kind as i32,
+        code,
+        text: describe(e),
+        external: e.applies_before_sample(),
+    }
+}
+
+impl StatsWindow {
+    fn to_message(&self, wire_lost: u64, dropped: u64) -> pb::LoopStats {
+        pb::LoopStats {
+            first_sample: self.first_sample,
+            samples: self.samples,
+            compute: Some(self.compute.to_message()),
+            arrival_to_command: Some(self.latency.to_message()),
+            late: self.late,
+            stalls: self.stalls,
+            longest_stall_ns: self.longest_stall_ns,
+            wire_lost,
+            log_dropped: dropped,
+        }
     }
 }
 
@@ -946,7 +996,11 @@ fn drain(
                 gather(&mut report, &mut window, r);
                 let mut result = encoder.sample(r);
                 if result.is_ok() && window.samples >= rate {
-                    result = encoder.stats(&window, report.wire_lost, dropped);
+                    let stats = window.to_message(report.wire_lost, dropped);
+                    result = encoder.stats(&stats);
+                    if let Some(tap) = &mut tap {
+                        tap.stats(&stats);
+                    }
                     window = StatsWindow::new(r.sample + 1);
                 }
                 result
@@ -975,7 +1029,11 @@ fn drain(
                 })?;
             }
             if window.samples > 0 {
-                encoder.stats(&window, report.wire_lost, report.dropped)?;
+                let stats = window.to_message(report.wire_lost, report.dropped);
+                encoder.stats(&stats)?;
+                if let Some(tap) = &mut tap {
+                    tap.stats(&stats);
+                }
             }
             encoder.mcap.finish()?;
             Ok(())

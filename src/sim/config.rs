@@ -32,12 +32,24 @@ struct RawFile {
 
 /// How `tether run` reaches the simulated rig, unless its command line
 /// says otherwise.
-#[derive(Clone, Debug, Default, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSection {
     pub transport: Option<ConfigTransport>,
     /// The SocketCAN interface of the `mock-can` transport.
     pub can_interface: Option<String>,
+    /// `[run.live]`: its presence starts the Foxglove live view.
+    pub live: Option<LiveSection>,
+}
+
+/// The Foxglove live view of `tether run` (`--live` on the command line).
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LiveSection {
+    /// Where the server listens (default 127.0.0.1:8765, loopback only).
+    pub address: Option<std::net::SocketAddr>,
+    /// Samples a second published (default 200).
+    pub rate_hz: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]

@@ -15,7 +15,7 @@ mod platform;
 mod rig;
 mod sensor;
 
-pub use config::{ConfigTransport, RigConfigError, RunSection, SimRigSpec};
+pub use config::{ConfigTransport, LiveSection, RigConfigError, RunSection, SimRigSpec};
 pub use faults::{
     Fault, FaultState, InjectedFault, PlatformAxis, PlatformFaults, ScheduledFault, SensorFaults,
 };

@@ -118,6 +118,7 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<PathBuf>
             out_dir: out_dir.to_owned(),
             name: name.to_string(),
             log: LogOptions::default(),
+            live: None,
         },
     )
 }

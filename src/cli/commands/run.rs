@@ -227,6 +227,8 @@ pub struct Execution {
     pub log: LogOptions,
     /// Silence on the balance stream for longer than this stops motion.
     pub stream_watchdog: Duration,
+    /// Serve the Foxglove live view (`None`: no server).
+    pub live: Option<crate::live::foxglove::LiveViewOptions>,
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
@@ -242,7 +244,24 @@ pub fn run(args: RunArgs) -> Result<()> {
         Some(crate::sim::ConfigTransport::MockCan) => TransportArg::MockCan,
         Some(crate::sim::ConfigTransport::InProcess) | None => TransportArg::InProcess,
     });
+    let live = (args.live.is_some() || section.live.is_some()).then(|| {
+        let config = section.live.clone().unwrap_or_default();
+        let defaults = crate::live::foxglove::LiveViewOptions::default();
+        crate::live::foxglove::LiveViewOptions {
+            address: args
+                .live
+                .flatten()
+                .or(config.address)
+                .unwrap_or(defaults.address),
+            rate_hz: args
+                .live_rate_hz
+                .or(config.rate_hz)
+                .unwrap_or(defaults.rate_hz),
+            ..defaults
+        }
+    });
     let execution = Execution {
+        live,
         rig: Some(args.rig.clone()),
         transport,
         can_interface: args
@@ -314,16 +333,44 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         );
     }
     let header = log_header(inputs, &setup, transport)?;
-    let tap: Option<TapFactory> = execution.rig.clone().map(|rig| -> TapFactory {
+    // The live view binds before the loop starts, so a taken port stops
+    // the run here rather than leaving the operator without a view.
+    let (view, foxglove_tap) = match &execution.live {
+        Some(options) => {
+            let (view, tap) = crate::live::foxglove::LiveView::start(
+                options,
+                header.start_unix_ns,
+                setup.sample_rate_hz,
+            )?;
+            say!(
+                "live view: Foxglove WebSocket on ws://{} (Open connection > Foxglove WebSocket; layout rig-config/foxglove-layout.json), {} samples/s",
+                view.address(),
+                options.rate_hz
+            );
+            (Some(view), Some(tap))
+        }
+        None => (None, None),
+    };
+    let rig = execution.rig.clone();
+    if rig.is_some() {
         crate::live::remove_dead_nodes();
-        Box::new(move || match crate::live::LiveTap::new(&rig) {
-            Ok(tap) => Some(Box::new(tap) as Box<dyn RecordTap>),
-            Err(e) => {
-                say!("live state not published: {e}");
-                None
-            }
-        })
-    });
+    }
+    let tap: Option<TapFactory> =
+        (rig.is_some() || foxglove_tap.is_some()).then(|| -> TapFactory {
+            Box::new(move || {
+                let mut taps: Vec<Box<dyn RecordTap>> = Vec::new();
+                if let Some(rig) = rig {
+                    match crate::live::LiveTap::new(&rig) {
+                        Ok(tap) => taps.push(Box::new(tap)),
+                        Err(e) => say!("live state not published: {e}"),
+                    }
+                }
+                if let Some(tap) = foxglove_tap {
+                    taps.push(Box::new(tap));
+                }
+                (!taps.is_empty()).then(|| Box::new(taps) as Box<dyn RecordTap>)
+            })
+        });
     let (writer, sink) =
         LogWriter::start(&log_path, header, execution.log.clone(), tap).map_err(|e| anyhow!(e))?;
     // Operator commands from `tether ctl`, for as long as the run lasts.
@@ -343,7 +390,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
             execution,
             &setup,
             &mut experiment,
-            (writer, sink),
+            (writer, sink, view),
             &log_path,
         );
         listener_done.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -358,7 +405,7 @@ fn drive_and_report(
     execution: &Execution,
     setup: &RunSetup,
     experiment: &mut Experiment,
-    (writer, mut sink): (LogWriter, LogSink),
+    (writer, mut sink, view): (LogWriter, LogSink, Option<crate::live::foxglove::LiveView>),
     log_path: &Path,
 ) -> Result<()> {
     let (rate, out_dir) = (setup.sample_rate_hz, &execution.out_dir);
@@ -397,6 +444,16 @@ fn drive_and_report(
     let report = writer.finish(sink);
     let outcome = driven?;
     print_summary(experiment, &report, rate, &outcome);
+    // The writer has ended and dropped its tap, so the publisher drains
+    // what it has and stops.
+    if let Some(view) = view {
+        let live = view.finish();
+        say!(
+            "live view: {} records published, {} dropped by its full queue (the log is unaffected)",
+            live.forwarded,
+            live.dropped
+        );
+    }
     match &report.error {
         Some(error) => say!(
             "LOG WRITE FAILED: {error}; motion was stopped; {} holds what was written before ({:.1} MB)",
