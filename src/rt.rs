@@ -74,6 +74,19 @@ pub fn enter_realtime(priority: i32, cpu: Option<usize>) -> RealtimeReport {
     }
 }
 
+/// Lowers the calling thread's priority to `nice` (0..=19): for threads
+/// that are best effort beside the loop, such as the live view's.
+pub fn lower_thread_priority(nice: i32) -> Result<(), String> {
+    // SAFETY: `setpriority` takes plain integers; on Linux, who 0 with
+    // PRIO_PROCESS is the calling thread. It has no memory effects.
+    let status = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice.clamp(0, 19)) };
+    if status == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
 /// Restores SIGPIPE's default action, which Rust's runtime sets to ignore:
 /// `tether inspect LOG | head` then ends quietly, as Unix tools do, instead
 /// of failing on the closed pipe.

@@ -388,13 +388,16 @@ fn level(e: &EventRecord) -> Level {
 }
 
 /// The publisher thread: a single-threaded runtime, so the server takes
-/// one thread of the machine and no more.
+/// one thread of the machine and no more, at a low priority, so that on
+/// a busy machine the view waits rather than the loop's helpers.
 fn serve(
     address: SocketAddr,
     clock: Clock,
     mut queue: mpsc::Receiver<Item>,
     started: std::sync::mpsc::SyncSender<Result<SocketAddr, String>>,
 ) {
+    // Best effort: at normal priority it still works.
+    let _ = crate::rt::lower_thread_priority(10);
     let runtime = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

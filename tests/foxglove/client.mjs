@@ -43,6 +43,9 @@ const counts = {};
 const problems = [];
 let states = 0;
 let lastSample = -1;
+// The largest step between consecutive states' samples: more than the
+// decimation means the server dropped messages for this client.
+let maxStateGap = 0;
 let lastTime = new Map();
 let speedRange = [Infinity, -Infinity];
 let lastStats = null;
@@ -74,6 +77,7 @@ function finish(code) {
     counts,
     states,
     lastSample,
+    maxStateGap,
     speedRange,
     poses,
     logs,
@@ -91,6 +95,7 @@ function finish(code) {
 
 function onState(s) {
   states++;
+  if (lastSample >= 0) maxStateGap = Math.max(maxStateGap, s.sample - lastSample);
   if (!(s.sample > lastSample)) {
     problems.push(`sample ${s.sample} after ${lastSample}: not increasing`);
   }

@@ -1,0 +1,619 @@
+//! The Foxglove live view of `tether run --live` (issue 11), checked with
+//! a client nobody here wrote: the protocol's reference client
+//! (`@foxglove/ws-protocol`) and a generic protobuf decoder (`protobufjs`)
+//! in `tests/foxglove/client.mjs`, decoding from the schemas the server
+//! advertises.
+//!
+//! Node and `npm ci` in tests/foxglove are needed; without them these
+//! tests say so loudly and pass, unless TETHER_FOXGLOVE_REQUIRED is set
+//! (as `.ci/run` sets it), when they fail.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::net::{Ipv4Addr, SocketAddr, SocketAddrV4, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use tether_rig::log::schema as pb;
+use tether_rig::log::{read_log, topics};
+use tether_rig::model::Envelope;
+
+const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");
+const CLIENT_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/foxglove");
+
+/// The tests here measure the loop's latency or hold the default port:
+/// one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// Whether the Node client can run; if not, why (and whether to fail).
+fn client_ready() -> bool {
+    let modules = Path::new(CLIENT_DIR).join("node_modules/@foxglove/ws-protocol");
+    let node = Command::new("node").arg("--version").output();
+    let problem = match node {
+        Err(e) => format!("node is not installed ({e})"),
+        Ok(_) if !modules.exists() => {
+            format!("{} is missing: run `npm ci` there", modules.display())
+        }
+        Ok(_) => return true,
+    };
+    assert!(
+        std::env::var_os("TETHER_FOXGLOVE_REQUIRED").is_none(),
+        "the Foxglove client cannot run: {problem}"
+    );
+    eprintln!(
+        "\n\n*** SKIPPED: the Foxglove live-view test needs its Node client: {problem} ***\n\n"
+    );
+    false
+}
+
+/// A `tether run` whose stdout is read line by line as it comes.
+struct Run {
+    child: Child,
+    lines: Receiver<String>,
+    seen: Vec<String>,
+    dir: PathBuf,
+}
+
+impl Run {
+    fn start(extra: &[&str], name: &str) -> Self {
+        let dir =
+            std::env::temp_dir().join(format!("tether-foxglove-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["run", "--config", SIM_IDEAL, "--rig", &common::unique_rig()])
+            .args(extra)
+            .arg("--out-dir")
+            .arg(&dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Self {
+            child,
+            lines,
+            seen: Vec::new(),
+            dir,
+        }
+    }
+
+    /// Waits for a line containing `needle` and returns it.
+    fn wait_for(&mut self, needle: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push(line.clone());
+                    if line.contains(needle) {
+                        return line;
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => panic!(
+                    "no line with {needle:?} within {timeout:?}; output so far:\n{}",
+                    self.seen.join("\n")
+                ),
+            }
+        }
+    }
+
+    /// The live view's address, from its announcement.
+    fn live_address(&mut self) -> SocketAddr {
+        let line = self.wait_for(
+            "live view: Foxglove WebSocket on ws://",
+            Duration::from_secs(60),
+        );
+        line.split("ws://")
+            .nth(1)
+            .and_then(|rest| rest.split_whitespace().next())
+            .and_then(|a| a.parse().ok())
+            .unwrap_or_else(|| panic!("no address in {line:?}"))
+    }
+
+    /// Waits for the run to end by itself; its whole output.
+    fn wait(mut self) -> (bool, String, PathBuf) {
+        let status = self.child.wait().unwrap();
+        self.seen.extend(self.lines.iter());
+        (status.success(), self.seen.join("\n"), self.dir)
+    }
+
+    fn interrupt(&self) {
+        kill(Pid::from_raw(self.child.id() as i32), Signal::SIGINT).unwrap();
+    }
+}
+
+/// The Node client, started on `address`.
+fn client(address: SocketAddr, extra: &[&str]) -> Child {
+    let envelope = Envelope::free_flight();
+    Command::new("node")
+        .current_dir(CLIENT_DIR)
+        .arg("client.mjs")
+        .args(["--url", &format!("ws://{address}")])
+        .args(["--speed-min", &envelope.speed_min.to_string()])
+        .args(["--speed-max", &envelope.speed_max.to_string()])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap()
+}
+
+/// The client's channel lines and its JSON summary.
+fn client_result(child: Child) -> (bool, Vec<String>, serde_json::Value) {
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let channels = stdout
+        .lines()
+        .filter(|l| l.starts_with("channel "))
+        .map(str::to_string)
+        .collect();
+    let summary = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("summary "))
+        .and_then(|s| serde_json::from_str(s).ok())
+        .unwrap_or_else(|| panic!("the client printed no summary:\n{stdout}"));
+    (out.status.success(), channels, summary)
+}
+
+#[test]
+fn the_reference_client_lists_subscribes_and_decodes_the_live_state() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if !client_ready() {
+        return;
+    }
+    let mut run = Run::start(
+        &[
+            "--live",
+            "127.0.0.1:0",
+            "--trials",
+            "100000",
+            "--trial-time",
+            "0.5",
+        ],
+        "decode",
+    );
+    let address = run.live_address();
+    let (ok, channels, summary) = client_result(client(address, &["--min-states", "100"]));
+    run.interrupt();
+    let (run_ok, output, dir) = run.wait();
+    assert!(ok, "the client's checks failed: {summary:#}");
+    assert!(run_ok, "{output}");
+    eprintln!("client: {}", channels.join("\n"));
+    eprintln!(
+        "client decoded {} states; U {} m/s; counts {}",
+        summary["states"], summary["speedRange"], summary["counts"]
+    );
+
+    // Every channel of the log, with the log's schema, and the Foxglove
+    // natives beside them.
+    let advertised: Vec<(String, String)> = summary["channels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            assert_eq!(c["encoding"], "protobuf");
+            assert_eq!(c["schemaEncoding"], "protobuf");
+            (
+                c["topic"].as_str().unwrap().to_string(),
+                c["schemaName"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let wanted = topics::ALL
+        .iter()
+        .map(|(t, s)| (t.to_string(), s.to_string()))
+        .chain([
+            ("/tf".to_string(), "foxglove.FrameTransform".to_string()),
+            ("/log".to_string(), "foxglove.Log".to_string()),
+        ]);
+    for channel in wanted {
+        assert!(
+            advertised.contains(&channel),
+            "{channel:?} not in {advertised:?}"
+        );
+    }
+    assert!(summary["states"].as_u64().unwrap() >= 100);
+    let speed = summary["speedRange"].as_array().unwrap();
+    let envelope = Envelope::free_flight();
+    assert!(
+        speed[0].as_f64().unwrap() >= envelope.speed_min - 0.05,
+        "{speed:?}"
+    );
+    assert!(
+        speed[1].as_f64().unwrap() <= envelope.speed_max + 0.05,
+        "{speed:?}"
+    );
+    // The 3-D and log panels' messages came too, decoded.
+    assert!(summary["poses"].as_u64().unwrap() > 0, "{summary:#}");
+    assert!(summary["counts"]["/flight/detector"].as_u64().unwrap() > 0);
+
+    // The states the client saw are the log's own, decimated: its last
+    // state is in the log, field for field.
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let logged: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+    let last = summary["lastSample"].as_u64().unwrap();
+    assert!(
+        logged.iter().any(|s| s.sample == last),
+        "sample {last} not in the log"
+    );
+    assert_eq!(last % 50, 0, "200 of 10 000 samples a second: every 50th");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The summary's figure after `label` (e.g. "p99 "), µs.
+fn figure(line: &str, label: &str) -> f64 {
+    line.split(label)
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|v| v.trim_end_matches(',').parse().ok())
+        .unwrap_or_else(|| panic!("no {label:?} in {line:?}"))
+}
+
+/// What a run on the real-time path says of its loop.
+#[derive(Debug)]
+struct LoopFigures {
+    samples: u64,
+    wire_lost: u64,
+    log_dropped: u64,
+    p50_us: f64,
+    p99_us: f64,
+    p999_us: f64,
+    max_us: f64,
+    /// The worst second's p99 in the log's LoopStats, as the upper edge of
+    /// its histogram bucket, µs.
+    worst_second_p99_us: f64,
+    late: u64,
+    summary: String,
+}
+
+fn loop_figures(output: &str, dir: &Path) -> LoopFigures {
+    let latency = output
+        .lines()
+        .find(|l| l.starts_with("sample arrival to command:"))
+        .unwrap_or_else(|| panic!("no latency line in\n{output}"))
+        .to_string();
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    assert!(log.is_complete());
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let stats: Vec<pb::LoopStats> = log.decode_all(topics::STATS).unwrap();
+    let last = stats.last().expect("per-second loop statistics");
+    let mut worst_second_p99_us = 0.0f64;
+    for second in &stats {
+        let Some(h) = &second.arrival_to_command else {
+            continue;
+        };
+        let total: u64 = h.counts.iter().sum();
+        let mut seen = 0;
+        for (i, count) in h.counts.iter().enumerate() {
+            seen += count;
+            if total > 0 && seen as f64 >= 0.99 * total as f64 {
+                // The bucket's upper edge (its lower one for the last).
+                let edge = h
+                    .edges_ns
+                    .get(i)
+                    .or(h.edges_ns.last())
+                    .copied()
+                    .unwrap_or(0);
+                worst_second_p99_us = worst_second_p99_us.max(edge as f64 / 1e3);
+                break;
+            }
+        }
+    }
+    // The sequence numbers have no gap: no sample lost anywhere.
+    for pair in raw.windows(2) {
+        assert_eq!(pair[1].sample, pair[0].sample + 1);
+    }
+    LoopFigures {
+        samples: raw.len() as u64,
+        wire_lost: last.wire_lost,
+        log_dropped: last.log_dropped,
+        p50_us: figure(&latency, "p50 "),
+        p99_us: figure(&latency, "p99 "),
+        p999_us: figure(&latency, "p99.9 "),
+        max_us: figure(&latency, "max "),
+        worst_second_p99_us,
+        late: stats.iter().map(|s| s.late).sum(),
+        summary: latency,
+    }
+}
+
+/// One run of the real-time path (the mock balance as a process over
+/// ptys, lockstep at 10 kHz) with the live view on.
+fn real_time_run(
+    name: &str,
+    seconds: u32,
+    rate_hz: u32,
+    with_client: Option<Duration>,
+) -> (LoopFigures, Option<serde_json::Value>) {
+    let (duration, rate) = (seconds.to_string(), rate_hz.to_string());
+    let mut run = Run::start(
+        &[
+            "--transport",
+            "mock-serial",
+            "--stream-watchdog-ms",
+            "10000",
+            "--trials",
+            "100000",
+            "--duration",
+            &duration,
+            "--live",
+            "127.0.0.1:0",
+            "--live-rate-hz",
+            &rate,
+        ],
+        name,
+    );
+    let address = run.live_address();
+    let client = with_client.map(|stall| {
+        let child = client(
+            address,
+            &["--until-close", "--min-states", "100", "--timeout-s", "120"],
+        );
+        let pid = Pid::from_raw(child.id() as i32);
+        // Reading for 3 s, then not at all for `stall`.
+        std::thread::sleep(Duration::from_secs(3));
+        kill(pid, Signal::SIGSTOP).unwrap();
+        std::thread::sleep(stall);
+        kill(pid, Signal::SIGCONT).unwrap();
+        child
+    });
+    let (ok, output, dir) = run.wait();
+    assert!(ok, "{output}");
+    let summary = client.map(|c| client_result(c).2);
+    let figures = loop_figures(&output, &dir);
+    eprintln!("{name}: {figures:?}");
+    for line in output.lines().filter(|l| {
+        l.starts_with("live view:") || l.starts_with("log:") || l.starts_with("loop compute")
+    }) {
+        eprintln!("{name}: {line}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    (figures, summary)
+}
+
+#[test]
+fn a_stalled_client_costs_the_loop_no_sample_and_no_latency() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if !client_ready() {
+        return;
+    }
+    // 1000 samples a second, five times the default, so that ten
+    // seconds of a stalled client's messages (about 10 MB) overflow the
+    // kernel's socket buffers and the server must drop for it.
+    let (seconds, rate) = (16, 1000);
+    let (alone, _) = real_time_run("no-client", seconds, rate, None);
+    let (stalled, client) = real_time_run(
+        "stalled-client",
+        seconds,
+        rate,
+        Some(Duration::from_secs(10)),
+    );
+    // A second run without a client, for the noise between runs.
+    let (again, _) = real_time_run("no-client-again", seconds, rate, None);
+    let client = client.unwrap();
+    eprintln!(
+        "stalled client: {} states decoded, largest step between them {} samples, counts {}, problems {}",
+        client["states"], client["maxStateGap"], client["counts"], client["problems"]
+    );
+    for (what, f) in [
+        ("without a client", &alone),
+        ("with a client stalled 10 s", &stalled),
+        ("without a client, again", &again),
+    ] {
+        eprintln!(
+            "{what}: {} samples, lost {}, log refused {}; arrival to command p50 {} us, p99 {} us, p99.9 {} us, max {} us; worst second's p99 < {} us; late (> 1 ms) {}",
+            f.samples,
+            f.wire_lost,
+            f.log_dropped,
+            f.p50_us,
+            f.p99_us,
+            f.p999_us,
+            f.max_us,
+            f.worst_second_p99_us,
+            f.late
+        );
+    }
+    for figures in [&alone, &stalled, &again] {
+        assert_eq!(figures.samples, u64::from(seconds) * 10_000, "{figures:?}");
+        assert_eq!(figures.wire_lost, 0, "{figures:?}");
+        assert_eq!(figures.log_dropped, 0, "{figures:?}");
+    }
+    // The client did read before and after its stall.
+    assert!(client["states"].as_u64().unwrap() >= 100, "{client:#}");
+    // Beyond noise: this machine's two cores are shared with compilers,
+    // so a run's p99 moves by tens of microseconds on its own; a loop
+    // that waited on the server would show milliseconds.
+    let bound = |a: f64, b: f64| (2.0 * a.max(b)).max(a.max(b) + 200.0);
+    assert!(
+        stalled.p50_us <= bound(alone.p50_us, again.p50_us),
+        "{alone:?}\n{stalled:?}\n{again:?}"
+    );
+    assert!(
+        stalled.p99_us <= bound(alone.p99_us, again.p99_us),
+        "{alone:?}\n{stalled:?}\n{again:?}"
+    );
+}
+
+/// The kernel's table of listening TCP sockets on `port`: local address
+/// as the hex of /proc/net/tcp{,6}.
+fn listeners(port: u16) -> Vec<String> {
+    let mut found = Vec::new();
+    for table in ["/proc/net/tcp", "/proc/net/tcp6"] {
+        let Ok(text) = std::fs::read_to_string(table) else {
+            continue;
+        };
+        for line in text.lines().skip(1) {
+            let fields: Vec<&str> = line.split_whitespace().collect();
+            // st 0A: LISTEN.
+            if fields.len() > 3 && fields[3] == "0A" {
+                if let Some((address, hex_port)) = fields[1].rsplit_once(':')
+                    && u16::from_str_radix(hex_port, 16) == Ok(port)
+                {
+                    found.push(address.to_string());
+                }
+            }
+        }
+    }
+    found
+}
+
+/// A network namespace of this test's own, joined to this machine by a
+/// veth pair: the host's end is a non-loopback address of the machine,
+/// reachable from inside the namespace as from any other host, and
+/// nothing leaves the machine.
+struct PeerNamespace {
+    name: String,
+    host_link: String,
+    host_address: Ipv4Addr,
+}
+
+impl PeerNamespace {
+    fn create() -> Result<Self, String> {
+        let tag = std::process::id() % 100_000;
+        let ns = Self {
+            name: format!("tether-fox-{tag}"),
+            host_link: format!("tfx{tag}a"),
+            host_address: Ipv4Addr::new(10, 213, 77, 1),
+        };
+        let peer_link = format!("tfx{tag}b");
+        let steps: [Vec<&str>; 7] = [
+            vec!["netns", "add", &ns.name],
+            vec![
+                "link",
+                "add",
+                &ns.host_link,
+                "type",
+                "veth",
+                "peer",
+                "name",
+                &peer_link,
+            ],
+            vec!["link", "set", &peer_link, "netns", &ns.name],
+            vec!["addr", "add", "10.213.77.1/30", "dev", &ns.host_link],
+            vec!["link", "set", &ns.host_link, "up"],
+            vec![
+                "-n",
+                &ns.name,
+                "addr",
+                "add",
+                "10.213.77.2/30",
+                "dev",
+                &peer_link,
+            ],
+            vec!["-n", &ns.name, "link", "set", &peer_link, "up"],
+        ];
+        for step in steps {
+            let out = Command::new("ip")
+                .args(&step)
+                .output()
+                .map_err(|e| format!("ip: {e}"))?;
+            if !out.status.success() {
+                return Err(format!(
+                    "ip {}: {}",
+                    step.join(" "),
+                    String::from_utf8_lossy(&out.stderr).trim()
+                ));
+            }
+        }
+        Ok(ns)
+    }
+
+    /// Whether a TCP connection from inside the namespace to the host's
+    /// address on `port` is accepted.
+    fn connects(&self, port: u16) -> bool {
+        let script = format!("exec 3<>/dev/tcp/{}/{port}", self.host_address);
+        Command::new("ip")
+            .args([
+                "netns", "exec", &self.name, "timeout", "5", "bash", "-c", &script,
+            ])
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    }
+}
+
+impl Drop for PeerNamespace {
+    fn drop(&mut self) {
+        let _ = Command::new("ip")
+            .args(["link", "del", &self.host_link])
+            .status();
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .status();
+    }
+}
+
+#[test]
+fn by_default_the_server_listens_on_loopback_only() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut run = Run::start(
+        &["--live", "--trials", "100000", "--trial-time", "0.5"],
+        "loopback",
+    );
+    let address = run.live_address();
+    assert_eq!(
+        address,
+        SocketAddr::V4(SocketAddrV4::new(Ipv4Addr::LOCALHOST, 8765))
+    );
+
+    // The kernel's word: one listener on port 8765, on 127.0.0.1, not on
+    // a wildcard (0.0.0.0 or ::) that every interface would reach.
+    let found = listeners(8765);
+    assert_eq!(
+        found,
+        vec!["0100007F".to_string()],
+        "listeners on 8765: {found:?}"
+    );
+    // Reachable on 127.0.0.1, refused on another loopback address, which a
+    // wildcard socket would accept.
+    let timeout = Duration::from_secs(2);
+    assert!(TcpStream::connect_timeout(&address, timeout).is_ok());
+    let other = SocketAddr::V4(SocketAddrV4::new(Ipv4Addr::new(127, 0, 0, 2), 8765));
+    assert!(TcpStream::connect_timeout(&other, timeout).is_err());
+
+    // From another host's side: a namespace of our own that reaches this
+    // machine on a non-loopback address.
+    match PeerNamespace::create() {
+        Ok(peer) => {
+            // The probe works: a wildcard listener is reached through it.
+            let control = std::net::TcpListener::bind("0.0.0.0:0").unwrap();
+            let control_port = control.local_addr().unwrap().port();
+            assert!(
+                peer.connects(control_port),
+                "the probe reaches no wildcard listener: the check below would prove nothing"
+            );
+            assert!(
+                !peer.connects(8765),
+                "the live view was reached on {}:8765, a non-loopback address",
+                peer.host_address
+            );
+        }
+        Err(e) => {
+            assert!(
+                std::env::var_os("TETHER_FOXGLOVE_REQUIRED").is_none(),
+                "no network namespace for the non-loopback probe: {e}"
+            );
+            eprintln!(
+                "\n\n*** the non-loopback probe was SKIPPED: no network namespace ({e}) ***\n\n"
+            );
+        }
+    }
+    run.interrupt();
+    let (ok, output, dir) = run.wait();
+    assert!(ok, "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
