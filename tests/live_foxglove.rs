@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
+use tether_rig::live::foxglove as foxglove_view;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 use tether_rig::model::Envelope;
@@ -62,23 +63,38 @@ struct Run {
 
 impl Run {
     fn start(extra: &[&str], name: &str) -> Self {
+        Self::start_with(Path::new(SIM_IDEAL), extra, name)
+    }
+
+    fn start_with(config: &Path, extra: &[&str], name: &str) -> Self {
         let dir =
             std::env::temp_dir().join(format!("tether-foxglove-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
-            .args(["run", "--config", SIM_IDEAL, "--rig", &common::unique_rig()])
+            .args(["run", "--rig", &common::unique_rig(), "--config"])
+            .arg(config)
             .args(extra)
             .arg("--out-dir")
             .arg(&dir)
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        let stdout = child.stdout.take().unwrap();
+        // Both streams into one, so a failure's message is in the output.
         let (tx, lines) = std::sync::mpsc::channel();
+        let stdout = child.stdout.take().unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let tx_err = tx.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if tx_err.send(line).is_err() {
                     break;
                 }
             }
@@ -277,7 +293,8 @@ struct LoopFigures {
     /// its histogram bucket, µs.
     worst_second_p99_us: f64,
     late: u64,
-    summary: String,
+    /// Each second's slowest sample, arrival to command, ms.
+    per_second_max_ms: Vec<f64>,
 }
 
 fn loop_figures(output: &str, dir: &Path) -> LoopFigures {
@@ -327,18 +344,49 @@ fn loop_figures(output: &str, dir: &Path) -> LoopFigures {
         max_us: figure(&latency, "max "),
         worst_second_p99_us,
         late: stats.iter().map(|s| s.late).sum(),
-        summary: latency,
+        per_second_max_ms: stats
+            .iter()
+            .map(|s| {
+                s.arrival_to_command
+                    .as_ref()
+                    .map_or(0.0, |h| h.max_ns as f64 / 1e6)
+            })
+            .collect(),
     }
 }
 
 /// One run of the real-time path (the mock balance as a process over
 /// ptys, lockstep at 10 kHz) with the live view on.
+/// The lockstep mock's own failure on a starved machine: it happens
+/// with the live view off as well (3 runs of 16 s under a compile, one
+/// failed so), so a run that ends so is run again, once, and says so.
+const MOCK_STARVED: &str = "lockstep: no platform setpoint for sample";
+
 fn real_time_run(
     name: &str,
     seconds: u32,
     rate_hz: u32,
     with_client: Option<Duration>,
 ) -> (LoopFigures, Option<serde_json::Value>) {
+    match real_time_attempt(name, seconds, rate_hz, with_client) {
+        Ok(result) => result,
+        Err(output) if output.contains(MOCK_STARVED) => {
+            eprintln!(
+                "\n*** {name}: the mock balance was starved ({MOCK_STARVED} ...): RETRIED once ***\n"
+            );
+            real_time_attempt(name, seconds, rate_hz, with_client)
+                .unwrap_or_else(|output| panic!("{name} failed twice:\n{output}"))
+        }
+        Err(output) => panic!("{name} failed:\n{output}"),
+    }
+}
+
+fn real_time_attempt(
+    name: &str,
+    seconds: u32,
+    rate_hz: u32,
+    with_client: Option<Duration>,
+) -> Result<(LoopFigures, Option<serde_json::Value>), String> {
     let (duration, rate) = (seconds.to_string(), rate_hz.to_string());
     let mut run = Run::start(
         &[
@@ -372,8 +420,10 @@ fn real_time_run(
         child
     });
     let (ok, output, dir) = run.wait();
-    assert!(ok, "{output}");
     let summary = client.map(|c| client_result(c).2);
+    if !ok {
+        return Err(output);
+    }
     let figures = loop_figures(&output, &dir);
     eprintln!("{name}: {figures:?}");
     for line in output.lines().filter(|l| {
@@ -382,7 +432,7 @@ fn real_time_run(
         eprintln!("{name}: {line}");
     }
     let _ = std::fs::remove_dir_all(&dir);
-    (figures, summary)
+    Ok((figures, summary))
 }
 
 #[test]
@@ -426,6 +476,15 @@ fn a_stalled_client_costs_the_loop_no_sample_and_no_latency() {
             f.worst_second_p99_us,
             f.late
         );
+        let maxima: Vec<String> = f
+            .per_second_max_ms
+            .iter()
+            .map(|m| format!("{m:.2}"))
+            .collect();
+        eprintln!(
+            "{what}: each second's slowest sample, ms: {}",
+            maxima.join(" ")
+        );
     }
     for figures in [&alone, &stalled, &again] {
         assert_eq!(figures.samples, u64::from(seconds) * 10_000, "{figures:?}");
@@ -459,12 +518,12 @@ fn listeners(port: u16) -> Vec<String> {
         for line in text.lines().skip(1) {
             let fields: Vec<&str> = line.split_whitespace().collect();
             // st 0A: LISTEN.
-            if fields.len() > 3 && fields[3] == "0A" {
-                if let Some((address, hex_port)) = fields[1].rsplit_once(':')
-                    && u16::from_str_radix(hex_port, 16) == Ok(port)
-                {
-                    found.push(address.to_string());
-                }
+            if fields.len() > 3
+                && fields[3] == "0A"
+                && let Some((address, hex_port)) = fields[1].rsplit_once(':')
+                && u16::from_str_radix(hex_port, 16) == Ok(port)
+            {
+                found.push(address.to_string());
             }
         }
     }
@@ -615,5 +674,113 @@ fn by_default_the_server_listens_on_loopback_only() {
     run.interrupt();
     let (ok, output, dir) = run.wait();
     assert!(ok, "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Every message path the layout plots or shows names a topic the run
+/// publishes and, on the log's topics, a field its schema has: the same
+/// layout then works live and on a recorded log.
+#[test]
+fn the_layout_names_real_topics_and_fields() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/foxglove-layout.json"
+    );
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let pool = prost_reflect::DescriptorPool::decode(tether_rig::log::FILE_DESCRIPTOR_SET).unwrap();
+    let mut paths = Vec::new();
+    for (id, config) in layout["configById"].as_object().unwrap() {
+        for p in config["paths"].as_array().into_iter().flatten() {
+            paths.push((id.clone(), p["value"].as_str().unwrap().to_string()));
+        }
+        for key in ["topicPath", "topicToRender"] {
+            if let Some(topic) = config[key].as_str() {
+                paths.push((id.clone(), topic.to_string()));
+            }
+        }
+    }
+    let mut panels = std::collections::BTreeSet::new();
+    for (id, path) in &paths {
+        panels.insert(id.split('!').next().unwrap().to_string());
+        let (topic, fields) = match path[1..].find('.') {
+            Some(i) => (&path[..=i], Some(&path[i + 2..])),
+            None => (path.as_str(), None),
+        };
+        if topic == foxglove_view::POSE_TOPIC || topic == foxglove_view::LOG_TOPIC {
+            assert!(fields.is_none(), "{id}: {path}");
+            continue;
+        }
+        let (_, schema) = topics::ALL
+            .iter()
+            .find(|(t, _)| *t == topic)
+            .unwrap_or_else(|| panic!("{id}: {topic} is not a topic of the log"));
+        let mut message = pool.get_message_by_name(schema).unwrap();
+        for name in fields.into_iter().flat_map(|f| f.split('.')) {
+            let field = message
+                .get_field_by_name(name)
+                .unwrap_or_else(|| panic!("{id}: {path}: {schema} has no field {name}"));
+            if let prost_reflect::Kind::Message(inner) = field.kind() {
+                message = inner;
+            }
+        }
+    }
+    // States, forces, cueing error and flight status are plotted.
+    for wanted in [
+        "/flight/state.alpha_rad",
+        "/flight/state.speed_m_per_s",
+        "/flight/state.theta_rad",
+        "/body/wrench.z_n",
+        "/cueing/error.alpha_rad",
+        "/flight/detector.flying",
+    ] {
+        assert!(
+            paths.iter().any(|(_, p)| p == wanted),
+            "{wanted} is not plotted"
+        );
+    }
+    // And the 3-D view follows the body frame the pose is published in.
+    let three_d = layout["configById"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(id, _)| id.starts_with("3D!"))
+        .expect("a 3-D panel");
+    assert_eq!(three_d.1["followTf"], foxglove_view::BODY_FRAME);
+    assert!(panels.contains("RosOut"), "a log panel on /log: {panels:?}");
+}
+
+/// `[run.live]` in the rig config starts the view as `--live` does, and a
+/// bad address there is refused naming the key, before anything runs.
+#[test]
+fn the_config_key_starts_the_live_view_and_a_bad_address_is_named() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let base = std::fs::read_to_string(SIM_IDEAL).unwrap();
+    let dir = std::env::temp_dir().join(format!("tether-foxglove-configs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = dir.join("live.toml");
+    std::fs::write(
+        &good,
+        format!("{base}\n[run.live]\naddress = \"127.0.0.1:0\"\nrate_hz = 100.0\n"),
+    )
+    .unwrap();
+    let mut run = Run::start_with(&good, &["--duration", "0.5"], "config");
+    let line = run.wait_for(
+        "live view: Foxglove WebSocket on ws://127.0.0.1:",
+        Duration::from_secs(60),
+    );
+    assert!(line.contains("100 samples/s"), "{line}");
+    let (ok, output, out) = run.wait();
+    assert!(ok, "{output}");
+    assert!(output.contains("records published"), "{output}");
+    let _ = std::fs::remove_dir_all(&out);
+
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, format!("{base}\n[run.live]\naddress = \"nowhere\"\n")).unwrap();
+    let (ok, output, out) = Run::start_with(&bad, &["--duration", "0.5"], "bad-config").wait();
+    assert!(!ok, "{output}");
+    assert!(output.contains("address"), "{output}");
+    assert!(!output.contains("live view:"), "{output}");
+    let _ = std::fs::remove_dir_all(&out);
     let _ = std::fs::remove_dir_all(&dir);
 }
