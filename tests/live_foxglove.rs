@@ -784,3 +784,53 @@ fn the_config_key_starts_the_live_view_and_a_bad_address_is_named() {
     let _ = std::fs::remove_dir_all(&out);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A client that has stopped reading when the run ends does not hold the
+/// run up: the server's shutdown gives it a moment, not its socket's
+/// time-out (which had kept a run waiting some 40 s).
+#[test]
+fn a_client_stalled_at_the_end_does_not_hold_the_run_up() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if !client_ready() {
+        return;
+    }
+    // Every sample, on the fast in-process rig: far more than the socket
+    // buffers of a client that does not read.
+    let mut run = Run::start(
+        &[
+            "--live",
+            "127.0.0.1:0",
+            "--live-rate-hz",
+            "10000",
+            "--trials",
+            "100000",
+            "--trial-time",
+            "0.5",
+            "--duration",
+            "60",
+        ],
+        "end-stall",
+    );
+    let address = run.live_address();
+    let child = client(
+        address,
+        &["--until-close", "--min-states", "1", "--timeout-s", "300"],
+    );
+    let pid = Pid::from_raw(child.id() as i32);
+    std::thread::sleep(Duration::from_millis(1000));
+    kill(pid, Signal::SIGSTOP).unwrap();
+    run.wait_for("log: ", Duration::from_secs(120));
+    let summary_seen = Instant::now();
+    let line = run.wait_for("records published", Duration::from_secs(120));
+    let shutdown = summary_seen.elapsed();
+    kill(pid, Signal::SIGCONT).unwrap();
+    let (ok, output, dir) = run.wait();
+    let _ = client_result(child);
+    eprintln!("{line}; the server's shutdown took {shutdown:?}");
+    assert!(ok, "{output}");
+    assert!(
+        shutdown < Duration::from_secs(5),
+        "shutdown took {shutdown:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

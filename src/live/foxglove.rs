@@ -38,6 +38,9 @@ pub const DEFAULT_ADDRESS: SocketAddr = SocketAddr::V4(std::net::SocketAddrV4::n
 /// plots of a 20 Hz wing beat's envelope, a small fraction of 10 kHz.
 pub const DEFAULT_RATE_HZ: f64 = 200.0;
 
+/// How long the server's shutdown waits for its clients at the run's end.
+const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// The pose topic (`foxglove.FrameTransform`) and the event lines
 /// (`foxglove.Log`), beside the log's own topics.
 pub const POSE_TOPIC: &str = "/tf";
@@ -434,7 +437,10 @@ fn serve(
         while let Some(item) = queue.recv().await {
             publisher.publish(&item);
         }
-        handle.stop().wait().await;
+        // A client that does not read would hold the server's shutdown
+        // (and so the run's end) until its socket gives up: it gets a
+        // moment to take the close, then its tasks are dropped.
+        let _ = tokio::time::timeout(SHUTDOWN_GRACE, handle.stop().wait()).await;
     });
 }
 
