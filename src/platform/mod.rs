@@ -3,6 +3,7 @@
 //! and the in-process simulation plug in unchanged.
 
 mod can;
+pub mod cia402;
 
 pub use can::{CanPlatform, send_fd_message};
 
