@@ -7,6 +7,7 @@
 //! fan), and fault injection, assembled into [`SimulatedRig`] and served
 //! over ptys by [`serve_serial`].
 
+pub mod cia402_drive;
 mod config;
 mod faults;
 mod locust;

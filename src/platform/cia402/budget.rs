@@ -24,7 +24,7 @@ pub struct BusPlan {
     pub pdo_bytes_per_axis: Vec<usize>,
     /// 0 for a SYNC without counter, 1 with.
     pub sync_bytes: usize,
-    /// Heartbeat producer period of each drive (and the master), s; 0 for none.
+    /// Heartbeat producer period of each drive, s; 0 for none.
     pub heartbeat_s: f64,
     /// The largest share of the bus a config may take.
     pub max_load: f64,
@@ -78,8 +78,7 @@ impl BusPlan {
         };
         let bits_available = f64::from(self.bit_rate) * self.cycle_s;
         let per_axis = f64::from(bits_per_axis) + heartbeat_per_node;
-        // The master's heartbeat rides along with the SYNC.
-        let fixed = f64::from(sync_bits) + heartbeat_per_node;
+        let fixed = f64::from(sync_bits);
         let bits_per_cycle = fixed + f64::from(self.axes) * per_axis;
         let room = self.max_load * bits_available - fixed;
         let max_axes = if room > 0.0 && per_axis > 0.0 {
@@ -90,7 +89,7 @@ impl BusPlan {
         Ok(BusLoad {
             sync_bits,
             bits_per_axis,
-            heartbeat_bits_per_cycle: heartbeat_per_node * f64::from(self.axes + 1),
+            heartbeat_bits_per_cycle: heartbeat_per_node * f64::from(self.axes),
             bits_per_cycle,
             bits_available,
             load: bits_per_cycle / bits_available,
@@ -205,9 +204,9 @@ mod tests {
         let l = p.check().unwrap();
         assert_eq!(l.bits_per_axis, 325);
         assert_eq!(l.sync_bits, 65); // 34 + 8 + 10 stuff + 13
-        // Two heartbeats (drive, master) of 65 bits every 100 cycles.
-        assert!((l.heartbeat_bits_per_cycle - 1.3).abs() < 1e-9);
-        assert!((l.bits_per_cycle - (65.0 + 325.0 + 1.3)).abs() < 1e-9);
+        // The drive's heartbeat of 65 bits every 100 cycles.
+        assert!((l.heartbeat_bits_per_cycle - 0.65).abs() < 1e-9);
+        assert!((l.bits_per_cycle - (65.0 + 325.0 + 0.65)).abs() < 1e-9);
         assert_eq!(l.max_axes, 1);
         p.axes = 2;
         let e = p.check().unwrap_err().to_string();

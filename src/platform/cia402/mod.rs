@@ -1,6 +1,800 @@
-//! A CANopen CiA 402 master in cyclic synchronous position mode, behind
-//! the [`Platform`](super::Platform) trait.
+//! A CANopen CiA 402 master in cyclic synchronous position mode (CSP,
+//! mode 8), behind the [`Platform`] trait: one drive, one platform axis.
+//!
+//! Start-up: NMT reset communication and the boot-up message; SDO
+//! configuration of 0x1017, 0x1006, 0x60C2, 0x607D, 0x6065 and the PDO
+//! mapping; mode 8 checked in 0x6061; NMT start, observed in the
+//! heartbeat; then the power state machine walked to operation enabled,
+//! each state observed in the statusword.
+//!
+//! Each cycle: SYNC (with counter), then RPDO1 (controlword, 0x607A). The
+//! drive answers the SYNC with TPDO1 (statusword, 0x6064) and TPDO2
+//! (0x60F4). The drive applies a setpoint at the next SYNC: the latency
+//! is one cycle, [`LATENCY_CYCLES`], for the cueing's delay compensation.
+//!
+//! A fault in the statusword, any EMCY but "error reset", a heartbeat
+//! older than the consumer time or the drive leaving NMT operational
+//! latches a stop: the status reports the drive in fault, so the loop's
+//! platform watchdog stops the run at once, and from then on the master
+//! sends quick stop.
 
 pub mod budget;
+pub mod bus;
 pub mod cia301;
 pub mod drive;
+
+use std::fmt;
+use std::time::Duration;
+
+use firmware_proto::{DriveState, PlatformFeedback, PlatformHeartbeat};
+
+use self::budget::{BudgetError, BusLoad, BusPlan};
+use self::bus::CanBus;
+use self::cia301::{
+    Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID, SdoClient,
+    SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id, mapping_bytes, nmt_frame,
+    pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
+};
+use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statusword};
+use super::{Platform, PlatformError, PlatformStatus};
+use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::control::PlatformCommand;
+use crate::sim::PlatformAxis;
+
+/// Cycles from a setpoint sent to the drive acting on it.
+pub const LATENCY_CYCLES: u32 = 1;
+
+/// The SYNC counter's overflow value (0x1019 of a consumer).
+pub const SYNC_OVERFLOW: u8 = 240;
+
+pub const RPDO1: [MappingEntry; 2] = [
+    MappingEntry::new(0x6040, 0, 16),
+    MappingEntry::new(0x607a, 0, 32),
+];
+pub const TPDO1: [MappingEntry; 2] = [
+    MappingEntry::new(0x6041, 0, 16),
+    MappingEntry::new(0x6064, 0, 32),
+];
+pub const TPDO2: [MappingEntry; 1] = [MappingEntry::new(0x60f4, 0, 32)];
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cia402Config {
+    pub node: NodeId,
+    pub cycle_s: f64,
+    pub axis: PlatformAxis,
+    /// Encoder counts per radian (pitch) or metre (surge, heave).
+    pub counts_per_unit: f64,
+    /// Software position limits 0x607D, rad or m.
+    pub limits: [f64; 2],
+    /// Following-error window 0x6065, rad or m.
+    pub following_error_window: f64,
+    pub heartbeat_producer_ms: u16,
+    /// A heartbeat older than this stops the run.
+    pub heartbeat_consumer_ms: u16,
+    pub sdo_timeout: Duration,
+    pub boot_timeout: Duration,
+    /// Cycles each state-machine transition may take.
+    pub transition_cycles: u32,
+    pub bit_rate: u32,
+    /// The largest share of the bus this config may take.
+    pub max_bus_load: f64,
+    /// Loop commands per CSP cycle (a 10 kHz loop on a 1 kHz bus: 10).
+    pub commands_per_cycle: u32,
+}
+
+impl Cia402Config {
+    pub fn pitch(node: NodeId, counts_per_rad: f64) -> Self {
+        Self {
+            node,
+            cycle_s: 1e-3,
+            axis: PlatformAxis::Pitch,
+            counts_per_unit: counts_per_rad,
+            limits: [-0.6, 0.6],
+            // Virtual free flight's wing-beat pitch (~20 rad/s) lags a 100 Hz
+            // stage by ~0.05 rad.
+            following_error_window: 0.15,
+            heartbeat_producer_ms: 50,
+            heartbeat_consumer_ms: 250,
+            sdo_timeout: Duration::from_millis(500),
+            boot_timeout: Duration::from_secs(5),
+            transition_cycles: 200,
+            bit_rate: 1_000_000,
+            max_bus_load: 0.5,
+            commands_per_cycle: 1,
+        }
+    }
+
+    /// The bus this config takes: one axis, RPDO1 + TPDO1 + TPDO2 a cycle.
+    pub fn bus_plan(&self) -> BusPlan {
+        BusPlan {
+            bit_rate: self.bit_rate,
+            cycle_s: self.cycle_s,
+            axes: 1,
+            pdo_bytes_per_axis: [&RPDO1[..], &TPDO1[..], &TPDO2[..]]
+                .iter()
+                .map(|m| mapping_bytes(m).unwrap_or(9))
+                .collect(),
+            sync_bytes: 1,
+            heartbeat_s: f64::from(self.heartbeat_producer_ms) * 1e-3,
+            max_load: self.max_bus_load,
+        }
+    }
+
+    fn counts(&self, si: f64) -> Result<i32, Cia402Error> {
+        let c = (si * self.counts_per_unit).round();
+        if c.is_finite() && c >= f64::from(i32::MIN) && c <= f64::from(i32::MAX) {
+            Ok(c as i32)
+        } else {
+            Err(Cia402Error::Config(format!(
+                "{si} at {} counts per unit is beyond a 32-bit position",
+                self.counts_per_unit
+            )))
+        }
+    }
+}
+
+/// Why the master stopped the drive.
+#[derive(Clone, Debug, PartialEq)]
+pub enum StopReason {
+    Fault { statusword: u16 },
+    Emcy(Emcy),
+    HeartbeatLost { silent_ms: u64 },
+    LeftOperational(NmtState),
+}
+
+impl StopReason {
+    /// The code the loop logs: the EMCY's, or the CiA 301 code of the event.
+    pub fn code(&self) -> u16 {
+        match self {
+            StopReason::Emcy(e) => e.error_code,
+            StopReason::Fault { .. } => 0x1000,
+            StopReason::HeartbeatLost { .. } | StopReason::LeftOperational(_) => 0x8130,
+        }
+    }
+}
+
+impl fmt::Display for StopReason {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StopReason::Fault { statusword } => {
+                write!(f, "drive fault (statusword {statusword:#06x})")
+            }
+            StopReason::Emcy(e) => write!(f, "{e}"),
+            StopReason::HeartbeatLost { silent_ms } => {
+                write!(f, "heartbeat lost: none for {silent_ms} ms")
+            }
+            StopReason::LeftOperational(s) => write!(f, "the drive left NMT operational: {s:?}"),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum Cia402Error {
+    #[error("CAN bus: {0}")]
+    Bus(#[from] std::io::Error),
+    #[error("{0}")]
+    Budget(#[from] BudgetError),
+    #[error("config: {0}")]
+    Config(String),
+    #[error("no boot-up message from node {node} within {ms} ms of NMT reset communication")]
+    NoBootUp { node: u8, ms: u128 },
+    #[error("start-up stopped before motion: {what}: {source}")]
+    Sdo { what: String, source: SdoError },
+    #[error("node {node} is not a CiA 402 drive: device type 0x1000 = {device_type:#010x}")]
+    NotA402 { node: u8, device_type: u32 },
+    #[error(
+        "mode of operation: 0x6060 was set to {requested} ({}), but 0x6061 shows {reported} ({})",
+        drive::mode_name(*requested),
+        drive::mode_name(*reported)
+    )]
+    Mode { requested: i8, reported: i8 },
+    #[error("NMT: the drive did not report {expected:?} within {ms} ms (last {last:?})")]
+    Nmt {
+        expected: NmtState,
+        last: Option<NmtState>,
+        ms: u128,
+    },
+    #[error("the drive did not reach {goal:?} within {cycles} cycles; states seen: {seen:?}")]
+    Transition {
+        goal: Goal,
+        cycles: u32,
+        seen: Vec<State>,
+    },
+    #[error("the statusword {0:#06x} codes no CiA 402 state")]
+    Statusword(u16),
+    #[error("the drive stopped: {0}")]
+    Stopped(StopReason),
+}
+
+/// What the master knows of the drive.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DriveView {
+    pub statusword: u16,
+    pub state: Option<State>,
+    pub nmt: Option<NmtState>,
+    pub position_counts: i32,
+    pub following_error_counts: i32,
+    /// TPDO1s received, and the SYNC count when the last came.
+    pub tpdos: u64,
+    pub last_tpdo_sync: u64,
+    pub emcys: Vec<(u64, Emcy)>,
+    /// Every TPDO1 position in order when recording: the TPDOs of every
+    /// SYNC since SYNC `history_from` (TPDO i answers SYNC i).
+    pub history: Option<Vec<i32>>,
+    pub history_from: u64,
+}
+
+pub struct Cia402Platform<B: CanBus> {
+    bus: B,
+    label: String,
+    config: Cia402Config,
+    sdo: SdoClient,
+    controlword: u16,
+    target_counts: i32,
+    syncs_sent: u64,
+    commands: u64,
+    last_heartbeat_ns: u64,
+    view: DriveView,
+    stop: Option<(u64, StopReason)>,
+    status: PlatformStatus,
+    /// Start-up notes: what was configured, the states walked.
+    pub notes: Vec<String>,
+    pub bus_load: BusLoad,
+}
+
+impl<B: CanBus> Cia402Platform<B> {
+    /// Checks the bus budget, brings the drive up and enables it.
+    pub fn start(bus: B, label: &str, config: Cia402Config) -> Result<Self, Cia402Error> {
+        let bus_load = config.bus_plan().check()?;
+        if !(config.counts_per_unit.is_finite() && config.counts_per_unit > 0.0)
+            || config.commands_per_cycle == 0
+            || config.limits[0] >= config.limits[1]
+        {
+            return Err(Cia402Error::Config(
+                "counts per unit must be positive, limits ordered, commands per cycle at least 1"
+                    .into(),
+            ));
+        }
+        let mut me = Self {
+            bus,
+            label: label.to_owned(),
+            sdo: SdoClient::new(config.node, config.sdo_timeout.as_nanos() as u64),
+            config,
+            controlword: 0,
+            target_counts: 0,
+            syncs_sent: 0,
+            commands: 0,
+            last_heartbeat_ns: monotonic_ns(),
+            view: DriveView::default(),
+            stop: None,
+            status: PlatformStatus::default(),
+            notes: Vec::new(),
+            bus_load,
+        };
+        me.notes.push(format!("bus load: {}", me.bus_load));
+        me.boot()?;
+        me.configure()?;
+        me.operational()?;
+        let seen = me.enable()?;
+        me.notes.push(format!("enabled through {seen:?}"));
+        Ok(me)
+    }
+
+    pub fn config(&self) -> &Cia402Config {
+        &self.config
+    }
+    pub fn view(&self) -> &DriveView {
+        &self.view
+    }
+    pub fn syncs_sent(&self) -> u64 {
+        self.syncs_sent
+    }
+    /// The stop latched, with the SYNC count when it was seen.
+    pub fn stopped(&self) -> Option<&(u64, StopReason)> {
+        self.stop.as_ref()
+    }
+    /// Keeps every TPDO1 position from now on (for tests and logs).
+    pub fn record(&mut self) {
+        if self.view.history.is_none() {
+            self.view.history = Some(Vec::new());
+            self.view.history_from = self.view.tpdos;
+        }
+    }
+
+    pub fn position(&self) -> f64 {
+        f64::from(self.view.position_counts) / self.config.counts_per_unit
+    }
+
+    fn boot(&mut self) -> Result<(), Cia402Error> {
+        let node = self.config.node;
+        while self.bus.recv(Duration::ZERO)?.is_some() {}
+        self.bus
+            .send(&nmt_frame(NmtCommand::ResetCommunication, Some(node)))?;
+        let start = monotonic_ns();
+        let limit = self.config.boot_timeout;
+        while monotonic_ns() - start < limit.as_nanos() as u64 {
+            if let Some(f) = self.bus.recv(Duration::from_millis(10))?
+                && f.id == heartbeat_id(node)
+                && let Ok((_, NmtState::BootUp)) = decode_heartbeat(&f)
+            {
+                self.view.nmt = Some(NmtState::PreOperational);
+                self.last_heartbeat_ns = monotonic_ns();
+                return Ok(());
+            }
+        }
+        Err(Cia402Error::NoBootUp {
+            node: node.get(),
+            ms: limit.as_millis(),
+        })
+    }
+
+    /// One SDO transfer to completion, taking in other frames meanwhile.
+    fn sdo(
+        &mut self,
+        what: &str,
+        write: Option<&[u8]>,
+        a: Address,
+    ) -> Result<Vec<u8>, Cia402Error> {
+        let wrap = |source| Cia402Error::Sdo {
+            what: what.to_owned(),
+            source,
+        };
+        let now = monotonic_ns();
+        let first = match write {
+            Some(v) => self.sdo.download(a, v, now),
+            None => self.sdo.upload(a, now),
+        }
+        .map_err(wrap)?;
+        self.bus.send(&first)?;
+        loop {
+            if let Some((e, abort)) = self.sdo.check_timeout(monotonic_ns()) {
+                self.bus.send(&abort)?;
+                return Err(wrap(e));
+            }
+            let Some(f) = self.bus.recv(Duration::from_millis(5))? else {
+                continue;
+            };
+            if f.id != sdo_response_id(self.config.node) {
+                self.take(&f);
+                continue;
+            }
+            match self.sdo.on_frame(&f, monotonic_ns()) {
+                SdoEvent::Ignored => {}
+                SdoEvent::Send(next) => self.bus.send(&next)?,
+                SdoEvent::Downloaded => return Ok(Vec::new()),
+                SdoEvent::Uploaded(v) => return Ok(v),
+                SdoEvent::Failed(e, abort) => {
+                    if let Some(abort) = abort {
+                        self.bus.send(&abort)?;
+                    }
+                    return Err(wrap(e));
+                }
+            }
+        }
+    }
+
+    fn write(&mut self, what: &str, a: Address, v: &[u8]) -> Result<(), Cia402Error> {
+        self.sdo(what, Some(v), a).map(|_| ())
+    }
+
+    fn read_u32(&mut self, what: &str, a: Address) -> Result<u32, Cia402Error> {
+        let v = self.sdo(what, None, a)?;
+        let mut b = [0u8; 4];
+        let n = v.len().min(4);
+        b[..n].copy_from_slice(&v[..n]);
+        Ok(u32::from_le_bytes(b))
+    }
+
+    /// Reads an object over SDO (the drive must be idle on SDO).
+    pub fn read_object(&mut self, index: u16, sub: u8) -> Result<u32, Cia402Error> {
+        self.read_u32(
+            &format!("reading {:#06x}:{sub:02x}", index),
+            Address::new(index, sub),
+        )
+    }
+
+    /// Writes an object over SDO.
+    pub fn write_object(&mut self, index: u16, sub: u8, value: &[u8]) -> Result<(), Cia402Error> {
+        self.write(
+            &format!("writing {:#06x}:{sub:02x}", index),
+            Address::new(index, sub),
+            value,
+        )
+    }
+
+    fn map(
+        &mut self,
+        name: &str,
+        comm: u16,
+        mapping: u16,
+        cob_id: u16,
+        entries: &[MappingEntry],
+    ) -> Result<(), Cia402Error> {
+        let cob = u32::from(cob_id);
+        self.write(
+            &format!("disabling {name} ({comm:#06x}:01)"),
+            Address::new(comm, 1),
+            &(cob | PDO_INVALID).to_le_bytes(),
+        )?;
+        self.write(
+            &format!("clearing the {name} mapping ({mapping:#06x}:00 = 0)"),
+            Address::new(mapping, 0),
+            &[0],
+        )?;
+        for (i, e) in entries.iter().enumerate() {
+            let sub = i as u8 + 1;
+            self.write(
+                &format!(
+                    "mapping {name} entry {sub} ({mapping:#06x}:{sub:02x} = {:#06x}:{:02x}, {} bits)",
+                    e.address.index, e.address.sub, e.bits
+                ),
+                Address::new(mapping, sub),
+                &e.raw().to_le_bytes(),
+            )?;
+        }
+        self.write(
+            &format!(
+                "activating the {name} mapping ({mapping:#06x}:00 = {})",
+                entries.len()
+            ),
+            Address::new(mapping, 0),
+            &[entries.len() as u8],
+        )?;
+        self.write(
+            &format!("making {name} synchronous ({comm:#06x}:02 = 1)"),
+            Address::new(comm, 2),
+            &[1],
+        )?;
+        self.write(
+            &format!("enabling {name} on {cob_id:#05x} ({comm:#06x}:01)"),
+            Address::new(comm, 1),
+            &cob.to_le_bytes(),
+        )
+    }
+
+    fn configure(&mut self) -> Result<(), Cia402Error> {
+        let c = self.config.clone();
+        let node = c.node;
+        let device_type =
+            self.read_u32("reading the device type 0x1000", Address::new(0x1000, 0))?;
+        if device_type & 0xffff != 402 {
+            return Err(Cia402Error::NotA402 {
+                node: node.get(),
+                device_type,
+            });
+        }
+        let name = self.sdo(
+            "reading the device name 0x1008",
+            None,
+            Address::new(0x1008, 0),
+        )?;
+        self.notes.push(format!(
+            "node {}: {:?}, device type {device_type:#010x}",
+            node.get(),
+            String::from_utf8_lossy(&name)
+        ));
+        self.write(
+            "setting the heartbeat producer time 0x1017",
+            Address::new(0x1017, 0),
+            &c.heartbeat_producer_ms.to_le_bytes(),
+        )?;
+        let cycle_us = (c.cycle_s * 1e6).round() as u32;
+        self.write(
+            "setting the communication cycle period 0x1006",
+            Address::new(0x1006, 0),
+            &cycle_us.to_le_bytes(),
+        )?;
+        let (value, index) = drive::interpolation_period(c.cycle_s).ok_or_else(|| {
+            Cia402Error::Config(format!("a cycle of {} s has no 0x60C2 code", c.cycle_s))
+        })?;
+        self.write(
+            "setting the interpolation time period 0x60C2:01",
+            Address::new(0x60c2, 1),
+            &[value],
+        )?;
+        self.write(
+            "setting the interpolation time index 0x60C2:02",
+            Address::new(0x60c2, 2),
+            &index.to_le_bytes(),
+        )?;
+        let [lo, hi] = [c.counts(c.limits[0])?, c.counts(c.limits[1])?];
+        self.write(
+            "setting the minimum software limit 0x607D:01",
+            Address::new(0x607d, 1),
+            &lo.to_le_bytes(),
+        )?;
+        self.write(
+            "setting the maximum software limit 0x607D:02",
+            Address::new(0x607d, 2),
+            &hi.to_le_bytes(),
+        )?;
+        let window = c.counts(c.following_error_window)?.unsigned_abs();
+        self.write(
+            "setting the following-error window 0x6065",
+            Address::new(0x6065, 0),
+            &window.to_le_bytes(),
+        )?;
+        let ids = (
+            rpdo_id(node, 0).unwrap_or(0),
+            tpdo_id(node, 0).unwrap_or(0),
+            tpdo_id(node, 1).unwrap_or(0),
+        );
+        self.map("RPDO1", 0x1400, 0x1600, ids.0, &RPDO1)?;
+        self.map("TPDO1", 0x1800, 0x1a00, ids.1, &TPDO1)?;
+        self.map("TPDO2", 0x1801, 0x1a01, ids.2, &TPDO2)?;
+        self.write(
+            "selecting cyclic synchronous position mode (0x6060 = 8)",
+            Address::new(0x6060, 0),
+            &MODE_CSP.to_le_bytes(),
+        )?;
+        let shown = self.sdo(
+            "reading the mode display 0x6061",
+            None,
+            Address::new(0x6061, 0),
+        )?;
+        let reported = shown.first().map_or(0, |b| *b as i8);
+        if reported != MODE_CSP {
+            return Err(Cia402Error::Mode {
+                requested: MODE_CSP,
+                reported,
+            });
+        }
+        self.notes.push(format!(
+            "configured: cycle {cycle_us} us, 0x60C2 {value}e{index}, limits {lo}..{hi} counts, \
+             following-error window {window} counts, heartbeat {} ms, mode 8",
+            c.heartbeat_producer_ms
+        ));
+        Ok(())
+    }
+
+    fn operational(&mut self) -> Result<(), Cia402Error> {
+        self.bus
+            .send(&nmt_frame(NmtCommand::Start, Some(self.config.node)))?;
+        // Observed, not assumed: the next heartbeat must say so.
+        let start = monotonic_ns();
+        let limit = self.config.boot_timeout;
+        while monotonic_ns() - start < limit.as_nanos() as u64 {
+            if let Some(f) = self.bus.recv(Duration::from_millis(5))? {
+                self.take(&f);
+                if f.id == heartbeat_id(self.config.node)
+                    && self.view.nmt == Some(NmtState::Operational)
+                {
+                    return Ok(());
+                }
+            }
+        }
+        Err(Cia402Error::Nmt {
+            expected: NmtState::Operational,
+            last: self.view.nmt,
+            ms: limit.as_millis(),
+        })
+    }
+
+    /// Takes in one frame: TPDOs, EMCY, heartbeat.
+    fn take(&mut self, f: &CanFrame) {
+        let node = self.config.node;
+        if Some(f.id) == tpdo_id(node, 0) {
+            if let Ok(v) = unpack_pdo(&TPDO1, f.data()) {
+                self.view.statusword = v[0] as u16;
+                self.view.state = decode_statusword(self.view.statusword);
+                self.view.position_counts = v[1] as i32;
+                self.view.tpdos += 1;
+                if let Some(h) = &mut self.view.history {
+                    h.push(self.view.position_counts);
+                }
+                self.view.last_tpdo_sync = self.syncs_sent;
+                if matches!(
+                    self.view.state,
+                    Some(State::Fault | State::FaultReactionActive)
+                ) {
+                    self.latch(StopReason::Fault {
+                        statusword: self.view.statusword,
+                    });
+                }
+            }
+        } else if Some(f.id) == tpdo_id(node, 1) {
+            if let Ok(v) = unpack_pdo(&TPDO2, f.data()) {
+                self.view.following_error_counts = v[0] as i32;
+            }
+        } else if f.id == emcy_id(node) {
+            if let Ok((_, emcy)) = Emcy::decode(f) {
+                self.view.emcys.push((self.syncs_sent, emcy));
+                if !emcy.is_error_reset() {
+                    self.latch(StopReason::Emcy(emcy));
+                }
+            }
+        } else if f.id == heartbeat_id(node)
+            && let Ok((_, state)) = decode_heartbeat(f)
+        {
+            self.last_heartbeat_ns = monotonic_ns();
+            self.view.nmt = Some(state);
+        }
+    }
+
+    fn latch(&mut self, reason: StopReason) {
+        // The first cause is the one reported; an EMCY outranks the
+        // statusword of the same fault, which says less.
+        match &self.stop {
+            None => self.stop = Some((self.syncs_sent, reason)),
+            Some((at, StopReason::Fault { .. })) if matches!(reason, StopReason::Emcy(_)) => {
+                self.stop = Some((*at, reason))
+            }
+            _ => {}
+        }
+    }
+
+    fn check_watchdogs(&mut self) {
+        let silent_ms = (monotonic_ns() - self.last_heartbeat_ns) / 1_000_000;
+        if self.config.heartbeat_consumer_ms > 0
+            && silent_ms > u64::from(self.config.heartbeat_consumer_ms)
+        {
+            self.latch(StopReason::HeartbeatLost { silent_ms });
+        }
+        if let Some(state) = self.view.nmt
+            && state != NmtState::Operational
+        {
+            self.latch(StopReason::LeftOperational(state));
+        }
+    }
+
+    /// Takes in everything waiting, without blocking.
+    pub fn receive(&mut self) -> Result<(), Cia402Error> {
+        while let Some(f) = self.bus.recv(Duration::ZERO)? {
+            self.take(&f);
+        }
+        self.check_watchdogs();
+        Ok(())
+    }
+
+    /// One cycle out: SYNC, then RPDO1 with the controlword and target.
+    /// After a stop the drive is held: quick stop, target where it is.
+    pub fn cycle(&mut self, target: f64) -> Result<(), Cia402Error> {
+        if self.stop.is_some() {
+            self.controlword = Command::QuickStop.controlword();
+            self.target_counts = self.view.position_counts;
+        } else {
+            let [lo, hi] = self.config.limits;
+            self.target_counts = self.config.counts(target.clamp(lo, hi))?;
+        }
+        self.send_cycle()
+    }
+
+    fn send_cycle(&mut self) -> Result<(), Cia402Error> {
+        let counter = (self.syncs_sent % u64::from(SYNC_OVERFLOW)) as u8 + 1;
+        self.bus.send(&sync_frame(Some(counter)))?;
+        self.syncs_sent += 1;
+        let data = pack_pdo(
+            &RPDO1,
+            &[i64::from(self.controlword), i64::from(self.target_counts)],
+        )
+        .ok_or_else(|| Cia402Error::Config("RPDO1 does not pack".into()))?;
+        let id = rpdo_id(self.config.node, 0).unwrap_or(0);
+        let frame = CanFrame::new(id, &data).ok_or_else(|| Cia402Error::Config("RPDO1".into()))?;
+        self.bus.send(&frame)?;
+        Ok(())
+    }
+
+    /// Walks the state machine to `goal`, one cycle at a time at the cycle
+    /// rate, holding the target at the drive's position.
+    fn walk(&mut self, goal: Goal) -> Result<Vec<State>, Cia402Error> {
+        let mut enabler = Enabler::new(goal);
+        let period = (self.config.cycle_s * 1e9) as u64;
+        let mut next = monotonic_ns();
+        let mut seen_tpdos = self.view.tpdos;
+        for _ in 0..self.config.transition_cycles * 4 {
+            self.target_counts = self.view.position_counts;
+            self.send_cycle()?;
+            next += period;
+            sleep_until_ns(next);
+            while let Some(f) = self.bus.recv(Duration::ZERO)? {
+                self.take(&f);
+            }
+            if self.view.tpdos == seen_tpdos {
+                continue;
+            }
+            seen_tpdos = self.view.tpdos;
+            match enabler.step(self.view.statusword) {
+                Ok(Step::Reached) => return Ok(enabler.seen),
+                Ok(Step::Send(cw)) => self.controlword = cw,
+                Err(sw) => return Err(Cia402Error::Statusword(sw)),
+            }
+        }
+        Err(Cia402Error::Transition {
+            goal,
+            cycles: self.config.transition_cycles * 4,
+            seen: enabler.seen,
+        })
+    }
+
+    /// Enables operation, from any state; clears a latched stop first
+    /// (fault reset is part of the walk when the drive is in fault).
+    pub fn enable(&mut self) -> Result<Vec<State>, Cia402Error> {
+        self.stop = None;
+        self.last_heartbeat_ns = monotonic_ns();
+        let seen = self.walk(Goal::OperationEnabled)?;
+        // The fault the walk reset is over; only what comes after counts.
+        self.stop = None;
+        self.controlword = Command::EnableOperation.controlword();
+        self.receive()?;
+        if let Some((_, reason)) = &self.stop {
+            return Err(Cia402Error::Stopped(reason.clone()));
+        }
+        Ok(seen)
+    }
+
+    /// Disables the drive (switch on disabled, observed) and leaves it in
+    /// NMT pre-operational.
+    pub fn disable(&mut self) -> Result<Vec<State>, Cia402Error> {
+        let seen = self.walk(Goal::SwitchOnDisabled)?;
+        self.bus.send(&nmt_frame(
+            NmtCommand::EnterPreOperational,
+            Some(self.config.node),
+        ))?;
+        Ok(seen)
+    }
+
+    fn io(&self, e: Cia402Error) -> PlatformError {
+        PlatformError::Io {
+            path: self.label.clone(),
+            cause: std::io::Error::other(e.to_string()),
+        }
+    }
+
+    fn axis_value(&self, command: &PlatformCommand) -> f64 {
+        match self.config.axis {
+            PlatformAxis::Pitch => command.pose.pitch,
+            PlatformAxis::Surge => command.pose.surge,
+            PlatformAxis::Heave => command.pose.heave,
+        }
+    }
+}
+
+impl<B: CanBus> Platform for Cia402Platform<B> {
+    /// One CSP cycle every `commands_per_cycle` commands.
+    fn command(&mut self, _sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
+        let due = self.commands.is_multiple_of(u64::from(self.config.commands_per_cycle));
+        self.commands += 1;
+        if due {
+            let target = self.axis_value(command);
+            self.cycle(target).map_err(|e| self.io(e))?;
+        }
+        Ok(())
+    }
+
+    fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {
+        self.receive().map_err(|e| self.io(e))?;
+        let scale = 1.0 / self.config.counts_per_unit;
+        let axis = match self.config.axis {
+            PlatformAxis::Pitch => 0,
+            PlatformAxis::Surge => 1,
+            PlatformAxis::Heave => 2,
+        };
+        let mut position = [0f32; 3];
+        let mut following_error = [0f32; 3];
+        position[axis] = (f64::from(self.view.position_counts) * scale) as f32;
+        following_error[axis] = (f64::from(self.view.following_error_counts) * scale) as f32;
+        self.status.feedback = Some(PlatformFeedback {
+            sequence: self.view.tpdos as u32,
+            device_time_us: (self.view.last_tpdo_sync as f64 * self.config.cycle_s * 1e6) as u64,
+            position,
+            velocity: [0.0; 3],
+            following_error,
+        });
+        let (state, fault_code) = match (&self.stop, self.view.state) {
+            (Some((_, reason)), _) => (DriveState::Fault, reason.code()),
+            (None, Some(State::OperationEnabled)) => (DriveState::Enabled, 0),
+            (None, Some(State::QuickStopActive)) => (DriveState::QuickStopActive, 0),
+            (None, Some(State::Fault | State::FaultReactionActive)) => (DriveState::Fault, 0x1000),
+            (None, _) => (DriveState::Disabled, 0),
+        };
+        // The loop's watchdog wants a counter that moves while the drive
+        // answers: the TPDOs received.
+        self.status.heartbeat = Some(PlatformHeartbeat {
+            counter: self.view.tpdos as u32,
+            state,
+            fault_code,
+        });
+        self.status.messages = self.view.tpdos;
+        Ok(&self.status)
+    }
+}

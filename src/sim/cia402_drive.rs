@@ -1,0 +1,948 @@
+//! A simulated CiA 402 servo drive: the object dictionary, NMT with
+//! boot-up and heartbeat, the SDO server, PDO mapping through SDO, SYNC
+//! counting, the power state machine, a second-order servo and injectable
+//! faults with EMCY. Sans-I/O ([`SimDrive`]); [`serve`] runs it on a bus,
+//! and `tether mock-cia402` runs that as its own process.
+//!
+//! Timing follows CSP: a setpoint received after SYNC k is applied at
+//! SYNC k+1, where the TPDOs sample the drive; the servo then integrates
+//! one communication cycle (0x1006) toward it. The model advances by SYNC,
+//! not by the wall clock, so a slow host changes no result.
+
+use std::time::Duration;
+
+use crate::clock::monotonic_ns;
+use crate::platform::cia402::bus::CanBus;
+use crate::platform::cia402::cia301::{
+    AbortCode, Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId,
+    ObjectDictionary, PDO_INVALID, SdoServer, cob, decode_nmt, decode_sync, heartbeat_frame,
+    rpdo_id, tpdo_id, unpack_pdo,
+};
+use crate::platform::cia402::drive::{
+    Command, MODE_CSP, State, decode_controlword, statusword_state_bits, sw, transition,
+};
+
+/// A second-order position servo: x'' = wn^2 (r - x) - 2 zeta wn x'.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ServoModel {
+    pub natural_hz: f64,
+    pub damping: f64,
+    pub position: f64,
+    pub velocity: f64,
+}
+
+impl ServoModel {
+    pub fn new(natural_hz: f64, damping: f64, position: f64) -> Self {
+        Self {
+            natural_hz,
+            damping,
+            position,
+            velocity: 0.0,
+        }
+    }
+
+    /// Advances `dt` toward the constant target `r` (RK4, 20 substeps).
+    pub fn step(&mut self, dt: f64, r: f64) {
+        let wn = 2.0 * std::f64::consts::PI * self.natural_hz;
+        let z = self.damping;
+        let f = |x: f64, v: f64| (v, wn * wn * (r - x) - 2.0 * z * wn * v);
+        let h = dt / 20.0;
+        for _ in 0..20 {
+            let (x, v) = (self.position, self.velocity);
+            let (k1x, k1v) = f(x, v);
+            let (k2x, k2v) = f(x + 0.5 * h * k1x, v + 0.5 * h * k1v);
+            let (k3x, k3v) = f(x + 0.5 * h * k2x, v + 0.5 * h * k2v);
+            let (k4x, k4v) = f(x + h * k3x, v + h * k3v);
+            self.position += h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
+            self.velocity += h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+        }
+    }
+}
+
+/// A fault to inject: at SYNC number `at_sync` (counted from NMT start),
+/// EMCY `code`, and the drive faults.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DriveFault {
+    pub at_sync: u64,
+    pub code: u16,
+}
+
+impl DriveFault {
+    /// `SYNC:CODE`, e.g. `3000:0x4310`.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let (at, code) = text
+            .split_once(':')
+            .ok_or_else(|| format!("{text:?}: expected SYNC:CODE, e.g. 3000:0x4310"))?;
+        let at_sync = at.trim().parse().map_err(|e| format!("{at:?}: {e}"))?;
+        let code = parse_u32(code).and_then(|c| u16::try_from(c).map_err(|e| e.to_string()))?;
+        Ok(Self { at_sync, code })
+    }
+}
+
+pub fn parse_u32(text: &str) -> Result<u32, String> {
+    let t = text.trim();
+    match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
+        Some(hex) => u32::from_str_radix(hex, 16),
+        None => t.parse(),
+    }
+    .map_err(|e| format!("{t:?}: {e}"))
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct DriveConfig {
+    pub node: NodeId,
+    pub servo_hz: f64,
+    pub damping: f64,
+    pub initial_counts: i32,
+    pub faults: Vec<DriveFault>,
+    /// Objects the drive refuses to map (abort 0x06040041).
+    pub refuse_mapping: Vec<u16>,
+    /// Writes the drive answers with an abort, as a misconfigured drive.
+    pub abort_writes: Vec<(Address, AbortCode)>,
+    /// 0x6061 ignores 0x6060 (a drive without CSP).
+    pub ignore_mode: bool,
+}
+
+impl DriveConfig {
+    pub fn new(node: NodeId) -> Self {
+        Self {
+            node,
+            // As the simulated rig's pitch stage (ServoConfig::pitch_stage).
+            servo_hz: 100.0,
+            damping: 0.7,
+            initial_counts: 0,
+            faults: Vec::new(),
+            refuse_mapping: Vec::new(),
+            abort_writes: Vec::new(),
+            ignore_mode: false,
+        }
+    }
+}
+
+/// Vendor objects: the drive's own counts, read over SDO by tests.
+pub mod vendor {
+    /// SYNCs received while operational.
+    pub const SYNCS: u16 = 0x2100;
+    /// SYNCs lost, by gaps in the SYNC counter.
+    pub const MISSED_SYNCS: u16 = 0x2101;
+    /// SYNCs in operation enabled without a fresh RPDO since the last.
+    pub const STALE_SETPOINTS: u16 = 0x2102;
+    /// SYNC intervals longer than 1.5 periods of 0x1006 (wall clock).
+    pub const LATE_SYNCS: u16 = 0x2103;
+    /// Writing a code injects that fault at the next SYNC.
+    pub const INJECT_FAULT: u16 = 0x2200;
+}
+
+#[derive(Clone, Debug)]
+struct Pdo {
+    cob_id: u32,
+    transmission: u8,
+    count: u8,
+    entries: [u32; 8],
+}
+
+impl Pdo {
+    fn new(cob_id: u16, first: Option<MappingEntry>) -> Self {
+        let mut entries = [0u32; 8];
+        if let Some(e) = first {
+            entries[0] = e.raw();
+        }
+        Self {
+            cob_id: u32::from(cob_id),
+            transmission: 0xff,
+            count: u8::from(first.is_some()),
+            entries,
+        }
+    }
+    fn valid(&self) -> bool {
+        self.cob_id & PDO_INVALID == 0 && self.count > 0
+    }
+    fn mapping(&self) -> Vec<MappingEntry> {
+        self.entries[..usize::from(self.count)]
+            .iter()
+            .map(|r| MappingEntry::from_raw(*r))
+            .collect()
+    }
+}
+
+/// The drive's counts, as reported on exit.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DriveCounts {
+    pub syncs: u32,
+    pub missed_syncs: u32,
+    pub stale_setpoints: u32,
+    pub late_syncs: u32,
+    pub faults: u32,
+    pub emcys: u32,
+}
+
+/// The object dictionary and everything it reflects.
+struct Od {
+    config: DriveConfig,
+    nmt: NmtState,
+    state: State,
+    error_register: u8,
+    error_code: u16,
+    sync_period_us: u32,
+    heartbeat_ms: u16,
+    rpdo: [Pdo; 2],
+    tpdo: [Pdo; 2],
+    controlword: u16,
+    last_controlword: u16,
+    mode: i8,
+    target: i32,
+    following_error_window: u32,
+    limits: [i32; 2],
+    interpolation: (u8, i8),
+    servo: ServoModel,
+    counts: DriveCounts,
+    pending_fault: Option<u16>,
+    limit_active: bool,
+}
+
+fn int(v: &[u8], n: usize) -> Result<i64, AbortCode> {
+    if v.len() != n {
+        return Err(if v.len() > n {
+            AbortCode(0x0607_0012)
+        } else {
+            AbortCode(0x0607_0013)
+        });
+    }
+    let mut raw = [0u8; 8];
+    raw[..n].copy_from_slice(v);
+    Ok(i64::from_le_bytes(raw))
+}
+
+impl Od {
+    fn new(config: DriveConfig) -> Self {
+        let node = config.node;
+        let servo = ServoModel::new(
+            config.servo_hz,
+            config.damping,
+            f64::from(config.initial_counts),
+        );
+        let mut od = Self {
+            config,
+            nmt: NmtState::PreOperational,
+            state: State::NotReadyToSwitchOn,
+            error_register: 0,
+            error_code: 0,
+            sync_period_us: 0,
+            heartbeat_ms: 0,
+            rpdo: [
+                Pdo::new(
+                    rpdo_id(node, 0).unwrap_or(0),
+                    Some(MappingEntry::new(0x6040, 0, 16)),
+                ),
+                Pdo::new(rpdo_id(node, 1).unwrap_or(0), None),
+            ],
+            tpdo: [
+                Pdo::new(
+                    tpdo_id(node, 0).unwrap_or(0),
+                    Some(MappingEntry::new(0x6041, 0, 16)),
+                ),
+                Pdo::new(tpdo_id(node, 1).unwrap_or(0), None),
+            ],
+            controlword: 0,
+            last_controlword: 0,
+            mode: 0,
+            target: 0,
+            following_error_window: 0,
+            limits: [i32::MIN, i32::MAX],
+            interpolation: (1, -3),
+            servo,
+            counts: DriveCounts::default(),
+            pending_fault: None,
+            limit_active: false,
+        };
+        od.target = od.actual();
+        od
+    }
+
+    fn actual(&self) -> i32 {
+        self.servo
+            .position
+            .round()
+            .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32
+    }
+
+    fn statusword(&self) -> u16 {
+        let mut s = statusword_state_bits(self.state) | sw::REMOTE;
+        if !matches!(
+            self.state,
+            State::NotReadyToSwitchOn | State::SwitchOnDisabled
+        ) {
+            s |= sw::VOLTAGE_ENABLED;
+        }
+        if self.state == State::OperationEnabled && self.mode_display() == MODE_CSP {
+            s |= sw::DRIVE_FOLLOWS;
+        }
+        if self.limit_active {
+            s |= sw::INTERNAL_LIMIT;
+        }
+        if self.error_code == 0x8611 {
+            s |= sw::FOLLOWING_ERROR;
+        }
+        s
+    }
+
+    fn mode_display(&self) -> i8 {
+        if self.config.ignore_mode {
+            0
+        } else {
+            self.mode
+        }
+    }
+
+    fn following_error(&self) -> i32 {
+        self.target.saturating_sub(self.actual())
+    }
+
+    /// Whether `index` may be mapped, and in which direction.
+    fn mappable(&self, index: u16, sub: u8, receive: bool) -> Result<u8, AbortCode> {
+        if self.config.refuse_mapping.contains(&index) {
+            return Err(AbortCode::NOT_MAPPABLE);
+        }
+        let (bits, rx) = match (index, sub) {
+            (0x6040, 0) => (16, true),
+            (0x607a, 0) => (32, true),
+            (0x60b1, 0) => (32, true),
+            (0x60b2, 0) => (16, true),
+            (0x6041, 0) => (16, false),
+            (0x6064, 0) => (32, false),
+            (0x60f4, 0) => (32, false),
+            (0x6061, 0) => (8, false),
+            (0x603f, 0) => (16, false),
+            _ => {
+                return Err(match self.read_value(Address::new(index, sub)) {
+                    Ok(_) => AbortCode::NOT_MAPPABLE,
+                    Err(e) => e,
+                });
+            }
+        };
+        if rx != receive {
+            return Err(AbortCode::NOT_MAPPABLE);
+        }
+        Ok(bits)
+    }
+
+    fn read_value(&self, a: Address) -> Result<Vec<u8>, AbortCode> {
+        let pdo = |list: &[Pdo; 2], base: u16, mapping: bool| -> Result<Vec<u8>, AbortCode> {
+            let p = list
+                .get(usize::from(a.index - base))
+                .ok_or(AbortCode::NO_OBJECT)?;
+            Ok(match (mapping, a.sub) {
+                (false, 0) => vec![2],
+                (false, 1) => p.cob_id.to_le_bytes().to_vec(),
+                (false, 2) => vec![p.transmission],
+                (true, 0) => vec![p.count],
+                (true, s @ 1..=8) => p.entries[usize::from(s - 1)].to_le_bytes().to_vec(),
+                _ => return Err(AbortCode::NO_SUBINDEX),
+            })
+        };
+        let c = &self.counts;
+        Ok(match (a.index, a.sub) {
+            (0x1000, 0) => 0x0002_0192u32.to_le_bytes().to_vec(),
+            (0x1001, 0) => vec![self.error_register],
+            (0x1006, 0) => self.sync_period_us.to_le_bytes().to_vec(),
+            (0x1008, 0) => b"tether simulated CiA 402 drive".to_vec(),
+            (0x1017, 0) => self.heartbeat_ms.to_le_bytes().to_vec(),
+            (0x1018, 0) => vec![1],
+            (0x1018, 1) => 0x0000_7e7eu32.to_le_bytes().to_vec(),
+            (0x1400..=0x1401, _) => return pdo(&self.rpdo, 0x1400, false),
+            (0x1600..=0x1601, _) => return pdo(&self.rpdo, 0x1600, true),
+            (0x1800..=0x1801, _) => return pdo(&self.tpdo, 0x1800, false),
+            (0x1a00..=0x1a01, _) => return pdo(&self.tpdo, 0x1a00, true),
+            (0x603f, 0) => self.error_code.to_le_bytes().to_vec(),
+            (0x6040, 0) => self.controlword.to_le_bytes().to_vec(),
+            (0x6041, 0) => self.statusword().to_le_bytes().to_vec(),
+            (0x6060, 0) => self.mode.to_le_bytes().to_vec(),
+            (0x6061, 0) => self.mode_display().to_le_bytes().to_vec(),
+            (0x6064, 0) => self.actual().to_le_bytes().to_vec(),
+            (0x6065, 0) => self.following_error_window.to_le_bytes().to_vec(),
+            (0x607a, 0) => self.target.to_le_bytes().to_vec(),
+            (0x607d, 0) => vec![2],
+            (0x607d, s @ 1..=2) => self.limits[usize::from(s - 1)].to_le_bytes().to_vec(),
+            (0x60c2, 0) => vec![2],
+            (0x60c2, 1) => vec![self.interpolation.0],
+            (0x60c2, 2) => self.interpolation.1.to_le_bytes().to_vec(),
+            (0x60f4, 0) => self.following_error().to_le_bytes().to_vec(),
+            (0x60b1, 0) => 0i32.to_le_bytes().to_vec(),
+            (0x60b2, 0) => 0i16.to_le_bytes().to_vec(),
+            (vendor::SYNCS, 0) => c.syncs.to_le_bytes().to_vec(),
+            (vendor::MISSED_SYNCS, 0) => c.missed_syncs.to_le_bytes().to_vec(),
+            (vendor::STALE_SETPOINTS, 0) => c.stale_setpoints.to_le_bytes().to_vec(),
+            (vendor::LATE_SYNCS, 0) => c.late_syncs.to_le_bytes().to_vec(),
+            (0x1000..=0x1fff | 0x6000..=0x6fff | 0x2000..=0x2fff, 0) => {
+                return Err(AbortCode::NO_OBJECT);
+            }
+            (0x1000 | 0x1001 | 0x1006 | 0x1008 | 0x1017 | 0x6040 | 0x6041 | 0x6060, _) => {
+                return Err(AbortCode::NO_SUBINDEX);
+            }
+            _ => return Err(AbortCode::NO_OBJECT),
+        })
+    }
+
+    fn write_pdo(
+        &mut self,
+        a: Address,
+        v: &[u8],
+        receive: bool,
+        mapping: bool,
+    ) -> Result<(), AbortCode> {
+        let base = match (receive, mapping) {
+            (true, false) => 0x1400,
+            (true, true) => 0x1600,
+            (false, false) => 0x1800,
+            (false, true) => 0x1a00,
+        };
+        let n = usize::from(a.index - base);
+        if n >= 2 {
+            return Err(AbortCode::NO_OBJECT);
+        }
+        let (invalid, count) = {
+            let p = if receive {
+                &self.rpdo[n]
+            } else {
+                &self.tpdo[n]
+            };
+            (p.cob_id & PDO_INVALID != 0, p.count)
+        };
+        match (mapping, a.sub) {
+            (false, 1) => {
+                let raw = int(v, 4)? as u32;
+                let p = if receive {
+                    &mut self.rpdo[n]
+                } else {
+                    &mut self.tpdo[n]
+                };
+                p.cob_id = raw;
+            }
+            (false, 2) => {
+                let t = int(v, 1)? as u8;
+                if !receive && !(1..=240).contains(&t) {
+                    // This drive has synchronous TPDOs only.
+                    return Err(AbortCode::INVALID_VALUE);
+                }
+                let p = if receive {
+                    &mut self.rpdo[n]
+                } else {
+                    &mut self.tpdo[n]
+                };
+                p.transmission = t;
+            }
+            (true, 0) => {
+                let k = int(v, 1)? as u8;
+                if !invalid {
+                    return Err(AbortCode::DEVICE_STATE);
+                }
+                if k > 8 {
+                    return Err(AbortCode::VALUE_TOO_HIGH);
+                }
+                let p = if receive {
+                    &self.rpdo[n]
+                } else {
+                    &self.tpdo[n]
+                };
+                let bits: u32 = p.entries[..usize::from(k)]
+                    .iter()
+                    .map(|r| u32::from(MappingEntry::from_raw(*r).bits))
+                    .sum();
+                if bits > 64 {
+                    return Err(AbortCode::PDO_TOO_LONG);
+                }
+                let p = if receive {
+                    &mut self.rpdo[n]
+                } else {
+                    &mut self.tpdo[n]
+                };
+                p.count = k;
+            }
+            (true, s @ 1..=8) => {
+                if !invalid || count != 0 {
+                    return Err(AbortCode::DEVICE_STATE);
+                }
+                let e = MappingEntry::from_raw(int(v, 4)? as u32);
+                let bits = self.mappable(e.address.index, e.address.sub, receive)?;
+                if bits != e.bits {
+                    return Err(AbortCode(0x0604_0043));
+                }
+                let p = if receive {
+                    &mut self.rpdo[n]
+                } else {
+                    &mut self.tpdo[n]
+                };
+                p.entries[usize::from(s - 1)] = e.raw();
+            }
+            (_, 0) => return Err(AbortCode::READ_ONLY),
+            _ => return Err(AbortCode::NO_SUBINDEX),
+        }
+        Ok(())
+    }
+
+    /// An object written by SDO or an RPDO.
+    fn write_value(&mut self, a: Address, v: &[u8]) -> Result<(), AbortCode> {
+        if let Some((_, code)) = self.config.abort_writes.iter().find(|(w, _)| *w == a) {
+            return Err(*code);
+        }
+        match (a.index, a.sub) {
+            (0x1006, 0) => self.sync_period_us = int(v, 4)? as u32,
+            (0x1017, 0) => self.heartbeat_ms = int(v, 2)? as u16,
+            (0x1400..=0x1401, _) => return self.write_pdo(a, v, true, false),
+            (0x1600..=0x1601, _) => return self.write_pdo(a, v, true, true),
+            (0x1800..=0x1801, _) => return self.write_pdo(a, v, false, false),
+            (0x1a00..=0x1a01, _) => return self.write_pdo(a, v, false, true),
+            (0x6040, 0) => self.controlword = int(v, 2)? as u16,
+            (0x6060, 0) => {
+                let m = int(v, 1)? as u8 as i8;
+                if m != 0 && m != MODE_CSP {
+                    return Err(AbortCode::INVALID_VALUE);
+                }
+                self.mode = m;
+            }
+            (0x6065, 0) => self.following_error_window = int(v, 4)? as u32,
+            (0x607a, 0) => self.target = int(v, 4)? as i32,
+            (0x607d, s @ 1..=2) => self.limits[usize::from(s - 1)] = int(v, 4)? as i32,
+            (0x60c2, 1) => self.interpolation.0 = int(v, 1)? as u8,
+            (0x60c2, 2) => self.interpolation.1 = int(v, 1)? as u8 as i8,
+            (0x60b1, 0) | (0x60b2, 0) => {}
+            (vendor::INJECT_FAULT, 0) => self.pending_fault = Some(int(v, 2)? as u16),
+            _ => {
+                return Err(match self.read_value(a) {
+                    Ok(_) => AbortCode::READ_ONLY,
+                    Err(e) => e,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn mapped_value(&self, e: &MappingEntry) -> i64 {
+        let raw = self.read_value(e.address).unwrap_or_default();
+        let mut b = [0u8; 8];
+        let n = raw.len().min(8);
+        b[..n].copy_from_slice(&raw[..n]);
+        let shift = 64 - 8 * n.max(1) as u32;
+        (i64::from_le_bytes(b) << shift) >> shift
+    }
+}
+
+impl ObjectDictionary for Od {
+    fn read(&mut self, a: Address) -> Result<Vec<u8>, AbortCode> {
+        self.read_value(a)
+    }
+    fn write(&mut self, a: Address, v: &[u8]) -> Result<(), AbortCode> {
+        self.write_value(a, v)
+    }
+}
+
+/// The simulated drive, sans I/O: frames in, frames out.
+pub struct SimDrive {
+    od: Od,
+    sdo: SdoServer,
+    /// Received since the last SYNC: (RPDO number, values).
+    pending_rpdo: Vec<(usize, Vec<i64>)>,
+    last_sync_counter: Option<u8>,
+    last_sync_ns: Option<u64>,
+    next_heartbeat_ns: u64,
+    booted: bool,
+}
+
+impl SimDrive {
+    pub fn new(config: DriveConfig) -> Self {
+        let node = config.node;
+        Self {
+            od: Od::new(config),
+            sdo: SdoServer::new(node),
+            pending_rpdo: Vec::new(),
+            last_sync_counter: None,
+            last_sync_ns: None,
+            next_heartbeat_ns: 0,
+            booted: false,
+        }
+    }
+
+    pub fn node(&self) -> NodeId {
+        self.od.config.node
+    }
+    pub fn state(&self) -> State {
+        self.od.state
+    }
+    pub fn nmt(&self) -> NmtState {
+        self.od.nmt
+    }
+    pub fn counts(&self) -> DriveCounts {
+        self.od.counts
+    }
+    pub fn position_counts(&self) -> f64 {
+        self.od.servo.position
+    }
+
+    fn emcy(&mut self, code: u16, register: u8, out: &mut Vec<CanFrame>) {
+        self.od.error_code = code;
+        self.od.error_register = register;
+        self.od.counts.emcys += 1;
+        // The manufacturer bytes carry the SYNC count of the event, so a
+        // test can measure how fast the master stopped.
+        let s = self.od.counts.syncs.to_le_bytes();
+        let emcy = Emcy {
+            error_code: code,
+            error_register: register,
+            manufacturer: [s[0], s[1], s[2], s[3], 0],
+        };
+        out.push(emcy.frame(self.node()));
+    }
+
+    fn fault(&mut self, code: u16, out: &mut Vec<CanFrame>) {
+        if matches!(self.od.state, State::Fault | State::FaultReactionActive) {
+            return;
+        }
+        self.od.counts.faults += 1;
+        self.od.state = State::FaultReactionActive;
+        let class = match code >> 12 {
+            0x2 => 0x02,
+            0x3 => 0x04,
+            0x4 => 0x08,
+            0x8 => 0x10,
+            _ => 0x80,
+        };
+        self.emcy(code, 0x01 | class, out);
+    }
+
+    /// Boot-up: (re)initialisation ends in pre-operational with the boot-up
+    /// message. `application` also resets the 402 side.
+    fn reset(&mut self, application: bool, out: &mut Vec<CanFrame>) {
+        let config = self.od.config.clone();
+        let keep = (
+            self.od.servo,
+            self.od.counts,
+            self.od.state,
+            self.od.mode,
+            self.od.error_code,
+        );
+        self.od = Od::new(config);
+        self.od.servo = keep.0;
+        self.od.servo.velocity = 0.0;
+        self.od.target = self.od.actual();
+        self.od.counts = keep.1;
+        if !application {
+            (self.od.state, self.od.mode, self.od.error_code) = (keep.2, keep.3, keep.4);
+        }
+        self.pending_rpdo.clear();
+        self.last_sync_counter = None;
+        self.last_sync_ns = None;
+        self.booted = true;
+        out.push(heartbeat_frame(self.node(), NmtState::BootUp));
+    }
+
+    /// Time passes: boot-up on the first call, heartbeats when due.
+    pub fn tick(&mut self, now_ns: u64) -> Vec<CanFrame> {
+        let mut out = Vec::new();
+        if !self.booted {
+            self.reset(true, &mut out);
+            self.next_heartbeat_ns = now_ns;
+        }
+        if self.od.state == State::NotReadyToSwitchOn {
+            // Transition 1: self-test done.
+            self.od.state = State::SwitchOnDisabled;
+        }
+        if self.od.heartbeat_ms > 0 && now_ns >= self.next_heartbeat_ns {
+            out.push(heartbeat_frame(self.node(), self.od.nmt));
+            let period = u64::from(self.od.heartbeat_ms) * 1_000_000;
+            self.next_heartbeat_ns = now_ns.max(self.next_heartbeat_ns) + period;
+            if self.next_heartbeat_ns < now_ns {
+                self.next_heartbeat_ns = now_ns + period;
+            }
+        }
+        out
+    }
+
+    pub fn on_frame(&mut self, frame: &CanFrame, now_ns: u64) -> Vec<CanFrame> {
+        let mut out = Vec::new();
+        let node = self.node();
+        if frame.id == cob::NMT {
+            if let Ok((command, target)) = decode_nmt(frame)
+                && (target == 0 || target == node.get())
+            {
+                match command {
+                    NmtCommand::Start => self.od.nmt = NmtState::Operational,
+                    NmtCommand::Stop => self.od.nmt = NmtState::Stopped,
+                    NmtCommand::EnterPreOperational => self.od.nmt = NmtState::PreOperational,
+                    NmtCommand::ResetNode => self.reset(true, &mut out),
+                    NmtCommand::ResetCommunication => self.reset(false, &mut out),
+                }
+            }
+            return out;
+        }
+        if frame.id == cob::SYNC {
+            if self.od.nmt == NmtState::Operational {
+                match decode_sync(frame) {
+                    Ok(counter) => self.on_sync(counter, now_ns, &mut out),
+                    Err(_) => self.emcy(0x8240, 0x11, &mut out),
+                }
+            }
+            return out;
+        }
+        if self.od.nmt != NmtState::Stopped
+            && let Some(answer) = self.sdo.on_frame(frame, &mut self.od)
+        {
+            out.push(answer);
+            return out;
+        }
+        if self.od.nmt == NmtState::Operational {
+            for n in 0..2 {
+                let p = &self.od.rpdo[n];
+                if p.valid() && p.cob_id & 0x7ff == u32::from(frame.id) {
+                    match unpack_pdo(&p.mapping(), frame.data()) {
+                        Ok(values) => {
+                            if p.transmission <= 240 {
+                                self.pending_rpdo.retain(|(k, _)| *k != n);
+                                self.pending_rpdo.push((n, values));
+                            } else {
+                                self.apply_rpdo(n, &values);
+                            }
+                        }
+                        Err(_) => self.emcy(0x8210, 0x11, &mut out),
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn apply_rpdo(&mut self, n: usize, values: &[i64]) {
+        let mapping = self.od.rpdo[n].mapping();
+        for (e, v) in mapping.iter().zip(values) {
+            let bytes = v.to_le_bytes();
+            let _ = self
+                .od
+                .write_value(e.address, &bytes[..usize::from(e.bits / 8)]);
+        }
+    }
+
+    fn on_sync(&mut self, counter: Option<u8>, now_ns: u64, out: &mut Vec<CanFrame>) {
+        let od = &mut self.od;
+        od.counts.syncs = od.counts.syncs.wrapping_add(1);
+        if let (Some(c), Some(last)) = (counter, self.last_sync_counter) {
+            // The counter runs 1..=overflow; a gap is SYNCs lost.
+            let expected = if c < last { c } else { last.wrapping_add(1) };
+            if c > expected {
+                od.counts.missed_syncs += u32::from(c - expected);
+            }
+        }
+        self.last_sync_counter = counter;
+        if let Some(last) = self.last_sync_ns
+            && od.sync_period_us > 0
+            && now_ns.saturating_sub(last) > u64::from(od.sync_period_us) * 1500
+        {
+            od.counts.late_syncs += 1;
+        }
+        self.last_sync_ns = Some(now_ns);
+        // The setpoints of the last cycle take effect now.
+        let fresh = !self.pending_rpdo.is_empty();
+        if !fresh && self.od.state == State::OperationEnabled {
+            self.od.counts.stale_setpoints += 1;
+        }
+        for (n, values) in std::mem::take(&mut self.pending_rpdo) {
+            self.apply_rpdo(n, &values);
+        }
+        // The state machine reads the controlword.
+        let od = &mut self.od;
+        let cw = od.controlword;
+        match od.state {
+            State::FaultReactionActive => od.state = State::Fault,
+            state => {
+                if let Some(command) = decode_controlword(cw, od.last_controlword)
+                    && let Some(next) = transition(state, command)
+                {
+                    if command == Command::FaultReset {
+                        od.error_code = 0;
+                        od.error_register = 0;
+                        od.last_controlword = cw;
+                        let mut reset = Vec::new();
+                        self.emcy(0, 0, &mut reset);
+                        self.od.error_code = 0;
+                        out.extend(reset);
+                    }
+                    let od = &mut self.od;
+                    if next == State::OperationEnabled && state != State::QuickStopActive {
+                        // CSP starts from where the drive stands.
+                        od.servo.velocity = 0.0;
+                    }
+                    od.state = next;
+                }
+            }
+        }
+        self.od.last_controlword = cw;
+        let scheduled = self
+            .od
+            .config
+            .faults
+            .iter()
+            .find(|f| f.at_sync == u64::from(self.od.counts.syncs))
+            .map(|f| f.code);
+        if let Some(code) = scheduled.or(self.od.pending_fault.take()) {
+            self.fault(code, out);
+        }
+        let od = &mut self.od;
+        let enabled = od.state == State::OperationEnabled && od.mode_display() == MODE_CSP;
+        if enabled {
+            let clamped = od
+                .target
+                .clamp(od.limits[0], od.limits[1].max(od.limits[0]));
+            od.limit_active = clamped != od.target;
+            od.target = clamped;
+            let window = od.following_error_window;
+            if window > 0 && od.following_error().unsigned_abs() > window {
+                self.fault(0x8611, out);
+            }
+        } else {
+            // Not driven: the target follows the motor.
+            od.target = od.actual();
+        }
+        // Synchronous TPDOs sample the drive now.
+        let syncs = self.od.counts.syncs;
+        for n in 0..2 {
+            let p = &self.od.tpdo[n];
+            if p.valid() && p.transmission >= 1 && syncs.is_multiple_of(u32::from(p.transmission)) {
+                let mut data = Vec::with_capacity(8);
+                for e in p.mapping() {
+                    let v = self.od.mapped_value(&e);
+                    data.extend_from_slice(&v.to_le_bytes()[..usize::from(e.bits / 8)]);
+                }
+                if let Some(f) = CanFrame::new((p.cob_id & 0x7ff) as u16, &data) {
+                    out.push(f);
+                }
+            }
+        }
+        // Then the servo moves one cycle toward the target.
+        let od = &mut self.od;
+        let dt = if od.sync_period_us > 0 {
+            f64::from(od.sync_period_us) * 1e-6
+        } else {
+            1e-3
+        };
+        match od.state {
+            State::OperationEnabled if od.mode_display() == MODE_CSP => {
+                od.servo.step(dt, f64::from(od.target))
+            }
+            State::QuickStopActive => {
+                // Quick stop: brake to rest where it is.
+                let here = od.servo.position;
+                od.servo.step(dt, here);
+            }
+            _ => od.servo.velocity = 0.0,
+        }
+    }
+}
+
+/// How long [`serve`] runs.
+#[derive(Clone, Copy, Debug)]
+pub struct ServeLimits {
+    pub duration: Option<Duration>,
+    /// Exit after this long without a frame once something was received.
+    pub idle_exit: Option<Duration>,
+}
+
+/// Runs the drive on a bus until a limit ends it; returns its counts.
+pub fn serve(
+    bus: &mut dyn CanBus,
+    drive: &mut SimDrive,
+    limits: ServeLimits,
+) -> std::io::Result<DriveCounts> {
+    let start = monotonic_ns();
+    let mut last_frame_ns: Option<u64> = None;
+    loop {
+        let now = monotonic_ns();
+        if limits
+            .duration
+            .is_some_and(|d| now - start > d.as_nanos() as u64)
+        {
+            break;
+        }
+        if let (Some(idle), Some(last)) = (limits.idle_exit, last_frame_ns)
+            && now - last > idle.as_nanos() as u64
+        {
+            break;
+        }
+        let mut out = drive.tick(now);
+        match bus.recv(Duration::from_millis(1)) {
+            Ok(Some(frame)) => {
+                let now = monotonic_ns();
+                last_frame_ns = Some(now);
+                out.extend(drive.on_frame(&frame, now));
+            }
+            Ok(None) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => break,
+            Err(e) => return Err(e),
+        }
+        for f in &out {
+            match bus.send(f) {
+                Ok(()) => {}
+                // The other end is gone: the test or master is done.
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(drive.counts()),
+                Err(e) => return Err(e),
+            }
+        }
+    }
+    Ok(drive.counts())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The analytic step response of the under-damped second-order servo.
+    #[test]
+    fn the_servo_matches_its_analytic_step_response() {
+        let (fnat, zeta) = (40.0, 0.5);
+        let wn = 2.0 * std::f64::consts::PI * fnat;
+        let wd = wn * (1.0f64 - zeta * zeta).sqrt();
+        let mut servo = ServoModel::new(fnat, zeta, 0.0);
+        let dt = 1e-3;
+        let mut worst = 0.0f64;
+        for k in 1..=200 {
+            servo.step(dt, 1000.0);
+            let t = k as f64 * dt;
+            let exact = 1000.0
+                * (1.0
+                    - (-zeta * wn * t).exp()
+                        * ((wd * t).cos() + zeta / (1.0 - zeta * zeta).sqrt() * (wd * t).sin()));
+            worst = worst.max((servo.position - exact).abs());
+        }
+        assert!(worst < 1e-6, "{worst}");
+    }
+
+    #[test]
+    fn a_ramp_lags_by_two_zeta_over_wn() {
+        // The steady-state error of a type-1 loop to a ramp v: 2 zeta v / wn.
+        let (fnat, zeta, v) = (40.0, 0.8, 10_000.0);
+        let wn = 2.0 * std::f64::consts::PI * fnat;
+        let mut servo = ServoModel::new(fnat, zeta, 0.0);
+        let dt = 1e-4;
+        for k in 1..=20_000 {
+            servo.step(dt, v * k as f64 * dt);
+        }
+        let lag = v * 2.0 - servo.position;
+        // Each step holds the target at its end value: v dt / 2 ahead.
+        let expected = 2.0 * zeta * v / wn - v * dt / 2.0;
+        assert!(
+            (lag - expected).abs() < 0.05 * expected,
+            "{lag} vs {expected}"
+        );
+    }
+
+    #[test]
+    fn fault_texts_parse() {
+        assert_eq!(
+            DriveFault::parse("3000:0x4310"),
+            Ok(DriveFault {
+                at_sync: 3000,
+                code: 0x4310
+            })
+        );
+        assert!(DriveFault::parse("3000").is_err());
+        assert!(DriveFault::parse("x:1").is_err());
+        assert!(DriveFault::parse("1:0x12345").is_err());
+    }
+}

@@ -1,0 +1,358 @@
+//! The CiA 402 master against the simulated drive in process, over the
+//! in-memory bus: the same code as on SocketCAN (tests/cia402_vcan.rs),
+//! on a kernel without it.
+
+mod cia402_support;
+
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use tether_rig::clock::{monotonic_ns, sleep_until_ns};
+use tether_rig::control::PlatformCommand;
+use tether_rig::platform::Platform;
+use tether_rig::platform::cia402::bus::{MemoryBus, memory_bus_pair};
+use tether_rig::platform::cia402::cia301::{AbortCode, Address, NodeId};
+use tether_rig::platform::cia402::drive::State;
+use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
+use tether_rig::sim::PlatformPose;
+use tether_rig::sim::cia402_drive::{
+    DriveConfig, DriveCounts, ServeLimits, SimDrive, serve, vendor,
+};
+
+use cia402_support::{closed_loop_pitch, replay_servo};
+
+const COUNTS_PER_RAD: f64 = 100_000.0;
+
+fn node() -> NodeId {
+    NodeId::new(5).unwrap()
+}
+
+fn spawn_drive(config: DriveConfig) -> (MemoryBus, JoinHandle<DriveCounts>) {
+    let (master, mut drive_end) = memory_bus_pair();
+    let handle = std::thread::spawn(move || {
+        let mut drive = SimDrive::new(config);
+        let limits = ServeLimits {
+            duration: Some(Duration::from_secs(120)),
+            idle_exit: Some(Duration::from_millis(300)),
+        };
+        serve(&mut drive_end, &mut drive, limits).unwrap()
+    });
+    (master, handle)
+}
+
+fn command(pitch: f64) -> PlatformCommand {
+    PlatformCommand {
+        pose: PlatformPose {
+            pitch,
+            surge: 0.0,
+            heave: 0.0,
+        },
+        tunnel_speed: 0.0,
+        horizon_theta: 0.0,
+    }
+}
+
+/// Runs `targets` at the cycle rate through the Platform trait.
+fn fly(platform: &mut Cia402Platform<MemoryBus>, targets: &[f64]) {
+    let period = (platform.config().cycle_s * 1e9) as u64;
+    let t0 = monotonic_ns();
+    for (k, t) in targets.iter().enumerate() {
+        sleep_until_ns(t0 + period * k as u64);
+        platform.poll().unwrap();
+        platform.command(k as u32, &command(*t)).unwrap();
+    }
+    sleep_until_ns(t0 + period * (targets.len() as u64 + 2));
+    platform.poll().unwrap();
+}
+
+#[test]
+fn start_up_csp_and_disable_track_the_servo_model_with_no_missed_sync() {
+    let mut drive = DriveConfig::new(node());
+    drive.initial_counts = 25_000; // 0.25 rad
+    let (servo_hz, damping) = (drive.servo_hz, drive.damping);
+    let (bus, handle) = spawn_drive(drive);
+    let config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    let mut platform = Cia402Platform::start(bus, "memory", config.clone()).unwrap();
+    for note in &platform.notes {
+        println!("{note}");
+    }
+    assert!(
+        platform.notes.iter().any(
+            |n| n.contains("[SwitchOnDisabled, ReadyToSwitchOn, SwitchedOn, OperationEnabled]")
+        )
+    );
+    assert!(
+        platform
+            .notes
+            .iter()
+            .any(|n| n.contains("tether simulated CiA 402 drive"))
+    );
+    // The drive holds where it stood: enable made no jump.
+    assert_eq!(platform.view().position_counts, 25_000);
+    platform.record();
+    let first_sync = platform.syncs_sent() as usize;
+    let pitch = closed_loop_pitch(1000, 2.0);
+    let start = platform.position();
+    // Ease from where the stage stands onto the trajectory over 0.2 s.
+    let targets: Vec<f64> = pitch
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let w = (k as f64 / 200.0).min(1.0);
+            start + (p - start) * w * w * (3.0 - 2.0 * w)
+        })
+        .collect();
+    let (lo, hi) = targets
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), t| (a.min(*t), b.max(*t)));
+    let vmax = targets
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs() * 1e3)
+        .fold(0.0, f64::max);
+    println!(
+        "closed-loop pitch from {lo:.4} to {hi:.4} rad, first {:.4}, max rate {vmax:.2} rad/s",
+        pitch[0]
+    );
+    fly(&mut platform, &targets);
+    println!("stop: {:?}", platform.stopped());
+    let counts_sent: Vec<i32> = targets
+        .iter()
+        .map(|t| (t * COUNTS_PER_RAD).round() as i32)
+        .collect();
+    let history = platform.view().history.clone().unwrap();
+    let expected = replay_servo(&counts_sent, 25_000.0, servo_hz, damping, config.cycle_s);
+    let from = first_sync - platform.view().history_from as usize;
+    let seen = &history[from..from + targets.len()];
+    let mut worst_model = 0.0f64;
+    let mut worst_tracking = 0.0f64;
+    for k in 0..targets.len() {
+        worst_model = worst_model.max((f64::from(seen[k]) - expected[k]).abs());
+        if k >= 2 {
+            let commanded = f64::from(counts_sent[k - 2]);
+            worst_tracking = worst_tracking.max((f64::from(seen[k]) - commanded).abs());
+        }
+    }
+    println!(
+        "{} cycles: drive within {worst_model:.2} counts of its servo model; \
+         tracking error max {:.3e} rad",
+        targets.len(),
+        worst_tracking / COUNTS_PER_RAD
+    );
+    assert!(worst_model <= 0.5 + 1e-6, "{worst_model}");
+    assert!(platform.stopped().is_none());
+    // The drive's own counters, read over SDO.
+    let syncs = platform.read_object(vendor::SYNCS, 0).unwrap();
+    let missed = platform.read_object(vendor::MISSED_SYNCS, 0).unwrap();
+    let stale = platform.read_object(vendor::STALE_SETPOINTS, 0).unwrap();
+    assert_eq!(u64::from(syncs), platform.syncs_sent());
+    assert_eq!((missed, stale), (0, 0));
+    let seen = platform.disable().unwrap();
+    assert_eq!(seen, [State::OperationEnabled, State::SwitchOnDisabled]);
+    let counts = handle.join().unwrap();
+    assert_eq!(u64::from(counts.syncs), platform.syncs_sent());
+    assert_eq!(
+        (counts.missed_syncs, counts.stale_setpoints, counts.faults),
+        (0, 0, 0)
+    );
+}
+
+#[test]
+fn an_injected_fault_stops_within_a_cycle_and_recovers() {
+    let mut drive = DriveConfig::new(node());
+    let (bus, handle) = spawn_drive(drive.clone());
+    drive.faults.clear();
+    let mut platform =
+        Cia402Platform::start(bus, "memory", Cia402Config::pitch(node(), COUNTS_PER_RAD)).unwrap();
+    // Inject through the vendor object: the fault strikes at the next SYNC.
+    platform
+        .read_object(vendor::SYNCS, 0)
+        .expect("SDO works while enabled");
+    let period = 1_000_000u64;
+    let t0 = monotonic_ns();
+    let mut stopped_at = None;
+    for k in 0..300u64 {
+        sleep_until_ns(t0 + period * k);
+        let status = *platform.poll().unwrap();
+        if status.heartbeat.unwrap().state == firmware_proto::DriveState::Fault {
+            stopped_at = Some(k);
+            break;
+        }
+        if k == 100 {
+            inject(&mut platform, 0x4310);
+        }
+        platform
+            .command(k as u32, &command(0.01 * (k as f64 / 100.0)))
+            .unwrap();
+    }
+    assert!(stopped_at.is_some(), "no stop");
+    let (stop_sync, reason) = platform.stopped().unwrap().clone();
+    let StopReason::Emcy(emcy) = reason else {
+        panic!("{reason:?}")
+    };
+    assert_eq!(emcy.error_code, 0x4310);
+    let text = emcy.to_string();
+    assert!(text.contains("excess temperature (drive)"), "{text}");
+    let fault_sync = u64::from(u32::from_le_bytes(
+        emcy.manufacturer[..4].try_into().unwrap(),
+    ));
+    let latency = stop_sync - fault_sync;
+    println!(
+        "fault at drive SYNC {fault_sync}, stop latched at master SYNC {stop_sync}: {latency} cycle(s); {text}"
+    );
+    assert!(latency <= 1, "{latency}");
+    assert_eq!(
+        platform.poll().unwrap().heartbeat.unwrap().fault_code,
+        0x4310
+    );
+    // Fault reset and re-enable, observed step by step.
+    let seen = platform.enable().unwrap();
+    assert_eq!(
+        seen,
+        [
+            State::Fault,
+            State::SwitchOnDisabled,
+            State::ReadyToSwitchOn,
+            State::SwitchedOn,
+            State::OperationEnabled
+        ]
+    );
+    fly(&mut platform, &[0.02; 100]);
+    assert!(platform.stopped().is_none());
+    // The reset was announced with EMCY 0x0000.
+    assert!(
+        platform
+            .view()
+            .emcys
+            .iter()
+            .any(|(_, e)| e.is_error_reset())
+    );
+    platform.disable().unwrap();
+    let counts = handle.join().unwrap();
+    assert_eq!(counts.faults, 1);
+}
+
+fn inject(platform: &mut Cia402Platform<MemoryBus>, code: u16) {
+    // A plain SDO write of the vendor object, as a test bench would.
+    let _ = platform.write_object(vendor::INJECT_FAULT, 0, &code.to_le_bytes());
+}
+
+fn start_error(drive: DriveConfig) -> (String, DriveCounts) {
+    let (bus, handle) = spawn_drive(drive);
+    let err =
+        match Cia402Platform::start(bus, "memory", Cia402Config::pitch(node(), COUNTS_PER_RAD)) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("start-up succeeded"),
+        };
+    (err, handle.join().unwrap())
+}
+
+#[test]
+fn an_sdo_abort_and_a_refused_mapping_stop_start_up_before_motion() {
+    let mut drive = DriveConfig::new(node());
+    drive.abort_writes = vec![(Address::new(0x6065, 0), AbortCode::VALUE_TOO_HIGH)];
+    let (err, counts) = start_error(drive);
+    println!("{err}");
+    assert_eq!(
+        err,
+        "start-up stopped before motion: setting the following-error window 0x6065: SDO 0x6065:00: \
+         the drive answered with abort 0x06090031 (value of parameter written too high)"
+    );
+    assert_eq!(counts.syncs, 0);
+
+    let mut drive = DriveConfig::new(node());
+    drive.refuse_mapping = vec![0x60f4];
+    let (err, counts) = start_error(drive);
+    println!("{err}");
+    assert_eq!(
+        err,
+        "start-up stopped before motion: mapping TPDO2 entry 1 (0x1a01:01 = 0x60f4:00, 32 bits): \
+         SDO 0x1a01:01: the drive answered with abort 0x06040041 (object cannot be mapped to the PDO)"
+    );
+    assert_eq!(counts.syncs, 0, "no SYNC, so no motion");
+
+    let mut drive = DriveConfig::new(node());
+    drive.ignore_mode = true;
+    let (err, _) = start_error(drive);
+    assert_eq!(
+        err,
+        "mode of operation: 0x6060 was set to 8 (cyclic synchronous position), but 0x6061 shows 0 (no mode)"
+    );
+}
+
+#[test]
+fn no_drive_no_boot_up_and_an_oversubscribed_bus_is_refused_first() {
+    let (bus, _other) = memory_bus_pair();
+    let mut config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    config.boot_timeout = Duration::from_millis(200);
+    let err = Cia402Platform::start(bus, "memory", config.clone())
+        .err()
+        .unwrap();
+    assert!(
+        matches!(err, Cia402Error::NoBootUp { node: 5, .. }),
+        "{err}"
+    );
+    let (bus, other) = memory_bus_pair();
+    config.bit_rate = 250_000;
+    let err = Cia402Platform::start(bus, "memory", config)
+        .err()
+        .unwrap()
+        .to_string();
+    println!("{err}");
+    assert!(err.contains("over-subscribed"), "{err}");
+    assert!(
+        err.contains("1 axes x [115 (6 B) + 115 (6 B) + 95 (4 B)] = 325 bits + SYNC 65 bits"),
+        "{err}"
+    );
+    assert!(
+        err.contains("156.5% of the bus, limit 50%; at most 0 axes fit"),
+        "{err}"
+    );
+    // Refused before a single frame went out.
+    let mut other = other;
+    use tether_rig::platform::cia402::bus::CanBus;
+    assert!(!matches!(other.recv(Duration::ZERO), Ok(Some(_))));
+}
+
+#[test]
+fn a_silent_drive_stops_the_run_on_its_heartbeat() {
+    let (master, mut drive_end) = memory_bus_pair();
+    let handle = std::thread::spawn(move || {
+        let mut drive = SimDrive::new(DriveConfig::new(node()));
+        let limits = ServeLimits {
+            duration: Some(Duration::from_millis(1500)),
+            idle_exit: None,
+        };
+        serve(&mut drive_end, &mut drive, limits).unwrap();
+        // The drive is gone but the bus stays up.
+        std::thread::sleep(Duration::from_secs(2));
+        drop(drive_end);
+    });
+    let mut platform = Cia402Platform::start(
+        master,
+        "memory",
+        Cia402Config::pitch(node(), COUNTS_PER_RAD),
+    )
+    .unwrap();
+    let period = 1_000_000u64;
+    let t0 = monotonic_ns();
+    let mut stopped = false;
+    for k in 0..4000u64 {
+        sleep_until_ns(t0 + period * k);
+        if platform.poll().unwrap().heartbeat.unwrap().state == firmware_proto::DriveState::Fault {
+            stopped = true;
+            break;
+        }
+        platform.command(k as u32, &command(0.0)).unwrap();
+    }
+    assert!(stopped);
+    let (_, reason) = platform.stopped().unwrap();
+    assert!(
+        matches!(reason, StopReason::HeartbeatLost { .. }),
+        "{reason:?}"
+    );
+    assert_eq!(
+        platform.poll().unwrap().heartbeat.unwrap().fault_code,
+        0x8130
+    );
+    handle.join().unwrap();
+}
