@@ -36,6 +36,8 @@ pub enum Command {
     Sim(SimArgs),
     /// The simulated balance as its own process, speaking the real wire protocol.
     MockBalance(MockBalanceArgs),
+    /// A simulated CANopen CiA 402 servo drive on a SocketCAN interface.
+    MockCia402(MockCia402Args),
     /// Closed-loop virtual free flight (the seed's third class, §6.2), in trials.
     Run(RunArgs),
     /// What a run log holds: channels, counts, gaps, faults, segments, timing.
@@ -333,6 +335,40 @@ pub enum TransportArg {
 }
 
 #[derive(Args, Debug)]
+pub struct MockCia402Args {
+    /// The SocketCAN interface (classic CAN frames).
+    #[arg(long, value_name = "INTERFACE")]
+    pub can: String,
+    /// The drive's CANopen node ID, 1..=127.
+    #[arg(long, default_value_t = 1)]
+    pub node: u8,
+    /// The servo's natural frequency, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub servo_hz: f64,
+    /// The servo's damping ratio.
+    #[arg(long, default_value_t = 0.7)]
+    pub damping: f64,
+    /// Where the motor stands at power-up, encoder counts.
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    pub initial_counts: i32,
+    /// A fault to inject: SYNC:CODE, e.g. 3000:0x4310 (repeatable).
+    #[arg(long)]
+    pub fault: Vec<String>,
+    /// An object the drive refuses to map into a PDO, e.g. 0x60F4 (repeatable).
+    #[arg(long)]
+    pub refuse_map: Vec<String>,
+    /// An SDO write the drive aborts: INDEX:SUB:CODE, e.g. 0x6065:0:0x06090031.
+    #[arg(long)]
+    pub abort_write: Vec<String>,
+    /// Exit after this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Exit after this many seconds without a frame, once one was received.
+    #[arg(long, default_value_t = 2.0)]
+    pub idle_exit: f64,
+}
+
+#[derive(Args, Debug)]
 pub struct MockBalanceArgs {
     /// Serve on new pseudo-terminals (balance and platform) and print
     /// their paths.
@@ -488,6 +524,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Sim(args) => commands::sim::run(args),
         Command::MockBalance(args) => commands::mock_balance::run(args),
+        Command::MockCia402(args) => commands::mock_cia402::run(args),
         Command::Run(args) => commands::run::run(args),
         Command::Inspect(args) => commands::inspect::run(args),
         Command::Export(args) => commands::export::run(args),

@@ -4,6 +4,7 @@ pub mod fit;
 pub mod inspect;
 pub mod live;
 pub mod mock_balance;
+pub mod mock_cia402;
 pub mod plot_log;
 pub mod replay;
 pub mod run;

@@ -752,7 +752,9 @@ impl<B: CanBus> Cia402Platform<B> {
 impl<B: CanBus> Platform for Cia402Platform<B> {
     /// One CSP cycle every `commands_per_cycle` commands.
     fn command(&mut self, _sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
-        let due = self.commands.is_multiple_of(u64::from(self.config.commands_per_cycle));
+        let due = self
+            .commands
+            .is_multiple_of(u64::from(self.config.commands_per_cycle));
         self.commands += 1;
         if due {
             let target = self.axis_value(command);

@@ -1,0 +1,273 @@
+//! The CiA 402 master on real SocketCAN against `tether mock-cia402` as a
+//! process of its own. This kernel has no SocketCAN, so these tests are
+//! ignored in the plain suite; `.ci/run` runs them in the VM of
+//! `tests/vcan/run.sh` (the binary comes in with `TETHER_VCAN_FILES`).
+
+mod cia402_support;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+
+use tether_rig::clock::{monotonic_ns, sleep_until_ns};
+use tether_rig::control::PlatformCommand;
+use tether_rig::platform::Platform;
+use tether_rig::platform::cia402::bus::SocketCanBus;
+use tether_rig::platform::cia402::cia301::NodeId;
+use tether_rig::platform::cia402::drive::State;
+use tether_rig::platform::cia402::{Cia402Config, Cia402Platform, StopReason};
+use tether_rig::sim::PlatformPose;
+use tether_rig::sim::cia402_drive::vendor;
+
+use cia402_support::{closed_loop_pitch, replay_servo};
+
+const INTERFACE: &str = "vcan0";
+const COUNTS_PER_RAD: f64 = 100_000.0;
+
+fn node() -> NodeId {
+    NodeId::new(5).unwrap()
+}
+
+fn drive(extra: &[&str]) -> Child {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "mock-cia402",
+            "--can",
+            INTERFACE,
+            "--node",
+            "5",
+            "--idle-exit",
+            "1",
+        ])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start tether mock-cia402 in the VM");
+    // It announces itself once its socket is open.
+    let mut line = String::new();
+    let stdout = child.stdout.as_mut().unwrap();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    assert!(line.starts_with("cia402 drive: node 5"), "{line:?}");
+    child
+}
+
+/// The drive's closing report: `syncs N missed N stale N late N ...`.
+fn report(child: Child) -> Vec<(String, String)> {
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    println!("drive: {}", text.trim());
+    let words: Vec<&str> = text.split_whitespace().collect();
+    words
+        .chunks(2)
+        .filter(|c| c.len() == 2)
+        .map(|c| (c[0].to_string(), c[1].to_string()))
+        .collect()
+}
+
+fn field(report: &[(String, String)], name: &str) -> u64 {
+    report
+        .iter()
+        .find(|(k, _)| k == name)
+        .and_then(|(_, v)| v.parse().ok())
+        .unwrap_or_else(|| panic!("no {name} in {report:?}"))
+}
+
+fn command(pitch: f64) -> PlatformCommand {
+    PlatformCommand {
+        pose: PlatformPose {
+            pitch,
+            surge: 0.0,
+            heave: 0.0,
+        },
+        tunnel_speed: 0.0,
+        horizon_theta: 0.0,
+    }
+}
+
+fn start(config: Cia402Config) -> Cia402Platform<SocketCanBus> {
+    let bus = SocketCanBus::open(INTERFACE).expect("open vcan0");
+    let platform = Cia402Platform::start(bus, INTERFACE, config).expect("start-up");
+    for note in &platform.notes {
+        println!("{note}");
+    }
+    platform
+}
+
+/// Acceptance 1: boot-up, SDO configuration, enable, 10 s of CSP at
+/// 1 kHz on a closed-loop run's pitch, disable; no SYNC missed.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn csp_on_vcan_follows_a_closed_loop_pitch_for_10_s_with_no_missed_sync() {
+    let pitch = closed_loop_pitch(1000, 10.0);
+    let initial = (pitch[0] * COUNTS_PER_RAD).round() as i32;
+    let child = drive(&["--initial-counts", &initial.to_string()]);
+    let config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    let mut platform = start(config.clone());
+    assert!(
+        platform.notes.iter().any(
+            |n| n.contains("[SwitchOnDisabled, ReadyToSwitchOn, SwitchedOn, OperationEnabled]")
+        )
+    );
+    platform.record();
+    let first_sync = platform.syncs_sent() as usize;
+    let period = 1_000_000u64;
+    let t0 = monotonic_ns();
+    let mut overruns = 0u32;
+    for (k, p) in pitch.iter().enumerate() {
+        let due = t0 + period * k as u64;
+        if monotonic_ns() > due + period / 2 {
+            overruns += 1;
+        }
+        sleep_until_ns(due);
+        let status = *platform.poll().unwrap();
+        assert_ne!(
+            status.heartbeat.unwrap().state,
+            firmware_proto::DriveState::Fault,
+            "cycle {k}: {:?}",
+            platform.stopped()
+        );
+        platform.command(k as u32, &command(*p)).unwrap();
+    }
+    let elapsed = (monotonic_ns() - t0) as f64 * 1e-9;
+    sleep_until_ns(monotonic_ns() + 20 * period);
+    platform.poll().unwrap();
+    assert!(platform.stopped().is_none(), "{:?}", platform.stopped());
+    let syncs = platform.read_object(vendor::SYNCS, 0).unwrap();
+    let missed = platform.read_object(vendor::MISSED_SYNCS, 0).unwrap();
+    let stale = platform.read_object(vendor::STALE_SETPOINTS, 0).unwrap();
+    let late = platform.read_object(vendor::LATE_SYNCS, 0).unwrap();
+    assert_eq!(u64::from(syncs), platform.syncs_sent());
+    assert_eq!((missed, stale), (0, 0));
+    // Every SYNC answered, in order: TPDO i is SYNC i's.
+    assert_eq!(platform.view().tpdos, platform.syncs_sent());
+    let seen = platform.disable().unwrap();
+    assert_eq!(seen, [State::OperationEnabled, State::SwitchOnDisabled]);
+
+    let counts_sent: Vec<i32> = pitch
+        .iter()
+        .map(|t| (t.clamp(config.limits[0], config.limits[1]) * COUNTS_PER_RAD).round() as i32)
+        .collect();
+    let history = platform.view().history.clone().unwrap();
+    let from = first_sync - platform.view().history_from as usize;
+    let got = &history[from..from + pitch.len()];
+    let expected = replay_servo(&counts_sent, f64::from(initial), 100.0, 0.7, config.cycle_s);
+    let mut worst_model = 0.0f64;
+    let (mut worst, mut sum2) = (0.0f64, 0.0f64);
+    for k in 0..pitch.len() {
+        worst_model = worst_model.max((f64::from(got[k]) - expected[k]).abs());
+        if k >= 2 {
+            let e = f64::from(got[k] - counts_sent[k - 2]) / COUNTS_PER_RAD;
+            worst = worst.max(e.abs());
+            sum2 += e * e;
+        }
+    }
+    let rms = (sum2 / (pitch.len() - 2) as f64).sqrt();
+    println!(
+        "CSP on vcan0: {} cycles in {elapsed:.2} s ({overruns} cycles started > 0.5 ms late), \
+         drive counted {syncs} SYNCs, {missed} missed, {stale} without a fresh setpoint, {late} late > 1.5 ms; \
+         position within {worst_model:.2} counts of the servo model; tracking error vs the setpoint \
+         two cycles before: max {worst:.4} rad, rms {rms:.4} rad",
+        pitch.len()
+    );
+    assert!(worst_model <= 0.5 + 1e-6, "{worst_model}");
+    let r = report(child);
+    assert_eq!(field(&r, "syncs"), platform.syncs_sent());
+    assert_eq!(
+        (field(&r, "missed"), field(&r, "stale"), field(&r, "faults")),
+        (0, 0, 0)
+    );
+}
+
+/// Acceptance 2: an injected fault stops the run within one cycle, the
+/// EMCY decoded; fault reset and re-enable.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn an_injected_fault_on_vcan_stops_within_a_cycle_and_recovers() {
+    let child = drive(&["--fault", "700:0x4310"]);
+    let mut platform = start(Cia402Config::pitch(node(), COUNTS_PER_RAD));
+    let period = 1_000_000u64;
+    let t0 = monotonic_ns();
+    let mut stopped = false;
+    for k in 0..3000u64 {
+        sleep_until_ns(t0 + period * k);
+        if platform.poll().unwrap().heartbeat.unwrap().state == firmware_proto::DriveState::Fault {
+            stopped = true;
+            break;
+        }
+        platform
+            .command(k as u32, &command(0.05 * (k as f64 * 1e-3 * 6.0).sin()))
+            .unwrap();
+    }
+    assert!(stopped, "no stop");
+    let (stop_sync, reason) = platform.stopped().unwrap().clone();
+    let StopReason::Emcy(emcy) = reason else {
+        panic!("{reason:?}")
+    };
+    let fault_sync = u64::from(u32::from_le_bytes(
+        emcy.manufacturer[..4].try_into().unwrap(),
+    ));
+    println!(
+        "fault at drive SYNC {fault_sync}; stop latched at master SYNC {stop_sync}: {} cycle(s); {emcy}",
+        stop_sync - fault_sync
+    );
+    assert_eq!(emcy.error_code, 0x4310);
+    assert!(emcy.to_string().contains("excess temperature (drive)"));
+    assert!(stop_sync - fault_sync <= 1);
+    let seen = platform.enable().unwrap();
+    println!("recovered through {seen:?}");
+    assert_eq!(
+        seen,
+        [
+            State::Fault,
+            State::SwitchOnDisabled,
+            State::ReadyToSwitchOn,
+            State::SwitchedOn,
+            State::OperationEnabled
+        ]
+    );
+    let t0 = monotonic_ns();
+    for k in 0..500u64 {
+        sleep_until_ns(t0 + period * k);
+        platform.poll().unwrap();
+        platform.command(k as u32, &command(0.02)).unwrap();
+    }
+    platform.poll().unwrap();
+    assert!(platform.stopped().is_none(), "{:?}", platform.stopped());
+    platform.disable().unwrap();
+    let r = report(child);
+    assert_eq!(field(&r, "faults"), 1);
+}
+
+/// Acceptance 3: an SDO abort and a refused PDO mapping stop start-up
+/// with a clear error, before any SYNC.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn an_sdo_abort_and_a_refused_mapping_on_vcan_stop_start_up_before_motion() {
+    for (args, expected) in [
+        (
+            ["--abort-write", "0x6065:0:0x06090031"],
+            "setting the following-error window 0x6065: SDO 0x6065:00: the drive answered with \
+             abort 0x06090031 (value of parameter written too high)",
+        ),
+        (
+            ["--refuse-map", "0x60F4"],
+            "mapping TPDO2 entry 1 (0x1a01:01 = 0x60f4:00, 32 bits): SDO 0x1a01:01: the drive \
+             answered with abort 0x06040041 (object cannot be mapped to the PDO)",
+        ),
+    ] {
+        let child = drive(&args);
+        let bus = SocketCanBus::open(INTERFACE).unwrap();
+        let err = match Cia402Platform::start(
+            bus,
+            INTERFACE,
+            Cia402Config::pitch(node(), COUNTS_PER_RAD),
+        ) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("start-up succeeded against {args:?}"),
+        };
+        println!("{err}");
+        assert_eq!(err, format!("start-up stopped before motion: {expected}"));
+        let r = report(child);
+        assert_eq!(field(&r, "syncs"), 0, "no SYNC: no motion");
+    }
+}
