@@ -356,3 +356,32 @@ fn a_silent_drive_stops_the_run_on_its_heartbeat() {
     );
     handle.join().unwrap();
 }
+
+#[test]
+fn the_platform_trait_runs_one_cycle_every_commands_per_cycle() {
+    let (bus, handle) = spawn_drive(DriveConfig::new(node()));
+    let mut config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    // A 10 kHz loop on a 1 kHz CSP bus.
+    config.commands_per_cycle = 10;
+    let mut platform = Cia402Platform::start(bus, "memory", config).unwrap();
+    let before = platform.syncs_sent();
+    let period = 100_000u64;
+    let t0 = monotonic_ns();
+    for k in 0..1000u64 {
+        sleep_until_ns(t0 + period * k);
+        platform.poll().unwrap();
+        platform.command(k as u32, &command(0.01)).unwrap();
+    }
+    assert_eq!(platform.syncs_sent() - before, 100);
+    sleep_until_ns(monotonic_ns() + 5_000_000);
+    let status = *platform.poll().unwrap();
+    // The feedback is in radians, from the counts per radian of the config.
+    let fb = status.feedback.unwrap();
+    assert!((f64::from(fb.position[0]) - 0.01).abs() < 1e-4, "{fb:?}");
+    assert_eq!(
+        status.heartbeat.unwrap().state,
+        firmware_proto::DriveState::Enabled
+    );
+    platform.disable().unwrap();
+    handle.join().unwrap();
+}

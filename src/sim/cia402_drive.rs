@@ -932,6 +932,43 @@ mod tests {
         );
     }
 
+    /// Random frames on every ID the drive listens to: answers, never a
+    /// panic, and the drive still works afterwards.
+    #[test]
+    fn no_frame_panics_the_drive() {
+        use crate::platform::cia402::cia301::{Address, SdoClient, SdoEvent, nmt_frame};
+        let node = NodeId::new(3).unwrap();
+        let mut drive = SimDrive::new(DriveConfig::new(node));
+        drive.tick(0);
+        drive.on_frame(&nmt_frame(NmtCommand::Start, None), 0);
+        let ids = [0x000, 0x080, 0x203, 0x303, 0x603, 0x183, 0x703];
+        let mut seed = 99u64;
+        for k in 0..50_000u64 {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let bytes = seed.to_le_bytes();
+            let len = (seed >> 59) as usize % 9;
+            let id = ids[(seed >> 33) as usize % ids.len()];
+            // Keep it out of reset and stop, which would end the test early.
+            if id == 0 {
+                continue;
+            }
+            let frame = CanFrame::new(id, &bytes[..len]).unwrap();
+            drive.on_frame(&frame, k * 1000);
+            drive.tick(k * 1000);
+        }
+        // Still an SDO server.
+        let mut client = SdoClient::new(node, 1);
+        let request = client.upload(Address::new(0x1000, 0), 0).unwrap();
+        let answers = drive.on_frame(&request, 0);
+        let answer = answers.iter().find(|f| f.id == 0x583).unwrap();
+        assert_eq!(
+            client.on_frame(answer, 0),
+            SdoEvent::Uploaded(vec![0x92, 0x01, 0x02, 0x00])
+        );
+    }
+
     #[test]
     fn fault_texts_parse() {
         assert_eq!(

@@ -210,13 +210,13 @@ mod tests {
         assert_eq!(l.max_axes, 1);
         p.axes = 2;
         let e = p.check().unwrap_err().to_string();
-        // 65 + 2 x 325 + 3 x 0.65 = 716.95 bits.
+        // 65 + 2 x 325 + 2 x 0.65 = 716.3 bits.
         assert!(
-            e.contains("heartbeats 2.0 bits = 716.9 bits per 1000 us cycle"),
+            e.contains("heartbeats 1.3 bits = 716.3 bits per 1000 us cycle"),
             "{e}"
         );
         assert!(
-            e.contains("71.7% of the bus, limit 50%; at most 1 axes fit"),
+            e.contains("71.6% of the bus, limit 50%; at most 1 axes fit"),
             "{e}"
         );
         assert!(matches!(

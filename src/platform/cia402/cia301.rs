@@ -844,6 +844,10 @@ enum ServerTransfer {
     },
 }
 
+/// The longest value the server takes by segmented download; a client
+/// that sends more is aborted with "out of memory".
+pub const MAX_SEGMENTED: usize = 4096;
+
 /// A sans-I/O SDO server: the simulated drive's side.
 #[derive(Debug)]
 pub struct SdoServer {
@@ -932,6 +936,9 @@ impl SdoServer {
                     return self.abort(address, AbortCode::TOGGLE_BIT);
                 }
                 let n = usize::from((d[0] >> 1) & 0x07);
+                if data.len() + 7 > MAX_SEGMENTED {
+                    return self.abort(address, AbortCode(0x0504_0005));
+                }
                 data.extend_from_slice(&d[1..8 - n]);
                 out[0] = 0x20 | (u8::from(*toggle) << 4);
                 *toggle = !*toggle;

@@ -624,7 +624,7 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     fn check_watchdogs(&mut self) {
-        let silent_ms = (monotonic_ns() - self.last_heartbeat_ns) / 1_000_000;
+        let silent_ms = monotonic_ns().saturating_sub(self.last_heartbeat_ns) / 1_000_000;
         if self.config.heartbeat_consumer_ms > 0
             && silent_ms > u64::from(self.config.heartbeat_consumer_ms)
         {
