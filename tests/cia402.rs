@@ -385,3 +385,46 @@ fn the_platform_trait_runs_one_cycle_every_commands_per_cycle() {
     platform.disable().unwrap();
     handle.join().unwrap();
 }
+
+/// Lag behind a ramp of `v` rad/s, in rad, at the end of 0.4 s, measured
+/// against the setpoint that took effect (sent two TPDOs before).
+fn ramp_lag(feed_forward: bool, v: f64) -> f64 {
+    let (bus, handle) = spawn_drive(DriveConfig::new(node()));
+    let mut config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    config.velocity_feed_forward = feed_forward;
+    let mut platform = Cia402Platform::start(bus, "memory", config).unwrap();
+    platform.record();
+    let first = platform.syncs_sent() as usize - platform.view().history_from as usize;
+    let targets: Vec<f64> = (0..400).map(|k| v * k as f64 * 1e-3).collect();
+    fly(&mut platform, &targets);
+    let history = platform.view().history.clone().unwrap();
+    let k = targets.len() - 1;
+    let lag = targets[k - 2] - f64::from(history[first + k]) / COUNTS_PER_RAD;
+    platform.disable().unwrap();
+    handle.join().unwrap();
+    lag
+}
+
+#[test]
+fn velocity_feed_forward_removes_the_ramp_lag() {
+    let v = 1.0;
+    let without = ramp_lag(false, v);
+    let with = ramp_lag(true, v);
+    // Without: the type-1 lag 2 zeta v / wn of the 100 Hz, zeta 0.7 servo.
+    // Each setpoint is held for its cycle at the ramp's value at the
+    // cycle's end, half a cycle ahead: v dt / 2 less. With feed-forward
+    // the velocity term cancels and only that half cycle remains.
+    let analytic = 2.0 * 0.7 * v / (2.0 * std::f64::consts::PI * 100.0);
+    let hold = v * 1e-3 / 2.0;
+    println!(
+        "ramp lag at 1 rad/s: {without:.4e} rad without feed-forward (2 zeta v / wn - v dt / 2 = {:.4e}), \
+         {with:.4e} rad with (-v dt / 2 = {:.4e})",
+        analytic - hold,
+        -hold
+    );
+    assert!(
+        (without - (analytic - hold)).abs() < 2e-5,
+        "{without} vs {analytic}"
+    );
+    assert!((with + hold).abs() < 2e-5, "{with}");
+}

@@ -22,7 +22,8 @@ use crate::platform::cia402::drive::{
     Command, MODE_CSP, State, decode_controlword, statusword_state_bits, sw, transition,
 };
 
-/// A second-order position servo: x'' = wn^2 (r - x) - 2 zeta wn x'.
+/// A second-order position servo with velocity feed-forward `v`:
+/// x'' = wn^2 (r - x) + 2 zeta wn (v - x').
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ServoModel {
     pub natural_hz: f64,
@@ -43,9 +44,14 @@ impl ServoModel {
 
     /// Advances `dt` toward the constant target `r` (RK4, 20 substeps).
     pub fn step(&mut self, dt: f64, r: f64) {
+        self.step_with_velocity(dt, r, 0.0);
+    }
+
+    /// The same with a velocity feed-forward `vff` (0x60B1), held over `dt`.
+    pub fn step_with_velocity(&mut self, dt: f64, r: f64, vff: f64) {
         let wn = 2.0 * std::f64::consts::PI * self.natural_hz;
         let z = self.damping;
-        let f = |x: f64, v: f64| (v, wn * wn * (r - x) - 2.0 * z * wn * v);
+        let f = |x: f64, v: f64| (v, wn * wn * (r - x) + 2.0 * z * wn * (vff - v));
         let h = dt / 20.0;
         for _ in 0..20 {
             let (x, v) = (self.position, self.velocity);
@@ -191,6 +197,7 @@ struct Od {
     last_controlword: u16,
     mode: i8,
     target: i32,
+    velocity_offset: i32,
     following_error_window: u32,
     limits: [i32; 2],
     interpolation: (u8, i8),
@@ -247,6 +254,7 @@ impl Od {
             last_controlword: 0,
             mode: 0,
             target: 0,
+            velocity_offset: 0,
             following_error_window: 0,
             limits: [i32::MIN, i32::MAX],
             interpolation: (1, -3),
@@ -367,7 +375,7 @@ impl Od {
             (0x60c2, 1) => vec![self.interpolation.0],
             (0x60c2, 2) => self.interpolation.1.to_le_bytes().to_vec(),
             (0x60f4, 0) => self.following_error().to_le_bytes().to_vec(),
-            (0x60b1, 0) => 0i32.to_le_bytes().to_vec(),
+            (0x60b1, 0) => self.velocity_offset.to_le_bytes().to_vec(),
             (0x60b2, 0) => 0i16.to_le_bytes().to_vec(),
             (vendor::SYNCS, 0) => c.syncs.to_le_bytes().to_vec(),
             (vendor::MISSED_SYNCS, 0) => c.missed_syncs.to_le_bytes().to_vec(),
@@ -505,7 +513,10 @@ impl Od {
             (0x607d, s @ 1..=2) => self.limits[usize::from(s - 1)] = int(v, 4)? as i32,
             (0x60c2, 1) => self.interpolation.0 = int(v, 1)? as u8,
             (0x60c2, 2) => self.interpolation.1 = int(v, 1)? as u8 as i8,
-            (0x60b1, 0) | (0x60b2, 0) => {}
+            (0x60b1, 0) => self.velocity_offset = int(v, 4)? as i32,
+            (0x60b2, 0) => {
+                int(v, 2)?;
+            }
             (vendor::INJECT_FAULT, 0) => self.pending_fault = Some(int(v, 2)? as u16),
             _ => {
                 return Err(match self.read_value(a) {
@@ -823,9 +834,9 @@ impl SimDrive {
             1e-3
         };
         match od.state {
-            State::OperationEnabled if od.mode_display() == MODE_CSP => {
-                od.servo.step(dt, f64::from(od.target))
-            }
+            State::OperationEnabled if od.mode_display() == MODE_CSP => od
+                .servo
+                .step_with_velocity(dt, f64::from(od.target), f64::from(od.velocity_offset)),
             State::QuickStopActive => {
                 // Quick stop: brake to rest where it is.
                 let here = od.servo.position;

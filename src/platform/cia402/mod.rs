@@ -7,8 +7,8 @@
 //! heartbeat; then the power state machine walked to operation enabled,
 //! each state observed in the statusword.
 //!
-//! Each cycle: SYNC (with counter), then RPDO1 (controlword, 0x607A). The
-//! drive answers the SYNC with TPDO1 (statusword, 0x6064) and TPDO2
+//! Each cycle: SYNC (with counter), then RPDO1 (controlword, 0x607A) and,
+//! with velocity feed-forward, RPDO2 (0x60B1). The drive answers the SYNC with TPDO1 (statusword, 0x6064) and TPDO2
 //! (0x60F4). The drive applies a setpoint at the next SYNC: the latency
 //! is one cycle, [`LATENCY_CYCLES`], for the cueing's delay compensation.
 //!
@@ -56,6 +56,8 @@ pub const TPDO1: [MappingEntry; 2] = [
     MappingEntry::new(0x6064, 0, 32),
 ];
 pub const TPDO2: [MappingEntry; 1] = [MappingEntry::new(0x60f4, 0, 32)];
+/// With velocity feed-forward: RPDO2 carries the velocity offset 0x60B1.
+pub const RPDO2: [MappingEntry; 1] = [MappingEntry::new(0x60b1, 0, 32)];
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Cia402Config {
@@ -80,6 +82,8 @@ pub struct Cia402Config {
     pub max_bus_load: f64,
     /// Loop commands per CSP cycle (a 10 kHz loop on a 1 kHz bus: 10).
     pub commands_per_cycle: u32,
+    /// Sends the setpoint's velocity (counts/s) in RPDO2 as 0x60B1.
+    pub velocity_feed_forward: bool,
 }
 
 impl Cia402Config {
@@ -101,19 +105,22 @@ impl Cia402Config {
             bit_rate: 1_000_000,
             max_bus_load: 0.5,
             commands_per_cycle: 1,
+            velocity_feed_forward: false,
         }
     }
 
-    /// The bus this config takes: one axis, RPDO1 + TPDO1 + TPDO2 a cycle.
+    /// The bus this config takes: one axis, RPDO1 (+ RPDO2) + TPDO1 +
+    /// TPDO2 a cycle.
     pub fn bus_plan(&self) -> BusPlan {
+        let mut pdos = vec![&RPDO1[..], &TPDO1[..], &TPDO2[..]];
+        if self.velocity_feed_forward {
+            pdos.push(&RPDO2[..]);
+        }
         BusPlan {
             bit_rate: self.bit_rate,
             cycle_s: self.cycle_s,
             axes: 1,
-            pdo_bytes_per_axis: [&RPDO1[..], &TPDO1[..], &TPDO2[..]]
-                .iter()
-                .map(|m| mapping_bytes(m).unwrap_or(9))
-                .collect(),
+            pdo_bytes_per_axis: pdos.iter().map(|m| mapping_bytes(m).unwrap_or(9)).collect(),
             sync_bytes: 1,
             heartbeat_s: f64::from(self.heartbeat_producer_ms) * 1e-3,
             max_load: self.max_bus_load,
@@ -231,6 +238,7 @@ pub struct Cia402Platform<B: CanBus> {
     sdo: SdoClient,
     controlword: u16,
     target_counts: i32,
+    velocity_counts: i32,
     syncs_sent: u64,
     commands: u64,
     last_heartbeat_ns: u64,
@@ -262,6 +270,7 @@ impl<B: CanBus> Cia402Platform<B> {
             config,
             controlword: 0,
             target_counts: 0,
+            velocity_counts: 0,
             syncs_sent: 0,
             commands: 0,
             last_heartbeat_ns: monotonic_ns(),
@@ -522,6 +531,10 @@ impl<B: CanBus> Cia402Platform<B> {
         self.map("RPDO1", 0x1400, 0x1600, ids.0, &RPDO1)?;
         self.map("TPDO1", 0x1800, 0x1a00, ids.1, &TPDO1)?;
         self.map("TPDO2", 0x1801, 0x1a01, ids.2, &TPDO2)?;
+        if c.velocity_feed_forward {
+            let id = rpdo_id(node, 1).unwrap_or(0);
+            self.map("RPDO2", 0x1401, 0x1601, id, &RPDO2)?;
+        }
         self.write(
             "selecting cyclic synchronous position mode (0x6060 = 8)",
             Address::new(0x6060, 0),
@@ -649,12 +662,17 @@ impl<B: CanBus> Cia402Platform<B> {
     /// One cycle out: SYNC, then RPDO1 with the controlword and target.
     /// After a stop the drive is held: quick stop, target where it is.
     pub fn cycle(&mut self, target: f64) -> Result<(), Cia402Error> {
+        let previous = self.target_counts;
         if self.stop.is_some() {
             self.controlword = Command::QuickStop.controlword();
             self.target_counts = self.view.position_counts;
+            self.velocity_counts = 0;
         } else {
             let [lo, hi] = self.config.limits;
             self.target_counts = self.config.counts(target.clamp(lo, hi))?;
+            // The setpoint's own velocity over the cycle it will act in.
+            let v = f64::from(self.target_counts.saturating_sub(previous)) / self.config.cycle_s;
+            self.velocity_counts = v.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
         }
         self.send_cycle()
     }
@@ -671,6 +689,14 @@ impl<B: CanBus> Cia402Platform<B> {
         let id = rpdo_id(self.config.node, 0).unwrap_or(0);
         let frame = CanFrame::new(id, &data).ok_or_else(|| Cia402Error::Config("RPDO1".into()))?;
         self.bus.send(&frame)?;
+        if self.config.velocity_feed_forward {
+            let data = pack_pdo(&RPDO2, &[i64::from(self.velocity_counts)])
+                .ok_or_else(|| Cia402Error::Config("RPDO2 does not pack".into()))?;
+            let id = rpdo_id(self.config.node, 1).unwrap_or(0);
+            let frame =
+                CanFrame::new(id, &data).ok_or_else(|| Cia402Error::Config("RPDO2".into()))?;
+            self.bus.send(&frame)?;
+        }
         Ok(())
     }
 
@@ -683,6 +709,7 @@ impl<B: CanBus> Cia402Platform<B> {
         let mut seen_tpdos = self.view.tpdos;
         for _ in 0..self.config.transition_cycles * 4 {
             self.target_counts = self.view.position_counts;
+            self.velocity_counts = 0;
             self.send_cycle()?;
             next += period;
             sleep_until_ns(next);
