@@ -52,6 +52,25 @@ fn command(pitch: f64) -> PlatformCommand {
     }
 }
 
+/// In process the drive is a thread that a loaded machine may starve for
+/// longer than a cycle or a heartbeat: these tests wait for its answer to
+/// each SYNC and allow 3 s of silence, so they check the logic, not the
+/// scheduler. The VM tests (tests/cia402_vcan.rs) keep real timing.
+fn config() -> Cia402Config {
+    let mut c = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    c.heartbeat_consumer_ms = 3000;
+    c.sdo_timeout = Duration::from_secs(3);
+    c
+}
+
+fn settle(platform: &mut Cia402Platform<MemoryBus>) {
+    let until = monotonic_ns() + 3_000_000_000;
+    while platform.view().tpdos < platform.syncs_sent() && monotonic_ns() < until {
+        std::thread::sleep(Duration::from_micros(50));
+        platform.receive().unwrap();
+    }
+}
+
 /// Runs `targets` at the cycle rate through the Platform trait.
 fn fly(platform: &mut Cia402Platform<MemoryBus>, targets: &[f64]) {
     let period = (platform.config().cycle_s * 1e9) as u64;
@@ -60,6 +79,7 @@ fn fly(platform: &mut Cia402Platform<MemoryBus>, targets: &[f64]) {
         sleep_until_ns(t0 + period * k as u64);
         platform.poll().unwrap();
         platform.command(k as u32, &command(*t)).unwrap();
+        settle(platform);
     }
     sleep_until_ns(t0 + period * (targets.len() as u64 + 2));
     platform.poll().unwrap();
@@ -71,7 +91,7 @@ fn start_up_csp_and_disable_track_the_servo_model_with_no_missed_sync() {
     drive.initial_counts = 25_000; // 0.25 rad
     let (servo_hz, damping) = (drive.servo_hz, drive.damping);
     let (bus, handle) = spawn_drive(drive);
-    let config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    let config = config();
     let mut platform = Cia402Platform::start(bus, "memory", config.clone()).unwrap();
     for note in &platform.notes {
         println!("{note}");
@@ -161,8 +181,7 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
     let mut drive = DriveConfig::new(node());
     let (bus, handle) = spawn_drive(drive.clone());
     drive.faults.clear();
-    let mut platform =
-        Cia402Platform::start(bus, "memory", Cia402Config::pitch(node(), COUNTS_PER_RAD)).unwrap();
+    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
     // Inject through the vendor object: the fault strikes at the next SYNC.
     platform
         .read_object(vendor::SYNCS, 0)
@@ -183,6 +202,7 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
         platform
             .command(k as u32, &command(0.01 * (k as f64 / 100.0)))
             .unwrap();
+        settle(&mut platform);
     }
     assert!(stopped_at.is_some(), "no stop");
     let (stop_sync, reason) = platform.stopped().unwrap().clone();
@@ -238,11 +258,10 @@ fn inject(platform: &mut Cia402Platform<MemoryBus>, code: u16) {
 
 fn start_error(drive: DriveConfig) -> (String, DriveCounts) {
     let (bus, handle) = spawn_drive(drive);
-    let err =
-        match Cia402Platform::start(bus, "memory", Cia402Config::pitch(node(), COUNTS_PER_RAD)) {
-            Err(e) => e.to_string(),
-            Ok(_) => panic!("start-up succeeded"),
-        };
+    let err = match Cia402Platform::start(bus, "memory", config()) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("start-up succeeded"),
+    };
     (err, handle.join().unwrap())
 }
 
@@ -282,7 +301,7 @@ fn an_sdo_abort_and_a_refused_mapping_stop_start_up_before_motion() {
 #[test]
 fn no_drive_no_boot_up_and_an_oversubscribed_bus_is_refused_first() {
     let (bus, _other) = memory_bus_pair();
-    let mut config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    let mut config = config();
     config.boot_timeout = Duration::from_millis(200);
     let err = Cia402Platform::start(bus, "memory", config.clone())
         .err()
@@ -327,12 +346,9 @@ fn a_silent_drive_stops_the_run_on_its_heartbeat() {
         std::thread::sleep(Duration::from_secs(2));
         drop(drive_end);
     });
-    let mut platform = Cia402Platform::start(
-        master,
-        "memory",
-        Cia402Config::pitch(node(), COUNTS_PER_RAD),
-    )
-    .unwrap();
+    let mut hb_config = config();
+    hb_config.heartbeat_consumer_ms = 250;
+    let mut platform = Cia402Platform::start(master, "memory", hb_config).unwrap();
     let period = 1_000_000u64;
     let t0 = monotonic_ns();
     let mut stopped = false;
@@ -360,7 +376,7 @@ fn a_silent_drive_stops_the_run_on_its_heartbeat() {
 #[test]
 fn the_platform_trait_runs_one_cycle_every_commands_per_cycle() {
     let (bus, handle) = spawn_drive(DriveConfig::new(node()));
-    let mut config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    let mut config = config();
     // A 10 kHz loop on a 1 kHz CSP bus.
     config.commands_per_cycle = 10;
     let mut platform = Cia402Platform::start(bus, "memory", config).unwrap();
@@ -390,7 +406,7 @@ fn the_platform_trait_runs_one_cycle_every_commands_per_cycle() {
 /// against the setpoint that took effect (sent two TPDOs before).
 fn ramp_lag(feed_forward: bool, v: f64) -> f64 {
     let (bus, handle) = spawn_drive(DriveConfig::new(node()));
-    let mut config = Cia402Config::pitch(node(), COUNTS_PER_RAD);
+    let mut config = config();
     config.velocity_feed_forward = feed_forward;
     let mut platform = Cia402Platform::start(bus, "memory", config).unwrap();
     platform.record();
