@@ -84,7 +84,10 @@ fn command(pitch: f64) -> PlatformCommand {
     }
 }
 
-fn start(config: Cia402Config) -> Cia402Platform<SocketCanBus> {
+/// A heartbeat consumer time of 1 s: the VM under TCG on a shared host
+/// stalls for some hundred ms at times, and this test is not about that.
+fn start(mut config: Cia402Config) -> Cia402Platform<SocketCanBus> {
+    config.heartbeat_consumer_ms = 1000;
     let bus = SocketCanBus::open(INTERFACE).expect("open vcan0");
     let platform = Cia402Platform::start(bus, INTERFACE, config).expect("start-up");
     for note in &platform.notes {
