@@ -444,3 +444,26 @@ fn velocity_feed_forward_removes_the_ramp_lag() {
     );
     assert!((with + hold).abs() < 2e-5, "{with}");
 }
+
+#[test]
+fn a_sync_without_counter_runs_and_costs_less_bus() {
+    let (bus, handle) = spawn_drive(DriveConfig::new(node()));
+    let mut c = config();
+    assert_eq!(c.bus_plan().check().unwrap().sync_bits, 65);
+    c.sync_counter = None;
+    assert_eq!(c.bus_plan().check().unwrap().sync_bits, 55);
+    let mut platform = Cia402Platform::start(bus, "memory", c).unwrap();
+    fly(&mut platform, &[0.01; 200]);
+    assert!(platform.stopped().is_none());
+    let syncs = platform.read_object(vendor::SYNCS, 0).unwrap();
+    assert_eq!(u64::from(syncs), platform.syncs_sent());
+    platform.disable().unwrap();
+    handle.join().unwrap();
+    let mut bad = config();
+    bad.sync_counter = Some(241);
+    let (bus, _other) = memory_bus_pair();
+    assert!(matches!(
+        Cia402Platform::start(bus, "memory", bad),
+        Err(Cia402Error::Config(_))
+    ));
+}

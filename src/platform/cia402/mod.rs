@@ -84,6 +84,10 @@ pub struct Cia402Config {
     pub commands_per_cycle: u32,
     /// Sends the setpoint's velocity (counts/s) in RPDO2 as 0x60B1.
     pub velocity_feed_forward: bool,
+    /// The SYNC counter's overflow (2..=240), so a drive can count lost
+    /// SYNCs; `None` for a SYNC without data, for drives that answer a
+    /// counter they were not set up for with EMCY 0x8240.
+    pub sync_counter: Option<u8>,
 }
 
 impl Cia402Config {
@@ -106,6 +110,7 @@ impl Cia402Config {
             max_bus_load: 0.5,
             commands_per_cycle: 1,
             velocity_feed_forward: false,
+            sync_counter: Some(SYNC_OVERFLOW),
         }
     }
 
@@ -121,7 +126,7 @@ impl Cia402Config {
             cycle_s: self.cycle_s,
             axes: 1,
             pdo_bytes_per_axis: pdos.iter().map(|m| mapping_bytes(m).unwrap_or(9)).collect(),
-            sync_bytes: 1,
+            sync_bytes: usize::from(self.sync_counter.is_some()),
             heartbeat_s: f64::from(self.heartbeat_producer_ms) * 1e-3,
             max_load: self.max_bus_load,
         }
@@ -257,9 +262,11 @@ impl<B: CanBus> Cia402Platform<B> {
         if !(config.counts_per_unit.is_finite() && config.counts_per_unit > 0.0)
             || config.commands_per_cycle == 0
             || config.limits[0] >= config.limits[1]
+            || config.sync_counter.is_some_and(|c| !(2..=240).contains(&c))
         {
             return Err(Cia402Error::Config(
-                "counts per unit must be positive, limits ordered, commands per cycle at least 1"
+                "counts per unit must be positive, limits ordered, commands per cycle at least 1, \
+                 a SYNC counter overflow within 2..=240"
                     .into(),
             ));
         }
@@ -394,7 +401,8 @@ impl<B: CanBus> Cia402Platform<B> {
         Ok(u32::from_le_bytes(b))
     }
 
-    /// Reads an object over SDO (the drive must be idle on SDO).
+    /// Reads an object over SDO. It blocks, and no SYNC goes out meanwhile:
+    /// for set-up and diagnostics, not between cycles in motion.
     pub fn read_object(&mut self, index: u16, sub: u8) -> Result<u32, Cia402Error> {
         self.read_u32(
             &format!("reading {:#06x}:{sub:02x}", index),
@@ -402,7 +410,7 @@ impl<B: CanBus> Cia402Platform<B> {
         )
     }
 
-    /// Writes an object over SDO.
+    /// Writes an object over SDO; blocks as [`Self::read_object`].
     pub fn write_object(&mut self, index: u16, sub: u8, value: &[u8]) -> Result<(), Cia402Error> {
         self.write(
             &format!("writing {:#06x}:{sub:02x}", index),
@@ -678,8 +686,11 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     fn send_cycle(&mut self) -> Result<(), Cia402Error> {
-        let counter = (self.syncs_sent % u64::from(SYNC_OVERFLOW)) as u8 + 1;
-        self.bus.send(&sync_frame(Some(counter)))?;
+        let counter = self
+            .config
+            .sync_counter
+            .map(|overflow| (self.syncs_sent % u64::from(overflow)) as u8 + 1);
+        self.bus.send(&sync_frame(counter))?;
         self.syncs_sent += 1;
         let data = pack_pdo(
             &RPDO1,
