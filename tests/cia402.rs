@@ -467,3 +467,11 @@ fn a_sync_without_counter_runs_and_costs_less_bus() {
         Err(Cia402Error::Config(_))
     ));
 }
+
+#[test]
+fn the_cueing_stage_model_carries_the_one_cycle_latency() {
+    let model = config().stage_model(100.0, 0.7, 20_000.0);
+    assert_eq!(model.delay_s, 1e-3);
+    assert_eq!((model.position_min, model.position_max), (-0.6, 0.6));
+    assert_eq!(tether_rig::platform::cia402::LATENCY_CYCLES, 1);
+}

@@ -132,6 +132,26 @@ impl Cia402Config {
         }
     }
 
+    /// The cueing's model of a stage on this drive: its servo, with the
+    /// one-cycle CSP latency as the transport delay and the software
+    /// limits as the stroke (the replayed servo in the tests confirms the
+    /// delay: a setpoint sent after SYNC k moves the drive from SYNC k+1).
+    pub fn stage_model(
+        &self,
+        bandwidth_hz: f64,
+        damping: f64,
+        acceleration_limit: f64,
+    ) -> crate::cueing::StageModel {
+        crate::cueing::StageModel {
+            bandwidth_hz,
+            damping,
+            delay_s: f64::from(LATENCY_CYCLES) * self.cycle_s,
+            position_min: self.limits[0],
+            position_max: self.limits[1],
+            acceleration_limit,
+        }
+    }
+
     fn counts(&self, si: f64) -> Result<i32, Cia402Error> {
         let c = (si * self.counts_per_unit).round();
         if c.is_finite() && c >= f64::from(i32::MIN) && c <= f64::from(i32::MAX) {
