@@ -253,8 +253,35 @@ impl Validator<'_> {
         }
     }
 
-    fn parameter(&self, key: &str, raw: RawParameter) -> Result<Parameter, ModelFileError> {
-        let value = self.positive(&format!("{key}.value"), raw.value)?;
+    /// A positive value no larger than an insect's could be: a value past
+    /// `most` is almost always one in the wrong unit (grams for kg).
+    fn insect_sized(
+        &self,
+        key: &str,
+        value: f64,
+        most: f64,
+        unit: &str,
+    ) -> Result<f64, ModelFileError> {
+        let value = self.positive(key, value)?;
+        if value > most {
+            return Err(self.invalid(
+                key,
+                format!(
+                    "{value} {unit} is more than any insect's ({most} {unit}): is the unit right?"
+                ),
+            ));
+        }
+        Ok(value)
+    }
+
+    fn parameter(
+        &self,
+        key: &str,
+        raw: RawParameter,
+        most: f64,
+        unit: &str,
+    ) -> Result<Parameter, ModelFileError> {
+        let value = self.insect_sized(&format!("{key}.value"), raw.value, most, unit)?;
         if raw.method.trim().is_empty() {
             return Err(self.invalid(
                 format!("{key}.method"),
@@ -284,17 +311,35 @@ impl Validator<'_> {
             z_q: self.finite("extra_derivatives.Z_q", raw.extra_derivatives.Z_q)?,
             m_q: self.finite("extra_derivatives.M_q", raw.extra_derivatives.M_q)?,
         };
-        let wingbeat_frequency =
-            self.parameter("wingbeat.frequency_hz", raw.wingbeat.frequency_hz)?;
+        let wingbeat_frequency = self.parameter(
+            "wingbeat.frequency_hz",
+            raw.wingbeat.frequency_hz,
+            1000.0,
+            "Hz",
+        )?;
         Ok(LocustModel {
             name: raw.name,
             source: None,
             alpha_ref: alpha_ref_deg.to_radians(),
-            speed_ref: self.positive("reference.U_ref_m_per_s", raw.reference.U_ref_m_per_s)?,
-            gravity: self.positive("reference.g_m_per_s2", raw.reference.g_m_per_s2)?,
-            mass: self.parameter("body.mass_kg", raw.body.mass_kg)?,
-            pitch_inertia: self
-                .parameter("body.pitch_inertia_kg_m2", raw.body.pitch_inertia_kg_m2)?,
+            speed_ref: self.insect_sized(
+                "reference.U_ref_m_per_s",
+                raw.reference.U_ref_m_per_s,
+                50.0,
+                "m/s",
+            )?,
+            gravity: self.insect_sized(
+                "reference.g_m_per_s2",
+                raw.reference.g_m_per_s2,
+                30.0,
+                "m/s^2",
+            )?,
+            mass: self.parameter("body.mass_kg", raw.body.mass_kg, 0.1, "kg")?,
+            pitch_inertia: self.parameter(
+                "body.pitch_inertia_kg_m2",
+                raw.body.pitch_inertia_kg_m2,
+                1e-4,
+                "kg m^2",
+            )?,
             wingbeat_frequency,
             extra,
             table: self.table(raw.table2)?,

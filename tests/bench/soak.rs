@@ -45,6 +45,11 @@ fn main() {
             &seconds.to_string(),
             "--rig",
             &format!("soak-{}", std::process::id()),
+            // The soak's subject is endurance, not the watchdog (which has
+            // tests of its own): the mock is not real-time, and a shared
+            // machine can starve it past the default 500 ms.
+            "--stream-watchdog-ms",
+            "5000",
             "--out-dir",
         ])
         .arg(&dir)
