@@ -140,7 +140,6 @@ pub struct GapFiller {
     last: Option<(u64, BalanceSample)>,
     window_start: u64,
     window_good: u64,
-    pub filled: u64,
 }
 
 impl GapFiller {
@@ -154,7 +153,6 @@ impl GapFiller {
             last: None,
             window_start: 0,
             window_good: 0,
-            filled: 0,
         }
     }
 
@@ -208,7 +206,6 @@ impl GapFiller {
                 i as f64 / (missing + 1) as f64,
             );
         }
-        self.filled += missing;
         self.last = Some((sequence, *sample));
         Ok(())
     }

@@ -70,6 +70,16 @@ impl Window {
         }
     }
 
+    fn add(&mut self, forces: &LongitudinalForces, (alpha, speed): (f64, f64), flying: bool) {
+        self.sum[0] += forces.x;
+        self.sum[1] += forces.z;
+        self.sum[2] += forces.m;
+        self.samples += 1;
+        self.alpha = (self.alpha.0.min(alpha), self.alpha.1.max(alpha));
+        self.speed = (self.speed.0.min(speed), self.speed.1.max(speed));
+        self.mixed |= self.flying != flying;
+    }
+
     fn mean(&self) -> [f64; 3] {
         let n = self.samples.max(1) as f64;
         [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n]
@@ -81,11 +91,10 @@ impl Window {
             && self.speed.1 - self.speed.0 <= STEADY_SPEED
     }
 
-    /// Same flow and flight state as `other`: their means are comparable.
+    /// Same flow and flight state as `other` (both steady): their means
+    /// are comparable.
     fn matches(&self, other: &Self) -> bool {
-        self.steady()
-            && other.steady()
-            && self.flying == other.flying
+        self.flying == other.flying
             && (self.alpha.0 - other.alpha.0).abs() <= STEADY_ALPHA
             && (self.speed.0 - other.speed.0).abs() <= STEADY_SPEED
     }
@@ -107,7 +116,6 @@ pub struct BiasMonitor {
     /// Mean |change| of each channel's window mean between steady pairs.
     scale: [f64; 3],
     pairs: u32,
-    pub jumps: u64,
 }
 
 impl BiasMonitor {
@@ -121,7 +129,6 @@ impl BiasMonitor {
             suspect: None,
             scale: [0.0; 3],
             pairs: 0,
-            jumps: 0,
         }
     }
 
@@ -146,29 +153,27 @@ impl BiasMonitor {
             return None;
         }
         self.samples += 1;
-        let window = self
-            .current
-            .get_or_insert_with(|| Window::new(flow, flight.flying));
         let whole_beats = flight.flying && flight.beat_start;
-        let full = window.samples >= self.min_samples
-            && (whole_beats || !flight.flying || window.samples >= 2 * self.min_samples);
-        if !full {
-            window.sum[0] += forces.x;
-            window.sum[1] += forces.z;
-            window.sum[2] += forces.m;
-            window.samples += 1;
-            window.alpha = (window.alpha.0.min(flow.0), window.alpha.1.max(flow.0));
-            window.speed = (window.speed.0.min(flow.1), window.speed.1.max(flow.1));
-            window.mixed |= window.flying != flight.flying;
-            return None;
-        }
-        let mut closed = *window;
-        closed.closed_at = self.samples;
-        self.current = None;
-        let jump = self.close(closed);
-        // This sample starts the next window.
-        self.samples -= 1;
-        self.update(forces, flow, flight);
+        let jump = match self.current {
+            Some(window)
+                if window.samples >= self.min_samples
+                    && (whole_beats
+                        || !flight.flying
+                        || window.samples >= 2 * self.min_samples) =>
+            {
+                let closed = Window {
+                    closed_at: self.samples,
+                    ..window
+                };
+                // This sample starts the next window.
+                self.current = None;
+                self.close(closed)
+            }
+            _ => None,
+        };
+        self.current
+            .get_or_insert_with(|| Window::new(flow, flight.flying))
+            .add(forces, flow, flight.flying);
         jump
     }
 
@@ -195,7 +200,6 @@ impl BiasMonitor {
             let c = usize::from(jump.channel);
             let still = now[c] - level[c];
             if still.signum() == jump.step.signum() && still.abs() * weight[c] > self.threshold(c) {
-                self.jumps += 1;
                 // The windows the step fell across are no base for the
                 // next comparison: start again from this one.
                 self.previous = [Some(closed), None];

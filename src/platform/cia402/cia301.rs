@@ -117,6 +117,17 @@ pub enum DecodeError {
     WrongId { id: u16, what: &'static str },
 }
 
+/// The node a frame of the function code `base` (a COB-ID of `base +
+/// node`) comes from.
+fn node_of(frame: &CanFrame, base: u16, what: &'static str) -> Result<NodeId, DecodeError> {
+    frame
+        .id
+        .checked_sub(base)
+        .and_then(|n| u8::try_from(n).ok())
+        .and_then(NodeId::new)
+        .ok_or(DecodeError::WrongId { id: frame.id, what })
+}
+
 fn length(frame: &CanFrame, ok: bool, expected: &'static str) -> Result<(), DecodeError> {
     if ok {
         Ok(())
@@ -190,15 +201,7 @@ pub fn heartbeat_frame(node: NodeId, state: NmtState) -> CanFrame {
 /// `(node, state)` of a heartbeat or boot-up frame. Bit 7 (the guarding
 /// toggle) is masked off.
 pub fn decode_heartbeat(frame: &CanFrame) -> Result<(NodeId, NmtState), DecodeError> {
-    let node = frame
-        .id
-        .checked_sub(cob::HEARTBEAT)
-        .and_then(|n| u8::try_from(n).ok())
-        .and_then(NodeId::new)
-        .ok_or(DecodeError::WrongId {
-            id: frame.id,
-            what: "heartbeat",
-        })?;
+    let node = node_of(frame, cob::HEARTBEAT, "heartbeat")?;
     let d = frame.data();
     length(frame, d.len() == 1, "1")?;
     let state = match d[0] & 0x7f {
@@ -281,15 +284,7 @@ impl Emcy {
 
     /// `(node, emcy)`. CiA 301 fixes the length at 8 bytes.
     pub fn decode(frame: &CanFrame) -> Result<(NodeId, Self), DecodeError> {
-        let node = frame
-            .id
-            .checked_sub(cob::EMCY)
-            .and_then(|n| u8::try_from(n).ok())
-            .and_then(NodeId::new)
-            .ok_or(DecodeError::WrongId {
-                id: frame.id,
-                what: "EMCY",
-            })?;
+        let node = node_of(frame, cob::EMCY, "EMCY")?;
         let d = frame.data();
         length(frame, d.len() == 8, "8")?;
         Ok((
