@@ -26,5 +26,6 @@ pub mod ode;
 pub mod offline;
 pub mod platform;
 pub mod plot;
+pub mod rig;
 pub mod rt;
 pub mod sim;

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use tether_rig::sim::SimRigSpec;
+use tether_rig::rig::RigSpec;
 
 const SIM: &str = include_str!("../rig-config/sim.toml");
 
@@ -191,27 +191,42 @@ const CASES: &[(&str, &str, &str)] = &[
     ),
 ];
 
-#[test]
-fn every_bad_value_is_refused_naming_the_file_and_the_key() {
-    let path = Path::new("rig-config/sim.toml");
-    assert!(
-        SimRigSpec::parse(SIM, path).is_ok(),
-        "the config itself must load"
-    );
+/// Each case's edit of its config must be refused with an error naming
+/// the config and the key; returns what was not.
+fn unrefused<'a>(
+    cases: impl Iterator<Item = (&'a str, &'a str, &'a str, &'a str, &'a str)>,
+) -> Vec<String> {
     let mut failures = Vec::new();
-    for (good, bad, key) in CASES {
-        assert!(SIM.contains(good), "sim.toml no longer has {good:?}");
-        let text = SIM.replacen(good, bad, 1);
-        match SimRigSpec::parse(&text, path) {
-            Ok(_) => failures.push(format!("{bad:?} was accepted")),
+    for (base, name, good, bad, key) in cases {
+        assert!(base.contains(good), "{name} no longer has {good:?}");
+        let text = base.replacen(good, bad, 1);
+        match RigSpec::parse(&text, Path::new(name)) {
+            Ok(_) => failures.push(format!("{name}: {bad:?} was accepted")),
             Err(e) => {
                 let message = e.to_string();
-                if !(message.contains("rig-config/sim.toml") && message.contains(key)) {
-                    failures.push(format!("{bad:?}: {message:?} does not name {key:?}"));
+                if !(message.contains(name) && message.contains(key)) {
+                    failures.push(format!(
+                        "{name}: {bad:?}: {message:?} does not name {key:?}"
+                    ));
                 }
             }
         }
     }
+    failures
+}
+
+#[test]
+fn every_bad_value_is_refused_naming_the_file_and_the_key() {
+    let name = "rig-config/sim.toml";
+    assert!(
+        RigSpec::parse(SIM, Path::new(name)).is_ok(),
+        "the config itself must load"
+    );
+    let failures = unrefused(
+        CASES
+            .iter()
+            .map(|(good, bad, key)| (SIM, name, *good, *bad, *key)),
+    );
     assert!(failures.is_empty(), "{}", failures.join("\n"));
     println!(
         "{} bad values refused, each naming sim.toml and its key",
@@ -219,14 +234,326 @@ fn every_bad_value_is_refused_naming_the_file_and_the_key() {
     );
 }
 
+const RIG_SERIAL: &str = include_str!("../rig-config/rig-serial.toml");
+const RIG_CAN: &str = include_str!("../rig-config/rig-can.toml");
+
+/// The real rigs' keys: `(config, line as in it, bad replacement, what the
+/// error must name)`.
+const REAL_CASES: &[(&str, &str, &str, &str)] = &[
+    (
+        "serial",
+        "model = \"G\"",
+        "model = \"no-such.toml\"",
+        "flight.model",
+    ),
+    ("serial", "model = \"G\"\n", "", "model"),
+    (
+        "serial",
+        "path = \"/dev/ttyUSB0\"",
+        "path = \"\"",
+        "balance.serial.path",
+    ),
+    ("serial", "path = \"/dev/ttyUSB0\"", "path = 7", "path"),
+    (
+        "serial",
+        "baud = 3000000\n\n[balance.calibration]",
+        "baud = 0\n\n[balance.calibration]",
+        "balance.serial.baud",
+    ),
+    (
+        "serial",
+        "[balance.serial]",
+        "[balance.serial_port]",
+        "serial_port",
+    ),
+    (
+        "serial",
+        "counts_per_N = 2e7",
+        "counts_per_N = 0.0",
+        "balance.calibration.counts_per_N",
+    ),
+    (
+        "serial",
+        "counts_per_N_m = 1e9",
+        "counts_per_N_m = -1e9",
+        "balance.calibration.counts_per_N_m",
+    ),
+    (
+        "serial",
+        "    [0.0, 0.0, 0.0, 0.0, 0.0, 1.0],\n",
+        "",
+        "balance.calibration.matrix",
+    ),
+    (
+        "serial",
+        "[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]",
+        "[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]",
+        "singular",
+    ),
+    (
+        "serial",
+        "[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]",
+        "[0.0, 0.0, 0.0, 0.0, 1.0]",
+        "balance.calibration.matrix",
+    ),
+    (
+        "serial",
+        "bias_force_N = [2e-3, -1e-3, 3e-3]",
+        "bias_force_N = [2e-3, -1e-3]",
+        "bias_force_N",
+    ),
+    (
+        "serial",
+        "bias_moment_N_m = [2e-5, -3e-5, 1e-5]",
+        "bias_moment_N_m = [2e-5, -3e-5, nan]",
+        "balance.calibration.bias_moment_N_m",
+    ),
+    (
+        "serial",
+        "[balance.calibration]\n",
+        "[balance.calibration_typo]\n",
+        "calibration_typo",
+    ),
+    (
+        "serial",
+        "mass_kg = 2.032e-3",
+        "mass_kg = 0.0",
+        "payload.mass_kg",
+    ),
+    (
+        "serial",
+        "centre_of_mass_m = [0.015, 0.0, 0.005]",
+        "centre_of_mass_m = [0.015, inf, 0.005]",
+        "payload.centre_of_mass_m",
+    ),
+    (
+        "serial",
+        "pitch_inertia_kg_m2 = 5.48e-7",
+        "pitch_inertia_kg_m2 = -5.48e-7",
+        "payload.pitch_inertia_kg_m2",
+    ),
+    ("serial", "[payload]\n", "[payload_typo]\n", "payload"),
+    (
+        "serial",
+        "pitch_deg = 0.0",
+        "pitch_deg = 120.0",
+        "mount.pitch_deg",
+    ),
+    (
+        "serial",
+        "centre_of_mass_m = [0.012, 0.0, 0.004]",
+        "centre_of_mass_m = [0.012, 0.0, nan]",
+        "mount.centre_of_mass_m",
+    ),
+    ("serial", "[mount]\n", "[mount_typo]\n", "mount"),
+    (
+        "serial",
+        "stages = \"realistic\"",
+        "stages = \"perfect\"",
+        "perfect",
+    ),
+    (
+        "serial",
+        "setpoint_latency_samples = 10",
+        "setpoint_latency_samples = 0",
+        "platform.setpoint_latency_samples",
+    ),
+    (
+        "serial",
+        "setpoint_latency_samples = 10\n",
+        "",
+        "platform.setpoint_latency_samples",
+    ),
+    (
+        "serial",
+        "path = \"/dev/ttyUSB1\"",
+        "path = \" \"",
+        "platform.serial.path",
+    ),
+    (
+        "serial",
+        "[platform.serial]",
+        "[platform.can]\ninterface = \"can0\"\n[platform.serial]",
+        "more than one link",
+    ),
+    (
+        "serial",
+        "[platform.serial]\n",
+        "[platform.serial_typo]\n",
+        "serial_typo",
+    ),
+    (
+        "serial",
+        "[platform]\n",
+        "[run]\ntransport = \"mock-serial\"\n[platform]\n",
+        "run.transport",
+    ),
+    (
+        "serial",
+        "[flight]",
+        "[sim]\nlocust = \"G\"\nseed = 1\nactuators = \"ideal\"\n[flight]",
+        "flight",
+    ),
+    (
+        "serial",
+        "max_gap_s = 0.005",
+        "max_gap_s = -1.0",
+        "stream.max_gap_s",
+    ),
+    ("can", "layout = \"fd\"", "layout = \"fdx\"", "fdx"),
+    ("can", "data_bps = 8000000\n", "", "balance.can.data_bps"),
+    (
+        "can",
+        "nominal_bps = 1000000",
+        "nominal_bps = 1000",
+        "balance.can",
+    ),
+    (
+        "can",
+        "max_bus_load = 0.9",
+        "max_bus_load = 1.5",
+        "balance.can.max_bus_load",
+    ),
+    (
+        "can",
+        "interface = \"can0\"",
+        "interface = \"\"",
+        "balance.can.interface",
+    ),
+    (
+        "can",
+        "[balance.can]",
+        "[balance.serial]\npath = \"/dev/ttyUSB0\"\nbaud = 115200\n[balance.can]",
+        "both",
+    ),
+    (
+        "can",
+        "interface = \"can1\"",
+        "interface = \"\"",
+        "platform.cia402.interface",
+    ),
+    ("can", "node = 1", "node = 0", "platform.cia402.node"),
+    ("can", "node = 1", "node = 300", "node"),
+    (
+        "can",
+        "counts_per_rad = 100000.0",
+        "counts_per_rad = 0.0",
+        "platform.cia402.counts_per_rad",
+    ),
+    (
+        "can",
+        "cycle_s = 0.001",
+        "cycle_s = 0.00015",
+        "platform.cia402.cycle_s",
+    ),
+    (
+        "can",
+        "cycle_s = 0.001",
+        "cycle_s = -0.001",
+        "platform.cia402.cycle_s",
+    ),
+    (
+        "can",
+        "limits_rad = [-0.6, 0.6]",
+        "limits_rad = [0.6, -0.6]",
+        "platform.cia402.limits_rad",
+    ),
+    (
+        "can",
+        "following_error_window_rad = 0.15",
+        "following_error_window_rad = 0.0",
+        "platform.cia402.following_error_window_rad",
+    ),
+    (
+        "can",
+        "heartbeat_consumer_ms = 250",
+        "heartbeat_consumer_ms = 40",
+        "platform.cia402.heartbeat_consumer_ms",
+    ),
+    (
+        "can",
+        "heartbeat_producer_ms = 50",
+        "heartbeat_producer_ms = 70000",
+        "heartbeat_producer_ms",
+    ),
+    (
+        "can",
+        "bit_rate = 1000000",
+        "bit_rate = 125000",
+        "platform.cia402",
+    ),
+    (
+        "can",
+        "bit_rate = 1000000",
+        "bit_rate = 0",
+        "platform.cia402.bit_rate",
+    ),
+    (
+        "can",
+        "max_bus_load = 0.5",
+        "max_bus_load = 0.0",
+        "platform.cia402.max_bus_load",
+    ),
+    (
+        "can",
+        "velocity_feed_forward = false",
+        "velocity_feed_forward = 1",
+        "velocity_feed_forward",
+    ),
+    (
+        "can",
+        "servo_bandwidth_hz = 100.0",
+        "servo_bandwidth_hz = 0.0",
+        "platform.cia402.servo_bandwidth_hz",
+    ),
+    (
+        "can",
+        "servo_damping = 0.7",
+        "servo_damping = -0.7",
+        "platform.cia402.servo_damping",
+    ),
+    (
+        "can",
+        "acceleration_limit_rad_per_s2 = 20000.0",
+        "acceleration_limit_rad_per_s2 = 0.0",
+        "platform.cia402.acceleration_limit_rad_per_s2",
+    ),
+    (
+        "can",
+        "stages = \"realistic\"",
+        "stages = \"realistic\"\nsetpoint_latency_samples = 10",
+        "platform.setpoint_latency_samples",
+    ),
+];
+
+#[test]
+fn every_bad_value_of_a_real_rig_is_refused_naming_the_file_and_the_key() {
+    let configs = [
+        ("serial", RIG_SERIAL, "rig-config/rig-serial.toml"),
+        ("can", RIG_CAN, "rig-config/rig-can.toml"),
+    ];
+    for (_, text, name) in configs {
+        RigSpec::parse(text, Path::new(name)).unwrap_or_else(|e| panic!("{name} must load: {e}"));
+    }
+    let failures = unrefused(REAL_CASES.iter().map(|(which, good, bad, key)| {
+        let (_, base, name) = configs.iter().find(|(w, ..)| w == which).unwrap();
+        (*base, *name, *good, *bad, *key)
+    }));
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+    println!(
+        "{} bad values of the real rigs' configs refused, each naming its file and key",
+        REAL_CASES.len()
+    );
+}
+
 #[test]
 fn a_missing_config_or_section_says_which() {
-    let Err(missing) = SimRigSpec::load(Path::new("rig-config/no-such.toml")) else {
+    let Err(missing) = RigSpec::load(Path::new("rig-config/no-such.toml")) else {
         panic!("a missing file loaded");
     };
     assert!(missing.to_string().contains("no-such.toml"), "{missing}");
     let without_balance = SIM.replacen("[balance]", "[balance_typo]", 1);
-    let Err(e) = SimRigSpec::parse(&without_balance, Path::new("sim.toml")) else {
+    let Err(e) = RigSpec::parse(&without_balance, Path::new("sim.toml")) else {
         panic!("a config without [balance] loaded");
     };
     assert!(e.to_string().contains("balance"), "{e}");

@@ -18,7 +18,8 @@ use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
 use crate::log::{EventDetail, EventKind, EventRecord, SampleRecord, StateRecord};
 use crate::model::{Equilibrium, LocustModel, forward_flight};
-use crate::sim::{PlatformPose, RigConfig, SimRigSpec, SimulatedPlatform, SimulatedRig};
+use crate::rig::{Hardware, HostRig, RigSpec, StageKind};
+use crate::sim::{PlatformPose, SimulatedPlatform};
 
 /// Which experiment, and its settings: everything a run needs besides the
 /// rig config and the files it names. Logged as TOML.
@@ -76,7 +77,13 @@ pub struct ExperimentInputs {
 pub struct RunSetup {
     pub model: LocustModel,
     pub model_text: String,
-    pub rig_config: RigConfig,
+    /// The simulated rig's truth (its stages starting at trim), or the
+    /// devices to open.
+    pub hardware: Hardware,
+    pub host: HostRig,
+    /// Where the stages are taken to start: trim.
+    pub initial_pose: PlatformPose,
+    pub tunnel_speed: f64,
     pub trim: Equilibrium,
     pub sample_rate_hz: u32,
     /// Samples after which the run ends even if the experiment has not.
@@ -113,39 +120,50 @@ impl ExperimentPlan {
     }
 }
 
-/// Builds the experiment a plan describes, on the simulated rig its
-/// config describes.
+/// Builds the experiment a plan describes, on the rig its config
+/// describes. Opens nothing: a replay builds the same experiment.
 pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSetup), FileError> {
     let plan = &inputs.plan;
     let config_path = Path::new(&inputs.config_name);
     plan.validate()
         .map_err(|problem| FileError::invalid(config_path, "plan", problem))?;
     let model_path = Path::new("model.toml (from the log)");
-    let spec = SimRigSpec::parse_with_model(
+    let spec = RigSpec::parse_with_model(
         &inputs.config_text,
         config_path,
         inputs.model_text.as_deref().map(|text| (text, model_path)),
     )?;
-    let model = spec.locust;
+    let model = spec.model;
     let payload_calibration = spec.payload_calibration;
     let trim = forward_flight(&model)
-        .map_err(|e| FileError::invalid(config_path, "sim.locust", e.to_string()))?;
-    let mut rig_config = spec.rig;
-    rig_config.initial_pose = PlatformPose {
+        .map_err(|e| FileError::invalid(config_path, "model", e.to_string()))?;
+    let initial_pose = PlatformPose {
         pitch: trim.alpha,
         surge: 0.0,
         heave: 0.0,
     };
-    rig_config.tunnel_speed = trim.speed;
-    let rate = rig_config.sample_rate_hz;
+    let mut hardware = spec.hardware;
+    if let Hardware::Simulated(rig) = &mut hardware {
+        rig.initial_pose = initial_pose;
+        rig.tunnel_speed = trim.speed;
+    }
+    let rate = spec.sample_rate_hz;
+    let host = spec.host;
     // The host's calibration: the balance's matrix and its bias. A
     // closed-loop session with a payload-calibration phase measures the
-    // bias and the payload itself; otherwise both are taken as known (the
-    // simulated truth, as if calibrated before the run).
-    let calibration = SimulatedRig::new(&model, rig_config.clone())
-        .sensor()
-        .calibration()
-        .clone();
+    // bias and the payload itself; otherwise both are taken as configured
+    // (on the simulated rig, its truth, as if calibrated before the run).
+    let calibration = host.calibration.clone();
+    let mut cueing = SimulatedPlatform::cueing(host.stages == StageKind::Ideal, rate);
+    if let Some(pitch) = host.pitch_stage {
+        cueing.pitch = Some(pitch);
+    }
+    // A latch that holds setpoints longer than lockstep's one sample is
+    // transport delay the cueing extrapolates over.
+    let latched = f64::from(host.setpoint_latency_samples.saturating_sub(1)) / f64::from(rate);
+    for stage in [&mut cueing.pitch, &mut cueing.surge].into_iter().flatten() {
+        stage.delay_s += latched;
+    }
     let loop_config = LoopConfig {
         force_hold: match plan.force_hold {
             ForceHoldSetting::Linear => ForceHold::Linear,
@@ -155,14 +173,14 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             alpha: plan.coupling_alpha,
             speed: plan.coupling_speed,
         },
-        cueing: SimulatedPlatform::cueing(rig_config.ideal_actuators, rate),
+        cueing,
         ..LoopConfig::trimmed_free_flight(
             &model,
             &trim,
             rate,
             calibration,
-            rig_config.payload,
-            rig_config.mount,
+            host.payload,
+            host.mount,
         )
     };
     let mut session_loop = loop_config.clone();
@@ -264,7 +282,10 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
         RunSetup {
             model,
             model_text: spec.model_text,
-            rig_config,
+            hardware,
+            host,
+            initial_pose,
+            tunnel_speed: trim.speed,
             trim,
             sample_rate_hz: rate,
             sample_budget: budget,

@@ -3,8 +3,11 @@
 //! the ideal stage exactly (same finite differences, same f32 commands),
 //! so with ideal actuators compensation is exact.
 
+use std::collections::VecDeque;
+
 use nalgebra::Vector3;
 
+use super::PlatformCommand;
 use crate::compensation::PlatformKinematics;
 use crate::sim::{PlatformPose, SimulatedPlatform};
 
@@ -87,6 +90,96 @@ impl StageEstimate {
                 let (alpha, speed, _) = platform.relative_flow();
                 (platform.kinematics(), (alpha, speed))
             }
+        }
+    }
+}
+
+/// The platform's setpoint latch as the host models it: the setpoint
+/// computed from sample q drives the stages from sample q + `latency` on
+/// (1 in lockstep; a firmware setting on a free-running rig, whose
+/// platform shares the balance's sample clock). With it the estimate
+/// knows which command each sample was made under, whenever it was sent.
+pub struct SetpointLatch {
+    latency: u64,
+    /// Sent, not yet in force: (sample computed from, command).
+    sent: VecDeque<(u64, PlatformCommand)>,
+    in_force: PlatformCommand,
+}
+
+impl SetpointLatch {
+    /// Commands in flight at most: far more than a latency of a few
+    /// samples needs, and allocated once.
+    const CAPACITY: usize = 1024;
+
+    pub fn new(latency: u32, initial: PlatformCommand) -> Self {
+        Self {
+            latency: u64::from(latency.max(1)),
+            sent: VecDeque::with_capacity(Self::CAPACITY),
+            in_force: initial,
+        }
+    }
+
+    /// A command computed from sample `sequence` went out.
+    pub fn sent(&mut self, sequence: u64, command: PlatformCommand) {
+        if self.sent.len() == Self::CAPACITY
+            && let Some((_, oldest)) = self.sent.pop_front()
+        {
+            self.in_force = oldest;
+        }
+        self.sent.push_back((sequence, command));
+    }
+
+    /// The command the stages were under when sample `sequence` was made.
+    pub fn in_force_at(&mut self, sequence: u64) -> &PlatformCommand {
+        while let Some(&(from, command)) = self.sent.front() {
+            if from + self.latency > sequence {
+                break;
+            }
+            self.in_force = command;
+            self.sent.pop_front();
+        }
+        &self.in_force
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::PlatformPose;
+
+    fn pitch(p: f64) -> PlatformCommand {
+        PlatformCommand {
+            pose: PlatformPose {
+                pitch: p,
+                surge: 0.0,
+                heave: 0.0,
+            },
+            tunnel_speed: 3.0,
+            horizon_theta: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_setpoint_takes_effect_latency_samples_after_its_sample() {
+        let mut latch = SetpointLatch::new(3, pitch(0.0));
+        latch.sent(10, pitch(1.0));
+        latch.sent(11, pitch(2.0));
+        assert_eq!(latch.in_force_at(12).pose.pitch, 0.0);
+        assert_eq!(latch.in_force_at(13).pose.pitch, 1.0);
+        assert_eq!(latch.in_force_at(14).pose.pitch, 2.0);
+        // Sent late (after a stall), a command is in force from its due
+        // sample on, whatever came before it.
+        latch.sent(20, pitch(3.0));
+        assert_eq!(latch.in_force_at(22).pose.pitch, 2.0);
+        assert_eq!(latch.in_force_at(40).pose.pitch, 3.0);
+    }
+
+    #[test]
+    fn in_lockstep_the_command_from_the_last_sample_is_in_force() {
+        let mut latch = SetpointLatch::new(1, pitch(0.0));
+        for k in 0..5 {
+            assert_eq!(latch.in_force_at(k).pose.pitch, k as f64);
+            latch.sent(k, pitch(k as f64 + 1.0));
         }
     }
 }

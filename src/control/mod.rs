@@ -25,7 +25,7 @@ pub use experiment::{
     SampleInput, SampleOutcome, build_experiment,
 };
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
-pub use kinematics::{IdealStageEstimate, StageEstimate};
+pub use kinematics::{IdealStageEstimate, SetpointLatch, StageEstimate};
 pub use playback::FlowTrajectory;
 pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 

@@ -6,15 +6,13 @@
 
 use std::path::Path;
 
-use nalgebra::Vector3;
 use serde::Deserialize;
 
 use super::faults::ScheduledFault;
 use super::locust::LocustSimConfig;
 use super::rig::RigConfig;
-use crate::balance::SensorMount;
-use crate::control::PayloadCalibrationPlan;
-use crate::model::{LocustModel, builtin_model_text, load_builtin};
+use crate::model::LocustModel;
+use crate::rig::{RawMount, RawPayload};
 
 /// Errors reading a rig config (or the model it names): they name the
 /// file and the key.
@@ -22,58 +20,7 @@ pub type RigConfigError = crate::files::FileError;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RawFile {
-    balance: RawBalance,
-    sim: RawSim,
-    #[serde(default)]
-    run: RunSection,
-    payload_calibration: Option<PayloadCalibrationPlan>,
-    #[serde(default)]
-    stream: crate::balance::StreamPolicy,
-}
-
-/// How `tether run` reaches the simulated rig, unless its command line
-/// says otherwise.
-#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunSection {
-    pub transport: Option<ConfigTransport>,
-    /// The SocketCAN interface of the `mock-can` transport.
-    pub can_interface: Option<String>,
-    /// `[run.live]`: its presence starts the Foxglove live view.
-    pub live: Option<LiveSection>,
-}
-
-/// The Foxglove live view of `tether run` (`--live` on the command line).
-#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LiveSection {
-    /// Where the server listens (default 127.0.0.1:8765, loopback only).
-    pub address: Option<std::net::SocketAddr>,
-    /// Samples a second published (default 200).
-    pub rate_hz: Option<f64>,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ConfigTransport {
-    /// The simulated rig in the controller's process, on the sample clock.
-    InProcess,
-    /// The mock as a child process over ptys (the real serial drivers).
-    MockSerial,
-    /// The mock as a child process over CAN FD.
-    MockCan,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawBalance {
-    sample_rate_hz: u32,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawSim {
+pub struct RawSim {
     /// A built-in locust (R, G, B) or a model file path.
     locust: String,
     seed: u64,
@@ -147,53 +94,16 @@ struct RawSensor {
     bias_drift_moment_N_m_per_sqrt_s: f64,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawPayload {
-    mass_kg: f64,
-    centre_of_mass_m: [f64; 3],
-    pitch_inertia_kg_m2: f64,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawMount {
-    pitch_deg: f64,
-    centre_of_mass_m: [f64; 3],
-}
-
-/// A validated simulated rig: its locust model and the rig itself.
-pub struct SimRigSpec {
-    pub locust: LocustModel,
-    /// The model file's text, so a log carries the model it flew.
-    pub model_text: String,
-    pub rig: RigConfig,
-    pub run: RunSection,
-    /// The controller's payload-calibration phase; without it the
-    /// balance's bias and the payload are taken as known.
-    pub payload_calibration: Option<PayloadCalibrationPlan>,
-    /// What the loop does about samples that never arrive.
-    pub stream: crate::balance::StreamPolicy,
-}
-
-impl SimRigSpec {
-    pub fn load(path: &Path) -> Result<Self, RigConfigError> {
-        let text = crate::files::read_text(path)?;
-        Self::parse(&text, path)
-    }
-
-    pub fn parse(text: &str, path: &Path) -> Result<Self, RigConfigError> {
-        Self::parse_with_model(text, path, None)
-    }
-
-    /// As [`parse`](Self::parse), but with the model given as text (from a
-    /// log, or a what-if replay's `--model`) instead of the one it names.
-    pub fn parse_with_model(
-        text: &str,
-        path: &Path,
-        model: Option<(&str, &Path)>,
-    ) -> Result<Self, RigConfigError> {
-        let raw: RawFile = crate::files::parse_toml(text, path)?;
+/// The simulated rig a `[sim]` section describes, sampling at `rate`:
+/// the locust it simulates (and the loop flies), that model's text, and
+/// the rig's truth.
+pub(crate) fn simulated_rig(
+    sim: RawSim,
+    rate: u32,
+    path: &Path,
+    model: Option<(&str, &Path)>,
+) -> Result<(LocustModel, String, RigConfig), RigConfigError> {
+    {
         let invalid = |key: &str, problem: String| RigConfigError::invalid(path, key, problem);
         let check = |key: &str, value: f64, ok: bool, what: &str| {
             if value.is_finite() && ok {
@@ -202,34 +112,8 @@ impl SimRigSpec {
                 Err(invalid(key, format!("{what}, found {value}")))
             }
         };
-        let rate = raw.balance.sample_rate_hz;
-        if !(1..=100_000).contains(&rate) {
-            return Err(invalid(
-                "balance.sample_rate_hz",
-                format!("must be 1..=100000 Hz, found {rate}"),
-            ));
-        }
-        let sim = raw.sim;
-        let (locust, model_text) = match model {
-            Some((model_text, model_path)) => (
-                LocustModel::parse(model_text, model_path)?,
-                model_text.to_string(),
-            ),
-            None => match builtin_model_text(&sim.locust) {
-                Some(builtin) => (load_builtin(&sim.locust)?, builtin.to_string()),
-                None => {
-                    // The model's own error names its file and key; this
-                    // says which config and key sent us there.
-                    let relative = path.parent().unwrap_or(Path::new(".")).join(&sim.locust);
-                    let referenced = |e: RigConfigError| invalid("sim.locust", e.to_string());
-                    let model_text = crate::files::read_text(&relative).map_err(referenced)?;
-                    (
-                        LocustModel::load(&relative).map_err(referenced)?,
-                        model_text,
-                    )
-                }
-            },
-        };
+        let (locust, model_text) =
+            crate::rig::resolve_model(&sim.locust, "sim.locust", path, model)?;
         let mut rig = RigConfig::reference(&locust);
         rig.sample_rate_hz = rate;
         rig.seed = sim.seed;
@@ -350,23 +234,10 @@ impl SimRigSpec {
         )?;
         rig.sensor.bias_drift = [drift_f, drift_f, drift_f, drift_m, drift_m, drift_m];
         if let Some(p) = &sim.payload {
-            rig.payload.mass = positive("sim.payload.mass_kg", p.mass_kg)?;
-            rig.payload.pitch_inertia =
-                positive("sim.payload.pitch_inertia_kg_m2", p.pitch_inertia_kg_m2)?;
-            rig.payload.centre_of_mass =
-                finite3(&invalid, "sim.payload.centre_of_mass_m", p.centre_of_mass_m)?;
+            rig.payload = crate::rig::payload_model(p, "sim.payload", locust.gravity, &invalid)?;
         }
         if let Some(m) = &sim.mount {
-            let pitch = check(
-                "sim.mount.pitch_deg",
-                m.pitch_deg,
-                m.pitch_deg.abs() <= 90.0,
-                "must be within ±90°",
-            )?;
-            rig.mount = SensorMount::pitched(
-                pitch.to_radians(),
-                finite3(&invalid, "sim.mount.centre_of_mass_m", m.centre_of_mass_m)?,
-            );
+            rig.mount = crate::rig::sensor_mount(m, "sim.mount", &invalid)?;
         }
         rig.faults = sim
             .faults
@@ -377,36 +248,7 @@ impl SimRigSpec {
                     .map_err(|e| invalid(&format!("sim.faults[{i}]"), e))
             })
             .collect::<Result<_, _>>()?;
-        if let Some((key, problem)) = raw
-            .payload_calibration
-            .as_ref()
-            .and_then(PayloadCalibrationPlan::problem)
-        {
-            return Err(invalid(&format!("payload_calibration.{key}"), problem));
-        }
-        if let Some((key, problem)) = raw.stream.problem() {
-            return Err(invalid(key, problem));
-        }
-        Ok(Self {
-            locust,
-            model_text,
-            rig,
-            run: raw.run,
-            payload_calibration: raw.payload_calibration,
-            stream: raw.stream,
-        })
-    }
-}
-
-fn finite3(
-    invalid: &impl Fn(&str, String) -> RigConfigError,
-    key: &str,
-    v: [f64; 3],
-) -> Result<Vector3<f64>, RigConfigError> {
-    if v.iter().all(|x| x.is_finite()) {
-        Ok(Vector3::from(v))
-    } else {
-        Err(invalid(key, format!("must be finite, found {v:?}")))
+        Ok((locust, model_text, rig))
     }
 }
 
@@ -418,11 +260,13 @@ mod tests {
 
     #[test]
     fn the_shipped_sim_config_loads() {
-        let spec = SimRigSpec::parse(SIM, Path::new("rig-config/sim.toml")).unwrap();
-        assert_eq!(spec.locust.name, "G");
-        assert_eq!(spec.rig.sample_rate_hz, 10_000);
-        assert!(!spec.rig.ideal_actuators);
-        assert!(spec.rig.locust.frequency_wander > 0.0);
+        let path = Path::new("rig-config/sim.toml");
+        let spec = crate::rig::RigSpec::parse(SIM, path).unwrap();
+        assert_eq!(spec.model.name, "G");
+        let rig = spec.simulated(path).unwrap();
+        assert_eq!(rig.sample_rate_hz, 10_000);
+        assert!(!rig.ideal_actuators);
+        assert!(rig.locust.frequency_wander > 0.0);
     }
 
     #[test]
@@ -430,7 +274,7 @@ mod tests {
         let bad = |from: &str, to: &str| {
             let text = SIM.replace(from, to);
             assert_ne!(text, SIM, "test edit {from:?} did not apply");
-            SimRigSpec::parse(&text, Path::new("sim.toml"))
+            crate::rig::RigSpec::parse(&text, Path::new("sim.toml"))
                 .err()
                 .expect("must fail")
                 .to_string()

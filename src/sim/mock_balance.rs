@@ -8,6 +8,7 @@
 //! arrived (and not before its due time), which makes a closed loop
 //! deterministic whatever the OS does.
 
+use std::collections::VecDeque;
 use std::io::{Read, Write};
 use std::path::PathBuf;
 use std::sync::mpsc;
@@ -31,6 +32,10 @@ pub struct MockBalanceOptions {
     /// Stream without waiting for `StartStream`.
     pub autostart: bool,
     pub lockstep: bool,
+    /// Free-running, the platform latches the setpoint computed from
+    /// sample q for its tick at sample q + this (it shares the balance's
+    /// sample clock, as CiA 402's SYNC does); `None` applies each on arrival.
+    pub setpoint_latency_samples: Option<u32>,
     /// A stable name for the balance pty (a symlink, re-pointed when a
     /// disconnect fault replugs the device), as udev gives USB serial.
     pub link: Option<PathBuf>,
@@ -102,7 +107,12 @@ pub struct MockReport {
     pub setpoints: u64,
     /// Platform frames dropped because nobody read the platform port.
     pub platform_frames_dropped: u64,
+    /// Latched setpoints that arrived after their tick, applied at once.
+    pub setpoints_late: u64,
 }
+
+/// A latched setpoint: the sample it came from, the pose, the tunnel.
+type Latched = (u32, PlatformPose, f64);
 
 /// What the platform has been told: the stages' and tunnel's setpoints,
 /// and the balance sample the last setpoint was computed from.
@@ -110,14 +120,45 @@ struct PlatformInputs {
     pose: PlatformPose,
     tunnel: f64,
     last_setpoint: Option<u32>,
+    /// The latch's delay, samples, and its setpoints not yet due.
+    latch: Option<(u32, VecDeque<Latched>)>,
+    /// A tunnel setpoint waiting for the platform setpoint it came with.
+    tunnel_pending: Option<f64>,
 }
 
 impl PlatformInputs {
-    fn new(rig: &RigConfig) -> Self {
+    fn new(rig: &RigConfig, latency: Option<u32>) -> Self {
         Self {
             pose: rig.initial_pose,
             tunnel: rig.tunnel_speed,
             last_setpoint: None,
+            latch: latency.map(|d| (d, VecDeque::with_capacity(64))),
+            tunnel_pending: None,
+        }
+    }
+
+    /// Before making sample `k`: the latched setpoints due by then take
+    /// effect (the newest wins); one due before `k` came late.
+    fn tick(&mut self, k: u64, report: &mut MockReport) {
+        let Some((latency, queue)) = &mut self.latch else {
+            return;
+        };
+        while let Some(&(from, pose, tunnel)) = queue.front() {
+            // The sample a setpoint came from is recent: widen it against k.
+            let behind = (k as u32).wrapping_sub(from);
+            if behind >= 1 << 31 {
+                break; // computed from a sample not yet made: a host bug
+            }
+            let due = k - u64::from(behind) + u64::from(*latency);
+            if due > k {
+                break;
+            }
+            if due < k {
+                report.setpoints_late += 1;
+            }
+            self.pose = pose;
+            self.tunnel = tunnel;
+            queue.pop_front();
         }
     }
 
@@ -125,15 +166,35 @@ impl PlatformInputs {
     fn apply(&mut self, message: &Message, report: &mut MockReport) {
         match message {
             Message::PlatformSetpoint(s) => {
-                self.pose = PlatformPose {
+                let pose = PlatformPose {
                     pitch: f64::from(s.position[0]),
                     surge: f64::from(s.position[1]),
                     heave: f64::from(s.position[2]),
                 };
+                match &mut self.latch {
+                    Some((_, queue)) => {
+                        let tunnel = self
+                            .tunnel_pending
+                            .take()
+                            .unwrap_or_else(|| queue.back().map_or(self.tunnel, |&(_, _, t)| t));
+                        if queue.len() == queue.capacity() {
+                            // A host far ahead of the clock: the oldest goes now.
+                            if let Some((_, p, t)) = queue.pop_front() {
+                                (self.pose, self.tunnel) = (p, t);
+                            }
+                        }
+                        queue.push_back((s.sample_sequence, pose, tunnel));
+                    }
+                    None => self.pose = pose,
+                }
                 self.last_setpoint = Some(s.sample_sequence);
                 report.setpoints += 1;
             }
-            Message::TunnelSetpoint(t) => self.tunnel = f64::from(t.speed_m_per_s),
+            Message::TunnelSetpoint(t) => match self.latch {
+                // It goes with the platform setpoint that follows it.
+                Some(_) => self.tunnel_pending = Some(f64::from(t.speed_m_per_s)),
+                None => self.tunnel = f64::from(t.speed_m_per_s),
+            },
             _ => {}
         }
     }
@@ -286,7 +347,10 @@ pub fn serve_serial(
     let mut period_ns = (1e9 * rig.sample_interval()) as u64;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let mut inputs = PlatformInputs::new(&options.rig);
+    let latency = (!options.lockstep)
+        .then_some(options.setpoint_latency_samples)
+        .flatten();
+    let mut inputs = PlatformInputs::new(&options.rig, latency);
     let mut pending = Vec::new();
     // The newest sample put into `pending` intact, and the newest written
     // out intact: a lockstep device waits for the answer to the latter
@@ -369,6 +433,11 @@ pub fn serve_serial(
         }
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
+        // What came during the wait is in time for this tick.
+        while let Ok(m) = platform_rx.try_recv() {
+            inputs.apply(&m, &mut report);
+        }
+        inputs.tick(k, &mut report);
         let (sample, _truth) = rig.step(inputs.pose, inputs.tunnel);
         truth.write(&sample)?;
         if rig.emit(&sample, &mut pending) {
@@ -473,7 +542,10 @@ pub fn serve_can(
     let mut streaming = options.autostart;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let mut inputs = PlatformInputs::new(&options.rig);
+    let latency = (!options.lockstep)
+        .then_some(options.setpoint_latency_samples)
+        .flatten();
+    let mut inputs = PlatformInputs::new(&options.rig, latency);
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
         while let Ok(frame) = socket.read_frame() {
@@ -525,6 +597,7 @@ pub fn serve_can(
         }
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
+        inputs.tick(k, &mut report);
         let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
         truth.write(&sample)?;
         // Stream faults that make sense on a bus: drops and unplugs.

@@ -16,7 +16,8 @@ mod platform;
 mod rig;
 mod sensor;
 
-pub use config::{ConfigTransport, LiveSection, RigConfigError, RunSection, SimRigSpec};
+pub(crate) use config::simulated_rig;
+pub use config::{RawSim, RigConfigError};
 pub use faults::{
     Fault, FaultState, InjectedFault, PlatformAxis, PlatformFaults, ScheduledFault, SensorFaults,
 };

@@ -56,7 +56,10 @@ fn sample_records(samples: u64) -> Vec<SampleRecord> {
         playback_text: None,
     };
     let (mut experiment, setup) = build_experiment(&inputs).unwrap();
-    let mut rig = SimulatedRig::new(&setup.model, setup.rig_config.clone());
+    let tether_rig::rig::Hardware::Simulated(rig_config) = &setup.hardware else {
+        panic!("sim-ideal.toml describes the simulated rig");
+    };
+    let mut rig = SimulatedRig::new(&setup.model, (**rig_config).clone());
     let mut command = experiment.command();
     (0..samples)
         .map(|k| {

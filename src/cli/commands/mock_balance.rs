@@ -7,15 +7,14 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::balance::CanLayout;
 use crate::cli::{CanLayoutArg, MockBalanceArgs};
 use crate::model::load_builtin;
-use crate::sim::{
-    MockBalanceOptions, RigConfig, ScheduledFault, SimRigSpec, serve_can, serve_serial,
-};
+use crate::sim::{MockBalanceOptions, RigConfig, ScheduledFault, serve_can, serve_serial};
 
 pub fn run(args: MockBalanceArgs) -> Result<()> {
     let (locust, mut rig) = match &args.config {
         Some(path) => {
-            let spec = SimRigSpec::load(path)?;
-            (spec.locust, spec.rig)
+            let spec = crate::rig::RigSpec::load(path)?;
+            let rig = spec.simulated(path)?.clone();
+            (spec.model, rig)
         }
         None => {
             let locust = load_builtin("G")?;
@@ -75,6 +74,11 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         };
         rig.tunnel_speed = trim.speed;
     }
+    if args.setpoint_latency_samples == Some(0) {
+        bail!(
+            "--setpoint-latency-samples must be at least 1: sample q is made before its setpoint exists"
+        );
+    }
     let rate = rig.sample_rate_hz;
     let options = MockBalanceOptions {
         rig,
@@ -82,6 +86,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         samples: args.duration.map(|d| (d * f64::from(rate)).round() as u64),
         autostart: args.autostart,
         lockstep: args.lockstep,
+        setpoint_latency_samples: args.setpoint_latency_samples,
         link: args.link.clone(),
         truth: args.truth.clone(),
     };
@@ -117,12 +122,13 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     let _ = writeln!(
         out,
         "made {} samples ({} sent late after a stall), answered {} commands, took {} setpoints, \
-         dropped {} unread platform frames",
+         dropped {} unread platform frames, applied {} latched setpoints late",
         report.samples_made,
         report.sent_late,
         report.commands,
         report.setpoints,
-        report.platform_frames_dropped
+        report.platform_frames_dropped,
+        report.setpoints_late
     );
     Ok(())
 }

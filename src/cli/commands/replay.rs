@@ -111,7 +111,7 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<PathBuf>
         &inputs,
         &Execution {
             rig: None,
-            transport: TransportArg::InProcess,
+            transport: Some(TransportArg::InProcess),
             can_interface: String::new(),
             cpu: None,
             stream_watchdog: std::time::Duration::from_millis(500),

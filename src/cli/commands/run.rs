@@ -1,13 +1,14 @@
-//! `tether run`: the three experiment classes on the simulated rig, every
-//! sample logged to MCAP.
+//! `tether run`: the three experiment classes on the rig a config
+//! describes, every sample logged to MCAP.
 //!
-//! The rig is the simulated one: in this process on the sample clock, or
-//! as a separate `tether mock-balance` process over real ptys in lockstep
-//! (the real serial balance and platform drivers). Over a link, the
-//! platform's motion for compensation and the flow the insect got are
-//! estimated from the commands sent, through the model of the stages
-//! (`StageEstimate`). The platform's own feedback frames are read for its
-//! watchdog but not yet used or logged.
+//! The simulated rig runs in this process on the sample clock, or as a
+//! separate `tether mock-balance` process over real ptys or CAN in
+//! lockstep; a real rig's balance and platform are opened from its config
+//! and free-run. Over a link, the platform's motion for compensation and
+//! the flow the insect got are estimated from the commands sent, through
+//! the model of the stages and the platform's setpoint latch
+//! (`StageEstimate`, `SetpointLatch`). The platform's own feedback frames
+//! are read for its watchdog but not yet used or logged.
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
@@ -22,14 +23,15 @@ use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
 use crate::control::OperatorCommand;
 use crate::control::{
     Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, Phase,
-    PlatformCommand, RunSetup, SampleInput, StageEstimate, TrialEnd, build_experiment,
+    RunSetup, SampleInput, SetpointLatch, StageEstimate, TrialEnd, build_experiment,
 };
 use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
     OverflowPolicy, RecordTap, TapFactory, TruthRecord, WriterReport,
 };
 use crate::platform::{Platform, SerialPlatform, as_sent};
-use crate::sim::SimulatedRig;
+use crate::rig::{ConfigTransport, Devices, Hardware, StageKind};
+use crate::sim::{RigConfig, SimulatedRig};
 
 const EMBEDDED_SIM: &str = include_str!("../../../rig-config/sim.toml");
 
@@ -195,10 +197,9 @@ pub fn log_header(
                     ("sample_rate_hz", setup.sample_rate_hz.to_string()),
                     (
                         "actuators",
-                        if setup.rig_config.ideal_actuators {
-                            "ideal"
-                        } else {
-                            "realistic"
+                        match setup.host.stages {
+                            StageKind::Ideal => "ideal",
+                            StageKind::Realistic => "realistic",
                         }
                         .to_string(),
                     ),
@@ -218,7 +219,9 @@ pub struct Execution {
     /// Publishes live state and takes operator commands on the services
     /// of this rig name (`None`: neither).
     pub rig: Option<String>,
-    pub transport: TransportArg,
+    /// How to reach the simulated rig (`None`: in process, or the devices
+    /// of a real rig's config).
+    pub transport: Option<TransportArg>,
     /// The SocketCAN interface of `TransportArg::MockCan`.
     pub can_interface: String,
     pub cpu: Option<usize>,
@@ -240,11 +243,12 @@ pub fn run(args: RunArgs) -> Result<()> {
     let inputs = inputs_from_args(&args)?;
     // The config's [run] section, unless the command line overrides it.
     let section =
-        crate::sim::SimRigSpec::parse(&inputs.config_text, Path::new(&inputs.config_name))?.run;
-    let transport = args.transport.unwrap_or(match section.transport {
-        Some(crate::sim::ConfigTransport::MockSerial) => TransportArg::MockSerial,
-        Some(crate::sim::ConfigTransport::MockCan) => TransportArg::MockCan,
-        Some(crate::sim::ConfigTransport::InProcess) | None => TransportArg::InProcess,
+        crate::rig::RigSpec::parse(&inputs.config_text, Path::new(&inputs.config_name))?.run;
+    let transport = args.transport.or(match section.transport {
+        Some(ConfigTransport::MockSerial) => Some(TransportArg::MockSerial),
+        Some(ConfigTransport::MockCan) => Some(TransportArg::MockCan),
+        Some(ConfigTransport::InProcess) => Some(TransportArg::InProcess),
+        None => None,
     });
     let live = (args.live.is_some() || section.live.is_some()).then(|| {
         let config = section.live.clone().unwrap_or_default();
@@ -296,11 +300,7 @@ pub fn run(args: RunArgs) -> Result<()> {
 pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathBuf> {
     let (mut experiment, setup) = build_experiment(inputs)?;
     let rate = setup.sample_rate_hz;
-    let transport = match execution.transport {
-        TransportArg::InProcess => "in process",
-        TransportArg::MockSerial => "mock process over ptys, lockstep",
-        TransportArg::MockCan => "mock process over CAN FD, lockstep",
-    };
+    let route = Route::of(&setup.hardware, execution, &inputs.config_name)?;
     let what = match inputs.plan.class {
         ExperimentClass::ClosedLoop => format!(
             "closed-loop virtual free flight (class 3), {} trials",
@@ -309,15 +309,21 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         ExperimentClass::Protocol => "class 1 protocol".to_string(),
         ExperimentClass::Playback => "class 2 playback".to_string(),
     };
-    say!(
-        "tether run: {what} with locust {} on the simulated rig ({} actuators, {rate} Hz, {transport})",
-        setup.model.name,
-        if setup.rig_config.ideal_actuators {
-            "ideal"
-        } else {
-            "realistic"
-        },
-    );
+    let stages = match setup.host.stages {
+        StageKind::Ideal => "ideal",
+        StageKind::Realistic => "realistic",
+    };
+    let transport = route.describe();
+    match route {
+        Route::Devices(_) => say!(
+            "tether run: {what} with locust {} on the rig's devices ({stages} stages, {rate} Hz, {transport})",
+            setup.model.name
+        ),
+        _ => say!(
+            "tether run: {what} with locust {} on the simulated rig ({stages} actuators, {rate} Hz, {transport})",
+            setup.model.name
+        ),
+    }
     say!(
         "trim: forward-flight equilibrium alpha {:.2} deg, U {:.3} m/s, theta {:.2} deg",
         setup.trim.alpha.to_degrees(),
@@ -335,7 +341,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
             "rig '{rig}' is already running: another tether run publishes tether/{rig}/state; give this run its own --rig"
         );
     }
-    let header = log_header(inputs, &setup, transport)?;
+    let header = log_header(inputs, &setup, &transport)?;
     // The live view binds before the loop starts, so a taken port stops
     // the run here rather than leaving the operator without a view.
     let (view, foxglove_tap) = match &execution.live {
@@ -391,6 +397,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         let result = drive_and_report(
             inputs,
             execution,
+            &route,
             &setup,
             &mut experiment,
             (writer, sink, view),
@@ -406,14 +413,15 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
 fn drive_and_report(
     inputs: &ExperimentInputs,
     execution: &Execution,
+    route: &Route<'_>,
     setup: &RunSetup,
     experiment: &mut Experiment,
     (writer, mut sink, view): (LogWriter, LogSink, Option<crate::live::foxglove::LiveView>),
     log_path: &Path,
 ) -> Result<()> {
     let (rate, out_dir) = (setup.sample_rate_hz, &execution.out_dir);
-    let driven = match execution.transport {
-        TransportArg::InProcess => {
+    let driven = match route {
+        Route::InProcess(rig) => {
             sink.add_metadata(
                 "scheduling",
                 [(
@@ -424,26 +432,29 @@ fn drive_and_report(
             );
             // The simulated clock waits for the log; a real rig cannot.
             sink.wait_when_full(true);
-            drive_in_process(experiment, setup, &mut sink)
+            drive_in_process(experiment, setup, rig, &mut sink)
         }
-        TransportArg::MockSerial | TransportArg::MockCan => {
+        Route::Mock(link) => {
             let config_copy = out_dir.join(format!("{}.rig.toml", execution.name));
             std::fs::write(&config_copy, &inputs.config_text)
                 .with_context(|| format!("cannot write {}", config_copy.display()))?;
-            let link = match execution.transport {
-                TransportArg::MockCan => MockLink::Can(execution.can_interface.clone()),
-                _ => MockLink::Serial,
-            };
             drive_mock(
                 experiment,
                 setup,
                 &config_copy,
-                &link,
+                link,
                 (execution.cpu, execution.stream_watchdog),
                 execution.mock_truth.as_deref(),
                 &mut sink,
             )
         }
+        Route::Devices(devices) => drive_devices(
+            experiment,
+            setup,
+            devices,
+            (execution.cpu, execution.stream_watchdog),
+            &mut sink,
+        ),
     };
     let report = writer.finish(sink);
     let outcome = driven?;
@@ -538,9 +549,10 @@ fn external(
 fn drive_in_process(
     experiment: &mut Experiment,
     setup: &RunSetup,
+    rig_config: &RigConfig,
     sink: &mut LogSink,
 ) -> Result<DriveOutcome> {
-    let mut rig = SimulatedRig::new(&setup.model, setup.rig_config.clone());
+    let mut rig = SimulatedRig::new(&setup.model, rig_config.clone());
     let mut command = experiment.command();
     let mut drive = DriveOutcome::default();
     let mut injected_seen = 0;
@@ -591,6 +603,66 @@ fn drive_in_process(
         }
     }
     Ok(drive)
+}
+
+/// Where a run's samples come from and its commands go.
+enum Route<'a> {
+    InProcess(&'a RigConfig),
+    Mock(MockLink),
+    Devices(&'a Devices),
+}
+
+impl<'a> Route<'a> {
+    /// The config's hardware, reached as the command line says.
+    fn of(hardware: &'a Hardware, execution: &Execution, config: &str) -> Result<Self> {
+        Ok(match (hardware, execution.transport) {
+            (Hardware::Simulated(rig), None | Some(TransportArg::InProcess)) => {
+                Self::InProcess(rig)
+            }
+            (Hardware::Simulated(_), Some(TransportArg::MockSerial)) => {
+                Self::Mock(MockLink::Serial)
+            }
+            (Hardware::Simulated(_), Some(TransportArg::MockCan)) => {
+                Self::Mock(MockLink::Can(execution.can_interface.clone()))
+            }
+            (Hardware::Devices(devices), None) => Self::Devices(devices),
+            (Hardware::Devices(_), Some(_)) => bail!(
+                "{config} describes real devices, and --transport chooses how to reach the simulated rig: drop --transport, or use a config with [sim]"
+            ),
+        })
+    }
+
+    /// For the log and the banner.
+    fn describe(&self) -> String {
+        match self {
+            Self::InProcess(_) => "in process".into(),
+            Self::Mock(MockLink::Serial) => "mock process over ptys, lockstep".into(),
+            Self::Mock(MockLink::Can(_)) => "mock process over CAN FD, lockstep".into(),
+            Self::Devices(d) => {
+                let balance = match &d.balance {
+                    crate::rig::BalanceDevice::Serial { path, baud } => {
+                        format!("balance on {path} at {baud} Bd")
+                    }
+                    crate::rig::BalanceDevice::Can {
+                        interface, layout, ..
+                    } => format!("balance on {interface} ({layout:?})"),
+                };
+                let platform = match &d.platform {
+                    crate::rig::PlatformDevice::Serial { path, baud } => {
+                        format!("platform on {path} at {baud} Bd")
+                    }
+                    crate::rig::PlatformDevice::Can { interface } => {
+                        format!("platform on {interface}")
+                    }
+                    crate::rig::PlatformDevice::Cia402 { interface, config } => format!(
+                        "CiA 402 pitch drive, node {} on {interface}",
+                        config.node.get()
+                    ),
+                };
+                format!("{balance}, {platform}, free-running")
+            }
+        }
+    }
 }
 
 /// Kills the mock when the run ends, however it ends.
@@ -698,13 +770,78 @@ fn drive_mock(
                 )
             }
         };
-    let mut stage = StageEstimate::new(
-        setup.rig_config.ideal_actuators,
-        1.0 / f64::from(rate),
-        setup.rig_config.initial_pose,
-        setup.rig_config.tunnel_speed,
+    let outcome = drive_link(
+        experiment,
+        setup,
+        (balance.as_mut(), platform.as_mut()),
+        true,
+        (cpu, stream_watchdog),
+        sink,
     );
-    let outcome = std::thread::scope(|scope| {
+    let mut mock = mock;
+    // A link that fails is often the device gone: say so, and how.
+    let outcome = outcome.map_err(|e| match mock.0.try_wait() {
+        Ok(Some(status)) => e.context(format!("the mock balance had exited ({status})")),
+        _ => e,
+    });
+    drop(mock);
+    outcome
+}
+
+/// Runs the loop on a real rig's devices: the balance free-runs on its
+/// own clock and the platform takes the newest command.
+fn drive_devices(
+    experiment: &mut Experiment,
+    setup: &RunSetup,
+    devices: &Devices,
+    (cpu, stream_watchdog): (Option<usize>, Duration),
+    sink: &mut LogSink,
+) -> Result<DriveOutcome> {
+    let mut balance = crate::rig::open_balance(&devices.balance, setup.sample_rate_hz)?;
+    let (mut platform, notes) = crate::rig::open_platform(&devices.platform)?;
+    for note in &notes {
+        say!("platform: {note}");
+    }
+    sink.add_metadata(
+        "platform_start",
+        notes
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (format!("{i:02}"), n.clone()))
+            .collect(),
+    );
+    drive_link(
+        experiment,
+        setup,
+        (balance.as_mut(), platform.as_mut()),
+        false,
+        (cpu, stream_watchdog),
+        sink,
+    )
+}
+
+/// The loop over a balance and a platform link, on a thread of its own,
+/// real-time where the machine allows. In `lockstep` the device makes its
+/// next sample only after the command for the last, so every sample's
+/// command is sent; otherwise, after a stall, only the newest is (the
+/// others would arrive late, and in a burst).
+fn drive_link(
+    experiment: &mut Experiment,
+    setup: &RunSetup,
+    (balance, platform): (&mut (dyn BalanceSource + Send), &mut (dyn Platform + Send)),
+    lockstep: bool,
+    (cpu, stream_watchdog): (Option<usize>, Duration),
+    sink: &mut LogSink,
+) -> Result<DriveOutcome> {
+    let rate = setup.sample_rate_hz;
+    let limit = setup.sample_budget;
+    let mut stage = StageEstimate::new(
+        setup.host.stages == StageKind::Ideal,
+        1.0 / f64::from(rate),
+        setup.initial_pose,
+        setup.tunnel_speed,
+    );
+    std::thread::scope(|scope| {
         scope
             .spawn(|| -> Result<DriveOutcome> {
                 let realtime = crate::rt::enter_realtime(80, cpu);
@@ -719,7 +856,8 @@ fn drive_mock(
                 balance.send(&start_stream)?;
                 let mut last_start_sent = Instant::now();
                 let mut drive = DriveOutcome::default();
-                let mut in_force: PlatformCommand = experiment.command();
+                let mut latch =
+                    SetpointLatch::new(setup.host.setpoint_latency_samples, experiment.command());
                 let mut k: u64 = 0;
                 let mut batch = Vec::with_capacity(4096);
                 let mut pending = Vec::with_capacity(4096);
@@ -773,6 +911,7 @@ fn drive_mock(
                     // each: the lockstep device waits for it.
                     let mut done = false;
                     let mut stream_refused = false;
+                    let mut newest = None;
                     pending.clear();
                     'samples: for received in &batch {
                         let wide = extend_sequence_32(sequence, received.sample.sequence);
@@ -800,10 +939,12 @@ fn drive_mock(
                             break 'samples;
                         }
                         // The stages through the gap and at this sample,
-                        // all under the last command sent.
+                        // each under the command the platform's latch had
+                        // in force for it.
                         stage_steps.clear();
-                        for _ in 0..=fills.len() {
-                            let (position, tunnel) = as_sent(&in_force);
+                        let sequences = fills.iter().map(|(s, ..)| *s).chain(std::iter::once(wide));
+                        for sequence in sequences {
+                            let (position, tunnel) = as_sent(latch.in_force_at(sequence));
                             stage_steps.push(stage.apply(position, tunnel));
                         }
                         let (after, _) = stage_steps[fills.len()];
@@ -834,8 +975,12 @@ fn drive_mock(
                             };
                             let outcome = experiment.on_sample_timed(&input);
                             if !filled {
-                                in_force = outcome.command;
-                                platform.command(received.sample.sequence, &outcome.command)?;
+                                if lockstep {
+                                    platform.command(received.sample.sequence, &outcome.command)?;
+                                    latch.sent(wide, outcome.command);
+                                } else {
+                                    newest = Some((wide, received.sample.sequence, outcome.command));
+                                }
                             }
                             pending.push(outcome);
                             k += 1;
@@ -844,6 +989,10 @@ fn drive_mock(
                                 break 'samples;
                             }
                         }
+                    }
+                    if let Some((wide, sequence, command)) = newest.take() {
+                        platform.command(sequence, &command)?;
+                        latch.sent(wide, command);
                     }
                     let sent = crate::clock::monotonic_ns();
                     for outcome in &mut pending {
@@ -901,15 +1050,7 @@ fn drive_mock(
             })
             .join()
             .map_err(|_| anyhow!("the loop thread panicked"))?
-    });
-    let mut mock = mock;
-    // A link that fails is often the device gone: say so, and how.
-    let outcome = outcome.map_err(|e| match mock.0.try_wait() {
-        Ok(Some(status)) => e.context(format!("the mock balance had exited ({status})")),
-        _ => e,
-    });
-    drop(mock);
-    outcome
+    })
 }
 
 fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, drive: &DriveOutcome) {

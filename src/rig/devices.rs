@@ -1,0 +1,50 @@
+//! Opens the devices a real rig's config names, behind the loop's two
+//! traits, so the loop drives a serial balance and a CiA 402 drive with
+//! the same code as the mock.
+
+use anyhow::{Context, Result};
+
+use super::{BalanceDevice, PlatformDevice};
+use crate::balance::{BalanceSource, CanBalance, SerialBalance};
+use crate::platform::cia402::Cia402Platform;
+use crate::platform::cia402::bus::SocketCanBus;
+use crate::platform::{CanPlatform, Platform, SerialPlatform};
+
+pub fn open_balance(device: &BalanceDevice, rate: u32) -> Result<Box<dyn BalanceSource + Send>> {
+    Ok(match device {
+        BalanceDevice::Serial { path, baud } => Box::new(SerialBalance::open(path, *baud)?),
+        BalanceDevice::Can {
+            interface,
+            layout,
+            timing,
+            max_bus_load,
+        } => Box::new(CanBalance::open(
+            interface,
+            *layout,
+            *timing,
+            rate,
+            *max_bus_load,
+        )?),
+    })
+}
+
+/// Opens the platform; a CiA 402 drive is brought up and enabled here,
+/// before the loop starts, and its start-up notes are returned for the log.
+pub fn open_platform(device: &PlatformDevice) -> Result<(Box<dyn Platform + Send>, Vec<String>)> {
+    Ok(match device {
+        PlatformDevice::Serial { path, baud } => {
+            (Box::new(SerialPlatform::open(path, *baud)?), Vec::new())
+        }
+        PlatformDevice::Can { interface } => (Box::new(CanPlatform::open(interface)?), Vec::new()),
+        PlatformDevice::Cia402 { interface, config } => {
+            let bus = SocketCanBus::open(interface)
+                .with_context(|| format!("cannot open CAN interface {interface}"))?;
+            let drive =
+                Cia402Platform::start(bus, interface, config.clone()).with_context(|| {
+                    format!("CiA 402 drive (node {}) on {interface}", config.node.get())
+                })?;
+            let notes = drive.notes.clone();
+            (Box::new(drive), notes)
+        }
+    })
+}

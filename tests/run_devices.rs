@@ -1,0 +1,238 @@
+//! A real rig's config, flown: `tether run --config rig-config/rig-serial.toml`
+//! with its two ports pointed at a free-running `tether mock-balance
+//! --serial`, as a user's rig would be at /dev/ttyUSB0 and /dev/ttyUSB1.
+//! The controller opens the ports from the config alone (no --transport,
+//! no child process of its own), so this is the path a real balance and
+//! platform take. The mock's own record of every sample it made is the
+//! truth the log is checked against.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use tether_rig::log::schema as pb;
+use tether_rig::log::{read_log, topics};
+use tether_rig::sim::parse_truth;
+
+mod common;
+use common::{one_mock_at_a_time, unique_rig};
+
+const RIG_SERIAL: &str = include_str!("../rig-config/rig-serial.toml");
+const ANGLE_SERIES: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/rig-config/protocols/angle-series.toml"
+);
+
+struct Mock(Child);
+
+impl Drop for Mock {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn test_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tether-devices-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Starts the simulated rig of rig-config/sim.toml as a free-running
+/// device (no lockstep: it samples on its own clock), the insect flying
+/// from the start; returns it with its balance and platform ptys.
+fn start_device(dir: &Path, seconds: f64) -> (Mock, String, String) {
+    let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
+        .unwrap();
+    let flying = sim.replace(
+        "rest_bouts_s = [[0.0, 8.0], [20.0, 22.0]]",
+        "rest_bouts_s = []",
+    );
+    assert_ne!(flying, sim, "sim.toml's rest bouts changed");
+    let config = dir.join("device.toml");
+    std::fs::write(&config, flying).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["mock-balance", "--serial", "--trim-equilibrium"])
+        // The firmware's latch, as rig-serial.toml states it.
+        .args(["--setpoint-latency-samples", "10"])
+        .args(["--duration", &seconds.to_string()])
+        .arg("--config")
+        .arg(&config)
+        .arg("--truth")
+        .arg(dir.join("truth.bin"))
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut announced = |prefix: &str| {
+        let line = lines.next().expect("mock announced nothing").unwrap();
+        line.strip_prefix(prefix)
+            .unwrap_or_else(|| panic!("unexpected announcement {line:?}"))
+            .to_string()
+    };
+    let balance = announced("serial: ");
+    let platform = announced("platform: ");
+    // The rest of its output is not read; it must not block on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    (Mock(child), balance, platform)
+}
+
+/// rig-serial.toml as shipped, with only its two ports changed.
+fn rig_config(dir: &Path, balance: &str, platform: &str) -> PathBuf {
+    let text = RIG_SERIAL
+        .replace("\"/dev/ttyUSB0\"", &format!("{balance:?}"))
+        .replace("\"/dev/ttyUSB1\"", &format!("{platform:?}"));
+    assert!(text.contains(balance) && text.contains(platform));
+    let path = dir.join("rig.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn the_real_rig_config_runs_the_angle_series_on_a_free_running_device() {
+    let _turn = one_mock_at_a_time();
+    let dir = test_dir("fly");
+    let (device, balance, platform) = start_device(&dir, 60.0);
+    let config = rig_config(&dir, &balance, &platform);
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--rig", unique_rig().as_str()])
+        .arg("--protocol")
+        .arg(ANGLE_SERIES)
+        .args(["--time-scale", "0.01"])
+        .args(["--stream-watchdog-ms", "3000"])
+        .arg("--config")
+        .arg(&config)
+        .arg("--out-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("on the rig's devices")
+            && stdout.contains(&format!("balance on {balance}"))
+            && stdout.contains("free-running"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("FAULT"), "{stdout}");
+    assert!(stdout.contains("lost or rejected 0 (filled 0)"), "{stdout}");
+    drop(device);
+
+    let log_path = dir.join("run.mcap");
+    let log = read_log(&log_path).unwrap();
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let truth: std::collections::HashMap<u32, [i32; 6]> =
+        parse_truth(&std::fs::read(dir.join("truth.bin")).unwrap())
+            .into_iter()
+            .map(|s| (s.sequence, s.counts))
+            .collect();
+    assert!(raw.len() > 10_000, "only {} samples logged", raw.len());
+    let first = raw[0].sequence;
+    let mut matched = 0;
+    for (k, r) in raw.iter().enumerate() {
+        assert_eq!(r.sample, k as u64, "the log skips a sample");
+        assert_eq!(r.sequence, first + k as u64, "sequence gap at sample {k}");
+        assert!(!r.filled, "sample {k} was filled: the link lost samples");
+        if let Some(counts) = truth.get(&(r.sequence as u32)) {
+            assert_eq!(&r.counts(), counts, "sample {k} is not the device's");
+            matched += 1;
+        }
+    }
+    // The truth file is flushed as the device goes; all but its last
+    // buffer is on disk.
+    assert!(
+        matched + 2_000 >= raw.len(),
+        "{matched} of {} samples found in the device's record",
+        raw.len()
+    );
+    // The protocol's segments, in its order, each its full recording time
+    // (15 s scaled by 0.01) on the sample clock.
+    let protocol = tether_rig::control::Protocol::load(Path::new(ANGLE_SERIES)).unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let marks: Vec<(i64, bool, u64)> = events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::Segment as i32)
+        .map(|e| (e.code, e.text.contains("start"), e.sample))
+        .collect();
+    assert_eq!(marks.len(), 2 * protocol.segments.len(), "{marks:?}");
+    let feedback: Vec<pb::PlatformFeedback> = log.decode_all(topics::FEEDBACK).unwrap();
+    for (index, pair) in marks.chunks(2).enumerate() {
+        let ((code, starts, first), (end_code, ends, last)) = (pair[0], pair[1]);
+        assert!(
+            code == index as i64 && end_code == code && starts && !ends,
+            "{pair:?}"
+        );
+        assert_eq!(last - first, 1500, "segment {index}");
+        // The flow the stages gave, by their model, settled at the
+        // segment's angle: the platform took the commands.
+        let alpha = protocol.segments[index].alpha;
+        let settled = &feedback[(last - 1) as usize];
+        assert!(
+            (settled.achieved_alpha_rad - alpha).abs() < 2e-3,
+            "segment {index}: {} rad against {alpha}",
+            settled.achieved_alpha_rad
+        );
+    }
+
+    // The log replays bit for bit without the devices: it carries the
+    // config, and building the experiment opens nothing.
+    let replay = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .arg("replay")
+        .arg(&log_path)
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay.status.success() && report.contains(" 0 mismatches"),
+        "{report}\n{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+}
+
+/// `tether run` on `config` with `extra` arguments must fail before any
+/// motion, with an error (not a panic) that says all of `says`.
+fn refused(dir: &Path, config: &Path, extra: &[&str], says: &[&str]) {
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--rig", unique_rig().as_str()])
+        .args(extra)
+        .arg("--config")
+        .arg(config)
+        .arg("--out-dir")
+        .arg(dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        says.iter().all(|s| stderr.contains(s)) && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_missing_port_is_a_clear_error_before_motion() {
+    let dir = test_dir("missing");
+    let config = rig_config(
+        &dir,
+        "/dev/tether-no-such-balance",
+        "/dev/tether-no-such-platform",
+    );
+    refused(&dir, &config, &[], &["/dev/tether-no-such-balance"]);
+}
+
+#[test]
+fn a_transport_for_the_simulated_rig_is_refused_on_a_real_one() {
+    let dir = test_dir("transport");
+    let config = rig_config(&dir, "/dev/ttyUSB0", "/dev/ttyUSB1");
+    refused(
+        &dir,
+        &config,
+        &["--transport", "mock-serial"],
+        &["describes real devices", "rig.toml"],
+    );
+}
