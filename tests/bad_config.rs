@@ -182,6 +182,11 @@ const CASES: &[(&str, &str, &str)] = &[
         "pitch_acceleration_deg_per_s2 = 0.0",
         "payload_calibration.pitch_acceleration_deg_per_s2",
     ),
+    (
+        "clock_ppm = 20.0",
+        "clock_ppm = 20.0\nsetpoint_latency_samples = 0",
+        "sim.setpoint_latency_samples",
+    ),
     // An unknown key is a typo until proven otherwise.
     ("seed = 1", "seed = 1\nsede = 2", "sede"),
     (
@@ -280,20 +285,26 @@ const REAL_CASES: &[(&str, &str, &str, &str)] = &[
     ),
     (
         "serial",
-        "    [0.0, 0.0, 0.0, 0.0, 0.0, 1.0],\n",
+        "    [0.01, 0.008, 0.006, 0.004, 0.002, 1.0],\n",
         "",
         "balance.calibration.matrix",
     ),
     (
         "serial",
-        "[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]",
+        "[0.01, 0.008, 0.006, 0.004, 0.002, 1.0]",
         "[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]",
         "singular",
     ),
     (
         "serial",
-        "[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]",
-        "[0.0, 0.0, 0.0, 0.0, 1.0]",
+        "[0.01, 0.008, 0.006, 0.004, 0.002, 1.0]",
+        "[0.01, 0.008, 0.006, 0.004, 1.0]",
+        "balance.calibration.matrix",
+    ),
+    (
+        "serial",
+        "[0.01, 0.008, 0.006, 0.004, 0.002, 1.0]",
+        "[0.01, 0.008, 0.006, 0.004, 0.002, nan]",
         "balance.calibration.matrix",
     ),
     (

@@ -274,3 +274,123 @@ fn an_sdo_abort_and_a_refused_mapping_on_vcan_stop_start_up_before_motion() {
         assert_eq!(field(&r, "syncs"), 0, "no SYNC: no motion");
     }
 }
+
+/// The CiA 402 drive selected by a rig config, end to end: `tether run
+/// --config rig-config/rig-can.toml` (both buses on vcan0) against a
+/// free-running `tether mock-balance --can` and `tether mock-cia402`, three
+/// processes on one bus. Class 1, the angle series rehearsed: the drive is
+/// brought up from the config, follows every segment's angle, misses no
+/// SYNC, and the run's log has every sample and segment.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::{read_log, topics};
+    let dir = std::env::temp_dir().join(format!("tether-rig-can-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // 1 kHz: three processes share the VM's one emulated CPU.
+    let rate = "sample_rate_hz = 1000";
+    let config = include_str!("../rig-config/rig-can.toml")
+        .replace("sample_rate_hz = 10000", rate)
+        .replace("\"can0\"", "\"vcan0\"")
+        .replace("\"can1\"", "\"vcan0\"")
+        .replace("node = 1", "node = 5")
+        // The VM under TCG stalls for some hundred ms at times.
+        .replace(
+            "heartbeat_consumer_ms = 250",
+            "heartbeat_consumer_ms = 1000",
+        );
+    assert!(config.contains(rate) && config.contains("node = 5"));
+    let config_path = dir.join("rig.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let device = include_str!("../rig-config/sim.toml")
+        .replace("sample_rate_hz = 10000", rate)
+        .replace(
+            "rest_bouts_s = [[0.0, 8.0], [20.0, 22.0]]",
+            "rest_bouts_s = []",
+        );
+    let device_path = dir.join("device.toml");
+    std::fs::write(&device_path, device).unwrap();
+    let protocol_path = dir.join("angle-series.toml");
+    std::fs::write(
+        &protocol_path,
+        include_str!("../rig-config/protocols/angle-series.toml"),
+    )
+    .unwrap();
+
+    let trim = tether_rig::model::forward_flight(&tether_rig::model::load_builtin("G").unwrap())
+        .unwrap()
+        .alpha;
+    let drive = drive(&[
+        "--initial-counts",
+        &((trim * COUNTS_PER_RAD).round() as i32).to_string(),
+    ]);
+    let mut balance = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["mock-balance", "--can", INTERFACE, "--trim-equilibrium"])
+        .args(["--duration", "120"])
+        .arg("--config")
+        .arg(&device_path)
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start tether mock-balance in the VM");
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--rig", "cia402-vm", "--time-scale", "0.01"])
+        .args(["--stream-watchdog-ms", "3000"])
+        .arg("--protocol")
+        .arg(&protocol_path)
+        .arg("--config")
+        .arg(&config_path)
+        .arg("--out-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let _ = balance.kill();
+    let _ = balance.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    println!("{stdout}");
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("CiA 402 pitch drive, node 5 on vcan0") && !stdout.contains("FAULT"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("platform: enabled through"), "{stdout}");
+    // The drive heard every SYNC the master sent and applied its targets.
+    let report = report(drive);
+    assert_eq!(field(&report, "missed"), 0, "{report:?}");
+    assert!(field(&report, "syncs") > 5_000, "{report:?}");
+
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let first = raw[0].sequence;
+    for (k, r) in raw.iter().enumerate() {
+        assert_eq!(
+            (r.sample, r.sequence, r.filled),
+            (k as u64, first + k as u64, false),
+            "sample {k}"
+        );
+    }
+    let protocol = tether_rig::control::Protocol::parse(
+        include_str!("../rig-config/protocols/angle-series.toml"),
+        std::path::Path::new("angle-series.toml"),
+    )
+    .unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let segments = events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::Segment as i32)
+        .count();
+    assert_eq!(segments, 2 * protocol.segments.len());
+    // The commands the drive was given ended each segment at its angle.
+    let commands: Vec<pb::PlatformCommand> = log.decode_all(topics::COMMAND).unwrap();
+    let last = commands.last().unwrap();
+    assert!((last.pitch_rad - protocol.segments.last().unwrap().alpha).abs() < 0.02);
+    let start = log
+        .metadata
+        .get("platform_start")
+        .expect("the drive's start-up notes are in the log");
+    assert!(start.values().any(|n| n.contains("bus load")), "{start:?}");
+}

@@ -84,16 +84,7 @@ fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
         "{report}"
     );
     // What survived still replays bit for bit.
-    let replay = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .arg("replay")
-        .arg(dir.join("run.mcap"))
-        .output()
-        .unwrap();
-    let report = String::from_utf8_lossy(&replay.stdout);
-    assert!(
-        replay.status.success() && report.contains("0 mismatches"),
-        "{report}"
-    );
+    common::replay_report(&dir.join("run.mcap"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -181,17 +181,7 @@ fn the_real_rig_config_runs_the_angle_series_on_a_free_running_device() {
 
     // The log replays bit for bit without the devices: it carries the
     // config, and building the experiment opens nothing.
-    let replay = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .arg("replay")
-        .arg(&log_path)
-        .output()
-        .unwrap();
-    let report = String::from_utf8_lossy(&replay.stdout);
-    assert!(
-        replay.status.success() && report.contains(" 0 mismatches"),
-        "{report}\n{}",
-        String::from_utf8_lossy(&replay.stderr)
-    );
+    common::replay_report(&log_path);
 }
 
 /// `tether run` on `config` with `extra` arguments must fail before any

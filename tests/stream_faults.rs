@@ -124,16 +124,7 @@ impl Run {
     /// The log replays bit for bit: filled samples are loop inputs like
     /// any other, with the stage motion they were compensated with.
     fn check_replay(&self) {
-        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-            .arg("replay")
-            .arg(&self.log)
-            .output()
-            .unwrap();
-        let report = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success() && report.contains(" 0 mismatches"),
-            "{report}"
-        );
+        common::replay_report(&self.log);
     }
 
     fn filled(&self) -> Vec<&pb::RawSample> {

@@ -417,11 +417,12 @@ pub struct MockBalanceArgs {
     /// Make sample k+1 only after the platform setpoint from sample k.
     #[arg(long)]
     pub lockstep: bool,
-    /// Free-running: the platform latches the setpoint computed from
-    /// sample q for sample q + N, as firmware on the balance's sample clock
-    /// does (the rig config's `platform.setpoint_latency_samples`).
-    /// Without it, a setpoint applies when it arrives.
-    #[arg(long, value_name = "N", conflicts_with = "lockstep")]
+    /// The platform latches the setpoint computed from sample q for sample
+    /// q + N, as firmware on the balance's sample clock does (a real rig
+    /// config's `platform.setpoint_latency_samples`; default: the config's
+    /// `sim.setpoint_latency_samples`). Without either, a setpoint applies
+    /// when it arrives.
+    #[arg(long, value_name = "N")]
     pub setpoint_latency_samples: Option<u32>,
     /// Write every sample made, before any stream fault, to this file:
     /// per sample the sequence (u32), six counts (i32) and the status

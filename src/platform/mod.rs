@@ -41,6 +41,11 @@ pub trait Platform {
     fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError>;
     /// Takes in whatever the platform has sent, without waiting.
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError>;
+    /// Why the platform reports a fault, decoded, where its protocol says
+    /// more than a code (a CiA 402 drive's EMCY).
+    fn fault_text(&self) -> Option<String> {
+        None
+    }
 }
 
 /// The platform on a serial port speaking `firmware-proto`.

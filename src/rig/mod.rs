@@ -339,7 +339,7 @@ impl RigSpec {
                         StageKind::Realistic
                     },
                     pitch_stage: None,
-                    setpoint_latency_samples: 1,
+                    setpoint_latency_samples: rig.setpoint_latency_samples,
                 };
                 (locust, model_text, host, Hardware::Simulated(Box::new(rig)))
             }

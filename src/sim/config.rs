@@ -27,6 +27,8 @@ pub struct RawSim {
     actuators: Actuators,
     #[serde(default)]
     clock_ppm: f64,
+    /// The platform's setpoint latch, samples (default 1, the next sample).
+    setpoint_latency_samples: Option<u32>,
     #[serde(default)]
     locust_behaviour: RawLocust,
     #[serde(default)]
@@ -118,6 +120,15 @@ pub(crate) fn simulated_rig(
         rig.sample_rate_hz = rate;
         rig.seed = sim.seed;
         rig.ideal_actuators = sim.actuators == Actuators::Ideal;
+        if let Some(d) = sim.setpoint_latency_samples {
+            if !(1..=1000).contains(&d) {
+                return Err(invalid(
+                    "sim.setpoint_latency_samples",
+                    format!("must be 1..=1000 samples, found {d}"),
+                ));
+            }
+            rig.setpoint_latency_samples = d;
+        }
         rig.clock_ppm = check(
             "sim.clock_ppm",
             sim.clock_ppm,

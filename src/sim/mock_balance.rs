@@ -32,9 +32,10 @@ pub struct MockBalanceOptions {
     /// Stream without waiting for `StartStream`.
     pub autostart: bool,
     pub lockstep: bool,
-    /// Free-running, the platform latches the setpoint computed from
-    /// sample q for its tick at sample q + this (it shares the balance's
-    /// sample clock, as CiA 402's SYNC does); `None` applies each on arrival.
+    /// The platform latches the setpoint computed from sample q for its
+    /// tick at sample q + this (it shares the balance's sample clock, as
+    /// CiA 402's SYNC does); `None` applies each on arrival (in lockstep,
+    /// the same as 1).
     pub setpoint_latency_samples: Option<u32>,
     /// A stable name for the balance pty (a symlink, re-pointed when a
     /// disconnect fault replugs the device), as udev gives USB serial.
@@ -347,10 +348,7 @@ pub fn serve_serial(
     let mut period_ns = (1e9 * rig.sample_interval()) as u64;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let latency = (!options.lockstep)
-        .then_some(options.setpoint_latency_samples)
-        .flatten();
-    let mut inputs = PlatformInputs::new(&options.rig, latency);
+    let mut inputs = PlatformInputs::new(&options.rig, options.setpoint_latency_samples);
     let mut pending = Vec::new();
     // The newest sample put into `pending` intact, and the newest written
     // out intact: a lockstep device waits for the answer to the latter
@@ -542,10 +540,7 @@ pub fn serve_can(
     let mut streaming = options.autostart;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let latency = (!options.lockstep)
-        .then_some(options.setpoint_latency_samples)
-        .flatten();
-    let mut inputs = PlatformInputs::new(&options.rig, latency);
+    let mut inputs = PlatformInputs::new(&options.rig, options.setpoint_latency_samples);
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
         while let Ok(frame) = socket.read_frame() {

@@ -21,6 +21,9 @@ pub struct RigConfig {
     /// The balance's clock error: its samples come `(1 + ppm·1e-6)` times
     /// faster than the host clock says they should.
     pub clock_ppm: f64,
+    /// The platform latches the setpoint from sample q for sample q + this
+    /// (1: the next sample, as in lockstep).
+    pub setpoint_latency_samples: u32,
     pub seed: u64,
     pub locust: LocustSimConfig,
     pub sensor: SensorConfig,
@@ -40,6 +43,7 @@ impl RigConfig {
         Self {
             sample_rate_hz: 10_000,
             clock_ppm: 0.0,
+            setpoint_latency_samples: 1,
             seed: 1,
             locust: LocustSimConfig::default(),
             sensor: SensorConfig::default(),

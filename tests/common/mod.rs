@@ -16,3 +16,21 @@ pub fn one_mock_at_a_time() -> std::sync::MutexGuard<'static, ()> {
     static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// `tether replay` on a log: it must rebuild the run from the log alone
+/// and find every state and command identical. Returns its report.
+#[allow(dead_code)]
+pub fn replay_report(log: &std::path::Path) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
+        .arg("replay")
+        .arg(log)
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success() && report.contains(" 0 mismatches"),
+        "{report}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    report
+}

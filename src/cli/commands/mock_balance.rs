@@ -79,6 +79,10 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
             "--setpoint-latency-samples must be at least 1: sample q is made before its setpoint exists"
         );
     }
+    // The command line's latch, else the config's when it is one.
+    let setpoint_latency_samples = args
+        .setpoint_latency_samples
+        .or((rig.setpoint_latency_samples > 1).then_some(rig.setpoint_latency_samples));
     let rate = rig.sample_rate_hz;
     let options = MockBalanceOptions {
         rig,
@@ -86,7 +90,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         samples: args.duration.map(|d| (d * f64::from(rate)).round() as u64),
         autostart: args.autostart,
         lockstep: args.lockstep,
-        setpoint_latency_samples: args.setpoint_latency_samples,
+        setpoint_latency_samples,
         link: args.link.clone(),
         truth: args.truth.clone(),
     };

@@ -553,7 +553,7 @@ fn drive_in_process(
     sink: &mut LogSink,
 ) -> Result<DriveOutcome> {
     let mut rig = SimulatedRig::new(&setup.model, rig_config.clone());
-    let mut command = experiment.command();
+    let mut latch = SetpointLatch::new(rig_config.setpoint_latency_samples, experiment.command());
     let mut drive = DriveOutcome::default();
     let mut injected_seen = 0;
     for k in 0..setup.sample_budget {
@@ -561,6 +561,7 @@ fn drive_in_process(
             // A stop lets the session wind down on the samples that follow.
             obey(command, sink, experiment, k, &mut drive);
         }
+        let command = *latch.in_force_at(k);
         let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
         // The mock's ground truth: each injected fault as it begins.
         for fault in &rig.faults().log[injected_seen..] {
@@ -590,7 +591,7 @@ fn drive_in_process(
             alpha: truth.alpha,
             speed: truth.speed,
         });
-        command = outcome.command;
+        latch.sent(k, outcome.command);
         log_outcome(
             sink,
             experiment,
@@ -789,7 +790,7 @@ fn drive_mock(
 }
 
 /// Runs the loop on a real rig's devices: the balance free-runs on its
-/// own clock and the platform takes the newest command.
+/// own clock and the platform latches each command for its tick.
 fn drive_devices(
     experiment: &mut Experiment,
     setup: &RunSetup,
@@ -822,9 +823,9 @@ fn drive_devices(
 
 /// The loop over a balance and a platform link, on a thread of its own,
 /// real-time where the machine allows. In `lockstep` the device makes its
-/// next sample only after the command for the last, so every sample's
-/// command is sent; otherwise, after a stall, only the newest is (the
-/// others would arrive late, and in a burst).
+/// next sample only after the command for the last, so each goes out at
+/// once; otherwise a batch's commands go out after it, those already due
+/// at the platform's latch left out.
 fn drive_link(
     experiment: &mut Experiment,
     setup: &RunSetup,
@@ -856,8 +857,10 @@ fn drive_link(
                 balance.send(&start_stream)?;
                 let mut last_start_sent = Instant::now();
                 let mut drive = DriveOutcome::default();
+                let latency = u64::from(setup.host.setpoint_latency_samples);
                 let mut latch =
                     SetpointLatch::new(setup.host.setpoint_latency_samples, experiment.command());
+                let mut unsent = Vec::with_capacity(4096);
                 let mut k: u64 = 0;
                 let mut batch = Vec::with_capacity(4096);
                 let mut pending = Vec::with_capacity(4096);
@@ -911,7 +914,7 @@ fn drive_link(
                     // each: the lockstep device waits for it.
                     let mut done = false;
                     let mut stream_refused = false;
-                    let mut newest = None;
+
                     pending.clear();
                     'samples: for received in &batch {
                         let wide = extend_sequence_32(sequence, received.sample.sequence);
@@ -979,7 +982,7 @@ fn drive_link(
                                     platform.command(received.sample.sequence, &outcome.command)?;
                                     latch.sent(wide, outcome.command);
                                 } else {
-                                    newest = Some((wide, received.sample.sequence, outcome.command));
+                                    unsent.push((wide, received.sample.sequence, outcome.command));
                                 }
                             }
                             pending.push(outcome);
@@ -990,9 +993,16 @@ fn drive_link(
                             }
                         }
                     }
-                    if let Some((wide, sequence, command)) = newest.take() {
-                        platform.command(sequence, &command)?;
-                        latch.sent(wide, command);
+                    // Free-running: every command still in time for its
+                    // tick goes out, in order, so the stages see what the
+                    // cueing planned; those already due (a catch-up after a
+                    // stall) would land late, and in a burst.
+                    let newest = unsent.last().map(|(wide, ..)| *wide);
+                    for (wide, sequence, command) in unsent.drain(..) {
+                        if newest.is_some_and(|n| wide + latency > n) {
+                            platform.command(sequence, &command)?;
+                            latch.sent(wide, command);
+                        }
                     }
                     let sent = crate::clock::monotonic_ns();
                     for outcome in &mut pending {
@@ -1015,7 +1025,22 @@ fn drive_link(
                             last_heartbeat = (heartbeat.counter, k);
                         }
                         if heartbeat.state == firmware_proto::DriveState::Fault {
-                            say!("PLATFORM FAULT (code {:#06x}) after {k} samples: motion stopped", heartbeat.fault_code);
+                            let code = heartbeat.fault_code;
+                            let text = platform.fault_text();
+                            say!(
+                                "PLATFORM FAULT (code {code:#06x}{}) after {k} samples: motion stopped",
+                                text.as_deref().map_or(String::new(), |t| format!(": {t}"))
+                            );
+                            // The log keeps the decoded cause beside the event.
+                            sink.add_metadata(
+                                "platform_fault",
+                                [
+                                    ("sample".to_string(), k.to_string()),
+                                    ("code".to_string(), format!("{code:#06x}")),
+                                    ("text".to_string(), text.unwrap_or_default()),
+                                ]
+                                .into(),
+                            );
                             external(
                                 sink,
                                 experiment,

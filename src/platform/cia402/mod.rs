@@ -821,6 +821,12 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
         Ok(())
     }
 
+    fn fault_text(&self) -> Option<String> {
+        self.stop
+            .as_ref()
+            .map(|(sync, reason)| format!("{reason} (at SYNC {sync})"))
+    }
+
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {
         self.receive().map_err(|e| self.io(e))?;
         let scale = 1.0 / self.config.counts_per_unit;
