@@ -54,6 +54,11 @@ pub enum Fault {
     LostHeartbeat {
         duration_s: f64,
     },
+    /// The platform's latch takes no setpoint in for `samples` ticks, as
+    /// if the link had held them back; then the due ones apply, late.
+    LateSetpoints {
+        samples: u32,
+    },
     /// Adds `offset` (rad or m) to an axis's position for a while.
     FollowingError {
         axis: PlatformAxis,
@@ -124,6 +129,9 @@ impl ScheduledFault {
         if let Some(d) = durations.iter().find(|d| !(d.is_finite() && **d > 0.0)) {
             return Err(format!("duration_s must be positive, got {d}"));
         }
+        if let Fault::LateSetpoints { samples: 0 } = self.fault {
+            return Err("samples must be at least 1".into());
+        }
         if let Fault::SaturateChannel { channel, .. } = self.fault
             && channel > 5
         {
@@ -175,6 +183,8 @@ pub struct SensorFaults {
 /// What platform-level faults do at a sample.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PlatformFaults {
+    /// Setpoints are held back from the latch (a late link).
+    pub setpoints_held: bool,
     pub drive_fault: Option<u16>,
     pub heartbeat_lost: bool,
     pub following_error: [f64; 3],
@@ -200,6 +210,7 @@ impl FaultState {
                         u64::from(*count)
                     }
                     Fault::ReorderFrames { count } => 2 * u64::from(*count),
+                    Fault::LateSetpoints { samples } => u64::from(*samples),
                     Fault::BiasJump { .. } | Fault::DriveFault { .. } => 0,
                 };
                 (start, start + length, s.fault)
@@ -267,6 +278,9 @@ impl FaultState {
                 Fault::DriveFault { code } if k >= *start => faults.drive_fault = Some(*code),
                 Fault::LostHeartbeat { .. } if k >= *start && k < *end => {
                     faults.heartbeat_lost = true
+                }
+                Fault::LateSetpoints { .. } if k >= *start && k < *end => {
+                    faults.setpoints_held = true
                 }
                 Fault::FollowingError { axis, offset, .. } if k >= *start && k < *end => {
                     faults.following_error[*axis as usize] += offset;

@@ -140,10 +140,13 @@ impl PlatformInputs {
 
     /// Before making sample `k`: the latched setpoints due by then take
     /// effect (the newest wins); one due before `k` came late.
-    fn tick(&mut self, k: u64, report: &mut MockReport) {
+    fn tick(&mut self, k: u64, held: bool, report: &mut MockReport) {
         let Some((latency, queue)) = &mut self.latch else {
             return;
         };
+        if held {
+            return;
+        }
         while let Some(&(from, pose, tunnel)) = queue.front() {
             // The sample a setpoint came from is recent: widen it against k.
             let behind = (k as u32).wrapping_sub(from);
@@ -156,6 +159,12 @@ impl PlatformInputs {
             }
             if due < k {
                 report.setpoints_late += 1;
+                // A firmware's diagnostic port: the first few, then a count.
+                if report.setpoints_late <= 20 {
+                    eprintln!(
+                        "mock platform: the setpoint from sample {from}, due at {due}, applied late at {k}"
+                    );
+                }
             }
             self.pose = pose;
             self.tunnel = tunnel;
@@ -435,7 +444,11 @@ pub fn serve_serial(
         while let Ok(m) = platform_rx.try_recv() {
             inputs.apply(&m, &mut report);
         }
-        inputs.tick(k, &mut report);
+        inputs.tick(
+            k,
+            rig.faults().platform_faults(k).setpoints_held,
+            &mut report,
+        );
         let (sample, _truth) = rig.step(inputs.pose, inputs.tunnel);
         truth.write(&sample)?;
         if rig.emit(&sample, &mut pending) {
@@ -592,7 +605,11 @@ pub fn serve_can(
         }
         sleep_until_ns(next_due_ns);
         next_due_ns += period_ns;
-        inputs.tick(k, &mut report);
+        inputs.tick(
+            k,
+            rig.faults().platform_faults(k).setpoints_held,
+            &mut report,
+        );
         let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
         truth.write(&sample)?;
         // Stream faults that make sense on a bus: drops and unplugs.
@@ -615,4 +632,38 @@ pub fn serve_can(
         report,
         injected: rig.faults().log.clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use firmware_proto::PlatformSetpoint;
+
+    fn setpoint(from: u32, pitch: f32) -> Message {
+        Message::PlatformSetpoint(PlatformSetpoint {
+            sample_sequence: from,
+            position: [pitch, 0.0, 0.0],
+        })
+    }
+
+    #[test]
+    fn the_latch_applies_a_setpoint_at_its_tick_and_counts_a_held_one_late() {
+        let model = crate::model::load_builtin("G").unwrap();
+        let rig = RigConfig::reference(&model);
+        let mut report = MockReport::default();
+        let mut inputs = PlatformInputs::new(&rig, Some(3));
+        let start = inputs.pose.pitch;
+        inputs.apply(&setpoint(10, 0.1), &mut report);
+        inputs.apply(&setpoint(11, 0.2), &mut report);
+        inputs.tick(12, false, &mut report);
+        assert_eq!(inputs.pose.pitch, start, "not due before sample 13");
+        inputs.tick(13, false, &mut report);
+        assert_eq!(inputs.pose.pitch, f64::from(0.1f32));
+        // Held back at its tick (a late link), the next applies late.
+        inputs.tick(14, true, &mut report);
+        assert_eq!(inputs.pose.pitch, f64::from(0.1f32));
+        inputs.tick(15, false, &mut report);
+        assert_eq!(inputs.pose.pitch, f64::from(0.2f32));
+        assert_eq!(report.setpoints_late, 1);
+    }
 }
