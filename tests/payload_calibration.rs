@@ -4,6 +4,8 @@
 //! a hold the insect flaps through is started again; then the session
 //! arms and flies.
 
+mod common;
+
 use nalgebra::Vector6;
 use tether_rig::control::{
     LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase, Session, SessionConfig,
@@ -148,4 +150,82 @@ fn holds_at_three_angles_find_the_bias_and_the_payload_and_a_flapped_hold_is_rep
     assert_eq!(session.trials.len(), 1, "{phases:?}");
     assert!(session.trials[0].first_sample > 10 * u64::from(RATE));
     assert!(flapped_in_second_hold > 500, "{flapped_in_second_hold}");
+}
+
+/// The open-loop classes calibrate first too: `tether run` with
+/// rig-config/sim.toml (its `[payload_calibration]`, the insect resting
+/// for its first 8 s) on a class 1 protocol and a class 2 playback. The
+/// fit, from the log's event, is the simulated rig's truth in sim.toml;
+/// nothing is recorded before it; and the log replays bit for bit, the
+/// calibration included.
+#[test]
+fn protocols_and_playbacks_start_with_the_payload_calibration() {
+    use std::process::Command;
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::{read_log, topics};
+
+    let dir = std::env::temp_dir().join(format!("tether-tare-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let playback = dir.join("flow.csv");
+    let mut csv = String::from("t_s,alpha_rad,U_m_per_s\n");
+    for i in 0..=100 {
+        let t = f64::from(i) * 0.01;
+        csv += &format!("{t},{},{}\n", 0.15 + 0.05 * t, 3.0 + 0.5 * t);
+    }
+    std::fs::write(&playback, csv).unwrap();
+    let protocol = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/rig-config/protocols/angle-series.toml"
+    );
+    for (name, args) in [
+        (
+            "protocol",
+            vec!["--protocol", protocol, "--time-scale", "0.01"],
+        ),
+        ("playback", vec!["--playback", playback.to_str().unwrap()]),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["run", "--rig", &common::unique_rig(), "--name", name])
+            .args(&args)
+            .arg("--out-dir")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{name}: {stdout}");
+        let log_path = dir.join(format!("{name}.mcap"));
+        let log = read_log(&log_path).unwrap();
+        let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+        let fit = events
+            .iter()
+            .find(|e| e.text.starts_with("payload calibrated"))
+            .unwrap_or_else(|| panic!("{name}: no payload calibration in the log: {events:?}"));
+        let first_segment = events
+            .iter()
+            .find(|e| e.kind == pb::event::Kind::Segment as i32)
+            .unwrap_or_else(|| panic!("{name}: no segment"));
+        assert!(
+            fit.sample < first_segment.sample,
+            "{name}: recorded before the calibration"
+        );
+        // "mass 2.0335 g, centre of mass (14.83, -0.00, 4.97) mm, bias force
+        // (fx, fy, fz) N, moment (mx, my, mz) N m; ..."
+        let numbers: Vec<f64> = fit
+            .text
+            .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e'))
+            .filter_map(|w| w.parse().ok())
+            .collect();
+        let (mass_g, com_mm, bias_force) = (numbers[0], &numbers[1..4], &numbers[4..7]);
+        // sim.toml: 2.032 g at (15, 0, 5) mm; bias (2, -1, 3) mN. The tare
+        // is taken in the flow, so the resting body's drag reads as bias.
+        assert!((mass_g - 2.032).abs() < 0.02, "{name}: {}", fit.text);
+        for (got, want) in com_mm.iter().zip([15.0, 0.0, 5.0]) {
+            assert!((got - want).abs() < 0.5, "{name}: {}", fit.text);
+        }
+        for (got, want) in bias_force.iter().zip([2e-3, -1e-3, 3e-3]) {
+            assert!((got - want).abs() < 1e-3, "{name}: {}", fit.text);
+        }
+        common::replay_report(&log_path);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

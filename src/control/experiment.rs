@@ -10,9 +10,10 @@ use firmware_proto::BalanceSample;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    BiasMonitor, Coupling, FlightDetector, FlightDetectorConfig, FlightStatus, FlowTrajectory,
-    ForceHold, LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase,
-    PlatformCommand, Protocol, ProtocolRunner, Ramp, Session, SessionConfig, TrialEnd, step_toward,
+    BiasMonitor, CalibrationProgress, Coupling, FlightDetector, FlightDetectorConfig, FlightStatus,
+    FlowTrajectory, ForceHold, LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan,
+    Phase, PlatformCommand, Protocol, ProtocolRunner, Ramp, Session, SessionConfig, TrialEnd,
+    step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
@@ -209,13 +210,29 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     };
     let start = session.command();
     let first_phase = session.phase();
+    let mut measure_loop = loop_config.clone();
+    if payload_calibration.is_some() {
+        measure_loop.calibration.bias = nalgebra::Vector6::zeros();
+    }
     let measure = OpenLoopMeasure {
-        core: LoopCore::new(loop_config),
+        core: LoopCore::new(measure_loop),
         detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
         bias: BiasMonitor::new(rate),
         faulted: false,
         last_flying: None,
+        calibration: payload_calibration.as_ref().map(|plan| {
+            Box::new(PayloadCalibration::new(
+                plan,
+                trim.alpha,
+                rate,
+                model.gravity,
+            ))
+        }),
+        payload_calibration: None,
     };
+    let calibration_allowance = payload_calibration
+        .as_ref()
+        .map_or(0.0, PayloadCalibrationPlan::allowance_s);
     let seconds_to_samples = |s: f64| (s * f64::from(rate)) as u64;
     let missing =
         |what: &str| FileError::invalid(config_path, "plan.class", format!("needs {what}"));
@@ -242,10 +259,16 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
                 .ok_or_else(|| missing("a protocol"))?;
             let protocol = Protocol::parse(text, Path::new("protocol.toml"))?
                 .time_scaled(plan.protocol_time_scale);
-            let total: f64 = protocol.segments.iter().map(|s| s.duration + 5.0).sum();
+            let total: f64 = protocol
+                .segments
+                .iter()
+                .map(|s| s.duration + 5.0)
+                .sum::<f64>()
+                + calibration_allowance;
             (
                 Experiment::Prescribed(Prescribed {
                     runner: ProtocolRunner::new(protocol, rate, start),
+                    start,
                     measure,
                     recording: None,
                     segments_ended: 0,
@@ -259,7 +282,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
                 .as_deref()
                 .ok_or_else(|| missing("a playback trajectory"))?;
             let trajectory = FlowTrajectory::parse_csv(text, Path::new("playback.csv"))?;
-            let budget = seconds_to_samples(trajectory.duration() + 5.0);
+            let budget = seconds_to_samples(trajectory.duration() + 5.0 + calibration_allowance);
             (
                 Experiment::Playback(Playback {
                     trajectory,
@@ -606,16 +629,103 @@ impl ClosedLoop {
 }
 
 /// What the open-loop classes share: each sample's force measured and
-/// flight tracked; a sensor fault stops the experiment.
+/// flight tracked; a sensor fault stops the experiment. With a
+/// payload-calibration phase, it runs first, the stages resting at the
+/// experiment's start between its holds.
 pub struct OpenLoopMeasure {
     core: LoopCore,
     detector: FlightDetector,
     bias: BiasMonitor,
     pub faulted: bool,
     last_flying: Option<bool>,
+    calibration: Option<Box<PayloadCalibration>>,
+    /// What the payload-calibration phase found, once it has finished.
+    pub payload_calibration:
+        Option<Result<crate::compensation::PayloadFit, crate::compensation::PayloadFitError>>,
 }
 
 impl OpenLoopMeasure {
+    /// The sample's outcome while the payload calibration lasts.
+    fn while_calibrating(
+        &mut self,
+        input: &SampleInput<'_>,
+        rest: &PlatformCommand,
+    ) -> Option<SampleOutcome> {
+        let mut events = Events::default();
+        let command = self.calibrating(input, rest, &mut events)?;
+        let record = self.measure(input, command, &mut events);
+        Some(SampleOutcome {
+            command,
+            done: self.faulted,
+            record,
+            events,
+        })
+    }
+
+    /// One sample of the payload-calibration phase while it lasts: the
+    /// command that moves the stages through its holds (`rest` between
+    /// and after them). `None` once it is over, or when there is none.
+    fn calibrating(
+        &mut self,
+        input: &SampleInput<'_>,
+        rest: &PlatformCommand,
+        events: &mut Events,
+    ) -> Option<PlatformCommand> {
+        let calibration = self.calibration.as_mut()?;
+        if input.sample == 0 {
+            events.push(EventRecord {
+                sample: 0,
+                kind: EventKind::Phase,
+                detail: EventDetail::Phase(Phase::Calibrating { hold: 0 }),
+            });
+        }
+        // The last sample's flight status: a flapping insect spoils a hold.
+        let flying = self.last_flying.unwrap_or(false);
+        let raw = self.core.raw_wrench(&input.raw.counts);
+        Some(match calibration.step(&raw, &input.kinematics, flying) {
+            CalibrationProgress::Moving {
+                pitch,
+                velocity,
+                acceleration,
+            } => {
+                let planned = crate::sim::PlatformPose { pitch, ..rest.pose };
+                PlatformCommand {
+                    pose: self.core.cueing().drive_stages(
+                        &planned,
+                        (velocity, acceleration),
+                        (0.0, 0.0),
+                    ),
+                    ..*rest
+                }
+            }
+            CalibrationProgress::Done(result) => {
+                self.calibration = None;
+                self.payload_calibration = Some(result);
+                events.push(EventRecord {
+                    sample: input.sample,
+                    kind: match result {
+                        Ok(_) => EventKind::Note,
+                        Err(_) => EventKind::Fault { external: false },
+                    },
+                    detail: EventDetail::PayloadCalibration(result),
+                });
+                match result {
+                    Ok(fit) => {
+                        self.core.apply_payload_fit(&fit);
+                        self.bias.restart();
+                        events.push(EventRecord {
+                            sample: input.sample,
+                            kind: EventKind::Phase,
+                            detail: EventDetail::Phase(Phase::Armed),
+                        });
+                    }
+                    Err(_) => self.faulted = true,
+                }
+                *rest
+            }
+        })
+    }
+
     fn measure(
         &mut self,
         input: &SampleInput<'_>,
@@ -646,6 +756,8 @@ impl OpenLoopMeasure {
 pub struct Prescribed {
     pub runner: ProtocolRunner,
     pub measure: OpenLoopMeasure,
+    /// Where the stages rest before the protocol: trim.
+    start: PlatformCommand,
     /// The segment being recorded.
     recording: Option<usize>,
     segments_ended: usize,
@@ -653,6 +765,10 @@ pub struct Prescribed {
 
 impl Prescribed {
     fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
+        if let Some(outcome) = self.measure.while_calibrating(input, &self.start) {
+            self.runner.wait();
+            return outcome;
+        }
         let mut events = Events::default();
         let (segment, command) = self.runner.step();
         if let Some(started) = segment
@@ -713,6 +829,9 @@ pub struct Playback {
 impl Playback {
     fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
         let k = input.sample;
+        if let Some(outcome) = self.measure.while_calibrating(input, &self.command) {
+            return outcome;
+        }
         let mut events = Events::default();
         let record = self.measure.measure(input, self.command, &mut events);
         if self.measure.faulted {

@@ -175,6 +175,12 @@ impl ProtocolRunner {
 
     /// Advances one sample; returns the segment being recorded at this
     /// sample, if any, and the command for the next.
+    /// A sample passes before the protocol starts (a payload calibration
+    /// first): the sample clock advances, nothing moves.
+    pub fn wait(&mut self) {
+        self.sample += 1;
+    }
+
     pub fn step(&mut self) -> (Option<usize>, PlatformCommand) {
         let k = self.sample;
         self.sample += 1;

@@ -110,14 +110,24 @@ fn inputs_from_args(args: &RunArgs) -> Result<ExperimentInputs> {
         duration_s: args.duration,
     };
     plan.validate().map_err(|e| anyhow!("bad arguments: {e}"))?;
+    let protocol_text = read(&args.protocol)?;
+    let playback_text = read(&args.playback)?;
+    // Checked here, so an error names the file given; the log carries
+    // their texts under fixed names.
+    if let (Some(path), Some(text)) = (&args.protocol, &protocol_text) {
+        crate::control::Protocol::parse(text, path)?;
+    }
+    if let (Some(path), Some(text)) = (&args.playback, &playback_text) {
+        crate::control::FlowTrajectory::parse_csv(text, path)?;
+    }
     // The model as the config resolves it, so the log carries its text.
     Ok(ExperimentInputs {
         plan,
         config_text,
         config_name,
         model_text: None,
-        protocol_text: read(&args.protocol)?,
-        playback_text: read(&args.playback)?,
+        protocol_text,
+        playback_text,
     })
 }
 
@@ -1120,6 +1130,7 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             );
         }
         Experiment::Prescribed(prescribed) => {
+            say_payload_calibration(&prescribed.measure);
             say!(
                 "{:<4} {:<14} {:>10} {:>10} {:>12} {:>10}",
                 "seg",
@@ -1144,16 +1155,19 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                 say!("STOPPED ON A FAULT");
             }
         }
-        Experiment::Playback(playback) => say!(
-            "played {} s from sample {}{}",
-            playback.trajectory.duration(),
-            playback.started.map_or("-".to_string(), |s| s.to_string()),
-            if playback.measure.faulted {
-                "; STOPPED ON A FAULT"
-            } else {
-                ""
-            }
-        ),
+        Experiment::Playback(playback) => {
+            say_payload_calibration(&playback.measure);
+            say!(
+                "played {} s from sample {}{}",
+                playback.trajectory.duration(),
+                playback.started.map_or("-".to_string(), |s| s.to_string()),
+                if playback.measure.faulted {
+                    "; STOPPED ON A FAULT"
+                } else {
+                    ""
+                }
+            )
+        }
     }
     let compute = &report.compute_ns;
     say!(
@@ -1188,6 +1202,21 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             ""
         }
     );
+}
+
+/// An open-loop run's payload calibration, when it had one.
+fn say_payload_calibration(measure: &crate::control::OpenLoopMeasure) {
+    match &measure.payload_calibration {
+        Some(Ok(fit)) => say!(
+            "payload calibration: mass {:.4} g, centre of mass ({:.2}, {:.2}, {:.2}) mm; bias and payload applied before the first sample recorded",
+            fit.mass * 1e3,
+            fit.centre_of_mass.x * 1e3,
+            fit.centre_of_mass.y * 1e3,
+            fit.centre_of_mass.z * 1e3
+        ),
+        Some(Err(e)) => say!("PAYLOAD CALIBRATION FAILED: {e}; nothing was recorded"),
+        None => {}
+    }
 }
 
 pub fn trial_end_label(end: TrialEnd) -> &'static str {
