@@ -168,6 +168,11 @@ fn a_stalled_stream_stops_motion() {
         "{stdout}"
     );
     assert!(stdout.contains("STOPPED ON A FAULT"), "{stdout}");
+    // The last sample before the stall is 1999: the watchdog's 500 ms,
+    // and not much more, pass before motion stops.
+    let (sample, wall_ms) = common::reaction(&dir.join("run.mcap"), 1999);
+    assert_eq!(sample, 2000);
+    assert!((500.0..1500.0).contains(&wall_ms), "{wall_ms} ms");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -297,6 +302,11 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
             (2000..2000 + 400).contains(&after),
             "stopped after {after} samples"
         );
+        // In lockstep the samples come at the sample rate, so the wall
+        // time follows the samples: a heartbeat's 30 ms watchdog, or the
+        // next heartbeat (100 Hz) carrying the drive's fault.
+        let (_, wall_ms) = common::reaction(&dir.join("run.mcap"), 2000);
+        assert!(wall_ms < 1000.0, "{wall_ms} ms");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

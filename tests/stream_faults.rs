@@ -201,8 +201,10 @@ fn a_gap_past_the_threshold_stops_motion() {
     assert_eq!(run.fault_codes(), [STREAM_GAP]);
     run.check_replay();
     // Detected on the first sample after the gap: the log holds exactly
-    // the 5000 samples before it.
+    // the 5000 samples before it; in wall time, once the next sample came.
     assert_eq!(run.raw.len(), 5000);
+    let (_, wall_ms) = common::reaction(&run.log, 4999);
+    assert!(wall_ms < 1000.0, "{wall_ms} ms");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -273,5 +275,8 @@ fn a_crc_storm_is_flown_through_above_the_good_rate_and_stops_below_it() {
         "stopped after {} samples",
         run.raw.len()
     );
+    // From the storm's start (sample 3000) to the stop: about the window.
+    let (_, wall_ms) = common::reaction(&run.log, 3000);
+    assert!(wall_ms < 2000.0, "{wall_ms} ms");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -86,7 +86,7 @@ pub enum LiveViewError {
 #[allow(clippy::large_enum_variant)]
 enum Item {
     Sample(SampleRecord),
-    Event(EventRecord),
+    Event(EventRecord, u64),
     Stats(pb::LoopStats),
 }
 
@@ -135,7 +135,7 @@ impl RecordTap for FoxgloveTap {
                 self.offer(Item::Sample(*r));
             }
             LogRecord::Sample(_) => {}
-            LogRecord::Event(e) => self.offer(Item::Event(*e)),
+            LogRecord::Event(e, host_ns) => self.offer(Item::Event(*e, *host_ns)),
         }
     }
 
@@ -277,8 +277,8 @@ impl Publisher {
                     self.pose(r.sample, state.state[3], state.position);
                 }
             }
-            Item::Event(e) => {
-                let message = event_message(e);
+            Item::Event(e, host_ns) => {
+                let message = event_message(e, *host_ns);
                 let _ = self.put(topics::EVENTS, e.sample, &message);
                 if self.log.has_sinks() {
                     let time = self.clock.log_time(e.sample);

@@ -249,7 +249,7 @@ impl RecordTap for LiveTap {
                 // reason to disturb the log.
                 let _ = self.state.send_copy(live);
             }
-            LogRecord::Event(e) => {
+            LogRecord::Event(e, _) => {
                 if let EventDetail::Phase(phase) = &e.detail {
                     self.mode = mode_of(phase);
                 }

@@ -142,5 +142,13 @@ impl EventRecord {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum LogRecord {
     Sample(SampleRecord),
-    Event(EventRecord),
+    /// An event and CLOCK_MONOTONIC when the loop raised it, ns.
+    Event(EventRecord, u64),
+}
+
+impl LogRecord {
+    /// An event raised now.
+    pub fn event(event: EventRecord) -> Self {
+        Self::Event(event, crate::clock::monotonic_ns())
+    }
 }

@@ -422,8 +422,8 @@ impl Encoder {
         sample_messages(r, self)
     }
 
-    fn event(&mut self, e: &EventRecord) -> mcap::McapResult<()> {
-        self.write(topics::EVENTS, e.sample, &event_message(e))
+    fn event(&mut self, e: &EventRecord, host_ns: u64) -> mcap::McapResult<()> {
+        self.write(topics::EVENTS, e.sample, &event_message(e, host_ns))
     }
 
     fn stats(&mut self, stats: &pb::LoopStats) -> mcap::McapResult<()> {
@@ -576,7 +576,7 @@ pub fn sample_messages<O: MessageOut>(r: &SampleRecord, out: &mut O) -> Result<(
 }
 
 /// An event as the log stores it.
-pub fn event_message(e: &EventRecord) -> pb::Event {
+pub fn event_message(e: &EventRecord, host_ns: u64) -> pb::Event {
     let (kind, code) = event_kind_and_code(e);
     pb::Event {
         sample: e.sample,
@@ -584,6 +584,7 @@ pub fn event_message(e: &EventRecord) -> pb::Event {
         code,
         text: describe(e),
         external: e.applies_before_sample(),
+        host_ns,
     }
 }
 
@@ -983,7 +984,7 @@ fn drain(
                 kind: EventKind::LogOverflow,
                 detail: EventDetail::Dropped(dropped),
             };
-            if let Err(e) = encoder.event(&event) {
+            if let Err(e) = encoder.event(&event, crate::clock::monotonic_ns()) {
                 fail(e, &mut failure);
             }
             dropped_logged = dropped;
@@ -1030,7 +1031,7 @@ fn drain(
                 }
                 result
             }
-            LogRecord::Event(e) => encoder.event(e),
+            LogRecord::Event(e, host_ns) => encoder.event(e, *host_ns),
         };
         if let Err(e) = written {
             fail(e, &mut failure);
@@ -1047,11 +1048,14 @@ fn drain(
     if failure.is_none() {
         let mut finish = || -> mcap::McapResult<()> {
             if report.dropped > dropped_logged {
-                encoder.event(&EventRecord {
-                    sample: next_sample,
-                    kind: EventKind::LogOverflow,
-                    detail: EventDetail::Dropped(report.dropped),
-                })?;
+                encoder.event(
+                    &EventRecord {
+                        sample: next_sample,
+                        kind: EventKind::LogOverflow,
+                        detail: EventDetail::Dropped(report.dropped),
+                    },
+                    crate::clock::monotonic_ns(),
+                )?;
             }
             if window.samples > 0 {
                 let stats = window.to_message(report.wire_lost, report.dropped);

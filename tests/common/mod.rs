@@ -34,3 +34,34 @@ pub fn replay_report(log: &std::path::Path) -> String {
     );
     report
 }
+
+/// How fast a run reacted to a fault that began after sample `onset`:
+/// the first fault event's sample, and the wall time from the host's
+/// receipt of `onset` to the loop's raising of the event, ms. Printed, so
+/// the fault matrix's timings are on record in the test output.
+#[allow(dead_code)]
+pub fn reaction(log: &std::path::Path, onset: u64) -> (u64, f64) {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::{read_log, topics};
+    let contents = read_log(log).unwrap();
+    let raw: Vec<pb::RawSample> = contents.decode_all(topics::RAW).unwrap();
+    let events: Vec<pb::Event> = contents.decode_all(topics::EVENTS).unwrap();
+    let fault = events
+        .iter()
+        .find(|e| e.kind == pb::event::Kind::Fault as i32)
+        .expect("no fault event in the log");
+    let received = raw
+        .iter()
+        .find(|r| r.sample == onset)
+        .expect("the onset sample is not in the log")
+        .host_receive_ns;
+    let wall_ms = fault.host_ns.saturating_sub(received) as f64 / 1e6;
+    println!(
+        "{}: {:?} detected at sample {} ({} after the onset at {onset}), {wall_ms:.2} ms of wall time after the host received sample {onset}",
+        log.display(),
+        fault.text,
+        fault.sample,
+        fault.sample.saturating_sub(onset)
+    );
+    (fault.sample, wall_ms)
+}

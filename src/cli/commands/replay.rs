@@ -54,12 +54,12 @@ fn what_if(log: &LogContents, args: &ReplayArgs, out: &Path) -> Result<()> {
             };
             for event in externals.borrow_mut().drain(..) {
                 experiment.apply_external(&event);
-                let _ = sink.push(LogRecord::Event(event));
+                let _ = sink.push(LogRecord::event(event));
             }
             let outcome = replay_sample(&mut experiment, raw, feedback)?;
             let _ = sink.push(LogRecord::Sample(outcome.record));
             for e in outcome.events.iter() {
-                let _ = sink.push(LogRecord::Event(*e));
+                let _ = sink.push(LogRecord::event(*e));
             }
             done = outcome.done;
             Ok(())

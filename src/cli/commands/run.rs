@@ -519,7 +519,7 @@ fn log_outcome(
 ) {
     let mut trouble = sink.push(LogRecord::Sample(record)).err();
     for event in events.iter() {
-        if let Err(t) = sink.push(LogRecord::Event(*event)) {
+        if let Err(t) = sink.push(LogRecord::event(*event)) {
             trouble = Some(t);
         }
     }
@@ -534,7 +534,7 @@ fn log_outcome(
         };
         experiment.apply_external(&event);
         // The queue may be full; the writer logs the refusal count anyway.
-        let _ = sink.push(LogRecord::Event(event));
+        let _ = sink.push(LogRecord::event(event));
     }
 }
 
@@ -552,7 +552,7 @@ fn external(
         detail,
     };
     experiment.apply_external(&event);
-    let _ = sink.push(LogRecord::Event(event));
+    let _ = sink.push(LogRecord::event(event));
 }
 
 /// The simulated rig in this process, on the sample clock.
@@ -575,7 +575,7 @@ fn drive_in_process(
         let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
         // The mock's ground truth: each injected fault as it begins.
         for fault in &rig.faults().log[injected_seen..] {
-            let _ = sink.push(LogRecord::Event(EventRecord {
+            let _ = sink.push(LogRecord::event(EventRecord {
                 sample: fault.start_sample,
                 kind: EventKind::InjectedFault,
                 detail: EventDetail::Injected {
