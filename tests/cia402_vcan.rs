@@ -275,20 +275,21 @@ fn an_sdo_abort_and_a_refused_mapping_on_vcan_stop_start_up_before_motion() {
     }
 }
 
-/// The CiA 402 drive selected by a rig config, end to end: `tether run
-/// --config rig-config/rig-can.toml` (both buses on vcan0) against a
-/// free-running `tether mock-balance --can` and `tether mock-cia402`, three
-/// processes on one bus. Class 1, the angle series rehearsed: the drive is
-/// brought up from the config, follows every segment's angle, misses no
-/// SYNC, and the run's log has every sample and segment.
-#[test]
-#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
-fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
-    use tether_rig::log::schema as pb;
-    use tether_rig::log::{read_log, topics};
-    let dir = std::env::temp_dir().join(format!("tether-rig-can-{}", std::process::id()));
+/// `tether run --config rig-config/rig-can.toml` (both buses on vcan0, 1
+/// kHz: three processes share the VM's one emulated CPU) on the angle
+/// series, against a free-running `tether mock-balance --can` and `tether
+/// mock-cia402` with `drive_extra`. Returns the run's output, its log and
+/// the drive's closing report.
+fn run_rig_can(
+    name: &str,
+    drive_extra: &[&str],
+) -> (
+    std::process::Output,
+    std::path::PathBuf,
+    Vec<(String, String)>,
+) {
+    let dir = std::env::temp_dir().join(format!("tether-rig-can-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    // 1 kHz: three processes share the VM's one emulated CPU.
     let rate = "sample_rate_hz = 1000";
     let config = include_str!("../rig-config/rig-can.toml")
         .replace("sample_rate_hz = 10000", rate)
@@ -317,14 +318,13 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
         include_str!("../rig-config/protocols/angle-series.toml"),
     )
     .unwrap();
-
     let trim = tether_rig::model::forward_flight(&tether_rig::model::load_builtin("G").unwrap())
         .unwrap()
         .alpha;
-    let drive = drive(&[
-        "--initial-counts",
-        &((trim * COUNTS_PER_RAD).round() as i32).to_string(),
-    ]);
+    let initial = ((trim * COUNTS_PER_RAD).round() as i32).to_string();
+    let mut drive_args = vec!["--initial-counts", initial.as_str()];
+    drive_args.extend_from_slice(drive_extra);
+    let drive = drive(&drive_args);
     let mut balance = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(["mock-balance", "--can", INTERFACE, "--trim-equilibrium"])
         .args(["--duration", "120"])
@@ -334,7 +334,7 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
         .spawn()
         .expect("start tether mock-balance in the VM");
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--rig", "cia402-vm", "--time-scale", "0.01"])
+        .args(["run", "--rig", name, "--time-scale", "0.01"])
         .args(["--stream-watchdog-ms", "3000"])
         .arg("--protocol")
         .arg(&protocol_path)
@@ -346,8 +346,21 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
         .unwrap();
     let _ = balance.kill();
     let _ = balance.wait();
+    println!("{}", String::from_utf8_lossy(&out.stdout));
+    (out, dir.join("run.mcap"), report(drive))
+}
+
+/// The CiA 402 drive selected by a rig config, end to end: class 1, the
+/// angle series rehearsed. The drive is brought up from the config,
+/// follows every segment's angle, misses no SYNC, and the run's log has
+/// every sample and segment.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::{read_log, topics};
+    let (out, log_path, report) = run_rig_can("cia402-series", &[]);
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    println!("{stdout}");
     assert!(
         out.status.success(),
         "{stdout}\n{}",
@@ -359,11 +372,10 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
     );
     assert!(stdout.contains("platform: enabled through"), "{stdout}");
     // The drive heard every SYNC the master sent and applied its targets.
-    let report = report(drive);
     assert_eq!(field(&report, "missed"), 0, "{report:?}");
     assert!(field(&report, "syncs") > 5_000, "{report:?}");
 
-    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let log = read_log(&log_path).unwrap();
     let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
     let first = raw[0].sequence;
     for (k, r) in raw.iter().enumerate() {
@@ -393,4 +405,40 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
         .get("platform_start")
         .expect("the drive's start-up notes are in the log");
     assert!(start.values().any(|n| n.contains("bus load")), "{start:?}");
+}
+
+/// Acceptance 2 through `tether run`: the drive faults (EMCY 0x4310, excess
+/// temperature) at its SYNC 3000; the run stops on it within a cycle, and
+/// the EMCY, decoded, is in the run's output and its log.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
+    let (out, log_path, report) = run_rig_can("cia402-fault", &["--fault", "3000:0x4310"]);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("PLATFORM FAULT (code 0x4310: EMCY 0x4310")
+            && stdout.contains("STOPPED ON A FAULT"),
+        "{stdout}"
+    );
+    assert_eq!(field(&report, "faults"), 1, "{report:?}");
+    let log = tether_rig::log::read_log(&log_path).unwrap();
+    let fault = log
+        .metadata
+        .get("platform_fault")
+        .expect("the decoded fault is in the log");
+    let text = &fault["text"];
+    assert!(
+        text.contains("EMCY 0x4310") && text.contains("temperature"),
+        "{text}"
+    );
+    // "... (at SYNC n)": the master latched the stop within a cycle of the
+    // drive's SYNC 3000 (counted alike from NMT start).
+    let at_sync: u64 = text
+        .rsplit("at SYNC ")
+        .next()
+        .and_then(|t| t.trim_end_matches(')').parse().ok())
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!((3000..=3002).contains(&at_sync), "{text}");
+    println!("platform_fault: {fault:?}");
 }
