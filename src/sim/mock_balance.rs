@@ -153,7 +153,9 @@ impl PlatformInputs {
             if behind >= 1 << 31 {
                 break; // computed from a sample not yet made: a host bug
             }
-            let due = k - u64::from(behind) + u64::from(*latency);
+            // A sequence from before the first sample (a corrupt one) is
+            // as old as can be: due at once.
+            let due = k.saturating_sub(u64::from(behind)) + u64::from(*latency);
             if due > k {
                 break;
             }
