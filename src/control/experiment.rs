@@ -150,11 +150,14 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     }
     let rate = spec.sample_rate_hz;
     let host = spec.host;
-    // The host's calibration: the balance's matrix and its bias. A
-    // closed-loop session with a payload-calibration phase measures the
-    // bias and the payload itself; otherwise both are taken as configured
-    // (on the simulated rig, its truth, as if calibrated before the run).
-    let calibration = host.calibration.clone();
+    // The host's calibration: the balance's matrix and its bias. With a
+    // payload-calibration phase (any class) the run measures the bias and
+    // the payload itself, starting from none; otherwise both are taken as
+    // configured (on the simulated rig, its truth, as if calibrated).
+    let mut calibration = host.calibration.clone();
+    if payload_calibration.is_some() {
+        calibration.bias = nalgebra::Vector6::zeros();
+    }
     let mut cueing = SimulatedPlatform::cueing(host.stages == StageKind::Ideal, rate);
     if let Some(pitch) = host.pitch_stage {
         cueing.pitch = Some(pitch);
@@ -184,12 +187,8 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             host.mount,
         )
     };
-    let mut session_loop = loop_config.clone();
-    if payload_calibration.is_some() {
-        session_loop.calibration.bias = nalgebra::Vector6::zeros();
-    }
     let session = Session::new(
-        LoopCore::new(session_loop),
+        LoopCore::new(loop_config.clone()),
         SessionConfig {
             trials: plan.trials,
             trial_time_limit: plan.trial_time_s,
@@ -210,12 +209,8 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     };
     let start = session.command();
     let first_phase = session.phase();
-    let mut measure_loop = loop_config.clone();
-    if payload_calibration.is_some() {
-        measure_loop.calibration.bias = nalgebra::Vector6::zeros();
-    }
     let measure = OpenLoopMeasure {
-        core: LoopCore::new(measure_loop),
+        core: LoopCore::new(loop_config),
         detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
         bias: BiasMonitor::new(rate),
         faulted: false,

@@ -129,6 +129,12 @@ impl SetpointLatch {
         self.sent.push_back((sequence, command));
     }
 
+    /// Whether a command computed from sample `sequence` can still reach
+    /// the platform before its tick, the newest sample seen being `newest`.
+    pub fn in_time(&self, sequence: u64, newest: u64) -> bool {
+        sequence + self.latency > newest
+    }
+
     /// The command the stages were under when sample `sequence` was made.
     pub fn in_force_at(&mut self, sequence: u64) -> &PlatformCommand {
         while let Some(&(from, command)) = self.sent.front() {

@@ -195,6 +195,16 @@ pub enum StageKind {
     Realistic,
 }
 
+impl StageKind {
+    /// As the config spells it, for the banner and the log.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Ideal => "ideal",
+            Self::Realistic => "realistic",
+        }
+    }
+}
+
 /// A validated rig config.
 pub struct RigSpec {
     /// The model whose equations of motion the loop integrates (on the

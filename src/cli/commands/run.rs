@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 
-use crate::balance::{BalanceSource, GapFiller, SerialBalance, StreamVerdict, extend_sequence_32};
+use crate::balance::{BalanceSource, GapFiller, StreamVerdict, extend_sequence_32};
 use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
 use crate::control::OperatorCommand;
 use crate::control::{
@@ -29,8 +29,8 @@ use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
     OverflowPolicy, RecordTap, TapFactory, TruthRecord, WriterReport,
 };
-use crate::platform::{Platform, SerialPlatform, as_sent};
-use crate::rig::{ConfigTransport, Devices, Hardware, StageKind};
+use crate::platform::{Platform, as_sent};
+use crate::rig::{BalanceDevice, ConfigTransport, Devices, Hardware, PlatformDevice, StageKind};
 use crate::sim::{RigConfig, SimulatedRig};
 
 const EMBEDDED_SIM: &str = include_str!("../../../rig-config/sim.toml");
@@ -205,14 +205,7 @@ pub fn log_header(
                     ("config", inputs.config_name.clone()),
                     ("locust", setup.model.name.clone()),
                     ("sample_rate_hz", setup.sample_rate_hz.to_string()),
-                    (
-                        "actuators",
-                        match setup.host.stages {
-                            StageKind::Ideal => "ideal",
-                            StageKind::Realistic => "realistic",
-                        }
-                        .to_string(),
-                    ),
+                    ("actuators", setup.host.stages.label().to_string()),
                     ("trim_alpha_rad", setup.trim.alpha.to_string()),
                     ("trim_speed_m_per_s", setup.trim.speed.to_string()),
                     ("plan", plan_toml),
@@ -319,10 +312,7 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<PathB
         ExperimentClass::Protocol => "class 1 protocol".to_string(),
         ExperimentClass::Playback => "class 2 playback".to_string(),
     };
-    let stages = match setup.host.stages {
-        StageKind::Ideal => "ideal",
-        StageKind::Realistic => "realistic",
-    };
+    let stages = setup.host.stages.label();
     let transport = route.describe();
     match route {
         Route::Devices(_) => say!(
@@ -651,21 +641,19 @@ impl<'a> Route<'a> {
             Self::Mock(MockLink::Can(_)) => "mock process over CAN FD, lockstep".into(),
             Self::Devices(d) => {
                 let balance = match &d.balance {
-                    crate::rig::BalanceDevice::Serial { path, baud } => {
+                    BalanceDevice::Serial { path, baud } => {
                         format!("balance on {path} at {baud} Bd")
                     }
-                    crate::rig::BalanceDevice::Can {
+                    BalanceDevice::Can {
                         interface, layout, ..
                     } => format!("balance on {interface} ({layout:?})"),
                 };
                 let platform = match &d.platform {
-                    crate::rig::PlatformDevice::Serial { path, baud } => {
+                    PlatformDevice::Serial { path, baud } => {
                         format!("platform on {path} at {baud} Bd")
                     }
-                    crate::rig::PlatformDevice::Can { interface } => {
-                        format!("platform on {interface}")
-                    }
-                    crate::rig::PlatformDevice::Cia402 { interface, config } => format!(
+                    PlatformDevice::Can { interface } => format!("platform on {interface}"),
+                    PlatformDevice::Cia402 { interface, config } => format!(
                         "CiA 402 pitch drive, node {} on {interface}",
                         config.node.get()
                     ),
@@ -720,9 +708,9 @@ fn drive_mock(
         MockLink::Serial => command.arg("--serial"),
         MockLink::Can(interface) => command.args(["--can", interface]),
     };
-    // Lockstep: the stages' motion is then exactly what their model makes
-    // of the commands in force, which the loop knows. A free-running rig
-    // would need the stages' measured motion from their feedback.
+    // Lockstep: each sample waits for the command from the one before, so
+    // the stages' motion is exactly what their model makes of the commands
+    // in force, whatever the OS does.
     command
         .args([
             "--lockstep",
@@ -753,34 +741,42 @@ fn drive_mock(
             .map(str::to_string)
             .ok_or_else(|| anyhow!("unexpected mock output {line:?}"))
     };
-    let (mut balance, mut platform): (Box<dyn BalanceSource + Send>, Box<dyn Platform + Send>) =
-        match link {
-            MockLink::Serial => {
-                let balance_path = announced("serial: ")?;
-                let platform_path = announced("platform: ")?;
-                (
-                    Box::new(SerialBalance::open(&balance_path, 3_000_000)?),
-                    Box::new(SerialPlatform::open(&platform_path, 3_000_000)?),
-                )
+    // The mock's ports, opened as a real rig's devices are.
+    let devices = match link {
+        MockLink::Serial => {
+            let balance_path = announced("serial: ")?;
+            let platform_path = announced("platform: ")?;
+            Devices {
+                balance: BalanceDevice::Serial {
+                    path: balance_path,
+                    baud: 3_000_000,
+                },
+                platform: PlatformDevice::Serial {
+                    path: platform_path,
+                    baud: 3_000_000,
+                },
             }
-            MockLink::Can(interface) => {
-                announced("can: ")?;
-                let fd = firmware_proto::can::BusTiming {
-                    nominal_bps: 1_000_000,
-                    data_bps: Some(8_000_000),
-                };
-                (
-                    Box::new(crate::balance::CanBalance::open(
-                        interface,
-                        crate::balance::CanLayout::Fd,
-                        fd,
-                        rate,
-                        0.9,
-                    )?),
-                    Box::new(crate::platform::CanPlatform::open(interface)?),
-                )
+        }
+        MockLink::Can(interface) => {
+            announced("can: ")?;
+            Devices {
+                balance: BalanceDevice::Can {
+                    interface: interface.clone(),
+                    layout: crate::balance::CanLayout::Fd,
+                    timing: firmware_proto::can::BusTiming {
+                        nominal_bps: 1_000_000,
+                        data_bps: Some(8_000_000),
+                    },
+                    max_bus_load: 0.9,
+                },
+                platform: PlatformDevice::Can {
+                    interface: interface.clone(),
+                },
             }
-        };
+        }
+    };
+    let mut balance = crate::rig::open_balance(&devices.balance, rate)?;
+    let (mut platform, _) = crate::rig::open_platform(&devices.platform)?;
     let outcome = drive_link(
         experiment,
         setup,
@@ -867,7 +863,6 @@ fn drive_link(
                 balance.send(&start_stream)?;
                 let mut last_start_sent = Instant::now();
                 let mut drive = DriveOutcome::default();
-                let latency = u64::from(setup.host.setpoint_latency_samples);
                 let mut latch =
                     SetpointLatch::new(setup.host.setpoint_latency_samples, experiment.command());
                 let mut unsent = Vec::with_capacity(4096);
@@ -924,7 +919,6 @@ fn drive_link(
                     // each: the lockstep device waits for it.
                     let mut done = false;
                     let mut stream_refused = false;
-
                     pending.clear();
                     'samples: for received in &batch {
                         let wide = extend_sequence_32(sequence, received.sample.sequence);
@@ -1009,7 +1003,7 @@ fn drive_link(
                     // stall) would land late, and in a burst.
                     let newest = unsent.last().map(|(wide, ..)| *wide);
                     for (wide, sequence, command) in unsent.drain(..) {
-                        if newest.is_some_and(|n| wide + latency > n) {
+                        if newest.is_some_and(|n| latch.in_time(wide, n)) {
                             platform.command(sequence, &command)?;
                             latch.sent(wide, command);
                         }
