@@ -154,7 +154,7 @@ impl PlatformInputs {
                 break; // computed from a sample not yet made: a host bug
             }
             // A sequence from before the first sample (a corrupt one) is
-            // as old as can be: due at once.
+            // taken as from sample 0: due at its tick, or at once if past.
             let due = k.saturating_sub(u64::from(behind)) + u64::from(*latency);
             if due > k {
                 break;
