@@ -815,6 +815,10 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
             .is_multiple_of(u64::from(self.config.commands_per_cycle));
         self.commands += 1;
         if due {
+            // What the drive said since the last cycle first: an EMCY or a
+            // fault latches the stop before another SYNC goes out, however
+            // many commands the loop sends between its polls.
+            self.receive().map_err(|e| self.io(e))?;
             let target = self.axis_value(command);
             self.cycle(target).map_err(|e| self.io(e))?;
         }
