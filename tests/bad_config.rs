@@ -12,6 +12,11 @@ const SIM: &str = include_str!("../rig-config/sim.toml");
 /// `(line as in sim.toml, its bad replacement, what the error must name)`.
 const CASES: &[(&str, &str, &str)] = &[
     (
+        "sample_rate_hz = 10000\n",
+        "sample_rate_hz = 10000\n[balance.full_scale]\nforce_N = 1.0\nmoment_N_m = 0.1\n",
+        "balance.full_scale",
+    ),
+    (
         "sample_rate_hz = 10000",
         "sample_rate_hz = 0",
         "balance.sample_rate_hz",
@@ -270,6 +275,31 @@ const REAL_CASES: &[(&str, &str, &str, &str)] = &[
         "[balance.serial]",
         "[balance.serial_port]",
         "serial_port",
+    ),
+    (
+        "serial",
+        "force_N = 0.419",
+        "force_N = 0.0",
+        "balance.full_scale.force_N",
+    ),
+    (
+        "can",
+        "moment_N_m = 0.00839",
+        "moment_N_m = -0.00839",
+        "balance.full_scale.moment_N_m",
+    ),
+    ("serial", "moment_N_m = 0.00839\n", "", "moment_N_m"),
+    (
+        "serial",
+        "[balance.full_scale]",
+        "[balance.rated_range]",
+        "rated_range",
+    ),
+    (
+        "can",
+        "force_N = 0.419\nmoment_N_m = 0.00839\n",
+        "",
+        "balance.full_scale",
     ),
     (
         "serial",

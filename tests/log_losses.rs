@@ -65,7 +65,10 @@ fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
         raw.len(),
         truncation.trailing_bytes
     );
-    assert!(raw.len() > 100_000, "{} samples", raw.len());
+    // Lockstep runs as fast as the machine lets it: under a loaded suite
+    // 20 s have given 93,194 samples. Enough that the loss window is
+    // measured on a run well under way.
+    assert!(raw.len() > 20_000, "{} samples", raw.len());
     assert!(lost_s <= 1.0, "{lost_s} s lost");
     assert!(raw.iter().enumerate().all(|(k, r)| r.sample == k as u64));
 

@@ -43,6 +43,14 @@ impl PlatformKinematics {
     }
 }
 
+/// The balance's rated range on every force channel (N) and every moment
+/// channel (N m).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BalanceFullScale {
+    pub force: f64,
+    pub moment: f64,
+}
+
 /// Insect plus adapter, as the balance carries them.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PayloadModel {
@@ -69,6 +77,22 @@ impl PayloadModel {
         let force = self.mass * (sensor_to_world.transpose() * (gravity_world - a_cm_world));
         let moment = c.cross(&force) - self.pitch_inertia * alpha;
         Wrench { force, moment }
+    }
+
+    /// The pitch acceleration (rad/s²) at which the payload's inertial
+    /// load alone would fill the balance's range on some channel: the
+    /// headroom the stages' motion spends.
+    pub fn pitch_acceleration_at_full_scale(&self, full_scale: &BalanceFullScale) -> f64 {
+        let at = |pitch_acceleration| {
+            self.sensor_load(&PlatformKinematics {
+                pitch_acceleration,
+                ..PlatformKinematics::default()
+            })
+        };
+        let per_unit = at(1.0) - at(0.0);
+        let force = per_unit.force.amax() / full_scale.force;
+        let moment = per_unit.moment.amax() / full_scale.moment;
+        1.0 / force.max(moment)
     }
 
     /// The measured sensor wrench less the payload's load: the insect's
@@ -223,6 +247,34 @@ mod tests {
     use nalgebra::{Matrix6, Vector6};
 
     const G: f64 = 9.8066;
+
+    /// Analytically: a pitch acceleration a about the sensor origin loads
+    /// it with m·a·|c_z| and m·a·|c_x| of force and (I + m|c|²)·a of
+    /// moment.
+    #[test]
+    fn the_payload_fills_the_range_at_its_inertial_limit() {
+        let payload = PayloadModel {
+            mass: 2.032e-3,
+            centre_of_mass: Vector3::new(0.015, 0.0, 0.005),
+            pitch_inertia: 5.48e-7,
+            gravity: G,
+        };
+        let moment_per_unit = 5.48e-7 + 2.032e-3 * (0.015f64.powi(2) + 0.005f64.powi(2));
+        let force_per_unit = 2.032e-3 * 0.015;
+        let moment_bound = BalanceFullScale {
+            force: 0.419,
+            moment: 0.00839,
+        };
+        let a = payload.pitch_acceleration_at_full_scale(&moment_bound);
+        assert!((a - 0.00839 / moment_per_unit).abs() < 1e-9 * a, "{a}");
+        // With a roomy moment channel, the force channel binds.
+        let force_bound = BalanceFullScale {
+            force: 0.419,
+            moment: 1.0,
+        };
+        let a = payload.pitch_acceleration_at_full_scale(&force_bound);
+        assert!((a - 0.419 / force_per_unit).abs() < 1e-9 * a, "{a}");
+    }
 
     /// The truth, computed a second way: the simulated rig's world-frame
     /// Newton–Euler.

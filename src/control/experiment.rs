@@ -22,6 +22,13 @@ use crate::model::{Equilibrium, LocustModel, forward_flight};
 use crate::rig::{Hardware, HostRig, RigSpec, StageKind};
 use crate::sim::{PlatformPose, SimulatedPlatform};
 
+/// The share of the balance's range one pitch setpoint may spend on the
+/// payload's inertial answer to it. The flight's own loads take up to a
+/// third of the range late in a trial (measured on sim.toml), and this
+/// leaves the rest for them with margin; the nominal command steps stay
+/// below it (p99.9 0.0029 rad against 0.005 rad on the reference rig).
+const ACCELERATION_STEP_SHARE: f64 = 0.25;
+
 /// Which experiment, and its settings: everything a run needs besides the
 /// rig config and the files it names. Logged as TOML.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -167,6 +174,14 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     let latched = f64::from(host.setpoint_latency_samples.saturating_sub(1)) / f64::from(rate);
     for stage in [&mut cueing.pitch, &mut cueing.surge].into_iter().flatten() {
         stage.delay_s += latched;
+    }
+    // No one setpoint may jerk the pitch stage by more than a share of the
+    // acceleration whose inertial load would fill the balance's range.
+    if let Some(pitch) = &mut cueing.pitch {
+        pitch.acceleration_step_limit = ACCELERATION_STEP_SHARE
+            * host
+                .payload
+                .pitch_acceleration_at_full_scale(&host.balance_full_scale);
     }
     let loop_config = LoopConfig {
         force_hold: match plan.force_hold {

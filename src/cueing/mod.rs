@@ -32,6 +32,11 @@ pub struct StageModel {
     pub position_max: f64,
     /// The drive's acceleration limit; the cueing brakes at half of it.
     pub acceleration_limit: f64,
+    /// The largest jump in the stage's acceleration one setpoint may ask
+    /// for, rad/s² (or m/s²): a command step Δc jerks a servo by ωn²·Δc
+    /// once its delay has passed, and the balance must measure the
+    /// payload's inertial answer on top of the flight's own loads.
+    pub acceleration_step_limit: f64,
 }
 
 impl StageModel {
@@ -46,6 +51,12 @@ impl StageModel {
         let ydot = velocity + acceleration * h;
         (y + 2.0 * self.damping / wn * ydot + acceleration / (wn * wn))
             .clamp(self.position_min, self.position_max)
+    }
+
+    /// The largest command step, from `acceleration_step_limit`.
+    fn command_step_limit(&self) -> f64 {
+        let wn = 2.0 * std::f64::consts::PI * self.bandwidth_hz;
+        self.acceleration_step_limit / (wn * wn)
     }
 }
 
@@ -134,6 +145,8 @@ pub struct Cueing {
     /// tracked.
     planned_pitch: f64,
     planned_pitch_rate: f64,
+    /// The last pitch command, rad: the next steps from it.
+    pitch_command: f64,
 }
 
 impl Cueing {
@@ -151,6 +164,7 @@ impl Cueing {
             alpha_acceleration: 0.0,
             planned_pitch: pose.pitch,
             planned_pitch_rate: 0.0,
+            pitch_command: pose.pitch,
         }
     }
 
@@ -213,6 +227,7 @@ impl Cueing {
         self.surge_velocity = 0.0;
         self.planned_pitch = command.pose.pitch;
         self.planned_pitch_rate = 0.0;
+        self.pitch_command = command.pose.pitch;
     }
 
     fn step_fan(&mut self, command: f64) {
@@ -244,9 +259,18 @@ impl Cueing {
                     .map_or(0.0, |previous| (desired.alpha_rate - previous) / dt);
                 let blend = 1.0 - (-dt * 2.0 * std::f64::consts::PI * ACCELERATION_CUTOFF_HZ).exp();
                 self.alpha_acceleration += (raw - self.alpha_acceleration) * blend;
-                stage.inverse(desired.alpha, desired.alpha_rate, self.alpha_acceleration)
+                // One bad sample (a setpoint the platform applied late
+                // leaves its compensation off by a servo step) gives the
+                // rate a spike, and its lead a command step the stage
+                // answers with a jerk the balance cannot measure. What the
+                // limit refuses is cueing error, logged as such.
+                let step = stage.command_step_limit();
+                stage
+                    .inverse(desired.alpha, desired.alpha_rate, self.alpha_acceleration)
+                    .clamp(self.pitch_command - step, self.pitch_command + step)
             }
         };
+        self.pitch_command = pitch;
         self.previous_alpha_rate = Some(desired.alpha_rate);
         self.planned_pitch_rate = (desired.alpha - self.planned_pitch) / dt;
         self.planned_pitch = desired.alpha;
@@ -350,6 +374,62 @@ mod tests {
             }
         }
         (sum / f64::from(n)).sqrt()
+    }
+
+    /// A one-sample spike in the desired rate (a force spike through the
+    /// flow angle's rate) moves the command by the step limit at most,
+    /// and where no step reaches the limit the command is the unlimited
+    /// one bit for bit.
+    #[test]
+    fn a_rate_spike_moves_the_pitch_command_by_the_step_limit_at_most() {
+        let rate = 10_000;
+        let mut stage = ServoConfig::pitch_stage().model(rate);
+        let home = PlatformPose {
+            pitch: 0.2,
+            ..PlatformPose::default()
+        };
+        let commands = |stage: StageModel, spike: f64| {
+            let mut config = CueingConfig::ideal(rate);
+            config.pitch = Some(stage);
+            let mut cueing = Cueing::new(config, home, 3.0);
+            (0..200)
+                .map(|k| {
+                    let t = f64::from(k) / f64::from(rate);
+                    let desired = DesiredFlow {
+                        alpha: 0.2 + 0.01 * t,
+                        alpha_rate: 0.01 + if k == 100 { spike } else { 0.0 },
+                        speed: 3.0,
+                        theta: 0.0,
+                    };
+                    cueing.cue(&desired, &home).pose.pitch
+                })
+                .collect::<Vec<_>>()
+        };
+        let unlimited = commands(stage, 4.4);
+        stage.acceleration_step_limit = 2000.0;
+        let wn = 2.0 * std::f64::consts::PI * stage.bandwidth_hz;
+        let limit = 2000.0 / (wn * wn);
+        let limited = commands(stage, 4.4);
+        let free_step = (unlimited[100] - unlimited[99]).abs();
+        assert!(
+            free_step > 5.0 * limit,
+            "the spike stepped only {free_step} rad"
+        );
+        for k in 1..limited.len() {
+            assert!((limited[k] - limited[k - 1]).abs() <= limit * (1.0 + 1e-12));
+        }
+        assert!(((limited[100] - limited[99]).abs() - limit).abs() < 1e-12);
+        assert_eq!(limited[..100], unlimited[..100]);
+        assert_eq!(
+            commands(stage, 0.0),
+            commands(
+                StageModel {
+                    acceleration_step_limit: f64::INFINITY,
+                    ..stage
+                },
+                0.0
+            )
+        );
     }
 
     #[test]

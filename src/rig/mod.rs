@@ -17,7 +17,7 @@ use nalgebra::{Matrix6, Vector3, Vector6};
 use serde::Deserialize;
 
 use crate::balance::{Calibration, CanLayout, SensorMount, StreamPolicy};
-use crate::compensation::PayloadModel;
+use crate::compensation::{BalanceFullScale, PayloadModel};
 use crate::control::PayloadCalibrationPlan;
 use crate::files::FileError;
 use crate::model::{LocustModel, builtin_model_text, load_builtin};
@@ -80,6 +80,16 @@ struct RawBalance {
     serial: Option<RawSerialPort>,
     can: Option<RawCanBalance>,
     calibration: Option<RawCalibration>,
+    full_scale: Option<RawFullScale>,
+}
+
+/// The balance's rated range, from its certificate.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(non_snake_case)]
+struct RawFullScale {
+    force_N: f64,
+    moment_N_m: f64,
 }
 
 #[derive(Deserialize)]
@@ -230,6 +240,8 @@ pub struct HostRig {
     pub calibration: Calibration,
     pub payload: PayloadModel,
     pub mount: SensorMount,
+    /// The balance's range: how much of it the stages' motion may spend.
+    pub balance_full_scale: BalanceFullScale,
     pub stages: StageKind,
     /// The pitch stage's model when it is a CiA 402 drive's.
     pub pitch_stage: Option<crate::cueing::StageModel>,
@@ -327,6 +339,7 @@ impl RigSpec {
                     (raw.balance.serial.is_some(), "balance.serial"),
                     (raw.balance.can.is_some(), "balance.can"),
                     (raw.balance.calibration.is_some(), "balance.calibration"),
+                    (raw.balance.full_scale.is_some(), "balance.full_scale"),
                 ] {
                     if present {
                         return Err(invalid(
@@ -336,7 +349,19 @@ impl RigSpec {
                     }
                 }
                 let (locust, model_text, rig) = crate::sim::simulated_rig(sim, rate, path, model)?;
+                // The simulated converter's range, in SI.
+                let counts = rig.sensor.counts_per_unit;
+                let range = |channels: &[f64]| {
+                    channels
+                        .iter()
+                        .map(|c| crate::sim::ADC_FULL_SCALE as f64 / c)
+                        .fold(f64::INFINITY, f64::min)
+                };
                 let host = HostRig {
+                    balance_full_scale: BalanceFullScale {
+                        force: range(&counts[..3]),
+                        moment: range(&counts[3..]),
+                    },
                     calibration: SimulatedRig::new(&locust, rig.clone())
                         .sensor()
                         .calibration()
@@ -372,6 +397,20 @@ impl RigSpec {
                     resolve_model(&flight.model, "flight.model", path, model)?;
                 let balance = balance_device(&raw.balance, rate, &invalid)?;
                 let calibration = calibration(raw.balance.calibration.as_ref(), &invalid)?;
+                let full_scale = raw.balance.full_scale.as_ref().ok_or_else(|| {
+                    invalid(
+                        "balance.full_scale",
+                        "missing: the balance's rated range (force_N, moment_N_m), from its certificate".into(),
+                    )
+                })?;
+                let balance_full_scale = BalanceFullScale {
+                    force: positive(&invalid, "balance.full_scale.force_N", full_scale.force_N)?,
+                    moment: positive(
+                        &invalid,
+                        "balance.full_scale.moment_N_m",
+                        full_scale.moment_N_m,
+                    )?,
+                };
                 let payload = payload_model(
                     raw.payload.as_ref().ok_or_else(|| {
                         invalid(
@@ -430,6 +469,7 @@ impl RigSpec {
                     calibration,
                     payload,
                     mount,
+                    balance_full_scale,
                     stages: platform.stages,
                     pitch_stage,
                     setpoint_latency_samples,

@@ -58,6 +58,7 @@ impl ServoConfig {
             position_min: self.position_min,
             position_max: self.position_max,
             acceleration_limit: self.acceleration_limit,
+            acceleration_step_limit: f64::INFINITY,
         }
     }
 

@@ -149,6 +149,7 @@ impl Cia402Config {
             position_min: self.limits[0],
             position_max: self.limits[1],
             acceleration_limit,
+            acceleration_step_limit: f64::INFINITY,
         }
     }
 
