@@ -3,7 +3,8 @@
 //! fatal: the loop runs either way and the log says how it ran.
 //!
 //! The crate's `unsafe` blocks are here: `sched_setscheduler`, which
-//! neither std nor nix wraps, and restoring SIGPIPE's default action.
+//! neither std nor nix wraps, restoring SIGPIPE's default action, and
+//! asking the C allocator what it holds.
 
 use nix::sched::{CpuSet, sched_setaffinity};
 use nix::sys::mman::{MlockAllFlags, mlockall};
@@ -87,6 +88,27 @@ pub fn lower_thread_priority(nice: i32) -> Result<(), String> {
     }
 }
 
+/// What the process's heap holds, bytes: in use by allocations, and
+/// free but kept in the allocator's arenas (resident once touched, and
+/// all of it with locked memory).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct HeapUsage {
+    pub in_use: u64,
+    pub free_in_arenas: u64,
+}
+
+/// The heap's figures from glibc, summed over its arenas. It takes the
+/// arenas' locks: for a best-effort thread, never the loop's.
+pub fn heap_usage() -> HeapUsage {
+    // SAFETY: `mallinfo2` takes no arguments and returns a plain struct by
+    // value; glibc locks each arena while it reads it.
+    let info = unsafe { libc::mallinfo2() };
+    HeapUsage {
+        in_use: (info.uordblks + info.hblkhd) as u64,
+        free_in_arenas: info.fordblks as u64,
+    }
+}
+
 /// Restores SIGPIPE's default action, which Rust's runtime sets to ignore:
 /// `tether inspect LOG | head` then ends quietly, as Unix tools do, instead
 /// of failing on the closed pipe.
@@ -114,5 +136,19 @@ mod tests {
         );
         assert!(report.pinned.is_some());
         println!("real-time here: {text}");
+    }
+
+    /// A second method: a live allocation moves the allocator's own count
+    /// of bytes in use by at least its size.
+    #[test]
+    fn the_heap_in_use_grows_by_what_is_allocated() {
+        let before = heap_usage();
+        let block = vec![1u8; 8 << 20];
+        let during = heap_usage();
+        assert!(
+            during.in_use >= before.in_use + (8 << 20),
+            "{before:?} then {during:?}"
+        );
+        drop(std::hint::black_box(block));
     }
 }

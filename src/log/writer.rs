@@ -589,7 +589,9 @@ pub fn event_message(e: &EventRecord, host_ns: u64) -> pb::Event {
 }
 
 impl StatsWindow {
+    /// On the writer's thread: it asks the allocator, which locks.
     fn to_message(&self, wire_lost: u64, dropped: u64) -> pb::LoopStats {
+        let heap = crate::rt::heap_usage();
         pb::LoopStats {
             first_sample: self.first_sample,
             samples: self.samples,
@@ -600,6 +602,8 @@ impl StatsWindow {
             longest_stall_ns: self.longest_stall_ns,
             wire_lost,
             log_dropped: dropped,
+            heap_in_use_bytes: heap.in_use,
+            heap_free_bytes: heap.free_in_arenas,
         }
     }
 }

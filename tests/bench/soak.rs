@@ -132,7 +132,7 @@ fn main() {
         .expect("inspect");
     for line in String::from_utf8_lossy(&inspect.stdout)
         .lines()
-        .filter(|l| l.starts_with("gaps:") || l.starts_with("duration"))
+        .filter(|l| l.starts_with("gaps:") || l.starts_with("duration") || l.starts_with("heap:"))
     {
         println!("inspect: {line}");
     }

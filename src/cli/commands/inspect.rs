@@ -201,6 +201,21 @@ pub fn run(args: InspectArgs) -> Result<()> {
             longest as f64 / 1e6
         );
     }
+    // Logs from before the heap figures carry zeros.
+    if let (Some(first), Some(last)) = (
+        stats.iter().find(|s| s.heap_in_use_bytes > 0),
+        stats.iter().rev().find(|s| s.heap_in_use_bytes > 0),
+    ) {
+        let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+        println!(
+            "heap: in use {:.3} MiB at the first second, {:.3} MiB at the last ({:+.3} MiB); free in the allocator's arenas {:.3} then {:.3} MiB",
+            mib(first.heap_in_use_bytes),
+            mib(last.heap_in_use_bytes),
+            mib(last.heap_in_use_bytes) - mib(first.heap_in_use_bytes),
+            mib(first.heap_free_bytes),
+            mib(last.heap_free_bytes)
+        );
+    }
     if let Some(plan) = log.meta("run", "plan") {
         println!("plan:");
         for line in plan.lines() {
