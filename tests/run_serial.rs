@@ -311,6 +311,65 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
     }
 }
 
+/// The fault matrix's sample-driven rows over the real serial path, timed
+/// in wall time as well: a saturated channel and an ADC fault flag stop
+/// motion at the first sample that carries them, and leaving the envelope
+/// ends the trial at the sample that left it. The wall time is the loop's
+/// own reaction, from the host's receipt of that sample.
+#[test]
+fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
+    use tether_rig::log::schema::event::Kind;
+    let _turn = one_mock_at_a_time();
+    let ideal = sim_ideal();
+    let dir = |name: &str| {
+        let dir = std::env::temp_dir().join(format!("tether-run-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    };
+    for (name, fault) in [
+        (
+            "saturated",
+            "kind = \"saturate_channel\"\nchannel = 4\nduration_s = 0.1\nat_s = 0.2",
+        ),
+        ("adc", "kind = \"adc_fault\"\nduration_s = 0.1\nat_s = 0.2"),
+    ] {
+        let dir = dir(name);
+        let out = one_trial_over_the_mock(&dir, &format!("{ideal}\n[[sim.faults]]\n{fault}\n"));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{stdout}");
+        assert!(stdout.contains("SENSOR FAULT"), "{stdout}");
+        let (sample, wall_ms) = common::reaction(&dir.join("run.mcap"), 2000);
+        assert_eq!(sample, 2000, "{name}");
+        assert!(wall_ms < 100.0, "{name}: {wall_ms} ms");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    // The envelope: the first logged state outside it is the onset.
+    let envelope = dir("envelope");
+    let out = one_trial_over_the_mock(&envelope, &ideal);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("envelope exit"),
+        "{stdout}"
+    );
+    let log = read_log(&envelope.join("run.mcap")).unwrap();
+    let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+    let outside = states
+        .iter()
+        .find(|s| !s.inside_envelope)
+        .expect("no state outside the envelope")
+        .sample;
+    let (sample, wall_ms) = common::reaction_of(
+        &envelope.join("run.mcap"),
+        outside,
+        Kind::TrialEnd,
+        "LeftEnvelope",
+    );
+    assert_eq!(sample, outside);
+    assert!(wall_ms < 100.0, "{wall_ms} ms");
+    let _ = std::fs::remove_dir_all(&envelope);
+}
+
 /// Class 2: a flow recorded by `tether sim` played back on the mock over
 /// the serial path: at every sample the insect was given exactly the
 /// recorded flow, interpolated to the sample time.

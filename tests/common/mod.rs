@@ -41,27 +41,39 @@ pub fn replay_report(log: &std::path::Path) -> String {
 /// the fault matrix's timings are on record in the test output.
 #[allow(dead_code)]
 pub fn reaction(log: &std::path::Path, onset: u64) -> (u64, f64) {
+    reaction_of(log, onset, tether_rig::log::schema::event::Kind::Fault, "")
+}
+
+/// As [`reaction`], for the first event of `kind` whose text contains
+/// `text` at or after `onset`.
+#[allow(dead_code)]
+pub fn reaction_of(
+    log: &std::path::Path,
+    onset: u64,
+    kind: tether_rig::log::schema::event::Kind,
+    text: &str,
+) -> (u64, f64) {
     use tether_rig::log::schema as pb;
     use tether_rig::log::{read_log, topics};
     let contents = read_log(log).unwrap();
     let raw: Vec<pb::RawSample> = contents.decode_all(topics::RAW).unwrap();
     let events: Vec<pb::Event> = contents.decode_all(topics::EVENTS).unwrap();
-    let fault = events
+    let reaction = events
         .iter()
-        .find(|e| e.kind == pb::event::Kind::Fault as i32)
-        .expect("no fault event in the log");
+        .find(|e| e.kind == kind as i32 && e.sample >= onset && e.text.contains(text))
+        .unwrap_or_else(|| panic!("no {kind:?} event {text:?} in the log after sample {onset}"));
     let received = raw
         .iter()
         .find(|r| r.sample == onset)
         .expect("the onset sample is not in the log")
         .host_receive_ns;
-    let wall_ms = fault.host_ns.saturating_sub(received) as f64 / 1e6;
+    let wall_ms = reaction.host_ns.saturating_sub(received) as f64 / 1e6;
     println!(
-        "{}: {:?} detected at sample {} ({} after the onset at {onset}), {wall_ms:.2} ms of wall time after the host received sample {onset}",
+        "{}: {:?} at sample {} ({} after the onset at {onset}), {wall_ms:.2} ms of wall time after the host received sample {onset}",
         log.display(),
-        fault.text,
-        fault.sample,
-        fault.sample.saturating_sub(onset)
+        reaction.text,
+        reaction.sample,
+        reaction.sample.saturating_sub(onset)
     );
-    (fault.sample, wall_ms)
+    (reaction.sample, wall_ms)
 }
