@@ -2,7 +2,8 @@
 //! rig, the mock over a pty, everything logged; then the log is replayed.
 //! `cargo bench --bench soak` (`TETHER_SOAK_SECONDS` to change the length;
 //! `.ci/run` runs two minutes; `TETHER_SOAK_BIN` and `TETHER_SOAK_DIR`
-//! name the binary and the log's folder). Prints lost samples, the controller's
+//! name the binary and the log's folder, and `TETHER_SOAK_KEEP` keeps
+//! the log). Prints lost samples, the controller's
 //! resident memory after warm-up and at the end, the log's size, the
 //! latency and stall figures, and the replay's verdict.
 
@@ -149,5 +150,8 @@ fn main() {
         verdict.lines().last().unwrap_or("(nothing)")
     );
     assert!(replay.status.success(), "{verdict}");
-    let _ = std::fs::remove_dir_all(&dir);
+    // `TETHER_SOAK_KEEP` keeps the log, for `tether export` or `plot`.
+    if std::env::var_os("TETHER_SOAK_KEEP").is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -201,18 +201,23 @@ pub fn run(args: InspectArgs) -> Result<()> {
             longest as f64 / 1e6
         );
     }
-    // Logs from before the heap figures carry zeros.
-    if let (Some(first), Some(last)) = (
-        stats.iter().find(|s| s.heap_in_use_bytes > 0),
-        stats.iter().rev().find(|s| s.heap_in_use_bytes > 0),
-    ) {
+    // Logs from before the heap figures carry zeros. Growth is counted
+    // from the end of the first minute (the first second of a long run),
+    // as a soak counts resident memory after its warm-up.
+    let with_heap: Vec<_> = stats.iter().filter(|s| s.heap_in_use_bytes > 0).collect();
+    if let (Some(first), Some(last)) = (with_heap.first(), with_heap.last()) {
+        let warm = with_heap
+            .iter()
+            .find(|s| s.first_sample as f64 >= 60.0 * rate && with_heap.len() > 120)
+            .unwrap_or(first);
         let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
         println!(
-            "heap: in use {:.3} MiB at the first second, {:.3} MiB at the last ({:+.3} MiB); free in the allocator's arenas {:.3} then {:.3} MiB",
-            mib(first.heap_in_use_bytes),
+            "heap: in use {:.3} MiB at {:.0} s, {:.3} MiB at the end ({:+.3} MiB); free in the allocator's arenas {:.3} then {:.3} MiB",
+            mib(warm.heap_in_use_bytes),
+            warm.first_sample as f64 / rate,
             mib(last.heap_in_use_bytes),
-            mib(last.heap_in_use_bytes) - mib(first.heap_in_use_bytes),
-            mib(first.heap_free_bytes),
+            mib(last.heap_in_use_bytes) - mib(warm.heap_in_use_bytes),
+            mib(warm.heap_free_bytes),
             mib(last.heap_free_bytes)
         );
     }
