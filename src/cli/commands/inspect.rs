@@ -201,18 +201,51 @@ pub fn run(args: InspectArgs) -> Result<()> {
             longest as f64 / 1e6
         );
     }
-    // Logs from before the heap figures carry zeros. Growth is counted
-    // from the end of the first minute (the first second of a long run),
-    // as a soak counts resident memory after its warm-up.
-    let with_heap: Vec<_> = stats.iter().filter(|s| s.heap_in_use_bytes > 0).collect();
+    // Logs from before the heap figures carry zeros, and the last window is
+    // written as the run winds down and frees its buffers: only full
+    // one-second windows before it count. Growth is counted from the end of the
+    // first minute (the first second of a short run), as a soak counts
+    // resident memory after its warm-up, and its trend is the least-squares
+    // slope over those windows, since the queues' fill makes the figure
+    // wander by a fraction of a MiB from second to second.
+    let wound_down = stats.len().saturating_sub(1);
+    let with_heap: Vec<_> = stats[..wound_down]
+        .iter()
+        .filter(|s| s.heap_in_use_bytes > 0 && s.samples as f64 >= rate)
+        .collect();
     if let (Some(first), Some(last)) = (with_heap.first(), with_heap.last()) {
-        let warm = with_heap
+        let warm_index = with_heap
             .iter()
-            .find(|s| s.first_sample as f64 >= 60.0 * rate && with_heap.len() > 120)
-            .unwrap_or(first);
+            .position(|s| s.first_sample as f64 >= 60.0 * rate && with_heap.len() > 120)
+            .unwrap_or(0);
+        let warm = with_heap.get(warm_index).unwrap_or(first);
         let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+        let points: Vec<(f64, f64)> = with_heap[warm_index..]
+            .iter()
+            .map(|s| (s.first_sample as f64 / rate, mib(s.heap_in_use_bytes)))
+            .collect();
+        let n = points.len() as f64;
+        let (mean_t, mean_m) = points
+            .iter()
+            .fold((0.0, 0.0), |(t, m), p| (t + p.0 / n, m + p.1 / n));
+        let (covariance, variance) = points.iter().fold((0.0, 0.0), |(c, v), p| {
+            (
+                c + (p.0 - mean_t) * (p.1 - mean_m),
+                v + (p.0 - mean_t).powi(2),
+            )
+        });
+        // Over ten minutes at least: shorter, the wander is the trend.
+        let span = points.last().map_or(0.0, |p| p.0) - points.first().map_or(0.0, |p| p.0);
+        let trend = if variance > 0.0 && span >= 600.0 {
+            format!(
+                "; trend {:+.3} MiB per hour",
+                covariance / variance * 3600.0
+            )
+        } else {
+            String::new()
+        };
         println!(
-            "heap: in use {:.3} MiB at {:.0} s, {:.3} MiB at the end ({:+.3} MiB); free in the allocator's arenas {:.3} then {:.3} MiB",
+            "heap: in use {:.3} MiB at {:.0} s, {:.3} MiB at the last full second ({:+.3} MiB){trend}; free in the allocator's arenas {:.3} then {:.3} MiB",
             mib(warm.heap_in_use_bytes),
             warm.first_sample as f64 / rate,
             mib(last.heap_in_use_bytes),
