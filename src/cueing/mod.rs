@@ -264,10 +264,13 @@ impl Cueing {
                 // rate a spike, and its lead a command step the stage
                 // answers with a jerk the balance cannot measure. What the
                 // limit refuses is cueing error, logged as such.
+                // (max and min, not clamp: bounds that are not numbers must
+                // not panic the loop.)
                 let step = stage.command_step_limit();
                 stage
                     .inverse(desired.alpha, desired.alpha_rate, self.alpha_acceleration)
-                    .clamp(self.pitch_command - step, self.pitch_command + step)
+                    .max(self.pitch_command - step)
+                    .min(self.pitch_command + step)
             }
         };
         self.pitch_command = pitch;
