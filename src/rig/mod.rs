@@ -349,19 +349,8 @@ impl RigSpec {
                     }
                 }
                 let (locust, model_text, rig) = crate::sim::simulated_rig(sim, rate, path, model)?;
-                // The simulated converter's range, in SI.
-                let counts = rig.sensor.counts_per_unit;
-                let range = |channels: &[f64]| {
-                    channels
-                        .iter()
-                        .map(|c| crate::sim::ADC_FULL_SCALE as f64 / c)
-                        .fold(f64::INFINITY, f64::min)
-                };
                 let host = HostRig {
-                    balance_full_scale: BalanceFullScale {
-                        force: range(&counts[..3]),
-                        moment: range(&counts[3..]),
-                    },
+                    balance_full_scale: rig.sensor.full_scale(),
                     calibration: SimulatedRig::new(&locust, rig.clone())
                         .sensor()
                         .calibration()

@@ -17,7 +17,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use firmware_proto::SampleStatus;
 
 use crate::balance::{Calibration, SensorMount, Wrench, pitch_rotation};
-use crate::compensation::PlatformKinematics;
+use crate::compensation::{BalanceFullScale, PlatformKinematics};
 use crate::model::LongitudinalForces;
 
 /// Full scale of a 24-bit converter.
@@ -85,6 +85,23 @@ pub struct SensorConfig {
     pub bias_drift: [f64; 6],
     /// White noise, counts RMS.
     pub noise_counts: f64,
+}
+
+impl SensorConfig {
+    /// The converter's range in SI: what a real balance's certificate
+    /// states as its rated range, the smallest over each kind of channel.
+    pub fn full_scale(&self) -> BalanceFullScale {
+        let range = |channels: &[f64]| {
+            channels
+                .iter()
+                .map(|c| ADC_FULL_SCALE as f64 / c)
+                .fold(f64::INFINITY, f64::min)
+        };
+        BalanceFullScale {
+            force: range(&self.counts_per_unit[..3]),
+            moment: range(&self.counts_per_unit[3..]),
+        }
+    }
 }
 
 impl Default for SensorConfig {

@@ -213,12 +213,16 @@ pub fn run(args: InspectArgs) -> Result<()> {
         .iter()
         .filter(|s| s.heap_in_use_bytes > 0 && s.samples as f64 >= rate)
         .collect();
-    if let (Some(first), Some(last)) = (with_heap.first(), with_heap.last()) {
-        let warm_index = with_heap
-            .iter()
-            .position(|s| s.first_sample as f64 >= 60.0 * rate && with_heap.len() > 120)
-            .unwrap_or(0);
-        let warm = with_heap.get(warm_index).unwrap_or(first);
+    if let Some(last) = with_heap.last() {
+        let warm_index = if with_heap.len() > 120 {
+            with_heap
+                .iter()
+                .position(|s| s.first_sample as f64 >= 60.0 * rate)
+                .unwrap_or(0)
+        } else {
+            0
+        };
+        let warm = with_heap[warm_index];
         let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
         let points: Vec<(f64, f64)> = with_heap[warm_index..]
             .iter()
