@@ -26,6 +26,9 @@ struct Flown {
     exits: Vec<(u64, u64, f64, f64)>,
     /// Samples from reaching trim to the next trial's start.
     rests: Vec<u64>,
+    /// The largest change of the pitch command's step from one sample to
+    /// the next on the returns, after their first 10 ms, rad.
+    return_command_jerk: f64,
 }
 
 fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
@@ -75,6 +78,8 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
     let mut rests = Vec::new();
     let mut rest_began: Option<u64> = None;
     let mut previous_phase = session.phase();
+    let mut return_commands: Vec<f64> = Vec::new();
+    let mut return_command_jerk = 0.0f64;
     for k in 0..u64::from(20 * RATE) {
         let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
         if sample.status.any_saturated() {
@@ -121,6 +126,16 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
             first_trial_alpha.push(out.alpha);
         }
         command = step.command;
+        if matches!(step.phase, Phase::Returning { .. }) {
+            return_commands.push(command.pose.pitch);
+            if let [.., a, b, c] = return_commands[..]
+                && return_commands.len() > (RATE / 100) as usize
+            {
+                return_command_jerk = return_command_jerk.max((c - 2.0 * b + a).abs());
+            }
+        } else {
+            return_commands.clear();
+        }
         if matches!(step.phase, Phase::Done | Phase::Fault { .. }) {
             break;
         }
@@ -133,6 +148,7 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
         speed_error: (rms(speed_sq), speed_max),
         saturated_samples,
         pitch_range,
+        return_command_jerk,
         first_trial_alpha,
         exits,
         rests,
@@ -182,6 +198,17 @@ fn realistic_stages_through_the_cueing_fly_the_trials_the_ideal_rig_flies() {
             "{rate_then} then {rate_later}"
         );
     }
+    // The returns brake and approach without chatter: no command whose
+    // step changes by 2 mrad from one sample to the next, which would jerk
+    // the 100 Hz servo by ωn²·2e-3 ≈ 790 rad/s², a third of the return's
+    // acceleration limit. (Switching between braking and the approach
+    // once did that every 11–17 samples, at 20 mrad.)
+    println!("return command jerk {:.3e} rad", cued.return_command_jerk);
+    assert!(
+        cued.return_command_jerk < 2e-3,
+        "{}",
+        cued.return_command_jerk
+    );
     assert!(
         cued.rests.len() == 2 && cued.rests.iter().all(|&r| r >= u64::from(RATE) / 5),
         "{:?}",

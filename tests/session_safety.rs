@@ -116,3 +116,41 @@ fn a_locust_that_stops_flying_ends_the_trial_and_the_next_waits_for_flight() {
         since as f64 * 1e-4
     );
 }
+
+/// A session held before its first sample (as `tether run` holds a closed
+/// loop until a free-running link keeps up) waits armed, and once
+/// released flies its first trial as trial 0: the hold costs no trial
+/// and no return from a trial that never began.
+#[test]
+fn a_hold_before_the_first_sample_keeps_the_first_trial() {
+    let (mut session, mut rig) = session_and_rig(|_| {});
+    session.hold(true);
+    let mut command = session.command();
+    let mut first_running = None;
+    for k in 0..6000u64 {
+        if k == 2000 {
+            session.hold(false);
+        }
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        let step = session.step(&sample.counts, sample.status, &truth.kinematics);
+        if k < 2000 {
+            assert!(
+                !matches!(step.phase, Phase::Running { .. } | Phase::Returning { .. }),
+                "held, at {k}: {:?}",
+                step.phase
+            );
+        }
+        if let Phase::Running { trial, .. } = step.phase {
+            first_running.get_or_insert((k, trial));
+        }
+        command = step.command;
+    }
+    let (at, trial) = first_running.expect("never flew");
+    assert!(at >= 2000, "flew at {at}, while held");
+    assert_eq!(trial, 0, "the first trial flown");
+    assert!(
+        session.trials.iter().all(|t| t.end != TrialEnd::Operator),
+        "{:?}",
+        session.trials
+    );
+}

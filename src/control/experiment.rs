@@ -618,6 +618,19 @@ impl ClosedLoop {
                     detail: EventDetail::PayloadCalibration(result),
                 });
             }
+            // A sensor fault outside a trial (on a return, at rest) stops
+            // motion as one inside does, and is logged as one.
+            let fault_logged = events
+                .iter()
+                .any(|e| matches!(e.kind, EventKind::Fault { .. }));
+            let sensor_fault = input.raw.status.any_saturated() || input.raw.status.adc_fault();
+            if matches!(step.phase, Phase::Fault { .. }) && sensor_fault && !fault_logged {
+                events.push(EventRecord {
+                    sample: k,
+                    kind: EventKind::Fault { external: false },
+                    detail: EventDetail::TrialEnd(TrialEnd::SensorFault),
+                });
+            }
             events.push(EventRecord {
                 sample: k,
                 kind: EventKind::Phase,

@@ -231,9 +231,18 @@ impl Session {
     pub fn hold(&mut self, held: bool) {
         self.held = held;
         if held && let Phase::Running { trial, .. } = self.phase {
-            if let Some(mut summary) = self.current.take() {
-                summary.end = TrialEnd::Operator;
-                self.record_trial(summary);
+            match self.current.take() {
+                Some(mut summary) => {
+                    summary.end = TrialEnd::Operator;
+                    self.record_trial(summary);
+                }
+                // The first trial had not begun: it waits, and keeps its
+                // number.
+                None if trial == 0 => {
+                    self.phase = Phase::Armed;
+                    return;
+                }
+                None => {}
             }
             self.start_return();
             self.phase = Phase::Returning { trial };
@@ -475,15 +484,19 @@ impl Session {
         let wn = RETURN_NATURAL_FREQUENCY;
         let a_max = self.config.return_pitch_acceleration;
         let error = self.trim.pose.pitch - self.planned.pitch;
-        let over_rate = self.pitch_velocity.abs() > self.config.return_pitch_rate;
-        // Above the return rate (a trial can end at 20 rad/s), brake into
-        // it; the rate is reached through the acceleration limit, never by
-        // a jump.
-        let accel = if over_rate {
-            -a_max * self.pitch_velocity.signum()
-        } else {
-            (wn * wn * error - 2.0 * wn * self.pitch_velocity).clamp(-a_max, a_max)
-        };
+        // Within the acceleration limit, and within the return rate by the
+        // next sample where the limit allows it: above the rate (a trial
+        // can end at 20 rad/s) the stage brakes into it, and at the rate it
+        // stays there. Switching between braking and the approach instead
+        // chattered, one sample of full acceleration among braking ones,
+        // and the servo's inverse made each a command spike.
+        let rate = self.config.return_pitch_rate;
+        let v = self.pitch_velocity;
+        let approach = wn * wn * error - 2.0 * wn * v;
+        let accel = approach
+            .max((-rate - v) / self.dt)
+            .min((rate - v) / self.dt)
+            .clamp(-a_max, a_max);
         self.pitch_velocity += accel * self.dt;
         let mut pitch = self.planned.pitch + self.pitch_velocity * self.dt;
         if error.abs() < 1e-7 && self.pitch_velocity.abs() < 1e-5 {
