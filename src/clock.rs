@@ -21,3 +21,81 @@ pub fn sleep_until_ns(deadline_ns: u64) {
         std::thread::sleep(std::time::Duration::from_nanos(deadline_ns - now));
     }
 }
+
+/// Where a free-running device's sample clock is, as the host can place
+/// it from when the device's samples arrive. The earliest arrivals bound
+/// the link's delay from below: the host time of tick 0 is taken from the
+/// earliest one seen, and allowed to creep later at [`Self::CREEP`] so that
+/// a device clock running slow against the host's is followed too.
+#[derive(Clone, Copy, Debug)]
+pub struct SampleClock {
+    period_ns: f64,
+    /// Host time of tick 0, ns, and the host time it was last moved at.
+    origin: Option<(f64, u64)>,
+}
+
+impl SampleClock {
+    /// How fast the origin may drift later, s/s: far above a crystal's
+    /// 20–50 ppm, far below the link's jitter per sample.
+    pub const CREEP: f64 = 200e-6;
+
+    pub fn new(rate_hz: u32) -> Self {
+        Self {
+            period_ns: 1e9 / f64::from(rate_hz.max(1)),
+            origin: None,
+        }
+    }
+
+    /// Sample `sequence` reached the host at `host_ns`.
+    pub fn observe(&mut self, sequence: u64, host_ns: u64) {
+        let implied = host_ns as f64 - sequence as f64 * self.period_ns;
+        self.origin = Some(match self.origin {
+            None => (implied, host_ns),
+            Some((origin, since)) => {
+                let crept = origin + Self::CREEP * host_ns.saturating_sub(since) as f64;
+                (crept.min(implied), host_ns)
+            }
+        });
+    }
+
+    /// The device's tick at `host_ns` (fractional), at the earliest the
+    /// arrivals allow; `None` before any sample came.
+    pub fn tick_at(&self, host_ns: u64) -> Option<f64> {
+        self.origin
+            .map(|(origin, _)| (host_ns as f64 - origin) / self.period_ns)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::SampleClock;
+
+    /// A device 20 ppm fast or slow, samples arriving 50 µs after their
+    /// tick give or take a jittered 0–400 µs: the clock places the device
+    /// within the floor's 50 µs (half a tick at 10 kHz) after a minute,
+    /// and never ahead of it by more than the creep allows.
+    #[test]
+    fn the_sample_clock_follows_a_drifting_device_from_its_earliest_arrivals() {
+        for ppm in [-20.0, 0.0, 20.0] {
+            let mut clock = SampleClock::new(10_000);
+            let device_period_ns = 1e5 * (1.0 - ppm * 1e-6);
+            let mut jitter = 12345u64;
+            for sequence in 0..600_000u64 {
+                jitter = jitter
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let late_ns = 50_000.0 + ((jitter >> 33) % 400_000) as f64;
+                let tick_ns = 1e9 + sequence as f64 * device_period_ns;
+                clock.observe(sequence, (tick_ns + late_ns) as u64);
+            }
+            // Where the device is now, against where the clock puts it.
+            let now_ns = 1e9 + 600_000.0 * device_period_ns;
+            let estimated = clock.tick_at(now_ns as u64).unwrap();
+            let behind_ticks = 600_000.0 - estimated;
+            assert!(
+                (0.0..=1.0).contains(&behind_ticks),
+                "{ppm} ppm: the clock puts the device {behind_ticks} ticks behind"
+            );
+        }
+    }
+}

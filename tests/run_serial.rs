@@ -270,7 +270,7 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
     .unwrap();
     for (fault, expected) in [
         (
-            "kind = \"lost_heartbeat\"\nduration_s = 0.1\nat_s = 0.2",
+            "kind = \"lost_heartbeat\"\nduration_s = 0.4\nat_s = 0.2",
             "PLATFORM HEARTBEAT LOST",
         ),
         (
@@ -291,7 +291,8 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
             stdout.contains(expected) && stdout.contains("STOPPED ON A FAULT"),
             "{stdout}"
         );
-        // Stopped within the watchdog of the fault at sample 2000.
+        // Stopped within the watchdog (0.25 s, 2500 samples) of the fault
+        // at sample 2000.
         let after: u64 = stdout
             .split(" after ")
             .nth(1)
@@ -299,11 +300,11 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
             .and_then(|n| n.parse().ok())
             .unwrap_or_else(|| panic!("{stdout}"));
         assert!(
-            (2000..2000 + 400).contains(&after),
+            (2000..2000 + 2500 + 100).contains(&after),
             "stopped after {after} samples"
         );
         // In lockstep the samples come at the sample rate, so the wall
-        // time follows the samples: a heartbeat's 30 ms watchdog, or the
+        // time follows the samples: a heartbeat's 250 ms watchdog, or the
         // next heartbeat (100 Hz) carrying the drive's fault.
         let (_, wall_ms) = common::reaction(&dir.join("run.mcap"), 2000);
         assert!(wall_ms < 1000.0, "{wall_ms} ms");

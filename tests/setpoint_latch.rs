@@ -98,14 +98,17 @@ fn trials(stdout: &str) -> Vec<(String, String, [f64; 2])> {
         .collect()
 }
 
-/// A setpoint that reaches the platform after its tick leaves the stage
-/// estimate off by a servo step for a sample, which the payload turns
-/// into a force spike that the command's lead would pass on to the stage
-/// whole. The `late_setpoints` fault makes that happen deterministically
-/// in lockstep (sim.toml's realistic stages, a latch of 10 samples): with
-/// the command step bounded by the balance's headroom the session flies
-/// on, and its trials end as those of the same run without the fault.
-/// Before the bound it stopped on SENSOR FAULT at sample 1060.
+/// Setpoints that reach the platform after their tick are dropped, and
+/// the latch continues the line through the last two for those ticks
+/// (`firmware_proto::latch`); the host, which believed them sent in time,
+/// is then off by the line's error for a few samples. The `late_setpoints`
+/// fault makes that happen deterministically in lockstep (sim.toml's
+/// realistic stages, a latch of 10 samples; the link holds setpoints back
+/// for 12 ticks from 1030, so three come after their ticks): the session
+/// flies on, its trials end as those of the same run without the fault,
+/// and no pitch command steps by more than the cueing's bound. (When the
+/// mock applied late setpoints late, one of them stopped the run on
+/// SENSOR FAULT at sample 1060, before the bound existed.)
 #[test]
 fn a_setpoint_applied_late_costs_cueing_error_not_the_session() {
     let _turn = common::one_mock_at_a_time();
@@ -127,7 +130,7 @@ fn a_setpoint_applied_late_costs_cueing_error_not_the_session() {
     let base = format!("{}{}", &flying[..start], &flying[end..]);
     assert!(base.contains("setpoint_latency_samples = 10") && base.contains("rest_bouts_s = []"));
     let late = format!(
-        "{base}\n[[sim.faults]]\nkind = \"late_setpoints\"\nsamples = 1\nat_sample = 1040\n"
+        "{base}\n[[sim.faults]]\nkind = \"late_setpoints\"\nsamples = 12\nat_sample = 1030\n"
     );
     let run = |name: &str, config: &str| {
         let path = dir.join(format!("{name}.toml"));
@@ -149,7 +152,7 @@ fn a_setpoint_applied_late_costs_cueing_error_not_the_session() {
     let (clean, _) = run("clean", &base);
     let (faulted, faulted_err) = run("late", &late);
     assert!(
-        faulted_err.contains("due at 1040, applied late at 1041"),
+        faulted_err.contains("due at 1039, came after tick 1041: dropped"),
         "the fault did not strike: {faulted_err}"
     );
     assert!(!faulted.contains("FAULT"), "{faulted}");

@@ -11,6 +11,7 @@
 #![forbid(unsafe_code)]
 
 pub mod can;
+pub mod latch;
 pub mod messages;
 pub mod serial;
 

@@ -83,13 +83,32 @@ impl PayloadModel {
     /// load alone would fill the balance's range on some channel: the
     /// headroom the stages' motion spends.
     pub fn pitch_acceleration_at_full_scale(&self, full_scale: &BalanceFullScale) -> f64 {
-        let at = |pitch_acceleration| {
-            self.sensor_load(&PlatformKinematics {
-                pitch_acceleration,
+        self.acceleration_at_full_scale(full_scale, |a| PlatformKinematics {
+            pitch_acceleration: a,
+            ..PlatformKinematics::default()
+        })
+    }
+
+    /// The same for the surge and heave stages (m/s²): the lower of the
+    /// two, the payload's load being the mass times either.
+    pub fn linear_acceleration_at_full_scale(&self, full_scale: &BalanceFullScale) -> f64 {
+        let along = |axis: Vector3<f64>| {
+            self.acceleration_at_full_scale(full_scale, |a| PlatformKinematics {
+                linear_acceleration: axis * a,
                 ..PlatformKinematics::default()
             })
         };
-        let per_unit = at(1.0) - at(0.0);
+        along(Vector3::x()).min(along(Vector3::z()))
+    }
+
+    /// The acceleration at which `motion` (kinematics at that acceleration)
+    /// fills the range on its fullest channel; the load is linear in it.
+    fn acceleration_at_full_scale(
+        &self,
+        full_scale: &BalanceFullScale,
+        motion: impl Fn(f64) -> PlatformKinematics,
+    ) -> f64 {
+        let per_unit = self.sensor_load(&motion(1.0)) - self.sensor_load(&motion(0.0));
         let force = per_unit.force.amax() / full_scale.force;
         let moment = per_unit.moment.amax() / full_scale.moment;
         1.0 / force.max(moment)
@@ -274,6 +293,17 @@ mod tests {
         };
         let a = payload.pitch_acceleration_at_full_scale(&force_bound);
         assert!((a - 0.419 / force_per_unit).abs() < 1e-9 * a, "{a}");
+        // A linear acceleration loads the force channels with m·a and the
+        // moment with m·a·|c_z| (surge) or m·a·|c_x| (heave); here the
+        // force binds: 1/0.419 N against 0.015 m/0.00839 N m.
+        let a = payload.linear_acceleration_at_full_scale(&moment_bound);
+        assert!((a - 0.419 / 2.032e-3).abs() < 1e-9 * a, "{a}");
+        let tight_moment = BalanceFullScale {
+            force: 0.419,
+            moment: 1e-4,
+        };
+        let a = payload.linear_acceleration_at_full_scale(&tight_moment);
+        assert!((a - 1e-4 / (2.032e-3 * 0.015)).abs() < 1e-9 * a, "{a}");
     }
 
     /// The truth, computed a second way: the simulated rig's world-frame

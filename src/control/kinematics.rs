@@ -3,8 +3,7 @@
 //! the ideal stage exactly (same finite differences, same f32 commands),
 //! so with ideal actuators compensation is exact.
 
-use std::collections::VecDeque;
-
+use firmware_proto::latch::{Extrapolate, StageSetpoint};
 use nalgebra::Vector3;
 
 use super::PlatformCommand;
@@ -97,54 +96,237 @@ impl StageEstimate {
 /// The platform's setpoint latch as the host models it: the setpoint
 /// computed from sample q drives the stages from sample q + `latency` on
 /// (1 in lockstep; a firmware setting on a free-running rig, whose
-/// platform shares the balance's sample clock). With it the estimate
-/// knows which command each sample was made under, whenever it was sent.
-pub struct SetpointLatch {
-    latency: u64,
-    /// Sent, not yet in force: (sample computed from, command).
-    sent: VecDeque<(u64, PlatformCommand)>,
-    in_force: PlatformCommand,
+/// platform shares the balance's sample clock), and a sample whose
+/// setpoint never went out (it would have come late) sees the latch's own
+/// continuation. The rule is `firmware_proto::latch`'s, the platform's
+/// own, so the estimate knows which command each sample was made under.
+pub struct SetpointLatch<S: Extrapolate> {
+    latch: Box<firmware_proto::latch::SetpointLatch<S>>,
 }
 
-impl SetpointLatch {
-    /// Commands in flight at most: far more than a latency of a few
-    /// samples needs, and allocated once.
-    const CAPACITY: usize = 1024;
-
-    pub fn new(latency: u32, initial: PlatformCommand) -> Self {
+impl<S: Extrapolate> SetpointLatch<S> {
+    /// `extrapolation_ticks`: how many ticks without a setpoint of their
+    /// own the platform continues along the line before it holds.
+    pub fn new(latency: u32, extrapolation_ticks: u32, initial: S) -> Self {
         Self {
-            latency: u64::from(latency.max(1)),
-            sent: VecDeque::with_capacity(Self::CAPACITY),
-            in_force: initial,
+            latch: Box::new(firmware_proto::latch::SetpointLatch::new(
+                latency,
+                extrapolation_ticks,
+                initial,
+            )),
         }
     }
 
-    /// A command computed from sample `sequence` went out.
-    pub fn sent(&mut self, sequence: u64, command: PlatformCommand) {
-        if self.sent.len() == Self::CAPACITY
-            && let Some((_, oldest)) = self.sent.pop_front()
+    /// The latch of a platform that speaks `firmware-proto`, whose rule
+    /// this is.
+    pub fn for_platform(latency: u32, initial: S) -> Self {
+        Self::new(
+            latency,
+            firmware_proto::latch::platform_extrapolation_ticks(latency),
+            initial,
+        )
+    }
+
+    pub fn latency(&self) -> u32 {
+        self.latch.latency()
+    }
+
+    /// A setpoint computed from sample `sequence` went out. The host sends
+    /// after the sample's own tick, so its model always latches it.
+    pub fn sent(&mut self, sequence: u64, setpoint: S) {
+        let _ = self.latch.receive(sequence as u32, setpoint);
+    }
+
+    /// What the stages were under when sample `sequence` was made.
+    pub fn in_force_at(&mut self, sequence: u64) -> &S {
+        self.latch.tick(sequence as u32)
+    }
+}
+
+/// The controller's command continues along a line as the platform's
+/// setpoint does: the stages' pose is extrapolated; the tunnel and the
+/// horizon hold.
+impl Extrapolate for PlatformCommand {
+    fn extrapolate(previous: &Self, last: &Self, apart: u32, ahead: u32) -> Self {
+        let fraction = f64::from(ahead) / f64::from(apart);
+        let along = |p: f64, l: f64| l + (l - p) * fraction;
+        Self {
+            pose: PlatformPose {
+                pitch: along(previous.pose.pitch, last.pose.pitch),
+                surge: along(previous.pose.surge, last.pose.surge),
+                heave: along(previous.pose.heave, last.pose.heave),
+            },
+            ..*last
+        }
+    }
+}
+
+/// The setpoint as it went over the wire, which is what the platform's
+/// latch holds.
+pub fn stage_setpoint(command: &PlatformCommand) -> StageSetpoint {
+    let p = command.pose;
+    StageSetpoint {
+        position: [p.pitch as f32, p.surge as f32, p.heave as f32],
+        tunnel_m_per_s: command.tunnel_speed as f32,
+    }
+}
+
+/// Keeps what the platform latches continuous when the host could not
+/// send every setpoint. After ticks the host withheld (their setpoints
+/// would have come late), the platform stands where its latch's rule put
+/// it, continued along the line and then held, while the plan has moved
+/// on; sent whole, the next setpoint would jump the stages there, and the
+/// inertial answer of the payload to that jump can clip the balance. From
+/// such a gap until it has caught up, each setpoint is the plan reached at
+/// a bounded acceleration from where the latch left the stages; a plan
+/// the platform followed tick by tick goes out unchanged.
+#[derive(Clone, Debug)]
+pub struct SetpointBridge {
+    extrapolation_ticks: u64,
+    /// Per axis (pitch, surge, heave): the largest change of the
+    /// setpoint's step from one tick to the next.
+    step_change_limit: [f64; 3],
+    axes: [BridgedAxis; 3],
+    /// The tick of the last setpoint sent, and of the one before it.
+    last_tick: u64,
+    previous_tick: Option<u64>,
+    bridged: u64,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct BridgedAxis {
+    /// The last setpoint sent and the one before it: the latch's line.
+    sent: f64,
+    sent_before: f64,
+    /// The setpoint's step into the last tick sent (per tick).
+    step: f64,
+    /// The plan for the last tick seen, sent or not.
+    planned: f64,
+    /// Whether the sent setpoints have left the plan.
+    bridging: bool,
+}
+
+impl SetpointBridge {
+    /// `acceleration_limits`: pitch (rad/s²), surge and heave (m/s²), the
+    /// most a setpoint's own acceleration may be while it catches up;
+    /// `dt` the tick; the platform's latch rests at `initial` before the
+    /// first setpoint and continues a missed tick along the line for
+    /// `extrapolation_ticks`.
+    pub fn new(
+        initial: &PlatformCommand,
+        acceleration_limits: [f64; 3],
+        dt: f64,
+        extrapolation_ticks: u32,
+    ) -> Self {
+        let p = initial.pose;
+        let axis = |x: f64| BridgedAxis {
+            sent: x,
+            sent_before: x,
+            step: 0.0,
+            planned: x,
+            bridging: false,
+        };
+        Self {
+            extrapolation_ticks: u64::from(extrapolation_ticks),
+            step_change_limit: acceleration_limits.map(|a| a * dt * dt),
+            axes: [axis(p.pitch), axis(p.surge), axis(p.heave)],
+            last_tick: 0,
+            previous_tick: None,
+            bridged: 0,
+        }
+    }
+
+    /// Setpoints that went out changed from the plan.
+    pub fn bridged(&self) -> u64 {
+        self.bridged
+    }
+
+    /// The plan for tick `due` will not be sent.
+    pub fn withheld(&mut self, planned: &PlatformCommand) {
+        for (axis, x) in self.axes.iter_mut().zip(pose_of(planned)) {
+            axis.planned = x;
+        }
+    }
+
+    /// What to send for tick `due` (later than any sent before), planned
+    /// as `planned`.
+    pub fn send(&mut self, due: u64, planned: &PlatformCommand) -> PlatformCommand {
+        let missed = due.saturating_sub(self.last_tick + 1);
+        // The latch's line: through the last two setpoints sent, `apart`
+        // ticks apart, for at most `extrapolation_ticks`, then held.
+        let apart = self
+            .previous_tick
+            .map_or(1, |t| self.last_tick.saturating_sub(t).max(1)) as f64;
+        let along = missed.min(self.extrapolation_ticks) as f64;
+        let moving = missed <= self.extrapolation_ticks;
+        let mut out = [0.0; 3];
+        let mut changed = false;
+        for ((axis, wanted), (limit, sent)) in self
+            .axes
+            .iter_mut()
+            .zip(pose_of(planned))
+            .zip(self.step_change_limit.iter().zip(out.iter_mut()))
         {
-            self.in_force = oldest;
+            let slope = (axis.sent - axis.sent_before) / apart;
+            let (position, step) = if missed == 0 {
+                (axis.sent, axis.step)
+            } else {
+                (axis.sent + slope * along, if moving { slope } else { 0.0 })
+            };
+            axis.bridging |= missed > 0;
+            let value = if axis.bridging {
+                let reached = approach(position, step, wanted, wanted - axis.planned, *limit);
+                if reached == wanted {
+                    axis.bridging = false;
+                } else {
+                    changed = true;
+                }
+                reached
+            } else {
+                wanted
+            };
+            axis.step = value - position;
+            axis.sent_before = axis.sent;
+            axis.sent = value;
+            axis.planned = wanted;
+            *sent = value;
         }
-        self.sent.push_back((sequence, command));
-    }
-
-    /// Whether a command computed from sample `sequence` can still reach
-    /// the platform before its tick, the newest sample seen being `newest`.
-    pub fn in_time(&self, sequence: u64, newest: u64) -> bool {
-        sequence + self.latency > newest
-    }
-
-    /// The command the stages were under when sample `sequence` was made.
-    pub fn in_force_at(&mut self, sequence: u64) -> &PlatformCommand {
-        while let Some(&(from, command)) = self.sent.front() {
-            if from + self.latency > sequence {
-                break;
-            }
-            self.in_force = command;
-            self.sent.pop_front();
+        self.previous_tick = Some(self.last_tick);
+        self.last_tick = due;
+        self.bridged += u64::from(changed);
+        PlatformCommand {
+            pose: PlatformPose {
+                pitch: out[0],
+                surge: out[1],
+                heave: out[2],
+            },
+            ..*planned
         }
-        &self.in_force
+    }
+}
+
+fn pose_of(command: &PlatformCommand) -> [f64; 3] {
+    let p = command.pose;
+    [p.pitch, p.surge, p.heave]
+}
+
+/// One tick of a setpoint at `position`, having stepped by `step`, toward
+/// a plan now at `wanted` that itself stepped by `planned_step`: the
+/// step changes by `limit` at most, and the lag closes no faster than it
+/// can be braked out at that limit, so the setpoint lands on the plan
+/// (exactly, when within reach) instead of swinging past it.
+fn approach(position: f64, step: f64, wanted: f64, planned_step: f64, limit: f64) -> f64 {
+    let lag = (wanted - planned_step) - position;
+    // The largest relative step from which steps shrinking by `limit` a
+    // tick still stop within the lag: n + (n − a) + (n − 2a) + … ≤ lag.
+    let brakeable = limit * ((2.0 * lag.abs() / limit + 0.25).sqrt() - 0.5);
+    let closing = lag.signum() * lag.abs().min(brakeable);
+    let next_step = step + (planned_step + closing - step).clamp(-limit, limit);
+    let reached = position + next_step;
+    if (reached - wanted).abs() <= 1e-12 * wanted.abs().max(1.0) {
+        wanted
+    } else {
+        reached
     }
 }
 
@@ -167,14 +349,14 @@ mod tests {
 
     #[test]
     fn a_setpoint_takes_effect_latency_samples_after_its_sample() {
-        let mut latch = SetpointLatch::new(3, pitch(0.0));
+        let mut latch = SetpointLatch::new(3, 0, pitch(0.0));
         latch.sent(10, pitch(1.0));
         latch.sent(11, pitch(2.0));
         assert_eq!(latch.in_force_at(12).pose.pitch, 0.0);
         assert_eq!(latch.in_force_at(13).pose.pitch, 1.0);
         assert_eq!(latch.in_force_at(14).pose.pitch, 2.0);
-        // Sent late (after a stall), a command is in force from its due
-        // sample on, whatever came before it.
+        // Commands that never went out: the last holds (no
+        // extrapolation here), and the next is in force from its own tick.
         latch.sent(20, pitch(3.0));
         assert_eq!(latch.in_force_at(22).pose.pitch, 2.0);
         assert_eq!(latch.in_force_at(40).pose.pitch, 3.0);
@@ -182,10 +364,130 @@ mod tests {
 
     #[test]
     fn in_lockstep_the_command_from_the_last_sample_is_in_force() {
-        let mut latch = SetpointLatch::new(1, pitch(0.0));
+        let mut latch = SetpointLatch::new(1, 0, pitch(0.0));
         for k in 0..5 {
             assert_eq!(latch.in_force_at(k).pose.pitch, k as f64);
             latch.sent(k, pitch(k as f64 + 1.0));
         }
+    }
+
+    /// Where the controller's commands stop, the model continues them along
+    /// the line through the last two, for as many ticks as the platform
+    /// does, in the commands' own precision.
+    #[test]
+    fn commands_that_never_went_out_continue_the_line_then_hold() {
+        let mut latch = SetpointLatch::new(2, 2, pitch(0.0));
+        for k in 0..4 {
+            latch.in_force_at(k);
+            latch.sent(k, pitch(0.1 * k as f64));
+        }
+        assert_eq!(latch.in_force_at(5).pose.pitch, 0.1 * 3.0);
+        let line: Vec<f64> = (6..9).map(|k| latch.in_force_at(k).pose.pitch).collect();
+        let (last, step) = (0.1 * 3.0, 0.1 * 3.0 - 0.1 * 2.0);
+        assert_eq!(line, [last + step, last + 2.0 * step, last + 2.0 * step]);
+        assert_eq!(latch.in_force_at(8).tunnel_speed, 3.0);
+    }
+
+    const DT: f64 = 1e-4;
+    const LIMITS: [f64; 3] = [4000.0, 100.0, 100.0];
+
+    /// A plan the platform followed tick by tick goes out as planned, bit
+    /// for bit, whatever its steps (the cueing bounds those).
+    #[test]
+    fn a_plan_sent_tick_by_tick_goes_out_unchanged() {
+        let mut bridge = SetpointBridge::new(&pitch(0.0), LIMITS, DT, 10);
+        for k in 1..500u64 {
+            let plan = pitch(if k % 37 == 0 {
+                0.005
+            } else {
+                (k as f64 * 0.01).sin() * 0.2
+            });
+            assert_eq!(bridge.send(k, &plan), plan, "tick {k}");
+        }
+        assert_eq!(bridge.bridged(), 0);
+    }
+
+    /// A gap within the latch's extrapolation on a straight plan: the
+    /// platform continued along the plan itself, so nothing is bridged.
+    #[test]
+    fn a_short_gap_on_a_straight_plan_needs_no_bridge() {
+        let ramp = |k: u64| pitch(0.1 + 3.5e-5 * k as f64);
+        let mut bridge = SetpointBridge::new(&ramp(0), LIMITS, DT, 10);
+        for k in 1..100u64 {
+            if (40..46).contains(&k) {
+                bridge.withheld(&ramp(k));
+            } else {
+                let sent = bridge.send(k, &ramp(k));
+                assert!(
+                    (sent.pose.pitch - ramp(k).pose.pitch).abs() < 1e-15,
+                    "tick {k}"
+                );
+            }
+        }
+        assert_eq!(bridge.bridged(), 0);
+    }
+
+    /// After a long gap the latch held the stages while the plan moved on
+    /// (a class-1 ramp, 0.35 rad/s, for 0.2 s). What the platform then has
+    /// in force, by its own latch, never changes its step by more than the
+    /// acceleration limit allows, does not swing past the plan, and lands on
+    /// it within the time a bang-bang approach needs, after which it is
+    /// the plan again.
+    #[test]
+    fn after_a_long_gap_the_platform_catches_the_plan_at_bounded_acceleration() {
+        let latency = 10;
+        // At rest, then down at 0.35 rad/s.
+        let ramp = |k: u64| pitch(0.2 - 3.5e-5 * k.saturating_sub(100) as f64);
+        let mut bridge = SetpointBridge::new(&ramp(0), LIMITS, DT, latency);
+        let mut latch = SetpointLatch::for_platform(latency, ramp(0));
+        let (gap_start, gap_end) = (300u64, 2300u64);
+        let mut in_force = Vec::new();
+        let mut landed = None;
+        for q in 0..4000u64 {
+            in_force.push(latch.in_force_at(q).pose.pitch);
+            let due = q + u64::from(latency);
+            let plan = ramp(due);
+            if (gap_start..gap_end).contains(&q) {
+                bridge.withheld(&plan);
+                continue;
+            }
+            let sent = bridge.send(due, &plan);
+            latch.sent(q, sent);
+            if q > gap_end && sent == plan && landed.is_none() {
+                landed = Some(q);
+            }
+            if q > gap_end {
+                // Past the plan by less than one tick's change of step
+                // (the braking's discreteness): the ramp runs down, so
+                // the stages stay above it.
+                let under = plan.pose.pitch - sent.pose.pitch;
+                assert!(under < LIMITS[0] * DT * DT, "tick {due}: {under}");
+            }
+            if landed.is_some() {
+                assert_eq!(sent, plan, "left the plan again at tick {due}");
+            }
+        }
+        let limit = LIMITS[0] * DT * DT;
+        for (k, w) in in_force.windows(3).enumerate() {
+            let change = w[2] - 2.0 * w[1] + w[0];
+            assert!(
+                change.abs() <= limit * (1.0 + 1e-9),
+                "tick {}: {change}",
+                k + 2
+            );
+        }
+        // The lag when the link came back: the plan's travel through the
+        // gap beyond the latch's line. Bang-bang from rest to a ramp covers
+        // it in about 2 sqrt(lag / a) plus the time to match the ramp's
+        // rate; allow the discrete braking 20 % over that.
+        let lag = 3.5e-5 * (gap_end - gap_start - u64::from(latency)) as f64;
+        let ticks = (2.0 * (lag / limit).sqrt() + 3.5e-5 / limit) * 1.2;
+        let landed = landed.expect("never caught the plan") - gap_end;
+        assert!((landed as f64) < ticks, "{landed} ticks against {ticks:.0}");
+        assert_eq!(
+            bridge.bridged(),
+            landed,
+            "bridged from the gap until it landed"
+        );
     }
 }

@@ -25,7 +25,9 @@ pub use experiment::{
     SampleInput, SampleOutcome, build_experiment,
 };
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
-pub use kinematics::{IdealStageEstimate, SetpointLatch, StageEstimate};
+pub use kinematics::{
+    IdealStageEstimate, SetpointBridge, SetpointLatch, StageEstimate, stage_setpoint,
+};
 pub use playback::FlowTrajectory;
 pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 

@@ -259,8 +259,8 @@ impl Cueing {
                     .map_or(0.0, |previous| (desired.alpha_rate - previous) / dt);
                 let blend = 1.0 - (-dt * 2.0 * std::f64::consts::PI * ACCELERATION_CUTOFF_HZ).exp();
                 self.alpha_acceleration += (raw - self.alpha_acceleration) * blend;
-                // One bad sample (a setpoint the platform applied late
-                // leaves its compensation off by a servo step) gives the
+                // One bad sample (a setpoint the platform dropped as late
+                // leaves its compensation off by the latch's line) gives the
                 // rate a spike, and its lead a command step the stage
                 // answers with a jerk the balance cannot measure. What the
                 // limit refuses is cueing error, logged as such.

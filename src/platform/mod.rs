@@ -46,6 +46,13 @@ pub trait Platform {
     fn fault_text(&self) -> Option<String> {
         None
     }
+    /// Whether the platform keeps `firmware_proto::latch`'s rule: a
+    /// setpoint past its tick dropped, a missed tick continued along the
+    /// line. A CiA 402 drive instead takes a late target at its next SYNC
+    /// and otherwise holds.
+    fn drops_late_setpoints(&self) -> bool {
+        true
+    }
 }
 
 /// The platform on a serial port speaking `firmware-proto`.

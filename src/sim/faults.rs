@@ -54,8 +54,9 @@ pub enum Fault {
     LostHeartbeat {
         duration_s: f64,
     },
-    /// The platform's latch takes no setpoint in for `samples` ticks, as
-    /// if the link had held them back; then the due ones apply, late.
+    /// The link holds setpoints back from the platform's latch for
+    /// `samples` ticks; those it then delivers after their tick are
+    /// dropped, and the latch extrapolates those ticks.
     LateSetpoints {
         samples: u32,
     },

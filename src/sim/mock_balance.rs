@@ -14,6 +14,7 @@ use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::Duration;
 
+use firmware_proto::latch::{Receipt, SetpointLatch, StageSetpoint};
 use firmware_proto::serial::{FrameDecoder, MAX_FRAME_LEN, encode_frame};
 use firmware_proto::{BalanceCommand, BalanceIdentity, BalanceSample, Message, PROTOCOL_VERSION};
 use serialport::{SerialPort, TTYPort};
@@ -108,12 +109,12 @@ pub struct MockReport {
     pub setpoints: u64,
     /// Platform frames dropped because nobody read the platform port.
     pub platform_frames_dropped: u64,
-    /// Latched setpoints that arrived after their tick, applied at once.
+    /// Setpoints that reached the latch after their tick: dropped.
     pub setpoints_late: u64,
+    /// Ticks the latch continued along the line, without a setpoint of
+    /// their own.
+    pub ticks_extrapolated: u64,
 }
-
-/// A latched setpoint: the sample it came from, the pose, the tunnel.
-type Latched = (u32, PlatformPose, f64);
 
 /// What the platform has been told: the stages' and tunnel's setpoints,
 /// and the balance sample the last setpoint was computed from.
@@ -121,56 +122,72 @@ struct PlatformInputs {
     pose: PlatformPose,
     tunnel: f64,
     last_setpoint: Option<u32>,
-    /// The latch's delay, samples, and its setpoints not yet due.
-    latch: Option<(u32, VecDeque<Latched>)>,
-    /// A tunnel setpoint waiting for the platform setpoint it came with.
-    tunnel_pending: Option<f64>,
+    /// The platform firmware's latch (`firmware_proto::latch`), if it has
+    /// one; without, a setpoint applies as it comes.
+    latch: Option<Box<SetpointLatch<StageSetpoint>>>,
+    /// Setpoints come over the link, not yet at the latch: a link fault
+    /// holds them back.
+    arrived: VecDeque<(u32, StageSetpoint)>,
+    /// The tunnel's setpoint, which goes with the next platform setpoint.
+    tunnel_setpoint: f32,
 }
 
 impl PlatformInputs {
     fn new(rig: &RigConfig, latency: Option<u32>) -> Self {
+        let initial = StageSetpoint {
+            position: [
+                rig.initial_pose.pitch as f32,
+                rig.initial_pose.surge as f32,
+                rig.initial_pose.heave as f32,
+            ],
+            tunnel_m_per_s: rig.tunnel_speed as f32,
+        };
         Self {
             pose: rig.initial_pose,
             tunnel: rig.tunnel_speed,
             last_setpoint: None,
-            latch: latency.map(|d| (d, VecDeque::with_capacity(64))),
-            tunnel_pending: None,
+            latch: latency.map(|d| {
+                Box::new(SetpointLatch::new(
+                    d,
+                    firmware_proto::latch::platform_extrapolation_ticks(d),
+                    initial,
+                ))
+            }),
+            arrived: VecDeque::with_capacity(64),
+            tunnel_setpoint: rig.tunnel_speed as f32,
         }
     }
 
-    /// Before making sample `k`: the latched setpoints due by then take
-    /// effect (the newest wins); one due before `k` came late.
+    /// Before making sample `k`: what came over the link reaches the latch
+    /// (unless the link holds it back), and the latch gives tick k's
+    /// setpoint. Until a setpoint took effect the stages stay where they
+    /// started.
     fn tick(&mut self, k: u64, held: bool, report: &mut MockReport) {
-        let Some((latency, queue)) = &mut self.latch else {
+        let Some(latch) = &mut self.latch else {
             return;
         };
-        if held {
-            return;
-        }
-        while let Some(&(from, pose, tunnel)) = queue.front() {
-            // The sample a setpoint came from is recent: widen it against k.
-            let behind = (k as u32).wrapping_sub(from);
-            if behind >= 1 << 31 {
-                break; // computed from a sample not yet made: a host bug
-            }
-            // A sequence from before the first sample (a corrupt one) is
-            // taken as from sample 0: due at its tick, or at once if past.
-            let due = k.saturating_sub(u64::from(behind)) + u64::from(*latency);
-            if due > k {
-                break;
-            }
-            if due < k {
-                report.setpoints_late += 1;
-                // A firmware's diagnostic port: the first few, then a count.
-                if report.setpoints_late <= 20 {
-                    eprintln!(
-                        "mock platform: the setpoint from sample {from}, due at {due}, applied late at {k}"
-                    );
+        if !held {
+            for (from, setpoint) in self.arrived.drain(..) {
+                if let Receipt::Late { due, tick } = latch.receive(from, setpoint) {
+                    report.setpoints_late += 1;
+                    // A firmware's diagnostic port: the first few, then a count.
+                    if report.setpoints_late <= 20 {
+                        eprintln!(
+                            "mock platform: the setpoint from sample {from}, due at {due}, came after tick {tick}: dropped"
+                        );
+                    }
                 }
             }
-            self.pose = pose;
-            self.tunnel = tunnel;
-            queue.pop_front();
+        }
+        let setpoint = *latch.tick(k as u32);
+        report.ticks_extrapolated = latch.counts().extrapolated;
+        if latch.started() {
+            self.pose = PlatformPose {
+                pitch: f64::from(setpoint.position[0]),
+                surge: f64::from(setpoint.position[1]),
+                heave: f64::from(setpoint.position[2]),
+            };
+            self.tunnel = f64::from(setpoint.tunnel_m_per_s);
         }
     }
 
@@ -178,33 +195,34 @@ impl PlatformInputs {
     fn apply(&mut self, message: &Message, report: &mut MockReport) {
         match message {
             Message::PlatformSetpoint(s) => {
-                let pose = PlatformPose {
-                    pitch: f64::from(s.position[0]),
-                    surge: f64::from(s.position[1]),
-                    heave: f64::from(s.position[2]),
-                };
-                match &mut self.latch {
-                    Some((_, queue)) => {
-                        let tunnel = self
-                            .tunnel_pending
-                            .take()
-                            .unwrap_or_else(|| queue.back().map_or(self.tunnel, |&(_, _, t)| t));
-                        if queue.len() == queue.capacity() {
-                            // A host far ahead of the clock: the oldest goes now.
-                            if let Some((_, p, t)) = queue.pop_front() {
-                                (self.pose, self.tunnel) = (p, t);
-                            }
+                match &self.latch {
+                    Some(_) => {
+                        if self.arrived.len() == self.arrived.capacity() {
+                            // A link holding back more than it can: the oldest is lost.
+                            self.arrived.pop_front();
                         }
-                        queue.push_back((s.sample_sequence, pose, tunnel));
+                        self.arrived.push_back((
+                            s.sample_sequence,
+                            StageSetpoint {
+                                position: s.position,
+                                tunnel_m_per_s: self.tunnel_setpoint,
+                            },
+                        ));
                     }
-                    None => self.pose = pose,
+                    None => {
+                        self.pose = PlatformPose {
+                            pitch: f64::from(s.position[0]),
+                            surge: f64::from(s.position[1]),
+                            heave: f64::from(s.position[2]),
+                        };
+                    }
                 }
                 self.last_setpoint = Some(s.sample_sequence);
                 report.setpoints += 1;
             }
             Message::TunnelSetpoint(t) => match self.latch {
                 // It goes with the platform setpoint that follows it.
-                Some(_) => self.tunnel_pending = Some(f64::from(t.speed_m_per_s)),
+                Some(_) => self.tunnel_setpoint = t.speed_m_per_s,
                 None => self.tunnel = f64::from(t.speed_m_per_s),
             },
             _ => {}
@@ -649,7 +667,7 @@ mod tests {
     }
 
     #[test]
-    fn the_latch_applies_a_setpoint_at_its_tick_and_counts_a_held_one_late() {
+    fn the_latch_applies_a_setpoint_at_its_tick_and_drops_a_held_one() {
         let model = crate::model::load_builtin("G").unwrap();
         let rig = RigConfig::reference(&model);
         let mut report = MockReport::default();
@@ -661,11 +679,17 @@ mod tests {
         assert_eq!(inputs.pose.pitch, start, "not due before sample 13");
         inputs.tick(13, false, &mut report);
         assert_eq!(inputs.pose.pitch, f64::from(0.1f32));
-        // Held back at its tick (a late link), the next applies late.
+        // The link holds the next back past its tick: the latch continues
+        // the line through 0.1 and 0.2, and drops it when it comes.
+        inputs.apply(&setpoint(12, 0.9), &mut report);
         inputs.tick(14, true, &mut report);
-        assert_eq!(inputs.pose.pitch, f64::from(0.1f32));
-        inputs.tick(15, false, &mut report);
         assert_eq!(inputs.pose.pitch, f64::from(0.2f32));
+        inputs.tick(15, true, &mut report);
+        let line = |ahead: f32| f64::from(0.2f32 + (0.2f32 - 0.1f32) * ahead);
+        assert_eq!(inputs.pose.pitch, line(1.0));
+        inputs.tick(16, false, &mut report);
         assert_eq!(report.setpoints_late, 1);
+        assert_eq!(inputs.pose.pitch, line(2.0));
+        assert_eq!(report.ticks_extrapolated, 2);
     }
 }

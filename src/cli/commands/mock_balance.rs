@@ -126,13 +126,15 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     let _ = writeln!(
         out,
         "made {} samples ({} sent late after a stall), answered {} commands, took {} setpoints, \
-         dropped {} unread platform frames, applied {} latched setpoints late",
+         dropped {} unread platform frames, dropped {} setpoints that came after their tick, \
+         extrapolated {} ticks",
         report.samples_made,
         report.sent_late,
         report.commands,
         report.setpoints,
         report.platform_frames_dropped,
-        report.setpoints_late
+        report.setpoints_late,
+        report.ticks_extrapolated
     );
     Ok(())
 }

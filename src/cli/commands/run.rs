@@ -20,16 +20,18 @@ use anyhow::{Context, Result, anyhow, bail};
 
 use crate::balance::{BalanceSource, GapFiller, StreamVerdict, extend_sequence_32};
 use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
+use crate::clock::SampleClock;
 use crate::control::OperatorCommand;
 use crate::control::{
     Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, Phase,
-    RunSetup, SampleInput, SetpointLatch, StageEstimate, TrialEnd, build_experiment,
+    RunSetup, SampleInput, SetpointBridge, SetpointLatch, StageEstimate, TrialEnd,
+    build_experiment, stage_setpoint,
 };
 use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
     OverflowPolicy, RecordTap, TapFactory, TruthRecord, WriterReport,
 };
-use crate::platform::{Platform, as_sent};
+use crate::platform::Platform;
 use crate::rig::{BalanceDevice, ConfigTransport, Devices, Hardware, PlatformDevice, StageKind};
 use crate::sim::{RigConfig, SimulatedRig};
 
@@ -553,7 +555,8 @@ fn drive_in_process(
     sink: &mut LogSink,
 ) -> Result<DriveOutcome> {
     let mut rig = SimulatedRig::new(&setup.model, rig_config.clone());
-    let mut latch = SetpointLatch::new(rig_config.setpoint_latency_samples, experiment.command());
+    let mut latch =
+        SetpointLatch::for_platform(rig_config.setpoint_latency_samples, experiment.command());
     let mut drive = DriveOutcome::default();
     let mut injected_seen = 0;
     for k in 0..setup.sample_budget {
@@ -674,9 +677,30 @@ impl Drop for MockProcess {
     }
 }
 
-/// Samples without a new platform heartbeat before motion stops: 30 ms
-/// at 10 kHz, three beats of a 100 Hz heartbeat.
-const HEARTBEAT_WATCHDOG_SAMPLES: u64 = 300;
+/// How long without a new platform heartbeat before motion stops, s,
+/// counted in balance samples: 25 beats of a 100 Hz heartbeat, the
+/// consumer time the rig's CiA 402 drives are given. The platform's port
+/// is its own path through the kernel; under load its frames were seen
+/// to trail the balance's by up to 27 ms (three beats, the old window),
+/// and this machine's stalls reach 140 ms.
+const HEARTBEAT_WATCHDOG_S: f64 = 0.25;
+
+/// How long a setpoint may take from the host's write to the platform's
+/// latch, beyond the balance sample's own delay to the host (which the
+/// device clock already counts): a frame's time on a 3 Mbaud line, a
+/// reader's wake-up at the platform, and the host's next sends.
+const SETPOINT_TRANSIT_NS: u64 = 300_000;
+
+/// The share of the balance's range (as the payload's inertial load) a
+/// setpoint may spend catching the plan after withheld ticks: above the
+/// NLTP flight's own pitch acceleration (about a third), so the catch-up
+/// ends in flight, and short of the range with the insect's own load on
+/// top.
+const CATCH_UP_ACCELERATION_SHARE: f64 = 0.5;
+
+/// How long a free-running link must keep up before a closed loop may fly
+/// on it, s.
+const LINK_SETTLE_S: f64 = 0.2;
 
 /// Where the mock process serves the rig.
 pub enum MockLink {
@@ -863,8 +887,58 @@ fn drive_link(
                 balance.send(&start_stream)?;
                 let mut last_start_sent = Instant::now();
                 let mut drive = DriveOutcome::default();
-                let mut latch =
-                    SetpointLatch::new(setup.host.setpoint_latency_samples, experiment.command());
+                // The platform's latch as the host models it: a
+                // firmware-proto platform continues a missed tick along the
+                // line; a CiA 402 drive holds its last target.
+                let latency = setup.host.setpoint_latency_samples;
+                let drops_late = platform.drops_late_setpoints();
+                let initial = stage_setpoint(&experiment.command());
+                let mut latch = if drops_late {
+                    SetpointLatch::for_platform(latency, initial)
+                } else {
+                    SetpointLatch::new(latency, 0, initial)
+                };
+                let mut device_clock = SampleClock::new(rate);
+                let mut withheld: u64 = 0;
+                // What goes out after withheld ticks catches the plan from
+                // where the latch left the stages, within a share of the
+                // balance's range.
+                let host = &setup.host;
+                let mut bridge = SetpointBridge::new(
+                    &experiment.command(),
+                    [
+                        host.payload.pitch_acceleration_at_full_scale(&host.balance_full_scale),
+                        host.payload.linear_acceleration_at_full_scale(&host.balance_full_scale),
+                        host.payload.linear_acceleration_at_full_scale(&host.balance_full_scale),
+                    ]
+                    .map(|a| CATCH_UP_ACCELERATION_SHARE * a),
+                    1.0 / f64::from(rate),
+                    if drops_late {
+                        firmware_proto::latch::platform_extrapolation_ticks(latency)
+                    } else {
+                        0
+                    },
+                );
+                // A closed loop over a free-running link is held, as an
+                // operator would hold it, until the link keeps up: samples
+                // arrive soon enough for their setpoints to make their
+                // ticks, for LINK_SETTLE_S on end. A start-up's backlog and
+                // its first stalls then cost waiting, not a trial. The hold
+                // and its release are logged, so replay re-applies them.
+                let settle_samples = (LINK_SETTLE_S * f64::from(rate)) as u64;
+                let transit_ticks = SETPOINT_TRANSIT_NS as f64 * f64::from(rate) / 1e9;
+                let mut in_time_streak: Option<u64> =
+                    (!lockstep && matches!(experiment, Experiment::ClosedLoop(_))).then_some(0);
+                if in_time_streak.is_some() {
+                    say!("closed loop held until the link keeps up for {LINK_SETTLE_S} s");
+                    external(
+                        sink,
+                        experiment,
+                        0,
+                        EventKind::Operator,
+                        EventDetail::Operator(OperatorCommand::Hold),
+                    );
+                }
                 let mut unsent = Vec::with_capacity(4096);
                 let mut k: u64 = 0;
                 let mut batch = Vec::with_capacity(4096);
@@ -881,6 +955,7 @@ fn drive_link(
                 let mut last_sample_at = Instant::now();
                 // (counter, sample it was first seen at)
                 let mut last_heartbeat: (u32, u64) = (u32::MAX, 0);
+                let heartbeat_watchdog_samples = (HEARTBEAT_WATCHDOG_S * f64::from(rate)) as u64;
                 'run: while k < limit && Instant::now() < deadline {
                     if let Some(command) = operator_command(&drive)
                         && obey(command, sink, experiment, k, &mut drive)
@@ -923,6 +998,13 @@ fn drive_link(
                     'samples: for received in &batch {
                         let wide = extend_sequence_32(sequence, received.sample.sequence);
                         sequence = Some(wide);
+                        device_clock.observe(wide, received.host_receive_ns);
+                        if let (Some(streak), Some(tick)) =
+                            (&mut in_time_streak, device_clock.tick_at(received.host_receive_ns))
+                        {
+                            let behind = tick - wide as f64 + transit_ticks;
+                            *streak = if behind < f64::from(latency) { *streak + 1 } else { 0 };
+                        }
                         // Lost samples first, filled under the gap policy:
                         // the loop runs on the sample clock. Their commands
                         // are never sent (they would arrive late); the
@@ -951,8 +1033,8 @@ fn drive_link(
                         stage_steps.clear();
                         let sequences = fills.iter().map(|(s, ..)| *s).chain(std::iter::once(wide));
                         for sequence in sequences {
-                            let (position, tunnel) = as_sent(latch.in_force_at(sequence));
-                            stage_steps.push(stage.apply(position, tunnel));
+                            let setpoint = latch.in_force_at(sequence);
+                            stage_steps.push(stage.apply(setpoint.position, setpoint.tunnel_m_per_s));
                         }
                         let (after, _) = stage_steps[fills.len()];
                         let arrivals = fills
@@ -984,7 +1066,7 @@ fn drive_link(
                             if !filled {
                                 if lockstep {
                                     platform.command(received.sample.sequence, &outcome.command)?;
-                                    latch.sent(wide, outcome.command);
+                                    latch.sent(wide, stage_setpoint(&outcome.command));
                                 } else {
                                     unsent.push((wide, received.sample.sequence, outcome.command));
                                 }
@@ -999,14 +1081,43 @@ fn drive_link(
                     }
                     // Free-running: every command still in time for its
                     // tick goes out, in order, so the stages see what the
-                    // cueing planned; those already due (a catch-up after a
-                    // stall) would land late, and in a burst.
+                    // cueing planned. One that would reach the platform
+                    // after its tick (a catch-up after a stall) is withheld:
+                    // a firmware-proto platform would drop it, and the
+                    // model continues the line as the platform does. Its
+                    // tick is judged on the device's clock, placed from the
+                    // earliest arrivals; a CiA 402 drive, which takes a late
+                    // target at its next SYNC, gets every command whose
+                    // tick no sample has passed.
                     let newest = unsent.last().map(|(wide, ..)| *wide);
                     for (wide, sequence, command) in unsent.drain(..) {
-                        if newest.is_some_and(|n| latch.in_time(wide, n)) {
-                            platform.command(sequence, &command)?;
-                            latch.sent(wide, command);
+                        let due = wide + u64::from(latency);
+                        let in_time = if drops_late {
+                            let arrives = crate::clock::monotonic_ns() + SETPOINT_TRANSIT_NS;
+                            device_clock.tick_at(arrives).is_none_or(|tick| (due as f64) > tick)
+                        } else {
+                            newest.is_some_and(|n| due > n)
+                        };
+                        if in_time {
+                            let sent = bridge.send(due, &command);
+                            platform.command(sequence, &sent)?;
+                            latch.sent(wide, stage_setpoint(&sent));
+                        } else {
+                            bridge.withheld(&command);
+                            withheld += 1;
+                            in_time_streak = in_time_streak.map(|_| 0);
                         }
+                    }
+                    if in_time_streak.is_some_and(|streak| streak >= settle_samples) {
+                        in_time_streak = None;
+                        say!("the link keeps up: closed loop released at sample {k}");
+                        external(
+                            sink,
+                            experiment,
+                            k,
+                            EventKind::Operator,
+                            EventDetail::Operator(OperatorCommand::Resume),
+                        );
                     }
                     let sent = crate::clock::monotonic_ns();
                     for outcome in &mut pending {
@@ -1055,9 +1166,9 @@ fn drive_link(
                             break 'run;
                         }
                     }
-                    if k.saturating_sub(last_heartbeat.1) > HEARTBEAT_WATCHDOG_SAMPLES {
+                    if k.saturating_sub(last_heartbeat.1) > heartbeat_watchdog_samples {
                         say!(
-                            "PLATFORM HEARTBEAT LOST: none for {HEARTBEAT_WATCHDOG_SAMPLES} samples after {k} samples: motion stopped"
+                            "PLATFORM HEARTBEAT LOST: none for {heartbeat_watchdog_samples} samples after {k} samples: motion stopped"
                         );
                         external(
                             sink,
@@ -1075,6 +1186,18 @@ fn drive_link(
                 let _ = balance.send(&firmware_proto::Message::BalanceCommand(
                     firmware_proto::BalanceCommand::StopStream,
                 ));
+                if !lockstep {
+                    let bridged = bridge.bridged();
+                    say!("setpoints withheld (they would have reached the platform after their tick): {withheld}; sent catching the plan after them: {bridged}");
+                    sink.add_metadata(
+                        "setpoint_link",
+                        [
+                            ("withheld".to_string(), withheld.to_string()),
+                            ("bridged".to_string(), bridged.to_string()),
+                        ]
+                        .into(),
+                    );
+                }
                 Ok(drive)
             })
             .join()

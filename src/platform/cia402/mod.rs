@@ -826,6 +826,12 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
         Ok(())
     }
 
+    /// The host makes the SYNC, so a target is never late at the drive; a
+    /// cycle the host skips holds the last target.
+    fn drops_late_setpoints(&self) -> bool {
+        false
+    }
+
     fn fault_text(&self) -> Option<String> {
         self.stop
             .as_ref()
