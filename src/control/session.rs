@@ -131,6 +131,10 @@ pub struct Session {
     detector: FlightDetector,
     /// The commanded pitch rate, rad/s: where a return starts from.
     pitch_velocity: f64,
+    /// The return's pitch acceleration, rad/s², changed a little a sample:
+    /// the commands lead the plan by the stages' delay and the latch's,
+    /// extrapolating its acceleration, so a step in it is a command step.
+    pitch_acceleration: f64,
     /// The surge's return, from its velocity when the trial ended.
     surge_ramp: Ramp,
     /// Where a return has the stages (their commands lead this).
@@ -169,6 +173,7 @@ impl Session {
             sample: 0,
             current: None,
             pitch_velocity: 0.0,
+            pitch_acceleration: 0.0,
             surge_ramp: Ramp::default(),
             planned: trim.pose,
             calibration: None,
@@ -462,6 +467,7 @@ impl Session {
     fn start_return(&mut self) {
         let motion = self.core.cueing().planned_motion();
         self.pitch_velocity = motion.pitch_rate;
+        self.pitch_acceleration = motion.pitch_acceleration;
         self.surge_ramp.velocity = motion.surge_velocity;
         self.planned = PlatformPose {
             pitch: motion.pitch,
@@ -493,15 +499,27 @@ impl Session {
         let rate = self.config.return_pitch_rate;
         let v = self.pitch_velocity;
         let approach = wn * wn * error - 2.0 * wn * v;
-        let accel = approach
+        let wanted = approach
             .max((-rate - v) / self.dt)
             .min((rate - v) / self.dt)
             .clamp(-a_max, a_max);
+        // From the trial's own acceleration at the exit, changed by at most
+        // the limit per RETURN_JERK_TIME: the command's lead extrapolates
+        // the plan's acceleration over the delay (h²/2 + 1/ωn², about
+        // 1.2e-5 s² at a 4 ms latch), so a jump of the limit in one sample
+        // (or from the trial's acceleration to the return's) would step
+        // the command by 30 mrad.
+        const RETURN_JERK_TIME: f64 = 0.002;
+        let jerk_step = a_max / RETURN_JERK_TIME * self.dt;
+        let accel = self.pitch_acceleration
+            + (wanted - self.pitch_acceleration).clamp(-jerk_step, jerk_step);
+        self.pitch_acceleration = accel;
         self.pitch_velocity += accel * self.dt;
         let mut pitch = self.planned.pitch + self.pitch_velocity * self.dt;
         if error.abs() < 1e-7 && self.pitch_velocity.abs() < 1e-5 {
             pitch = self.trim.pose.pitch;
             self.pitch_velocity = 0.0;
+            self.pitch_acceleration = 0.0;
         }
         let dt = self.dt;
         let surge_velocity = self.surge_ramp.velocity;

@@ -107,9 +107,10 @@ pub struct DesiredFlow {
 /// The stages' motion as the cueing planned it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PlannedMotion {
-    /// rad and rad/s
+    /// rad, rad/s and rad/s²
     pub pitch: f64,
     pub pitch_rate: f64,
+    pub pitch_acceleration: f64,
     /// m and m/s
     pub surge: f64,
     pub surge_velocity: f64,
@@ -183,6 +184,7 @@ impl Cueing {
         PlannedMotion {
             pitch: self.planned_pitch,
             pitch_rate: self.planned_pitch_rate,
+            pitch_acceleration: self.alpha_acceleration,
             surge: self.surge_position,
             surge_velocity: self.surge_velocity,
             fan_speed: self.fan_speed,
