@@ -250,6 +250,12 @@ fn pty() -> std::io::Result<(TTYPort, TTYPort, String)> {
 }
 
 /// Reads frames from `port` on a thread and forwards the messages.
+/// SCHED_FIFO priorities of the simulated firmware's threads: a device's
+/// clock and its link do not wait for the host's scheduler, so the mock's
+/// do not either where the system allows it (below the host's loop, 80).
+const MOCK_SAMPLE_PRIORITY: i32 = 75;
+const MOCK_READER_PRIORITY: i32 = 70;
+
 fn spawn_reader(mut port: TTYPort, tx: mpsc::Sender<Message>) -> std::io::Result<()> {
     // The reader blocks in poll until bytes come. (A clone inherits the
     // writer's zero timeout, with which this thread spun a core whole:
@@ -257,6 +263,9 @@ fn spawn_reader(mut port: TTYPort, tx: mpsc::Sender<Message>) -> std::io::Result
     port.set_timeout(Duration::from_millis(100))
         .map_err(std::io::Error::other)?;
     std::thread::spawn(move || {
+        // A firmware takes its UART's bytes in an interrupt: the reader
+        // runs real-time where the system allows, below the sample loop.
+        let _ = crate::rt::enter_realtime(MOCK_READER_PRIORITY, None);
         let mut decoder = FrameDecoder::new();
         let mut buf = [0u8; 512];
         loop {
@@ -369,6 +378,8 @@ pub fn serve_serial(
     announce("serial", &name);
     announce("platform", &platform_path);
     let _keep_platform_open = platform_slave;
+    let realtime = crate::rt::enter_realtime(MOCK_SAMPLE_PRIORITY, None);
+    eprintln!("mock sample loop: {realtime}");
 
     let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
     let mut truth = TruthWriter::create(&options.truth)?;
