@@ -513,6 +513,17 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
         String::from_utf8_lossy(&over_serial.stderr)
     );
     assert!(stdout.contains("saturated samples in trials 0"), "{stdout}");
+    // The host's model of the realistic stages is the plant, and in
+    // lockstep every setpoint takes effect as modelled: the platform's own
+    // feedback (1 kHz) agrees with it to the wire's f32 throughout.
+    let frames: u64 = stdout
+        .split("stage model against the platform's feedback: ")
+        .nth(1)
+        .and_then(|rest| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{stdout}"));
+    assert!(frames > 100, "{stdout}");
+    assert!(stdout.contains(", 0 beyond 0.01 mrad"), "{stdout}");
     let serial_log = read_log(&dir.join("run.mcap")).unwrap();
     let in_process_dir = dir.join("in-process");
     let in_process = Command::new(env!("CARGO_BIN_EXE_tether"))

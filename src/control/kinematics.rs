@@ -177,9 +177,12 @@ pub fn stage_setpoint(command: &PlatformCommand) -> StageSetpoint {
 /// it, continued along the line and then held, while the plan has moved
 /// on; sent whole, the next setpoint would jump the stages there, and the
 /// inertial answer of the payload to that jump can clip the balance. From
-/// such a gap until it has caught up, each setpoint is the plan reached at
-/// a bounded acceleration from where the latch left the stages; a plan
-/// the platform followed tick by tick goes out unchanged.
+/// a gap longer than the latch's extrapolation until it has caught up,
+/// each setpoint is the plan reached at a bounded acceleration from where
+/// the latch left the stages; a plan the platform followed tick by tick,
+/// or along the line through a short gap, goes out unchanged. (Bridging
+/// every short gap filtered the cueing's lead out of the commands for
+/// whole trials, and the stages fell behind the flight.)
 #[derive(Clone, Debug)]
 pub struct SetpointBridge {
     extrapolation_ticks: u64,
@@ -273,7 +276,11 @@ impl SetpointBridge {
             } else {
                 (axis.sent + slope * along, if moving { slope } else { 0.0 })
             };
-            axis.bridging |= missed > 0;
+            // Within the latch's extrapolation the stages kept moving
+            // along the line, and the plan's next setpoint steps off it by
+            // little more than the cueing's own steps; once the latch held
+            // them, the plan has left them behind.
+            axis.bridging |= missed > self.extrapolation_ticks;
             let value = if axis.bridging {
                 let reached = approach(position, step, wanted, wanted - axis.planned, *limit);
                 if reached == wanted {
@@ -327,6 +334,86 @@ fn approach(position: f64, step: f64, wanted: f64, planned_step: f64, limit: f64
         wanted
     } else {
         reached
+    }
+}
+
+/// The host's model of the stages against what the platform reports of
+/// them: the pitch the model gave each sample, looked up when the
+/// platform's feedback for that sample comes. Where the model is the
+/// plant and every setpoint took effect as modelled, they agree to the
+/// wire's f32; a setpoint the platform dropped that the host counted in
+/// force shows here, and compensation was wrong by the difference.
+#[derive(Clone, Debug)]
+pub struct ModelAgainstFeedback {
+    modelled: Vec<Option<(u64, f64)>>,
+    compared: u64,
+    worst: (f64, u64),
+    over: u64,
+    first_over: Option<u64>,
+}
+
+/// Samples the model's pitch is kept for: the feedback for a sample comes
+/// within a few milliseconds of it.
+const MODELLED_KEPT: usize = 4096;
+
+/// A difference beyond the f32 the position crosses the wire in, rad.
+pub const MODEL_DIVERGENCE_RAD: f64 = 1e-5;
+
+/// What a run's comparison found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DivergenceReport {
+    pub compared: u64,
+    /// The largest difference (rad) and the sample sequence it was at.
+    pub worst: (f64, u64),
+    /// Frames beyond [`MODEL_DIVERGENCE_RAD`], and the first of them.
+    pub over: u64,
+    pub first_over: Option<u64>,
+}
+
+impl Default for ModelAgainstFeedback {
+    fn default() -> Self {
+        Self {
+            modelled: vec![None; MODELLED_KEPT],
+            compared: 0,
+            worst: (0.0, 0),
+            over: 0,
+            first_over: None,
+        }
+    }
+}
+
+impl ModelAgainstFeedback {
+    /// The model's pitch for sample `sequence`.
+    pub fn modelled(&mut self, sequence: u64, pitch: f64) {
+        self.modelled[sequence as usize % MODELLED_KEPT] = Some((sequence, pitch));
+    }
+
+    /// The platform reported `pitch` at sample `sequence`.
+    pub fn reported(&mut self, sequence: u64, pitch: f64) {
+        let Some((at, modelled)) = self.modelled[sequence as usize % MODELLED_KEPT] else {
+            return;
+        };
+        if at != sequence {
+            return;
+        }
+        let difference = (pitch - modelled).abs();
+        self.compared += 1;
+        if difference > self.worst.0 || difference.is_nan() {
+            self.worst = (difference, sequence);
+        }
+        if difference > MODEL_DIVERGENCE_RAD || difference.is_nan() {
+            self.over += 1;
+            self.first_over.get_or_insert(sequence);
+        }
+    }
+
+    pub fn report(&self) -> DivergenceReport {
+        DivergenceReport {
+            compared: self.compared,
+            worst: self.worst,
+            over: self.over,
+            first_over: self.first_over,
+        }
     }
 }
 
@@ -427,6 +514,23 @@ mod tests {
         assert_eq!(bridge.bridged(), 0);
     }
 
+    /// A gap within the latch's extrapolation on a curved plan: the next
+    /// setpoint steps off the line by what the plan curved meanwhile, as
+    /// the cueing's own steps do, and goes out as planned.
+    #[test]
+    fn a_short_gap_on_a_curved_plan_sends_the_plan() {
+        let wave = |k: u64| pitch(0.2 + 0.1 * (k as f64 * 0.0126).sin());
+        let mut bridge = SetpointBridge::new(&wave(0), LIMITS, DT, 10);
+        for k in 1..400u64 {
+            if (100..110).contains(&k) {
+                bridge.withheld(&wave(k));
+            } else {
+                assert_eq!(bridge.send(k, &wave(k)), wave(k), "tick {k}");
+            }
+        }
+        assert_eq!(bridge.bridged(), 0);
+    }
+
     /// After a long gap the latch held the stages while the plan moved on
     /// (a class-1 ramp, 0.35 rad/s, for 0.2 s). What the platform then has
     /// in force, by its own latch, never changes its step by more than the
@@ -489,5 +593,28 @@ mod tests {
             landed,
             "bridged from the gap until it landed"
         );
+    }
+
+    /// The comparison pairs each report with the model's pitch for the
+    /// same sample only, and counts what differs beyond the wire's f32.
+    #[test]
+    fn the_model_is_compared_with_the_platform_at_the_same_sample() {
+        let mut check = ModelAgainstFeedback::default();
+        for k in 0..5000u64 {
+            check.modelled(k, 0.2 + 1e-4 * k as f64);
+        }
+        // In agreement, to f32.
+        check.reported(4990, f64::from((0.2 + 1e-4 * 4990.0) as f32));
+        // A sample overwritten since (kept 4096): not compared.
+        check.reported(10, 0.0);
+        // Never modelled: not compared.
+        check.reported(6000, 0.0);
+        // One tick's step behind.
+        check.reported(4995, 0.2 + 1e-4 * 4994.0);
+        let report = check.report();
+        assert_eq!(report.compared, 2);
+        assert_eq!(report.over, 1);
+        assert_eq!(report.first_over, Some(4995));
+        assert!((report.worst.0 - 1e-4).abs() < 1e-12 && report.worst.1 == 4995);
     }
 }

@@ -26,7 +26,8 @@ pub use experiment::{
 };
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::{
-    IdealStageEstimate, SetpointBridge, SetpointLatch, StageEstimate, stage_setpoint,
+    DivergenceReport, IdealStageEstimate, MODEL_DIVERGENCE_RAD, ModelAgainstFeedback,
+    SetpointBridge, SetpointLatch, StageEstimate, stage_setpoint,
 };
 pub use playback::FlowTrajectory;
 pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};

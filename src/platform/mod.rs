@@ -53,6 +53,12 @@ pub trait Platform {
     fn drops_late_setpoints(&self) -> bool {
         true
     }
+    /// Whether the feedback's `sequence` is the balance sample it was made
+    /// at (a platform on the balance's sample clock), so that the host can
+    /// hold its model against it.
+    fn reports_on_sample_clock(&self) -> bool {
+        true
+    }
 }
 
 /// The platform on a serial port speaking `firmware-proto`.

@@ -23,9 +23,9 @@ use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
 use crate::clock::SampleClock;
 use crate::control::OperatorCommand;
 use crate::control::{
-    Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, Phase,
-    RunSetup, SampleInput, SetpointBridge, SetpointLatch, StageEstimate, TrialEnd,
-    build_experiment, stage_setpoint,
+    Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting,
+    MODEL_DIVERGENCE_RAD, ModelAgainstFeedback, Phase, RunSetup, SampleInput, SetpointBridge,
+    SetpointLatch, StageEstimate, TrialEnd, build_experiment, stage_setpoint,
 };
 use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
@@ -955,6 +955,9 @@ fn drive_link(
                 let mut last_sample_at = Instant::now();
                 // (counter, sample it was first seen at)
                 let mut last_heartbeat: (u32, u64) = (u32::MAX, 0);
+                let mut against_feedback =
+                    platform.reports_on_sample_clock().then(ModelAgainstFeedback::default);
+                let mut last_feedback: Option<u32> = None;
                 let heartbeat_watchdog_samples = (HEARTBEAT_WATCHDOG_S * f64::from(rate)) as u64;
                 'run: while k < limit && Instant::now() < deadline {
                     if let Some(command) = operator_command(&drive)
@@ -1043,6 +1046,9 @@ fn drive_link(
                             .chain(std::iter::once((wide, &received.sample, None)));
                         for (i, (wide, raw, gap_fraction)) in arrivals.enumerate() {
                             let (stage_kinematics, achieved) = stage_steps[i];
+                            if let Some(check) = &mut against_feedback {
+                                check.modelled(wide, stage_kinematics.pitch);
+                            }
                             let filled = gap_fraction.is_some();
                             let kinematics = match gap_fraction {
                                 Some(at) => gaps
@@ -1135,6 +1141,13 @@ fn drive_link(
                     // The platform watchdog: a drive fault, or a heartbeat
                     // that stops, stops motion.
                     let status = platform.poll()?;
+                    if let (Some(check), Some(feedback)) = (&mut against_feedback, status.feedback)
+                        && last_feedback != Some(feedback.sequence)
+                    {
+                        last_feedback = Some(feedback.sequence);
+                        let at = extend_sequence_32(sequence, feedback.sequence);
+                        check.reported(at, f64::from(feedback.position[0]));
+                    }
                     if let Some(heartbeat) = status.heartbeat {
                         if heartbeat.counter != last_heartbeat.0 {
                             last_heartbeat = (heartbeat.counter, k);
@@ -1186,6 +1199,28 @@ fn drive_link(
                 let _ = balance.send(&firmware_proto::Message::BalanceCommand(
                     firmware_proto::BalanceCommand::StopStream,
                 ));
+                if let Some(check) = &against_feedback {
+                    let r = check.report();
+                    say!(
+                        "stage model against the platform's feedback: {} frames, worst {:.3} mrad at sample {}, {} beyond {} mrad{}",
+                        r.compared,
+                        1e3 * r.worst.0,
+                        r.worst.1,
+                        r.over,
+                        1e3 * MODEL_DIVERGENCE_RAD,
+                        r.first_over.map_or(String::new(), |s| format!(" (first at sample {s})"))
+                    );
+                    sink.add_metadata(
+                        "stage_model",
+                        [
+                            ("feedback_frames".to_string(), r.compared.to_string()),
+                            ("worst_pitch_rad".to_string(), r.worst.0.to_string()),
+                            ("worst_at_sequence".to_string(), r.worst.1.to_string()),
+                            ("beyond_threshold".to_string(), r.over.to_string()),
+                        ]
+                        .into(),
+                    );
+                }
                 if !lockstep {
                     let bridged = bridge.bridged();
                     say!("setpoints withheld (they would have reached the platform after their tick): {withheld}; sent catching the plan after them: {bridged}");

@@ -832,6 +832,11 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
         false
     }
 
+    /// Its feedback counts TPDOs, on the SYNC's clock.
+    fn reports_on_sample_clock(&self) -> bool {
+        false
+    }
+
     fn fault_text(&self) -> Option<String> {
         self.stop
             .as_ref()
