@@ -395,13 +395,13 @@ const REAL_CASES: &[(&str, &str, &str, &str)] = &[
     ),
     (
         "serial",
-        "setpoint_latency_samples = 10",
+        "setpoint_latency_samples = 20",
         "setpoint_latency_samples = 0",
         "platform.setpoint_latency_samples",
     ),
     (
         "serial",
-        "setpoint_latency_samples = 10\n",
+        "setpoint_latency_samples = 20\n",
         "",
         "platform.setpoint_latency_samples",
     ),

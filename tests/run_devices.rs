@@ -55,7 +55,7 @@ fn start_device(dir: &Path, seconds: f64) -> (Mock, String, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(["mock-balance", "--serial", "--trim-equilibrium"])
         // The firmware's latch, as rig-serial.toml states it.
-        .args(["--setpoint-latency-samples", "10"])
+        .args(["--setpoint-latency-samples", "20"])
         .args(["--duration", &seconds.to_string()])
         .arg("--config")
         .arg(&config)

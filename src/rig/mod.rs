@@ -864,7 +864,7 @@ mod tests {
         assert!(
             matches!(&devices.platform, PlatformDevice::Serial { path, .. } if path == "/dev/ttyUSB1")
         );
-        assert_eq!(serial.host.setpoint_latency_samples, 10);
+        assert_eq!(serial.host.setpoint_latency_samples, 20);
         assert_eq!(serial.host.calibration.counts_per_unit[0], 2e7);
         assert_eq!(serial.model.name, "G");
 
