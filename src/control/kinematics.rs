@@ -80,12 +80,11 @@ impl StageEstimate {
                 (f64::from(position[0]), f64::from(tunnel)),
             ),
             Self::Modelled { platform, dt } => {
-                let pose = PlatformPose {
-                    pitch: f64::from(position[0]),
-                    surge: f64::from(position[1]),
-                    heave: f64::from(position[2]),
-                };
-                platform.step(*dt, pose, f64::from(tunnel));
+                platform.step(
+                    *dt,
+                    PlatformPose::from_setpoint(position),
+                    f64::from(tunnel),
+                );
                 let (alpha, speed, _) = platform.relative_flow();
                 (platform.kinematics(), (alpha, speed))
             }
@@ -125,10 +124,6 @@ impl<S: Extrapolate> SetpointLatch<S> {
             firmware_proto::latch::platform_extrapolation_ticks(latency),
             initial,
         )
-    }
-
-    pub fn latency(&self) -> u32 {
-        self.latch.latency()
     }
 
     /// A setpoint computed from sample `sequence` went out. The host sends
@@ -346,10 +341,7 @@ fn approach(position: f64, step: f64, wanted: f64, planned_step: f64, limit: f64
 #[derive(Clone, Debug)]
 pub struct ModelAgainstFeedback {
     modelled: Vec<Option<(u64, f64)>>,
-    compared: u64,
-    worst: (f64, u64),
-    over: u64,
-    first_over: Option<u64>,
+    report: DivergenceReport,
 }
 
 /// Samples the model's pitch is kept for: the feedback for a sample comes
@@ -360,7 +352,7 @@ const MODELLED_KEPT: usize = 4096;
 pub const MODEL_DIVERGENCE_RAD: f64 = 1e-5;
 
 /// What a run's comparison found.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct DivergenceReport {
     pub compared: u64,
     /// The largest difference (rad) and the sample sequence it was at.
@@ -374,10 +366,7 @@ impl Default for ModelAgainstFeedback {
     fn default() -> Self {
         Self {
             modelled: vec![None; MODELLED_KEPT],
-            compared: 0,
-            worst: (0.0, 0),
-            over: 0,
-            first_over: None,
+            report: DivergenceReport::default(),
         }
     }
 }
@@ -397,23 +386,19 @@ impl ModelAgainstFeedback {
             return;
         }
         let difference = (pitch - modelled).abs();
-        self.compared += 1;
-        if difference > self.worst.0 || difference.is_nan() {
-            self.worst = (difference, sequence);
+        let r = &mut self.report;
+        r.compared += 1;
+        if difference > r.worst.0 || difference.is_nan() {
+            r.worst = (difference, sequence);
         }
         if difference > MODEL_DIVERGENCE_RAD || difference.is_nan() {
-            self.over += 1;
-            self.first_over.get_or_insert(sequence);
+            r.over += 1;
+            r.first_over.get_or_insert(sequence);
         }
     }
 
     pub fn report(&self) -> DivergenceReport {
-        DivergenceReport {
-            compared: self.compared,
-            worst: self.worst,
-            over: self.over,
-            first_over: self.first_over,
-        }
+        self.report
     }
 }
 

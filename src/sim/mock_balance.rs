@@ -182,11 +182,7 @@ impl PlatformInputs {
         let setpoint = *latch.tick(k as u32);
         report.ticks_extrapolated = latch.counts().extrapolated;
         if latch.started() {
-            self.pose = PlatformPose {
-                pitch: f64::from(setpoint.position[0]),
-                surge: f64::from(setpoint.position[1]),
-                heave: f64::from(setpoint.position[2]),
-            };
+            self.pose = PlatformPose::from_setpoint(setpoint.position);
             self.tunnel = f64::from(setpoint.tunnel_m_per_s);
         }
     }
@@ -209,13 +205,7 @@ impl PlatformInputs {
                             },
                         ));
                     }
-                    None => {
-                        self.pose = PlatformPose {
-                            pitch: f64::from(s.position[0]),
-                            surge: f64::from(s.position[1]),
-                            heave: f64::from(s.position[2]),
-                        };
-                    }
+                    None => self.pose = PlatformPose::from_setpoint(s.position),
                 }
                 self.last_setpoint = Some(s.sample_sequence);
                 report.setpoints += 1;

@@ -216,6 +216,18 @@ pub struct PlatformPose {
     pub heave: f64,
 }
 
+impl PlatformPose {
+    /// The pose a setpoint carries over the wire (pitch, surge, heave in
+    /// f32).
+    pub fn from_setpoint(position: [f32; 3]) -> Self {
+        Self {
+            pitch: f64::from(position[0]),
+            surge: f64::from(position[1]),
+            heave: f64::from(position[2]),
+        }
+    }
+}
+
 pub struct SimulatedPlatform {
     pub pitch: ServoAxis,
     pub surge: ServoAxis,

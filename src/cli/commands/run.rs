@@ -892,32 +892,29 @@ fn drive_link(
                 // line; a CiA 402 drive holds its last target.
                 let latency = setup.host.setpoint_latency_samples;
                 let drops_late = platform.drops_late_setpoints();
-                let initial = stage_setpoint(&experiment.command());
-                let mut latch = if drops_late {
-                    SetpointLatch::for_platform(latency, initial)
+                let extrapolation_ticks = if drops_late {
+                    firmware_proto::latch::platform_extrapolation_ticks(latency)
                 } else {
-                    SetpointLatch::new(latency, 0, initial)
+                    0
                 };
+                let initial = stage_setpoint(&experiment.command());
+                let mut latch = SetpointLatch::new(latency, extrapolation_ticks, initial);
                 let mut device_clock = SampleClock::new(rate);
                 let mut withheld: u64 = 0;
                 // What goes out after withheld ticks catches the plan from
                 // where the latch left the stages, within a share of the
                 // balance's range.
                 let host = &setup.host;
+                let pitch_at_full_scale =
+                    host.payload.pitch_acceleration_at_full_scale(&host.balance_full_scale);
+                let linear_at_full_scale =
+                    host.payload.linear_acceleration_at_full_scale(&host.balance_full_scale);
                 let mut bridge = SetpointBridge::new(
                     &experiment.command(),
-                    [
-                        host.payload.pitch_acceleration_at_full_scale(&host.balance_full_scale),
-                        host.payload.linear_acceleration_at_full_scale(&host.balance_full_scale),
-                        host.payload.linear_acceleration_at_full_scale(&host.balance_full_scale),
-                    ]
-                    .map(|a| CATCH_UP_ACCELERATION_SHARE * a),
+                    [pitch_at_full_scale, linear_at_full_scale, linear_at_full_scale]
+                        .map(|a| CATCH_UP_ACCELERATION_SHARE * a),
                     1.0 / f64::from(rate),
-                    if drops_late {
-                        firmware_proto::latch::platform_extrapolation_ticks(latency)
-                    } else {
-                        0
-                    },
+                    extrapolation_ticks,
                 );
                 // A closed loop over a free-running link is held, as an
                 // operator would hold it, until the link keeps up: samples
