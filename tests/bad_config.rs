@@ -599,3 +599,42 @@ fn a_missing_config_or_section_says_which() {
     };
     assert!(e.to_string().contains("balance"), "{e}");
 }
+
+/// A CiA 402 drive moves the pitch stage only: a closed loop on it that
+/// would couple the flow speed is refused before any motion, naming the
+/// drive's section; holding the speed, the same plan builds.
+#[test]
+fn a_closed_loop_coupling_the_speed_on_a_pitch_only_drive_is_refused() {
+    use tether_rig::control::{
+        ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, build_experiment,
+    };
+    let inputs = |coupling_speed: f64| ExperimentInputs {
+        plan: ExperimentPlan {
+            class: ExperimentClass::ClosedLoop,
+            trials: 1,
+            trial_time_s: 1.0,
+            rest_s: 0.5,
+            force_hold: ForceHoldSetting::Linear,
+            coupling_alpha: 1.0,
+            coupling_speed,
+            protocol_time_scale: 1.0,
+            duration_s: None,
+        },
+        config_text: RIG_CAN.to_string(),
+        config_name: "rig-config/rig-can.toml".into(),
+        model_text: None,
+        protocol_text: None,
+        playback_text: None,
+    };
+    let Err(e) = build_experiment(&inputs(0.5)) else {
+        panic!("a speed-coupled closed loop on a pitch-only drive was built");
+    };
+    let text = e.to_string();
+    assert!(
+        text.contains("rig-can.toml")
+            && text.contains("platform.cia402")
+            && text.contains("--coupling-speed 0"),
+        "{text}"
+    );
+    assert!(build_experiment(&inputs(0.0)).is_ok());
+}

@@ -9,11 +9,11 @@ use std::time::Duration;
 
 use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
-use tether_rig::platform::Platform;
 use tether_rig::platform::cia402::bus::{MemoryBus, memory_bus_pair};
 use tether_rig::platform::cia402::cia301::{AbortCode, Address, NodeId};
 use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
+use tether_rig::platform::{Delivery, Platform};
 use tether_rig::sim::PlatformPose;
 use tether_rig::sim::cia402_drive::{
     DriveConfig, DriveCounts, ServeLimits, SimDrive, serve, vendor,
@@ -71,14 +71,34 @@ fn settle(platform: &mut Cia402Platform<MemoryBus>) {
     }
 }
 
-/// Runs `targets` at the cycle rate through the Platform trait.
+/// Runs `targets` at the cycle rate through the Platform trait. Each
+/// command is a cycle, whose SYNC applies the target of the one before
+/// (what the host's model of the stage takes in), as the encoder rounds it.
 fn fly(platform: &mut Cia402Platform<MemoryBus>, targets: &[f64]) {
     let period = (platform.config().cycle_s * 1e9) as u64;
     let t0 = monotonic_ns();
+    let mut last: Option<(f64, u64)> = None;
     for (k, t) in targets.iter().enumerate() {
         sleep_until_ns(t0 + period * k as u64);
         platform.poll().unwrap();
-        platform.command(k as u32, &command(*t)).unwrap();
+        match platform.command(k as u32, &command(*t)).unwrap() {
+            Delivery::Synced {
+                axis,
+                position,
+                sync,
+            } => {
+                assert_eq!(axis, 0, "the pitch axis");
+                if let Some((before, last_sync)) = last {
+                    assert!(
+                        (position - before).abs() <= 0.5 / COUNTS_PER_RAD,
+                        "cycle {k}: SYNC applied {position}, the last target was {before}"
+                    );
+                    assert_eq!(sync, last_sync + 1, "cycle {k}");
+                }
+                last = Some((*t, sync));
+            }
+            other => panic!("cycle {k}: one command a cycle, got {other:?}"),
+        }
         settle(platform);
     }
     sleep_until_ns(t0 + period * (targets.len() as u64 + 2));
@@ -199,7 +219,7 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
         if k == 100 {
             inject(&mut platform, 0x4310);
         }
-        platform
+        let _ = platform
             .command(k as u32, &command(0.01 * (k as f64 / 100.0)))
             .unwrap();
         settle(&mut platform);
@@ -358,7 +378,7 @@ fn a_silent_drive_stops_the_run_on_its_heartbeat() {
             stopped = true;
             break;
         }
-        platform.command(k as u32, &command(0.0)).unwrap();
+        let _ = platform.command(k as u32, &command(0.0)).unwrap();
     }
     assert!(stopped);
     let (_, reason) = platform.stopped().unwrap();
@@ -386,7 +406,7 @@ fn the_platform_trait_runs_one_cycle_every_commands_per_cycle() {
     for k in 0..1000u64 {
         sleep_until_ns(t0 + period * k);
         platform.poll().unwrap();
-        platform.command(k as u32, &command(0.01)).unwrap();
+        let _ = platform.command(k as u32, &command(0.01)).unwrap();
     }
     assert_eq!(platform.syncs_sent() - before, 100);
     sleep_until_ns(monotonic_ns() + 5_000_000);

@@ -129,7 +129,7 @@ fn csp_on_vcan_follows_a_closed_loop_pitch_for_10_s_with_no_missed_sync() {
             "cycle {k}: {:?}",
             platform.stopped()
         );
-        platform.command(k as u32, &command(*p)).unwrap();
+        let _ = platform.command(k as u32, &command(*p)).unwrap();
     }
     let elapsed = (monotonic_ns() - t0) as f64 * 1e-9;
     sleep_until_ns(monotonic_ns() + 20 * period);
@@ -197,7 +197,7 @@ fn an_injected_fault_on_vcan_stops_within_a_cycle_and_recovers() {
             stopped = true;
             break;
         }
-        platform
+        let _ = platform
             .command(k as u32, &command(0.05 * (k as f64 * 1e-3 * 6.0).sin()))
             .unwrap();
     }
@@ -232,7 +232,7 @@ fn an_injected_fault_on_vcan_stops_within_a_cycle_and_recovers() {
     for k in 0..500u64 {
         sleep_until_ns(t0 + period * k);
         platform.poll().unwrap();
-        platform.command(k as u32, &command(0.02)).unwrap();
+        let _ = platform.command(k as u32, &command(0.02)).unwrap();
     }
     platform.poll().unwrap();
     assert!(platform.stopped().is_none(), "{:?}", platform.stopped());
@@ -280,13 +280,20 @@ fn an_sdo_abort_and_a_refused_mapping_on_vcan_stop_start_up_before_motion() {
 /// series, against a free-running `tether mock-balance --can` and `tether
 /// mock-cia402` with `drive_extra`. Returns the run's output, its log and
 /// the drive's closing report.
+/// Where the drive runs: a process of its own, or in the mock balance's,
+/// moving the stage the balance sits on.
+enum DriveProcess<'a> {
+    Own(&'a [&'a str]),
+    SharedStage,
+}
+
 fn run_rig_can(
     name: &str,
-    drive_extra: &[&str],
+    drive_process: DriveProcess,
 ) -> (
     std::process::Output,
     std::path::PathBuf,
-    Vec<(String, String)>,
+    Option<Vec<(String, String)>>,
 ) {
     let dir = std::env::temp_dir().join(format!("tether-rig-can-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -322,11 +329,17 @@ fn run_rig_can(
         .unwrap()
         .alpha;
     let initial = ((trim * COUNTS_PER_RAD).round() as i32).to_string();
-    let mut drive_args = vec!["--initial-counts", initial.as_str()];
-    drive_args.extend_from_slice(drive_extra);
-    let drive = drive(&drive_args);
+    let (drive, shared) = match drive_process {
+        DriveProcess::Own(extra) => {
+            let mut drive_args = vec!["--initial-counts", initial.as_str()];
+            drive_args.extend_from_slice(extra);
+            (Some(drive(&drive_args)), &[][..])
+        }
+        DriveProcess::SharedStage => (None, &["--cia402-node", "5"][..]),
+    };
     let mut balance = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(["mock-balance", "--can", INTERFACE, "--trim-equilibrium"])
+        .args(shared)
         .args(["--duration", "120"])
         .arg("--config")
         .arg(&device_path)
@@ -347,7 +360,7 @@ fn run_rig_can(
     let _ = balance.kill();
     let _ = balance.wait();
     println!("{}", String::from_utf8_lossy(&out.stdout));
-    (out, dir.join("run.mcap"), report(drive))
+    (out, dir.join("run.mcap"), drive.map(report))
 }
 
 /// The CiA 402 drive selected by a rig config, end to end: class 1, the
@@ -359,7 +372,8 @@ fn run_rig_can(
 fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
     use tether_rig::log::schema as pb;
     use tether_rig::log::{read_log, topics};
-    let (out, log_path, report) = run_rig_can("cia402-series", &[]);
+    let (out, log_path, report) = run_rig_can("cia402-series", DriveProcess::Own(&[]));
+    let report = report.unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
         out.status.success(),
@@ -413,7 +427,11 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
 #[test]
 #[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
 fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
-    let (out, log_path, report) = run_rig_can("cia402-fault", &["--fault", "3000:0x4310"]);
+    let (out, log_path, report) = run_rig_can(
+        "cia402-fault",
+        DriveProcess::Own(&["--fault", "3000:0x4310"]),
+    );
+    let report = report.unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{stdout}");
     assert!(
@@ -441,4 +459,55 @@ fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
         .unwrap_or_else(|| panic!("{text}"));
     assert!((3000..=3002).contains(&at_sync), "{text}");
     println!("platform_fault: {fault:?}");
+}
+
+/// The stage shared: `tether mock-balance --cia402-node 5` serves the
+/// balance and, on the same bus, a drive whose position loop is the
+/// balance's own pitch stage, so the insect feels what the drive does.
+/// Over the angle series the host's model of that stage (the drive's
+/// servo, each SYNC's target in force from the first sample after the
+/// SYNC, placed on the device's sample clock) is held against the
+/// position the drive reports at each SYNC.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
+    let (out, _, _) = run_rig_can("cia402-shared", DriveProcess::SharedStage);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success() && !stdout.contains("FAULT"),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // "stage model against the platform's feedback: N frames, worst X
+    // mrad at sample S, K beyond 0.01 mrad"
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("stage model against the platform's feedback"))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    let number = |after: &str| -> f64 {
+        line.split(after)
+            .nth(1)
+            .and_then(|t| t.split_whitespace().next())
+            .and_then(|t| t.trim_end_matches(',').parse().ok())
+            .unwrap_or_else(|| panic!("{after:?} in {line}"))
+    };
+    let frames = number("feedback: ");
+    let worst_mrad = number("worst ");
+    let beyond: f64 = line
+        .split(", ")
+        .find(|part| part.contains(" beyond "))
+        .and_then(|part| part.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count beyond in {line}"));
+    println!("{line}");
+    // The model is the stage to the encoder's count wherever the host
+    // placed the SYNC on the sample the drive applied it at; a sample off
+    // (the stages moving, the VM stalling host or mock) it differs by
+    // about a milliradian. Measured over seven runs: 0.6-3.6 mrad at
+    // worst, 15-50 % of frames beyond 0.01 mrad. A drive process of its own,
+    // whose servo steps a cycle at each SYNC, is another plant: against
+    // this model it differs by 87-205 mrad (the angle-series test's line).
+    assert!(frames > 1_000.0, "{line}");
+    assert!(worst_mrad < 10.0, "{line}");
+    println!("{beyond} of {frames} frames beyond 0.01 mrad");
 }

@@ -392,6 +392,27 @@ pub struct MockBalanceArgs {
     /// The CAN frame layout: one CAN FD frame a sample, or three classic.
     #[arg(long, value_enum, default_value_t = CanLayoutArg::Fd)]
     pub can_layout: CanLayoutArg,
+    /// Also serve a simulated CiA 402 drive with this node ID, whose
+    /// position loop moves this balance's pitch stage: a rig whose stage
+    /// is a servo drive (`[platform.cia402]`), for closed loops. Its
+    /// servo is the realistic pitch stage's, with no delay of its own.
+    #[arg(long, requires = "can")]
+    pub cia402_node: Option<u8>,
+    /// The drive's bus (default: the balance's, `--can`).
+    #[arg(long, requires = "cia402_node")]
+    pub cia402_interface: Option<String>,
+    /// The drive's encoder counts per radian.
+    #[arg(long, default_value_t = 100_000.0)]
+    pub cia402_counts_per_rad: f64,
+    /// The drive's position loop: natural frequency, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub cia402_servo_hz: f64,
+    /// The drive's position loop: damping ratio.
+    #[arg(long, default_value_t = 0.7)]
+    pub cia402_damping: f64,
+    /// A drive fault to inject: SYNC:CODE, e.g. 3000:0x4310 (repeatable).
+    #[arg(long, requires = "cia402_node")]
+    pub cia402_fault: Vec<String>,
     /// The simulated rig to serve (the `[sim]` section of a rig config);
     /// the options below override it.
     #[arg(long)]

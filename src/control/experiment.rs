@@ -141,6 +141,17 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
         config_path,
         inputs.model_text.as_deref().map(|text| (text, model_path)),
     )?;
+    if plan.class == ExperimentClass::ClosedLoop
+        && plan.coupling_speed > 0.0
+        && !spec.hardware.commands_flow_speed()
+    {
+        return Err(FileError::invalid(
+            config_path,
+            "platform.cia402",
+            "the drive moves the pitch stage only, and nothing here sets the tunnel or the \
+             surge stage: a closed loop must hold the flow speed (--coupling-speed 0)",
+        ));
+    }
     let model = spec.model;
     let payload_calibration = spec.payload_calibration;
     let trim = forward_flight(&model)

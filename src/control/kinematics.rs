@@ -59,14 +59,38 @@ pub enum StageEstimate {
 }
 
 impl StageEstimate {
-    pub fn new(ideal: bool, dt: f64, pose: PlatformPose, tunnel_speed: f64) -> Self {
+    /// `drive`: the pitch stage's model when it is a servo drive's (the
+    /// cueing's, whose delay is the drive's latch, modelled apart by the
+    /// host's latch); its position loop then replaces the reference
+    /// pitch stage.
+    pub fn new(
+        ideal: bool,
+        drive: Option<&crate::cueing::StageModel>,
+        dt: f64,
+        pose: PlatformPose,
+        tunnel_speed: f64,
+    ) -> Self {
         if ideal {
-            Self::Ideal(IdealStageEstimate::new(dt, pose.pitch))
-        } else {
-            Self::Modelled {
-                platform: Box::new(SimulatedPlatform::realistic(dt, pose, tunnel_speed)),
-                dt,
+            return Self::Ideal(IdealStageEstimate::new(dt, pose.pitch));
+        }
+        let platform = match drive {
+            Some(m) => {
+                let servo = crate::sim::ServoConfig {
+                    bandwidth_hz: m.bandwidth_hz,
+                    damping: m.damping,
+                    delay_s: 0.0,
+                    position_min: m.position_min,
+                    position_max: m.position_max,
+                    rate_limit: f64::INFINITY,
+                    acceleration_limit: m.acceleration_limit,
+                };
+                SimulatedPlatform::realistic_with_pitch(servo, dt, pose, tunnel_speed)
             }
+            None => SimulatedPlatform::realistic(dt, pose, tunnel_speed),
+        };
+        Self::Modelled {
+            platform: Box::new(platform),
+            dt,
         }
     }
 
@@ -130,6 +154,13 @@ impl<S: Extrapolate> SetpointLatch<S> {
     /// after the sample's own tick, so its model always latches it.
     pub fn sent(&mut self, sequence: u64, setpoint: S) {
         let _ = self.latch.receive(sequence as u32, setpoint);
+    }
+
+    /// A setpoint the platform put in force from tick `tick` on, whatever
+    /// sample it was computed from (a CiA 402 drive's SYNC).
+    pub fn applied_from(&mut self, tick: u64, setpoint: S) {
+        let from = tick.saturating_sub(u64::from(self.latch.latency()));
+        let _ = self.latch.receive(from as u32, setpoint);
     }
 
     /// What the stages were under when sample `sequence` was made.
@@ -341,6 +372,9 @@ fn approach(position: f64, step: f64, wanted: f64, planned_step: f64, limit: f64
 #[derive(Clone, Debug)]
 pub struct ModelAgainstFeedback {
     modelled: Vec<Option<(u64, f64)>>,
+    /// Reports for samples the loop has not modelled yet (a drive's
+    /// feedback placed on a sample the host has not received).
+    reported: Vec<Option<(u64, f64)>>,
     report: DivergenceReport,
 }
 
@@ -366,6 +400,7 @@ impl Default for ModelAgainstFeedback {
     fn default() -> Self {
         Self {
             modelled: vec![None; MODELLED_KEPT],
+            reported: vec![None; MODELLED_KEPT],
             report: DivergenceReport::default(),
         }
     }
@@ -374,18 +409,26 @@ impl Default for ModelAgainstFeedback {
 impl ModelAgainstFeedback {
     /// The model's pitch for sample `sequence`.
     pub fn modelled(&mut self, sequence: u64, pitch: f64) {
-        self.modelled[sequence as usize % MODELLED_KEPT] = Some((sequence, pitch));
+        let slot = sequence as usize % MODELLED_KEPT;
+        self.modelled[slot] = Some((sequence, pitch));
+        if let Some((at, reported)) = self.reported[slot].take()
+            && at == sequence
+        {
+            self.compare(sequence, pitch, reported);
+        }
     }
 
     /// The platform reported `pitch` at sample `sequence`.
     pub fn reported(&mut self, sequence: u64, pitch: f64) {
-        let Some((at, modelled)) = self.modelled[sequence as usize % MODELLED_KEPT] else {
-            return;
-        };
-        if at != sequence {
-            return;
+        let slot = sequence as usize % MODELLED_KEPT;
+        match self.modelled[slot] {
+            Some((at, modelled)) if at == sequence => self.compare(sequence, modelled, pitch),
+            _ => self.reported[slot] = Some((sequence, pitch)),
         }
-        let difference = (pitch - modelled).abs();
+    }
+
+    fn compare(&mut self, sequence: u64, modelled: f64, reported: f64) {
+        let difference = (reported - modelled).abs();
         let r = &mut self.report;
         r.compared += 1;
         if difference > r.worst.0 || difference.is_nan() {
@@ -601,5 +644,19 @@ mod tests {
         assert_eq!(report.over, 1);
         assert_eq!(report.first_over, Some(4995));
         assert!((report.worst.0 - 1e-4).abs() < 1e-12 && report.worst.1 == 4995);
+        // A report that comes before its sample is modelled (a drive's
+        // feedback placed on a sample the host has yet to take in) is
+        // compared when the model gets there; one overtaken by a sample
+        // 4096 later is dropped.
+        check.reported(6000, 0.5);
+        check.reported(5001, 0.0);
+        for k in 5000..=6000u64 {
+            check.modelled(k, 0.5);
+        }
+        check.modelled(5001 + 4096, 0.0);
+        let report = check.report();
+        assert_eq!(report.compared, 4);
+        assert_eq!(report.over, 2);
+        assert_eq!(report.worst, (0.5, 5001));
     }
 }

@@ -8,7 +8,7 @@ use socketcan::{
     StandardId,
 };
 
-use super::{Platform, PlatformError, PlatformStatus, setpoint_messages};
+use super::{Delivery, Platform, PlatformError, PlatformStatus, setpoint_messages};
 use crate::control::PlatformCommand;
 
 /// Sends one message as a CAN FD frame, waiting for room in the queue.
@@ -61,12 +61,17 @@ impl CanPlatform {
 }
 
 impl Platform for CanPlatform {
-    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
+    fn command(
+        &mut self,
+        sequence: u32,
+        command: &PlatformCommand,
+    ) -> Result<Delivery, PlatformError> {
         let (tunnel, setpoint) = setpoint_messages(sequence, command, &mut self.last_tunnel);
         if let Some(tunnel) = tunnel {
             self.send(&tunnel)?;
         }
-        self.send(&setpoint)
+        self.send(&setpoint)?;
+        Ok(Delivery::Latched)
     }
 
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {

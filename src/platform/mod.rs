@@ -36,9 +36,35 @@ pub struct PlatformStatus {
     pub messages: u64,
 }
 
+/// What became of a command at the platform: what the host's model of
+/// the stages must take in.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Delivery {
+    /// Sent as the setpoint of the sample it was computed from, which the
+    /// platform's latch (`firmware_proto::latch`) places.
+    Latched,
+    /// Not sent: the drive takes one target a cycle, and this command
+    /// fell between cycles.
+    Skipped,
+    /// A cycle went out. Its SYNC applies, from the drive's next tick on,
+    /// the target the drive received a cycle ago: `position` on stage
+    /// axis `axis` (0 pitch, 1 surge, 2 heave), as the encoder's counts
+    /// round it. This command's own target waits for the next SYNC,
+    /// number `sync` (counted as the drive's feedback counts them).
+    Synced {
+        axis: usize,
+        position: f64,
+        sync: u64,
+    },
+}
+
 pub trait Platform {
     /// Sends the command computed from balance sample `sequence`.
-    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError>;
+    fn command(
+        &mut self,
+        sequence: u32,
+        command: &PlatformCommand,
+    ) -> Result<Delivery, PlatformError>;
     /// Takes in whatever the platform has sent, without waiting.
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError>;
     /// Why the platform reports a fault, decoded, where its protocol says
@@ -55,7 +81,8 @@ pub trait Platform {
     }
     /// Whether the feedback's `sequence` is the balance sample it was made
     /// at (a platform on the balance's sample clock), so that the host can
-    /// hold its model against it.
+    /// hold its model against it. A CiA 402 drive's is the SYNC its TPDO
+    /// answered, which [`Delivery::Synced`] places.
     fn reports_on_sample_clock(&self) -> bool {
         true
     }
@@ -139,12 +166,17 @@ pub fn setpoint_messages(
 }
 
 impl Platform for SerialPlatform {
-    fn command(&mut self, sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
+    fn command(
+        &mut self,
+        sequence: u32,
+        command: &PlatformCommand,
+    ) -> Result<Delivery, PlatformError> {
         let (tunnel, setpoint) = setpoint_messages(sequence, command, &mut self.last_tunnel);
         if let Some(tunnel) = tunnel {
             self.send(&tunnel)?;
         }
-        self.send(&setpoint)
+        self.send(&setpoint)?;
+        Ok(Delivery::Latched)
     }
 
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {

@@ -278,6 +278,17 @@ pub enum BalanceDevice {
     },
 }
 
+impl Hardware {
+    /// Whether the commands reach the tunnel and the surge stage, which
+    /// carry the flow speed. A CiA 402 drive moves its one axis only.
+    pub fn commands_flow_speed(&self) -> bool {
+        match self {
+            Self::Simulated(_) => true,
+            Self::Devices(d) => !matches!(d.platform, PlatformDevice::Cia402 { .. }),
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum PlatformDevice {
     /// `firmware-proto` platform firmware on a serial port.

@@ -107,6 +107,11 @@ pub struct DriveConfig {
     pub abort_writes: Vec<(Address, AbortCode)>,
     /// 0x6061 ignores 0x6060 (a drive without CSP).
     pub ignore_mode: bool,
+    /// The motor is someone else's to move: a simulated balance carrying
+    /// the stage steps it on its sample clock from
+    /// [`SimDrive::driven_target_counts`] and reports it back through
+    /// [`SimDrive::set_stage`], so the insect feels what the drive does.
+    pub external_stage: bool,
 }
 
 impl DriveConfig {
@@ -121,6 +126,7 @@ impl DriveConfig {
             refuse_mapping: Vec::new(),
             abort_writes: Vec::new(),
             ignore_mode: false,
+            external_stage: false,
         }
     }
 }
@@ -589,6 +595,26 @@ impl SimDrive {
         self.od.servo.position
     }
 
+    /// Where the position loop drives the motor, counts: the target the
+    /// last SYNC applied while CSP runs, the motor's own position in a
+    /// quick stop; `None` when the power stage is off.
+    pub fn driven_target_counts(&self) -> Option<f64> {
+        match self.od.state {
+            State::OperationEnabled if self.od.mode_display() == MODE_CSP => {
+                Some(f64::from(self.od.target))
+            }
+            State::QuickStopActive => Some(self.od.servo.position),
+            _ => None,
+        }
+    }
+
+    /// The externally moved motor's state: what 0x6064 and 0x60F4 report
+    /// at the next SYNC.
+    pub fn set_stage(&mut self, position_counts: f64, velocity_counts_per_s: f64) {
+        self.od.servo.position = position_counts;
+        self.od.servo.velocity = velocity_counts_per_s;
+    }
+
     fn emcy(&mut self, code: u16, register: u8, out: &mut Vec<CanFrame>) {
         self.od.error_code = code;
         self.od.error_register = register;
@@ -833,6 +859,9 @@ impl SimDrive {
         } else {
             1e-3
         };
+        if od.config.external_stage {
+            return;
+        }
         match od.state {
             State::OperationEnabled if od.mode_display() == MODE_CSP => od
                 .servo
@@ -855,10 +884,40 @@ pub struct ServeLimits {
     pub idle_exit: Option<Duration>,
 }
 
+/// The drive's counts and state as its process prints them at exit, the
+/// line tests read back.
+pub fn report_line(c: &DriveCounts, state: State) -> String {
+    format!(
+        "syncs {} missed {} stale {} late {} faults {} emcys {} state {state:?}",
+        c.syncs, c.missed_syncs, c.stale_setpoints, c.late_syncs, c.faults, c.emcys
+    )
+}
+
+/// How [`serve`] reaches the drive: a drive of its own, or one shared
+/// with the simulated balance that carries its stage.
+pub trait DriveAccess {
+    fn with<R>(&mut self, f: impl FnOnce(&mut SimDrive) -> R) -> R;
+}
+
+impl DriveAccess for &mut SimDrive {
+    fn with<R>(&mut self, f: impl FnOnce(&mut SimDrive) -> R) -> R {
+        f(self)
+    }
+}
+
+impl DriveAccess for &std::sync::Mutex<SimDrive> {
+    fn with<R>(&mut self, f: impl FnOnce(&mut SimDrive) -> R) -> R {
+        // A panicked holder leaves a drive whose state is still whole.
+        f(&mut self
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner))
+    }
+}
+
 /// Runs the drive on a bus until a limit ends it; returns its counts.
 pub fn serve(
     bus: &mut dyn CanBus,
-    drive: &mut SimDrive,
+    mut drive: impl DriveAccess,
     limits: ServeLimits,
 ) -> std::io::Result<DriveCounts> {
     let start = monotonic_ns();
@@ -876,12 +935,12 @@ pub fn serve(
         {
             break;
         }
-        let mut out = drive.tick(now);
+        let mut out = drive.with(|d| d.tick(now));
         match bus.recv(Duration::from_millis(1)) {
             Ok(Some(frame)) => {
                 let now = monotonic_ns();
                 last_frame_ns = Some(now);
-                out.extend(drive.on_frame(&frame, now));
+                out.extend(drive.with(|d| d.on_frame(&frame, now)));
             }
             Ok(None) => {}
             Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => break,
@@ -891,12 +950,14 @@ pub fn serve(
             match bus.send(f) {
                 Ok(()) => {}
                 // The other end is gone: the test or master is done.
-                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(drive.counts()),
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+                    return Ok(drive.with(|d| d.counts()));
+                }
                 Err(e) => return Err(e),
             }
         }
     }
-    Ok(drive.counts())
+    Ok(drive.with(|d| d.counts()))
 }
 
 #[cfg(test)]

@@ -76,6 +76,17 @@ pub enum PlatformAxis {
     Heave,
 }
 
+impl PlatformAxis {
+    /// Its place in a pose array (pitch, surge, heave), as on the wire.
+    pub fn index(self) -> usize {
+        match self {
+            Self::Pitch => 0,
+            Self::Surge => 1,
+            Self::Heave => 2,
+        }
+    }
+}
+
 /// A fault and when it strikes: `at_sample` or `at_s` (exactly one).
 /// Unknown keys are refused by the fault kinds themselves (serde cannot
 /// deny them on a struct with a flattened part).

@@ -43,6 +43,103 @@ pub struct MockBalanceOptions {
     pub link: Option<PathBuf>,
     /// Every sample made, before stream faults, as ground truth.
     pub truth: Option<PathBuf>,
+    /// A simulated CiA 402 drive that moves this balance's pitch stage
+    /// (over CAN only): the platform of a rig whose stage is a servo drive.
+    pub drive: Option<SharedDrive>,
+}
+
+/// The pitch stage as a CiA 402 drive's: the drive runs on its own CAN
+/// socket in this process, and its position loop is the rig's pitch
+/// stage, stepped on the sample clock toward the target its last SYNC
+/// applied. The insect then feels the drive's motion, as on a real rig,
+/// where the balance sits on the stage the drive moves.
+#[derive(Clone, Debug)]
+pub struct SharedDrive {
+    /// The drive; its servo and its power-up position are the rig's.
+    pub config: super::cia402_drive::DriveConfig,
+    pub interface: String,
+    pub counts_per_rad: f64,
+}
+
+impl SharedDrive {
+    /// The stage the drive's position loop makes: its bandwidth and
+    /// damping, no delay beyond the SYNC's (which the drive's latch is),
+    /// the reference pitch stage's travel and limits.
+    pub fn pitch_stage(&self) -> super::platform::ServoConfig {
+        super::platform::ServoConfig {
+            bandwidth_hz: self.config.servo_hz,
+            damping: self.config.damping,
+            delay_s: 0.0,
+            ..super::platform::ServoConfig::pitch_stage()
+        }
+    }
+}
+
+/// The shared drive while the balance runs.
+struct DriveOnStage {
+    drive: std::sync::Arc<std::sync::Mutex<super::cia402_drive::SimDrive>>,
+    counts_per_rad: f64,
+}
+
+impl DriveOnStage {
+    fn start(shared: &SharedDrive, rig: &RigConfig) -> std::io::Result<Self> {
+        use super::cia402_drive::{ServeLimits, SimDrive, serve};
+        let mut config = shared.config.clone();
+        config.external_stage = true;
+        let initial = (rig.initial_pose.pitch * shared.counts_per_rad).round();
+        config.initial_counts = initial.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+        let drive = std::sync::Arc::new(std::sync::Mutex::new(SimDrive::new(config)));
+        let mut bus = crate::platform::cia402::bus::SocketCanBus::open(&shared.interface)?;
+        let served = drive.clone();
+        std::thread::Builder::new()
+            .name("cia402-drive".into())
+            .spawn(move || {
+                // Until the process ends with the balance.
+                let limits = ServeLimits {
+                    duration: None,
+                    idle_exit: None,
+                };
+                if let Err(e) = serve(&mut bus, &*served, limits) {
+                    eprintln!("mock cia402 drive: {e}");
+                }
+            })?;
+        Ok(Self {
+            drive,
+            counts_per_rad: shared.counts_per_rad,
+        })
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, super::cia402_drive::SimDrive> {
+        self.drive
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Where the drive's position loop drives the stage for the next
+    /// sample: its target, or, unpowered, where the stage stands.
+    fn pitch_command(&self, standing: f64) -> f64 {
+        self.lock()
+            .driven_target_counts()
+            .map_or(standing, |c| c / self.counts_per_rad)
+    }
+
+    /// The stage after the sample, as the drive's encoder reads it.
+    fn stage_moved(&self, (position, velocity): (f64, f64)) {
+        self.lock().set_stage(
+            position * self.counts_per_rad,
+            velocity * self.counts_per_rad,
+        );
+    }
+
+    fn report(
+        &self,
+    ) -> (
+        super::cia402_drive::DriveCounts,
+        crate::platform::cia402::drive::State,
+    ) {
+        let d = self.lock();
+        (d.counts(), d.state())
+    }
 }
 
 /// The mock's record of every sample it made (the `--truth` file).
@@ -226,6 +323,11 @@ impl PlatformInputs {
 pub struct MockOutcome {
     pub report: MockReport,
     pub injected: Vec<super::faults::InjectedFault>,
+    /// The shared CiA 402 drive's counts and its state at the end.
+    pub drive: Option<(
+        super::cia402_drive::DriveCounts,
+        crate::platform::cia402::drive::State,
+    )>,
 }
 
 fn pty() -> std::io::Result<(TTYPort, TTYPort, String)> {
@@ -530,6 +632,7 @@ pub fn serve_serial(
     Ok(MockOutcome {
         report,
         injected: rig.faults().log.clone(),
+        drive: None,
     })
 }
 
@@ -566,7 +669,16 @@ pub fn serve_can(
     socket.set_filters(&inbound.map(|i| CanFilter::new(u32::from(i), 0x7ff)))?;
     socket.set_nonblocking(true)?;
     let send = |message: &Message| crate::platform::send_fd_message(&socket, message);
-    let mut rig = SimulatedRig::new(&options.locust, options.rig.clone());
+    let mut rig_config = options.rig.clone();
+    let drive = match &options.drive {
+        Some(shared) => {
+            rig_config.ideal_actuators = false;
+            rig_config.pitch_stage = shared.pitch_stage();
+            Some(DriveOnStage::start(shared, &rig_config)?)
+        }
+        None => None,
+    };
+    let mut rig = SimulatedRig::new(&options.locust, rig_config);
     let mut truth = TruthWriter::create(&options.truth)?;
     let period_ns = (1e9 * rig.sample_interval()) as u64;
     let rate = u64::from(rig.config().sample_rate_hz.max(1));
@@ -631,11 +743,24 @@ pub fn serve_can(
             rig.faults().platform_faults(k).setpoints_held,
             &mut report,
         );
+        if let Some(drive) = &drive {
+            inputs.pose.pitch = drive.pitch_command(rig.pitch_stage().0);
+        }
         let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
+        if let Some(drive) = &drive {
+            drive.stage_moved(rig.pitch_stage());
+        }
         truth.write(&sample)?;
         // Stream faults that make sense on a bus: drops and unplugs.
         if !rig.faults().disconnected(k) {
             writer.send(&sample)?;
+        }
+        // With a CiA 402 drive on the stage, the drive is the platform
+        // and speaks for itself.
+        if drive.is_some() {
+            report.samples_made += 1;
+            k += 1;
+            continue;
         }
         if k.is_multiple_of((rate / 1000).max(1)) {
             send(&Message::PlatformFeedback(rig.platform_feedback()))?;
@@ -652,6 +777,7 @@ pub fn serve_can(
     Ok(MockOutcome {
         report,
         injected: rig.faults().log.clone(),
+        drive: drive.as_ref().map(DriveOnStage::report),
     })
 }
 

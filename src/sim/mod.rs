@@ -24,8 +24,8 @@ pub use faults::{
 pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
 pub use mock_balance::{
-    MockBalanceOptions, MockOutcome, MockReport, TRUTH_RECORD_LEN, parse_truth, serve_can,
-    serve_serial,
+    MockBalanceOptions, MockOutcome, MockReport, SharedDrive, TRUTH_RECORD_LEN, parse_truth,
+    serve_can, serve_serial,
 };
 pub use platform::{PlatformPose, ServoAxis, ServoConfig, SimulatedPlatform, TunnelFan};
 pub use rig::{RigConfig, RigTruth, SimulatedRig};

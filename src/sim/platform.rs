@@ -237,8 +237,19 @@ pub struct SimulatedPlatform {
 
 impl SimulatedPlatform {
     pub fn realistic(dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
+        Self::realistic_with_pitch(ServoConfig::pitch_stage(), dt, initial, tunnel_speed)
+    }
+
+    /// The realistic platform with another pitch stage: a servo drive's
+    /// position loop, as its tuning sheet gives it.
+    pub fn realistic_with_pitch(
+        pitch: ServoConfig,
+        dt: f64,
+        initial: PlatformPose,
+        tunnel_speed: f64,
+    ) -> Self {
         Self {
-            pitch: ServoAxis::new(ServoConfig::pitch_stage(), dt, initial.pitch),
+            pitch: ServoAxis::new(pitch, dt, initial.pitch),
             surge: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.surge),
             heave: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.heave),
             tunnel: TunnelFan::new(

@@ -9,7 +9,7 @@ use firmware_proto::{BalanceSample, DriveState, PlatformFeedback, PlatformHeartb
 
 use super::faults::{FaultState, PlatformFaults, ScheduledFault};
 use super::locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
-use super::platform::{PlatformPose, SimulatedPlatform};
+use super::platform::{PlatformPose, ServoConfig, SimulatedPlatform};
 use super::sensor::{SensorConfig, SimulatedSensor, body_to_sensor, payload_sensor_wrench};
 use crate::balance::{SensorMount, Wrench};
 use crate::compensation::{PayloadModel, PlatformKinematics};
@@ -31,6 +31,9 @@ pub struct RigConfig {
     pub payload: PayloadModel,
     pub mount: SensorMount,
     pub ideal_actuators: bool,
+    /// The realistic pitch stage (a CiA 402 drive sharing the stage with
+    /// this balance brings its own servo).
+    pub pitch_stage: ServoConfig,
     pub initial_pose: PlatformPose,
     pub tunnel_speed: f64,
     pub faults: Vec<ScheduledFault>,
@@ -55,6 +58,7 @@ impl RigConfig {
             },
             mount: SensorMount::pitched(0.0, Vector3::new(0.012, 0.0, 0.004)),
             ideal_actuators: true,
+            pitch_stage: ServoConfig::pitch_stage(),
             initial_pose: PlatformPose {
                 pitch: model.alpha_ref,
                 surge: 0.0,
@@ -115,7 +119,12 @@ impl SimulatedRig {
         let platform = if config.ideal_actuators {
             SimulatedPlatform::ideal(config.initial_pose, config.tunnel_speed)
         } else {
-            SimulatedPlatform::realistic(dt, config.initial_pose, config.tunnel_speed)
+            SimulatedPlatform::realistic_with_pitch(
+                config.pitch_stage,
+                dt,
+                config.initial_pose,
+                config.tunnel_speed,
+            )
         };
         Self {
             locust: SimulatedLocust::new(model, config.locust.clone(), config.seed),
@@ -274,6 +283,15 @@ impl SimulatedRig {
             },
             fault_code: faults.drive_fault.unwrap_or(0),
         })
+    }
+
+    /// The pitch stage's position (rad) and rate (rad/s) at the last
+    /// sample stepped, following-error faults included.
+    pub fn pitch_stage(&self) -> (f64, f64) {
+        (
+            self.platform.pitch.position(),
+            self.platform.pitch.velocity(),
+        )
     }
 
     pub fn tunnel_speed(&self) -> f64 {

@@ -7,7 +7,11 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::balance::CanLayout;
 use crate::cli::{CanLayoutArg, MockBalanceArgs};
 use crate::model::load_builtin;
-use crate::sim::{MockBalanceOptions, RigConfig, ScheduledFault, serve_can, serve_serial};
+use crate::platform::cia402::cia301::NodeId;
+use crate::sim::cia402_drive::{DriveConfig, DriveFault, report_line};
+use crate::sim::{
+    MockBalanceOptions, RigConfig, ScheduledFault, SharedDrive, serve_can, serve_serial,
+};
 
 pub fn run(args: MockBalanceArgs) -> Result<()> {
     let (locust, mut rig) = match &args.config {
@@ -83,6 +87,36 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     let setpoint_latency_samples = args
         .setpoint_latency_samples
         .or((rig.setpoint_latency_samples > 1).then_some(rig.setpoint_latency_samples));
+    let drive = match args.cia402_node {
+        Some(node) => {
+            let node = NodeId::new(node).ok_or_else(|| anyhow!("--cia402-node must be 1..=127"))?;
+            let positive = |v: f64, what: &str| {
+                if v.is_finite() && v > 0.0 {
+                    Ok(v)
+                } else {
+                    Err(anyhow!("{what} must be positive and finite, got {v}"))
+                }
+            };
+            let mut config = DriveConfig::new(node);
+            config.servo_hz = positive(args.cia402_servo_hz, "--cia402-servo-hz")?;
+            config.damping = positive(args.cia402_damping, "--cia402-damping")?;
+            for f in &args.cia402_fault {
+                config
+                    .faults
+                    .push(DriveFault::parse(f).map_err(|e| anyhow!("--cia402-fault: {e}"))?);
+            }
+            Some(SharedDrive {
+                config,
+                interface: args
+                    .cia402_interface
+                    .clone()
+                    .or(args.can.clone())
+                    .unwrap_or_default(),
+                counts_per_rad: positive(args.cia402_counts_per_rad, "--cia402-counts-per-rad")?,
+            })
+        }
+        None => None,
+    };
     let rate = rig.sample_rate_hz;
     let options = MockBalanceOptions {
         rig,
@@ -93,6 +127,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         setpoint_latency_samples,
         link: args.link.clone(),
         truth: args.truth.clone(),
+        drive,
     };
     // The announcements are how a host finds the ports; a host that stops
     // listening afterwards must not bring the device down (no println!,
@@ -105,6 +140,14 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
                 CanLayoutArg::Classic => CanLayout::Classic,
             };
             let _ = writeln!(out, "can: {interface}");
+            if let Some(d) = &options.drive {
+                let _ = writeln!(
+                    out,
+                    "cia402 drive: node {} on {}, moving the pitch stage",
+                    d.config.node.get(),
+                    d.interface
+                );
+            }
             let _ = out.flush();
             serve_can(&options, interface, layout)
                 .with_context(|| format!("mock balance on {interface}"))?
@@ -121,6 +164,9 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
             "injected: samples {}..{}: {:?}",
             fault.start_sample, fault.end_sample, fault.fault
         );
+    }
+    if let Some((c, state)) = outcome.drive {
+        let _ = writeln!(out, "{}", report_line(&c, state));
     }
     let report = outcome.report;
     let _ = writeln!(

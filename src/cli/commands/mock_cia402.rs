@@ -9,7 +9,9 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::cli::MockCia402Args;
 use crate::platform::cia402::bus::SocketCanBus;
 use crate::platform::cia402::cia301::{AbortCode, Address, NodeId};
-use crate::sim::cia402_drive::{DriveConfig, DriveFault, ServeLimits, SimDrive, parse_u32, serve};
+use crate::sim::cia402_drive::{
+    DriveConfig, DriveFault, ServeLimits, SimDrive, parse_u32, report_line, serve,
+};
 
 pub fn run(args: MockCia402Args) -> Result<()> {
     let node = NodeId::new(args.node).ok_or_else(|| anyhow!("--node must be 1..=127"))?;
@@ -63,16 +65,6 @@ pub fn run(args: MockCia402Args) -> Result<()> {
     let _ = out.flush();
     let mut drive = SimDrive::new(config);
     let c = serve(&mut bus, &mut drive, limits).context("simulated drive")?;
-    let _ = writeln!(
-        out,
-        "syncs {} missed {} stale {} late {} faults {} emcys {} state {:?}",
-        c.syncs,
-        c.missed_syncs,
-        c.stale_setpoints,
-        c.late_syncs,
-        c.faults,
-        c.emcys,
-        drive.state()
-    );
+    let _ = writeln!(out, "{}", report_line(&c, drive.state()));
     Ok(())
 }

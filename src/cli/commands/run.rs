@@ -31,7 +31,7 @@ use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
     OverflowPolicy, RecordTap, TapFactory, TruthRecord, WriterReport,
 };
-use crate::platform::Platform;
+use crate::platform::{Delivery, Platform};
 use crate::rig::{BalanceDevice, ConfigTransport, Devices, Hardware, PlatformDevice, StageKind};
 use crate::sim::{RigConfig, SimulatedRig};
 
@@ -851,6 +851,75 @@ fn drive_devices(
     )
 }
 
+/// How long a SYNC takes from the host's write to the drive: a frame of
+/// 47 bits and its stuffing on a 1 Mbit/s bus, and the drive's wake-up.
+const SYNC_TRANSIT_NS: u64 = 60_000;
+
+/// What the host's model of the platform's latch takes in from each
+/// command it sent. A firmware-proto platform latches the command for its
+/// own tick. A CiA 402 drive applies at each SYNC the target it received
+/// a cycle before, from the first sample the balance makes after the SYNC
+/// reached it, which the device's sample clock places; the other axes
+/// stay as they started.
+struct CspTargets {
+    applied: firmware_proto::latch::StageSetpoint,
+    /// The last SYNCs and the first sample each was in force for.
+    syncs: [Option<(u64, u64)>; RECENT_SYNCS],
+}
+
+/// SYNCs whose samples are kept: a TPDO answers its SYNC at once.
+const RECENT_SYNCS: usize = 64;
+
+impl CspTargets {
+    fn new(initial: firmware_proto::latch::StageSetpoint) -> Self {
+        Self {
+            applied: initial,
+            syncs: [None; RECENT_SYNCS],
+        }
+    }
+
+    /// The sample whose stage a TPDO answering SYNC `sync` (as its low 32
+    /// bits) reports: the last one the balance made before the SYNC came.
+    fn reported_at(&self, sync: u32) -> Option<u64> {
+        self.syncs
+            .iter()
+            .flatten()
+            .find(|(s, _)| *s as u32 == sync)
+            .and_then(|(_, reached)| reached.checked_sub(1))
+    }
+
+    /// `sent` was computed from sample `from`; `newest` is the newest
+    /// sample the loop has taken in.
+    fn took(
+        &mut self,
+        latch: &mut SetpointLatch<firmware_proto::latch::StageSetpoint>,
+        delivery: Delivery,
+        (from, newest): (u64, u64),
+        sent: &crate::control::PlatformCommand,
+        device_clock: &SampleClock,
+    ) {
+        match delivery {
+            Delivery::Latched => latch.sent(from, stage_setpoint(sent)),
+            Delivery::Skipped => {}
+            Delivery::Synced {
+                axis,
+                position,
+                sync,
+            } => {
+                let reached = device_clock
+                    .tick_at(crate::clock::monotonic_ns() + SYNC_TRANSIT_NS)
+                    .map_or(0, |tick| tick.ceil().max(0.0) as u64)
+                    .max(newest + 1);
+                if let Some(p) = self.applied.position.get_mut(axis) {
+                    *p = position as f32;
+                }
+                latch.applied_from(reached, self.applied);
+                self.syncs[sync as usize % RECENT_SYNCS] = Some((sync, reached));
+            }
+        }
+    }
+}
+
 /// The loop over a balance and a platform link, on a thread of its own,
 /// real-time where the machine allows. In `lockstep` the device makes its
 /// next sample only after the command for the last, so each goes out at
@@ -868,6 +937,7 @@ fn drive_link(
     let limit = setup.sample_budget;
     let mut stage = StageEstimate::new(
         setup.host.stages == StageKind::Ideal,
+        setup.host.pitch_stage.as_ref(),
         1.0 / f64::from(rate),
         setup.initial_pose,
         setup.tunnel_speed,
@@ -899,6 +969,7 @@ fn drive_link(
                 };
                 let initial = stage_setpoint(&experiment.command());
                 let mut latch = SetpointLatch::new(latency, extrapolation_ticks, initial);
+                let mut drive_latch = CspTargets::new(initial);
                 let mut device_clock = SampleClock::new(rate);
                 let mut withheld: u64 = 0;
                 // What goes out after withheld ticks catches the plan from
@@ -952,8 +1023,8 @@ fn drive_link(
                 let mut last_sample_at = Instant::now();
                 // (counter, sample it was first seen at)
                 let mut last_heartbeat: (u32, u64) = (u32::MAX, 0);
-                let mut against_feedback =
-                    platform.reports_on_sample_clock().then(ModelAgainstFeedback::default);
+                let mut against_feedback = Some(ModelAgainstFeedback::default());
+                let on_sample_clock = platform.reports_on_sample_clock();
                 let mut last_feedback: Option<u32> = None;
                 let heartbeat_watchdog_samples = (HEARTBEAT_WATCHDOG_S * f64::from(rate)) as u64;
                 'run: while k < limit && Instant::now() < deadline {
@@ -1068,8 +1139,9 @@ fn drive_link(
                             let outcome = experiment.on_sample_timed(&input);
                             if !filled {
                                 if lockstep {
-                                    platform.command(received.sample.sequence, &outcome.command)?;
-                                    latch.sent(wide, stage_setpoint(&outcome.command));
+                                    let delivery =
+                                        platform.command(received.sample.sequence, &outcome.command)?;
+                                    drive_latch.took(&mut latch, delivery, (wide, wide), &outcome.command, &device_clock);
                                 } else {
                                     unsent.push((wide, received.sample.sequence, outcome.command));
                                 }
@@ -1103,8 +1175,9 @@ fn drive_link(
                         };
                         if in_time {
                             let sent = bridge.send(due, &command);
-                            platform.command(sequence, &sent)?;
-                            latch.sent(wide, stage_setpoint(&sent));
+                            let delivery = platform.command(sequence, &sent)?;
+                            let newest = newest.unwrap_or(wide);
+                            drive_latch.took(&mut latch, delivery, (wide, newest), &sent, &device_clock);
                         } else {
                             bridge.withheld(&command);
                             withheld += 1;
@@ -1142,8 +1215,14 @@ fn drive_link(
                         && last_feedback != Some(feedback.sequence)
                     {
                         last_feedback = Some(feedback.sequence);
-                        let at = extend_sequence_32(sequence, feedback.sequence);
-                        check.reported(at, f64::from(feedback.position[0]));
+                        let at = if on_sample_clock {
+                            Some(extend_sequence_32(sequence, feedback.sequence))
+                        } else {
+                            drive_latch.reported_at(feedback.sequence)
+                        };
+                        if let Some(at) = at {
+                            check.reported(at, f64::from(feedback.position[0]));
+                        }
                     }
                     if let Some(heartbeat) = status.heartbeat {
                         if heartbeat.counter != last_heartbeat.0 {

@@ -36,7 +36,7 @@ use self::cia301::{
     pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
 };
 use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statusword};
-use super::{Platform, PlatformError, PlatformStatus};
+use super::{Delivery, Platform, PlatformError, PlatformStatus};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::control::PlatformCommand;
 use crate::sim::PlatformAxis;
@@ -810,20 +810,31 @@ impl<B: CanBus> Cia402Platform<B> {
 
 impl<B: CanBus> Platform for Cia402Platform<B> {
     /// One CSP cycle every `commands_per_cycle` commands.
-    fn command(&mut self, _sequence: u32, command: &PlatformCommand) -> Result<(), PlatformError> {
+    fn command(
+        &mut self,
+        _sequence: u32,
+        command: &PlatformCommand,
+    ) -> Result<Delivery, PlatformError> {
         let due = self
             .commands
             .is_multiple_of(u64::from(self.config.commands_per_cycle));
         self.commands += 1;
-        if due {
-            // What the drive said since the last cycle first: an EMCY or a
-            // fault latches the stop before another SYNC goes out, however
-            // many commands the loop sends between its polls.
-            self.receive().map_err(|e| self.io(e))?;
-            let target = self.axis_value(command);
-            self.cycle(target).map_err(|e| self.io(e))?;
+        if !due {
+            return Ok(Delivery::Skipped);
         }
-        Ok(())
+        // What the drive said since the last cycle first: an EMCY or a
+        // fault latches the stop before another SYNC goes out, however
+        // many commands the loop sends between its polls.
+        self.receive().map_err(|e| self.io(e))?;
+        // This SYNC applies the target the last cycle sent.
+        let applied = f64::from(self.target_counts) / self.config.counts_per_unit;
+        let target = self.axis_value(command);
+        self.cycle(target).map_err(|e| self.io(e))?;
+        Ok(Delivery::Synced {
+            axis: self.config.axis.index(),
+            position: applied,
+            sync: self.syncs_sent,
+        })
     }
 
     /// The host makes the SYNC, so a target is never late at the drive; a
@@ -832,7 +843,7 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
         false
     }
 
-    /// Its feedback counts TPDOs, on the SYNC's clock.
+    /// Its feedback counts SYNCs.
     fn reports_on_sample_clock(&self) -> bool {
         false
     }
@@ -846,17 +857,14 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {
         self.receive().map_err(|e| self.io(e))?;
         let scale = 1.0 / self.config.counts_per_unit;
-        let axis = match self.config.axis {
-            PlatformAxis::Pitch => 0,
-            PlatformAxis::Surge => 1,
-            PlatformAxis::Heave => 2,
-        };
+        let axis = self.config.axis.index();
         let mut position = [0f32; 3];
         let mut following_error = [0f32; 3];
         position[axis] = (f64::from(self.view.position_counts) * scale) as f32;
         following_error[axis] = (f64::from(self.view.following_error_counts) * scale) as f32;
         self.status.feedback = Some(PlatformFeedback {
-            sequence: self.view.tpdos as u32,
+            // The SYNC the TPDO answered: the drive sends it at the SYNC.
+            sequence: self.view.last_tpdo_sync as u32,
             device_time_us: (self.view.last_tpdo_sync as f64 * self.config.cycle_s * 1e6) as u64,
             position,
             velocity: [0.0; 3],
