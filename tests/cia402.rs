@@ -86,8 +86,10 @@ fn fly(platform: &mut Cia402Platform<MemoryBus>, targets: &[f64]) {
                 axis,
                 position,
                 sync,
+                interpolated_over,
             } => {
                 assert_eq!(axis, 0, "the pitch axis");
+                assert_eq!(interpolated_over, platform.config().commands_per_cycle);
                 if let Some((before, last_sync)) = last {
                     assert!(
                         (position - before).abs() <= 0.5 / COUNTS_PER_RAD,
@@ -489,9 +491,16 @@ fn a_sync_without_counter_runs_and_costs_less_bus() {
 }
 
 #[test]
-fn the_cueing_stage_model_carries_the_one_cycle_latency() {
+fn the_cueing_stage_model_carries_the_one_cycle_latency_and_the_interpolation() {
+    // At 10 kHz a 1 ms cycle is 10 commands: the target sent after the
+    // SYNC at sample s acts from the SYNC at s + 10 and is reached,
+    // interpolated, at s + 20; a one-sample latch would apply it at s + 1.
+    let mut ten_khz = config();
+    ten_khz.commands_per_cycle = 10;
+    let model = ten_khz.stage_model(100.0, 0.7, 20_000.0);
+    assert!((model.delay_s - 19e-4).abs() < 1e-15, "{}", model.delay_s);
     let model = config().stage_model(100.0, 0.7, 20_000.0);
-    assert_eq!(model.delay_s, 1e-3);
+    assert!((model.delay_s - 1e-3).abs() < 1e-15, "{}", model.delay_s);
     assert_eq!((model.position_min, model.position_max), (-0.6, 0.6));
     assert_eq!(tether_rig::platform::cia402::LATENCY_CYCLES, 1);
 }

@@ -503,10 +503,10 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
     // The model is the stage to the encoder's count wherever the host
     // placed the SYNC on the sample the drive applied it at; a sample off
     // (the stages moving, the VM stalling host or mock) it differs by
-    // about a milliradian. Measured over seven runs: 0.6-3.6 mrad at
-    // worst, 15-50 % of frames beyond 0.01 mrad. A drive process of its own,
-    // whose servo steps a cycle at each SYNC, is another plant: against
-    // this model it differs by 87-205 mrad (the angle-series test's line).
+    // about a milliradian. Measured over nine runs: 0.6-3.6 mrad at
+    // worst, 15-50 % of frames beyond 0.01 mrad. (A drive process of its
+    // own, whose servo integrates a cycle at each SYNC, is another plant:
+    // 56-65 % of its frames beyond, in the angle-series test's line.)
     assert!(frames > 1_000.0, "{line}");
     assert!(worst_mrad < 10.0, "{line}");
     println!("{beyond} of {frames} frames beyond 0.01 mrad");

@@ -723,14 +723,17 @@ impl OpenLoopMeasure {
                 acceleration,
             } => {
                 let planned = crate::sim::PlatformPose { pitch, ..rest.pose };
-                PlatformCommand {
+                let command = PlatformCommand {
                     pose: self.core.cueing().drive_stages(
                         &planned,
                         (velocity, acceleration),
                         (0.0, 0.0),
                     ),
                     ..*rest
-                }
+                };
+                // The cueing's next step starts from the command sent.
+                self.core.cueing_mut().follow(&command);
+                command
             }
             CalibrationProgress::Done(result) => {
                 self.calibration = None;

@@ -199,16 +199,34 @@ impl Cueing {
         pitch: (f64, f64),
         surge: (f64, f64),
     ) -> PlatformPose {
-        let drive = |stage: Option<StageModel>, position: f64, (velocity, acceleration)| {
-            stage.map_or(position, |stage| {
-                stage.inverse(position, velocity, acceleration)
-            })
-        };
+        let (velocity, acceleration) = pitch;
+        let pitch = self.config.pitch.map_or(pose.pitch, |stage| {
+            self.within_step(&stage, stage.inverse(pose.pitch, velocity, acceleration))
+        });
+        let (velocity, acceleration) = surge;
+        let surge = self.config.surge.map_or(pose.surge, |stage| {
+            stage.inverse(pose.surge, velocity, acceleration)
+        });
         PlatformPose {
-            pitch: drive(self.config.pitch, pose.pitch, pitch),
-            surge: drive(self.config.surge, pose.surge, surge),
+            pitch,
+            surge,
             heave: pose.heave,
         }
+    }
+
+    /// A pitch command no further from the last than one setpoint may
+    /// jerk the stage. A trial's lead can run ahead of that limit for
+    /// samples on end (the lower the sample rate, the larger each step it
+    /// asks for), so what follows the trial (a return, a hold) is held to
+    /// it as well, or its first command would jump by what the limit had
+    /// refused: 44 mrad at 5 kHz, saturating the balance.
+    fn within_step(&self, stage: &StageModel, wanted: f64) -> f64 {
+        // (max and min, not clamp: bounds that are not numbers must not
+        // panic the loop.)
+        let step = stage.command_step_limit();
+        wanted
+            .max(self.pitch_command - step)
+            .min(self.pitch_command + step)
     }
 
     /// Whether the fan's modelled speed is within `tolerance` (m/s) of
@@ -266,13 +284,10 @@ impl Cueing {
                 // rate a spike, and its lead a command step the stage
                 // answers with a jerk the balance cannot measure. What the
                 // limit refuses is cueing error, logged as such.
-                // (max and min, not clamp: bounds that are not numbers must
-                // not panic the loop.)
-                let step = stage.command_step_limit();
-                stage
-                    .inverse(desired.alpha, desired.alpha_rate, self.alpha_acceleration)
-                    .max(self.pitch_command - step)
-                    .min(self.pitch_command + step)
+                self.within_step(
+                    &stage,
+                    stage.inverse(desired.alpha, desired.alpha_rate, self.alpha_acceleration),
+                )
             }
         };
         self.pitch_command = pitch;

@@ -46,15 +46,18 @@ pub enum Delivery {
     /// Not sent: the drive takes one target a cycle, and this command
     /// fell between cycles.
     Skipped,
-    /// A cycle went out. Its SYNC applies, from the drive's next tick on,
-    /// the target the drive received a cycle ago: `position` on stage
-    /// axis `axis` (0 pitch, 1 surge, 2 heave), as the encoder's counts
-    /// round it. This command's own target waits for the next SYNC,
-    /// number `sync` (counted as the drive's feedback counts them).
+    /// A cycle went out: SYNC number `sync` (counted as the drive's
+    /// feedback counts them). It applies the target the drive received a
+    /// cycle ago, `position` on stage axis `axis` (0 pitch, 1 surge, 2
+    /// heave) as the encoder's counts round it, which the drive's
+    /// position loop reaches over the next `interpolated_over` samples
+    /// (0x60C2, one cycle), linearly from the last. This command's own
+    /// target waits for the next SYNC.
     Synced {
         axis: usize,
         position: f64,
         sync: u64,
+        interpolated_over: u32,
     },
 }
 

@@ -900,8 +900,11 @@ mod tests {
         assert_eq!((interface.as_str(), config.node.get()), ("can1", 1));
         // 10 kHz samples on a 1 kHz CSP cycle: one cycle every 10 commands.
         assert_eq!(config.commands_per_cycle, 10);
-        // The cueing's pitch model is the drive's, one cycle late.
+        // The cueing's pitch model is the drive's: the target acts a cycle
+        // late and is reached, interpolated, a cycle on, less the one
+        // sample a one-sample latch takes anyway.
         let stage = can.host.pitch_stage.unwrap();
-        assert_eq!((stage.bandwidth_hz, stage.delay_s), (100.0, 1e-3));
+        assert_eq!(stage.bandwidth_hz, 100.0);
+        assert!((stage.delay_s - 1.9e-3).abs() < 1e-15, "{}", stage.delay_s);
     }
 }

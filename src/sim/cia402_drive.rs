@@ -109,7 +109,7 @@ pub struct DriveConfig {
     pub ignore_mode: bool,
     /// The motor is someone else's to move: a simulated balance carrying
     /// the stage steps it on its sample clock from
-    /// [`SimDrive::driven_target_counts`] and reports it back through
+    /// [`SimDrive::position_loop_tick`] and reports it back through
     /// [`SimDrive::set_stage`], so the insect feels what the drive does.
     pub external_stage: bool,
 }
@@ -563,6 +563,18 @@ pub struct SimDrive {
     last_sync_ns: Option<u64>,
     next_heartbeat_ns: u64,
     booted: bool,
+    /// An external stage's position-loop reference: from where it stood
+    /// at the last SYNC toward that SYNC's target, over one cycle.
+    ramp: Ramp,
+}
+
+/// The reference's way from `from` to the target (counts): `ticks` of
+/// the position loop taken, of the cycle's `of`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Ramp {
+    from: f64,
+    ticks: u32,
+    of: u32,
 }
 
 impl SimDrive {
@@ -576,6 +588,11 @@ impl SimDrive {
             last_sync_ns: None,
             next_heartbeat_ns: 0,
             booted: false,
+            ramp: Ramp {
+                from: 0.0,
+                ticks: 1,
+                of: 1,
+            },
         }
     }
 
@@ -595,17 +612,43 @@ impl SimDrive {
         self.od.servo.position
     }
 
-    /// Where the position loop drives the motor, counts: the target the
-    /// last SYNC applied while CSP runs, the motor's own position in a
-    /// quick stop; `None` when the power stage is off.
-    pub fn driven_target_counts(&self) -> Option<f64> {
+    /// One tick of the external stage's position loop, `tick_s` long:
+    /// where it drives the motor, counts. While CSP runs that is the
+    /// SYNC's target interpolated linearly over the cycle (0x60C2) from
+    /// where the reference stood at the SYNC, as CSP drives interpolate
+    /// between the master's targets, so a setpoint never steps the
+    /// servo's acceleration; in a quick stop the motor's own position;
+    /// `None` when the power stage is off.
+    pub fn position_loop_tick(&mut self, tick_s: f64) -> Option<f64> {
+        self.ramp.of = self.cycle_ticks(tick_s);
         match self.od.state {
             State::OperationEnabled if self.od.mode_display() == MODE_CSP => {
-                Some(f64::from(self.od.target))
+                self.ramp.ticks = self.ramp.ticks.saturating_add(1).min(self.ramp.of);
+                self.reference()
             }
             State::QuickStopActive => Some(self.od.servo.position),
             _ => None,
         }
+    }
+
+    /// Position-loop ticks in a communication cycle (0x1006; 1 ms unset).
+    fn cycle_ticks(&self, tick_s: f64) -> u32 {
+        let cycle_s = match self.od.sync_period_us {
+            0 => 1e-3,
+            us => f64::from(us) * 1e-6,
+        };
+        (cycle_s / tick_s).round().clamp(1.0, f64::from(u32::MAX)) as u32
+    }
+
+    /// Where the reference stands on its ramp, while CSP runs.
+    fn reference(&self) -> Option<f64> {
+        let running =
+            self.od.state == State::OperationEnabled && self.od.mode_display() == MODE_CSP;
+        running.then(|| {
+            let target = f64::from(self.od.target);
+            let Ramp { from, ticks, of } = self.ramp;
+            from + (target - from) * f64::from(ticks.min(of)) / f64::from(of.max(1))
+        })
     }
 
     /// The externally moved motor's state: what 0x6064 and 0x60F4 report
@@ -758,6 +801,9 @@ impl SimDrive {
     }
 
     fn on_sync(&mut self, counter: Option<u8>, now_ns: u64, out: &mut Vec<CanFrame>) {
+        // An external stage's reference as it stands, before this SYNC's
+        // target: the next ramp starts there.
+        let reference = self.reference();
         let od = &mut self.od;
         od.counts.syncs = od.counts.syncs.wrapping_add(1);
         if let (Some(c), Some(last)) = (counter, self.last_sync_counter) {
@@ -860,6 +906,11 @@ impl SimDrive {
             1e-3
         };
         if od.config.external_stage {
+            self.ramp = Ramp {
+                from: reference.unwrap_or(f64::from(self.od.target)),
+                ticks: 0,
+                ..self.ramp
+            };
             return;
         }
         match od.state {

@@ -50,9 +50,10 @@ pub struct MockBalanceOptions {
 
 /// The pitch stage as a CiA 402 drive's: the drive runs on its own CAN
 /// socket in this process, and its position loop is the rig's pitch
-/// stage, stepped on the sample clock toward the target its last SYNC
-/// applied. The insect then feels the drive's motion, as on a real rig,
-/// where the balance sits on the stage the drive moves.
+/// stage, ticking with the balance's samples toward the target of its
+/// last SYNC, interpolated over the cycle. The insect then feels the
+/// drive's motion, as on a real rig, where the balance sits on the stage
+/// the drive moves.
 #[derive(Clone, Debug)]
 pub struct SharedDrive {
     /// The drive; its servo and its power-up position are the rig's.
@@ -115,11 +116,12 @@ impl DriveOnStage {
             .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    /// Where the drive's position loop drives the stage for the next
-    /// sample: its target, or, unpowered, where the stage stands.
-    fn pitch_command(&self, standing: f64) -> f64 {
+    /// Where the drive's position loop, ticking with the balance's
+    /// samples (`tick_s` apart), drives the stage for the next sample; or,
+    /// unpowered, where the stage stands.
+    fn pitch_command(&self, tick_s: f64, standing: f64) -> f64 {
         self.lock()
-            .driven_target_counts()
+            .position_loop_tick(tick_s)
             .map_or(standing, |c| c / self.counts_per_rad)
     }
 
@@ -744,7 +746,7 @@ pub fn serve_can(
             &mut report,
         );
         if let Some(drive) = &drive {
-            inputs.pose.pitch = drive.pitch_command(rig.pitch_stage().0);
+            inputs.pose.pitch = drive.pitch_command(rig.sample_interval(), rig.pitch_stage().0);
         }
         let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
         if let Some(drive) = &drive {

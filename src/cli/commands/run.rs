@@ -858,9 +858,9 @@ const SYNC_TRANSIT_NS: u64 = 60_000;
 /// What the host's model of the platform's latch takes in from each
 /// command it sent. A firmware-proto platform latches the command for its
 /// own tick. A CiA 402 drive applies at each SYNC the target it received
-/// a cycle before, from the first sample the balance makes after the SYNC
-/// reached it, which the device's sample clock places; the other axes
-/// stay as they started.
+/// a cycle before, interpolated from the last over the cycle from the
+/// first sample the balance makes after the SYNC reached it, which the
+/// device's sample clock places; the other axes stay as they started.
 struct CspTargets {
     applied: firmware_proto::latch::StageSetpoint,
     /// The last SYNCs and the first sample each was in force for.
@@ -869,6 +869,10 @@ struct CspTargets {
 
 /// SYNCs whose samples are kept: a TPDO answers its SYNC at once.
 const RECENT_SYNCS: usize = 64;
+
+/// The most samples a cycle's interpolation is modelled over: well within
+/// the latch's capacity (a 10 ms cycle at 50 kHz).
+const MAX_INTERPOLATION_TICKS: u32 = 500;
 
 impl CspTargets {
     fn new(initial: firmware_proto::latch::StageSetpoint) -> Self {
@@ -905,15 +909,24 @@ impl CspTargets {
                 axis,
                 position,
                 sync,
+                interpolated_over,
             } => {
                 let reached = device_clock
                     .tick_at(crate::clock::monotonic_ns() + SYNC_TRANSIT_NS)
                     .map_or(0, |tick| tick.ceil().max(0.0) as u64)
                     .max(newest + 1);
-                if let Some(p) = self.applied.position.get_mut(axis) {
-                    *p = position as f32;
+                let Some(&from) = self.applied.position.get(axis) else {
+                    return;
+                };
+                let (from, to) = (f64::from(from), position);
+                let ticks = interpolated_over.clamp(1, MAX_INTERPOLATION_TICKS);
+                for tick in 1..=ticks {
+                    let along = f64::from(tick) / f64::from(ticks);
+                    let mut setpoint = self.applied;
+                    setpoint.position[axis] = (from + (to - from) * along) as f32;
+                    latch.applied_from(reached + u64::from(tick - 1), setpoint);
                 }
-                latch.applied_from(reached, self.applied);
+                self.applied.position[axis] = to as f32;
                 self.syncs[sync as usize % RECENT_SYNCS] = Some((sync, reached));
             }
         }
@@ -995,8 +1008,12 @@ fn drive_link(
                 // and its release are logged, so replay re-applies them.
                 let settle_samples = (LINK_SETTLE_S * f64::from(rate)) as u64;
                 let transit_ticks = SETPOINT_TRANSIT_NS as f64 * f64::from(rate) / 1e9;
-                let mut in_time_streak: Option<u64> =
-                    (!lockstep && matches!(experiment, Experiment::ClosedLoop(_))).then_some(0);
+                // (A CiA 402 drive has no tick a target can miss: it takes
+                // each at its next SYNC, so there is nothing to wait for.)
+                let mut in_time_streak: Option<u64> = (!lockstep
+                    && drops_late
+                    && matches!(experiment, Experiment::ClosedLoop(_)))
+                .then_some(0);
                 if in_time_streak.is_some() {
                     say!("closed loop held until the link keeps up for {LINK_SETTLE_S} s");
                     external(
@@ -1275,6 +1292,12 @@ fn drive_link(
                 let _ = balance.send(&firmware_proto::Message::BalanceCommand(
                     firmware_proto::BalanceCommand::StopStream,
                 ));
+                if let Some(streak) = in_time_streak {
+                    say!(
+                        "the link never kept up for {LINK_SETTLE_S} s (at the end, {:.3} s on end): the closed loop was held throughout; {withheld} setpoints withheld",
+                        streak as f64 / f64::from(rate)
+                    );
+                }
                 if let Some(check) = &against_feedback {
                     let r = check.report();
                     say!(

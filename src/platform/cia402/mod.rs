@@ -132,10 +132,12 @@ impl Cia402Config {
         }
     }
 
-    /// The cueing's model of a stage on this drive: its servo, with the
-    /// one-cycle CSP latency as the transport delay and the software
-    /// limits as the stroke (the replayed servo in the tests confirms the
-    /// delay: a setpoint sent after SYNC k moves the drive from SYNC k+1).
+    /// The cueing's model of a stage on this drive: its servo, and the
+    /// software limits as the stroke. Its delay, beyond the next sample at
+    /// which a latch of one sample would apply a command, is the CSP
+    /// latency (a target sent after SYNC k applies at SYNC k+1; the
+    /// replayed servo in the tests confirms it) and the cycle over which
+    /// the drive interpolates to it (0x60C2): two cycles less a sample.
     pub fn stage_model(
         &self,
         bandwidth_hz: f64,
@@ -145,7 +147,8 @@ impl Cia402Config {
         crate::cueing::StageModel {
             bandwidth_hz,
             damping,
-            delay_s: f64::from(LATENCY_CYCLES) * self.cycle_s,
+            delay_s: f64::from(LATENCY_CYCLES + 1) * self.cycle_s
+                - self.cycle_s / f64::from(self.commands_per_cycle.max(1)),
             position_min: self.limits[0],
             position_max: self.limits[1],
             acceleration_limit,
@@ -834,6 +837,7 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
             axis: self.config.axis.index(),
             position: applied,
             sync: self.syncs_sent,
+            interpolated_over: self.config.commands_per_cycle,
         })
     }
 
