@@ -479,7 +479,7 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
         String::from_utf8_lossy(&out.stderr)
     );
     // "stage model against the platform's feedback: N frames, worst X
-    // mrad at sample S, K beyond 0.01 mrad"
+    // mrad at sequence S, K beyond 0.01 mrad"
     let line = stdout
         .lines()
         .find(|l| l.starts_with("stage model against the platform's feedback"))

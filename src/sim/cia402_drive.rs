@@ -1015,6 +1015,60 @@ pub fn serve(
 mod tests {
     use super::*;
 
+    /// An external stage's reference ramps linearly from where it stood
+    /// at a SYNC to that SYNC's target over one cycle of position-loop
+    /// ticks, then holds; a SYNC mid-ramp starts the next ramp from where
+    /// the reference stood. Unpowered, there is none.
+    #[test]
+    fn an_external_stage_reference_interpolates_each_target_over_the_cycle() {
+        let mut config = DriveConfig::new(NodeId::new(5).unwrap());
+        config.external_stage = true;
+        let mut drive = SimDrive::new(config);
+        assert_eq!(drive.position_loop_tick(1e-4), None, "not enabled");
+        let enable = Command::EnableOperation.controlword();
+        let od = &mut drive.od;
+        od.nmt = NmtState::Operational;
+        od.state = State::OperationEnabled;
+        od.mode = MODE_CSP;
+        od.sync_period_us = 1000;
+        od.controlword = enable;
+        od.last_controlword = enable;
+        od.target = 0;
+        let mut out = Vec::new();
+        // At 10 kHz, ten ticks a cycle. The SYNC applies the target the
+        // RPDO before it carried (set here right after it).
+        let sync = |drive: &mut SimDrive, target: i32, out: &mut Vec<CanFrame>| {
+            drive.on_sync(None, 0, out);
+            drive.od.target = target;
+        };
+        sync(&mut drive, 1000, &mut out);
+        let ramp: Vec<f64> = (0..12)
+            .map(|_| drive.position_loop_tick(1e-4).unwrap())
+            .collect();
+        let expected = [
+            100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0, 900.0, 1000.0, 1000.0, 1000.0,
+        ];
+        for (got, want) in ramp.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-9, "{ramp:?}");
+        }
+        sync(&mut drive, 2000, &mut out);
+        for k in 1..=5 {
+            let got = drive.position_loop_tick(1e-4).unwrap();
+            assert!(
+                (got - (1000.0 + 100.0 * f64::from(k))).abs() < 1e-9,
+                "{got}"
+            );
+        }
+        sync(&mut drive, 3000, &mut out);
+        for k in 1..=10 {
+            let got = drive.position_loop_tick(1e-4).unwrap();
+            let want = 1500.0 + 150.0 * f64::from(k);
+            assert!((got - want).abs() < 1e-9, "tick {k}: {got} against {want}");
+        }
+        // The servo is the stage's: the drive integrated nothing itself.
+        assert_eq!(drive.position_counts(), 0.0);
+    }
+
     /// The analytic step response of the under-damped second-order servo.
     #[test]
     fn the_servo_matches_its_analytic_step_response() {

@@ -1301,13 +1301,13 @@ fn drive_link(
                 if let Some(check) = &against_feedback {
                     let r = check.report();
                     say!(
-                        "stage model against the platform's feedback: {} frames, worst {:.3} mrad at sample {}, {} beyond {} mrad{}",
+                        "stage model against the platform's feedback: {} frames, worst {:.3} mrad at sequence {}, {} beyond {} mrad{}",
                         r.compared,
                         1e3 * r.worst.0,
                         r.worst.1,
                         r.over,
                         1e3 * MODEL_DIVERGENCE_RAD,
-                        r.first_over.map_or(String::new(), |s| format!(" (first at sample {s})"))
+                        r.first_over.map_or(String::new(), |s| format!(" (first at sequence {s})"))
                     );
                     sink.add_metadata(
                         "stage_model",
