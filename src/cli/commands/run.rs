@@ -1040,7 +1040,7 @@ fn drive_link(
                 let mut last_sample_at = Instant::now();
                 // (counter, sample it was first seen at)
                 let mut last_heartbeat: (u32, u64) = (u32::MAX, 0);
-                let mut against_feedback = Some(ModelAgainstFeedback::default());
+                let mut against_feedback = ModelAgainstFeedback::default();
                 let on_sample_clock = platform.reports_on_sample_clock();
                 let mut last_feedback: Option<u32> = None;
                 let heartbeat_watchdog_samples = (HEARTBEAT_WATCHDOG_S * f64::from(rate)) as u64;
@@ -1131,9 +1131,7 @@ fn drive_link(
                             .chain(std::iter::once((wide, &received.sample, None)));
                         for (i, (wide, raw, gap_fraction)) in arrivals.enumerate() {
                             let (stage_kinematics, achieved) = stage_steps[i];
-                            if let Some(check) = &mut against_feedback {
-                                check.modelled(wide, stage_kinematics.pitch);
-                            }
+                            against_feedback.modelled(wide, stage_kinematics.pitch);
                             let filled = gap_fraction.is_some();
                             let kinematics = match gap_fraction {
                                 Some(at) => gaps
@@ -1228,7 +1226,7 @@ fn drive_link(
                     // The platform watchdog: a drive fault, or a heartbeat
                     // that stops, stops motion.
                     let status = platform.poll()?;
-                    if let (Some(check), Some(feedback)) = (&mut against_feedback, status.feedback)
+                    if let Some(feedback) = status.feedback
                         && last_feedback != Some(feedback.sequence)
                     {
                         last_feedback = Some(feedback.sequence);
@@ -1238,7 +1236,7 @@ fn drive_link(
                             drive_latch.reported_at(feedback.sequence)
                         };
                         if let Some(at) = at {
-                            check.reported(at, f64::from(feedback.position[0]));
+                            against_feedback.reported(at, f64::from(feedback.position[0]));
                         }
                     }
                     if let Some(heartbeat) = status.heartbeat {
@@ -1298,28 +1296,26 @@ fn drive_link(
                         streak as f64 / f64::from(rate)
                     );
                 }
-                if let Some(check) = &against_feedback {
-                    let r = check.report();
-                    say!(
-                        "stage model against the platform's feedback: {} frames, worst {:.3} mrad at sequence {}, {} beyond {} mrad{}",
-                        r.compared,
-                        1e3 * r.worst.0,
-                        r.worst.1,
-                        r.over,
-                        1e3 * MODEL_DIVERGENCE_RAD,
-                        r.first_over.map_or(String::new(), |s| format!(" (first at sequence {s})"))
-                    );
-                    sink.add_metadata(
-                        "stage_model",
-                        [
-                            ("feedback_frames".to_string(), r.compared.to_string()),
-                            ("worst_pitch_rad".to_string(), r.worst.0.to_string()),
-                            ("worst_at_sequence".to_string(), r.worst.1.to_string()),
-                            ("beyond_threshold".to_string(), r.over.to_string()),
-                        ]
-                        .into(),
-                    );
-                }
+                let r = against_feedback.report();
+                say!(
+                    "stage model against the platform's feedback: {} frames, worst {:.3} mrad at sequence {}, {} beyond {} mrad{}",
+                    r.compared,
+                    1e3 * r.worst.0,
+                    r.worst.1,
+                    r.over,
+                    1e3 * MODEL_DIVERGENCE_RAD,
+                    r.first_over.map_or(String::new(), |s| format!(" (first at sequence {s})"))
+                );
+                sink.add_metadata(
+                    "stage_model",
+                    [
+                        ("feedback_frames".to_string(), r.compared.to_string()),
+                        ("worst_pitch_rad".to_string(), r.worst.0.to_string()),
+                        ("worst_at_sequence".to_string(), r.worst.1.to_string()),
+                        ("beyond_threshold".to_string(), r.over.to_string()),
+                    ]
+                    .into(),
+                );
                 if !lockstep {
                     let bridged = bridge.bridged();
                     say!("setpoints withheld (they would have reached the platform after their tick): {withheld}; sent catching the plan after them: {bridged}");
