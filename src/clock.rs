@@ -32,6 +32,11 @@ pub struct SampleClock {
     period_ns: f64,
     /// Host time of tick 0, ns, and the host time it was last moved at.
     origin: Option<(f64, u64)>,
+    /// The first and the last arrival, (sequence, host ns): how fast the
+    /// device really makes samples. One that cannot keep its rate leaves
+    /// this clock ahead of it, further than any creep follows.
+    first: Option<(u64, u64)>,
+    last: Option<(u64, u64)>,
 }
 
 impl SampleClock {
@@ -43,11 +48,22 @@ impl SampleClock {
         Self {
             period_ns: 1e9 / f64::from(rate_hz.max(1)),
             origin: None,
+            first: None,
+            last: None,
         }
+    }
+
+    /// The rate the samples came at from the first arrival to the last,
+    /// Hz; `None` before two at least a second apart.
+    pub fn arrival_rate_hz(&self) -> Option<f64> {
+        let ((s0, t0), (s1, t1)) = (self.first?, self.last?);
+        (t1 >= t0 + 1_000_000_000).then(|| (s1.saturating_sub(s0)) as f64 * 1e9 / (t1 - t0) as f64)
     }
 
     /// Sample `sequence` reached the host at `host_ns`.
     pub fn observe(&mut self, sequence: u64, host_ns: u64) {
+        self.first.get_or_insert((sequence, host_ns));
+        self.last = Some((sequence, host_ns));
         let implied = host_ns as f64 - sequence as f64 * self.period_ns;
         self.origin = Some(match self.origin {
             None => (implied, host_ns),
@@ -88,6 +104,12 @@ mod tests {
                 let tick_ns = 1e9 + sequence as f64 * device_period_ns;
                 clock.observe(sequence, (tick_ns + late_ns) as u64);
             }
+            let rate = clock.arrival_rate_hz().unwrap();
+            let want = 1e9 / device_period_ns;
+            assert!(
+                (rate / want - 1.0).abs() < 1e-5,
+                "{ppm} ppm: arrivals at {rate} Hz against the device's {want} Hz"
+            );
             // Where the device is now, against where the clock puts it.
             let now_ns = 1e9 + 600_000.0 * device_period_ns;
             let estimated = clock.tick_at(now_ns as u64).unwrap();

@@ -275,11 +275,6 @@ fn an_sdo_abort_and_a_refused_mapping_on_vcan_stop_start_up_before_motion() {
     }
 }
 
-/// `tether run --config rig-config/rig-can.toml` (both buses on vcan0, 1
-/// kHz: three processes share the VM's one emulated CPU) on the angle
-/// series, against a free-running `tether mock-balance --can` and `tether
-/// mock-cia402` with `drive_extra`. Returns the run's output, its log and
-/// the drive's closing report.
 /// Where the drive runs: a process of its own, or in the mock balance's,
 /// moving the stage the balance sits on.
 enum DriveProcess<'a> {
@@ -287,9 +282,15 @@ enum DriveProcess<'a> {
     SharedStage,
 }
 
+/// `tether run --config rig-config/rig-can.toml` (both buses on vcan0, at
+/// `rate_hz`: the processes share the VM's emulated CPUs) on the angle
+/// series, against a free-running `tether mock-balance --can` and the
+/// drive of `drive_process`. Returns the run's output, its log and the
+/// closing report of a drive process of its own.
 fn run_rig_can(
     name: &str,
     drive_process: DriveProcess,
+    rate_hz: u32,
 ) -> (
     std::process::Output,
     std::path::PathBuf,
@@ -297,7 +298,8 @@ fn run_rig_can(
 ) {
     let dir = std::env::temp_dir().join(format!("tether-rig-can-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let rate = "sample_rate_hz = 1000";
+    let rate = format!("sample_rate_hz = {rate_hz}");
+    let rate = rate.as_str();
     let config = include_str!("../rig-config/rig-can.toml")
         .replace("sample_rate_hz = 10000", rate)
         .replace("\"can0\"", "\"vcan0\"")
@@ -372,7 +374,7 @@ fn run_rig_can(
 fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
     use tether_rig::log::schema as pb;
     use tether_rig::log::{read_log, topics};
-    let (out, log_path, report) = run_rig_can("cia402-series", DriveProcess::Own(&[]));
+    let (out, log_path, report) = run_rig_can("cia402-series", DriveProcess::Own(&[]), 1000);
     let report = report.unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
@@ -430,6 +432,7 @@ fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
     let (out, log_path, report) = run_rig_can(
         "cia402-fault",
         DriveProcess::Own(&["--fault", "3000:0x4310"]),
+        1000,
     );
     let report = report.unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -471,12 +474,18 @@ fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
 #[test]
 #[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
 fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
-    let (out, _, _) = run_rig_can("cia402-shared", DriveProcess::SharedStage);
+    let (out, _, _) = run_rig_can("cia402-shared", DriveProcess::SharedStage, 2000);
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
         out.status.success() && !stdout.contains("FAULT"),
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
+    );
+    // A mock that cannot keep its rate (one emulated CPU at 2 kHz) leaves
+    // the host's clock of it ahead, and no model of the SYNCs holds.
+    assert!(
+        !stdout.contains("BALANCE OFF ITS RATE"),
+        "the VM did not keep the balance's rate: give it two CPUs (TETHER_VCAN_SMP=2)\n{stdout}"
     );
     // "stage model against the platform's feedback: N frames, worst X
     // mrad at sequence S, K beyond 0.01 mrad"
@@ -500,13 +509,16 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("no count beyond in {line}"));
     println!("{line}");
-    // The model is the stage to the encoder's count wherever the host
-    // placed the SYNC on the sample the drive applied it at; a sample off
-    // (the stages moving, the VM stalling host or mock) it differs by
-    // about a milliradian. Measured over nine runs: 0.6-3.6 mrad at
-    // worst, 15-50 % of frames beyond 0.01 mrad. (A drive process of its
-    // own, whose servo integrates a cycle at each SYNC, is another plant:
-    // 56-65 % of its frames beyond, in the angle-series test's line.)
+    // At 2 kHz a 1 ms cycle's target is ramped in over two samples, and
+    // a SYNC the loop sends early after a stall cuts the last ramp short
+    // (the unit test in run.rs holds that model against the drive's
+    // code). The model is the stage to the encoder's count wherever the
+    // host placed the SYNC on the sample the drive applied it at; a
+    // sample off (the VM waking the drive's thread late) it differs by a
+    // sample's motion. Measured over four runs with two emulated CPUs:
+    // 2.8-4.6 mrad at worst, about half of 10 200-10 900 frames beyond
+    // 0.01 mrad. (With one CPU the mock fell seconds behind its rate, the
+    // host's clock of it ran ahead, and the worst was 244 mrad.)
     assert!(frames > 1_000.0, "{line}");
     assert!(worst_mrad < 10.0, "{line}");
     println!("{beyond} of {frames} frames beyond 0.01 mrad");

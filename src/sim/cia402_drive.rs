@@ -631,6 +631,32 @@ impl SimDrive {
         }
     }
 
+    /// A drive moving an external stage, enabled in CSP at target 0 with
+    /// a cycle of `sync_period_us`: for tests of what follows a SYNC.
+    #[cfg(test)]
+    pub(crate) fn external_stage_in_csp(sync_period_us: u32) -> Self {
+        let mut config = DriveConfig::new(NodeId::new(5).expect("a valid node"));
+        config.external_stage = true;
+        let mut drive = SimDrive::new(config);
+        let enable = Command::EnableOperation.controlword();
+        let od = &mut drive.od;
+        od.nmt = NmtState::Operational;
+        od.state = State::OperationEnabled;
+        od.mode = MODE_CSP;
+        od.sync_period_us = sync_period_us;
+        od.controlword = enable;
+        od.last_controlword = enable;
+        od.target = 0;
+        drive
+    }
+
+    /// A SYNC that applies `target`, as the RPDO before it would have.
+    #[cfg(test)]
+    pub(crate) fn sync_to(&mut self, target: i32) {
+        self.on_sync(None, 0, &mut Vec::new());
+        self.od.target = target;
+    }
+
     /// Position-loop ticks in a communication cycle (0x1006; 1 ms unset).
     fn cycle_ticks(&self, tick_s: f64) -> u32 {
         let cycle_s = match self.od.sync_period_us {
@@ -1025,22 +1051,10 @@ mod tests {
         config.external_stage = true;
         let mut drive = SimDrive::new(config);
         assert_eq!(drive.position_loop_tick(1e-4), None, "not enabled");
-        let enable = Command::EnableOperation.controlword();
-        let od = &mut drive.od;
-        od.nmt = NmtState::Operational;
-        od.state = State::OperationEnabled;
-        od.mode = MODE_CSP;
-        od.sync_period_us = 1000;
-        od.controlword = enable;
-        od.last_controlword = enable;
-        od.target = 0;
+        let mut drive = SimDrive::external_stage_in_csp(1000);
+        // At 10 kHz, ten ticks a cycle.
+        let sync = |drive: &mut SimDrive, target: i32, _: &mut Vec<CanFrame>| drive.sync_to(target);
         let mut out = Vec::new();
-        // At 10 kHz, ten ticks a cycle. The SYNC applies the target the
-        // RPDO before it carried (set here right after it).
-        let sync = |drive: &mut SimDrive, target: i32, out: &mut Vec<CanFrame>| {
-            drive.on_sync(None, 0, out);
-            drive.od.target = target;
-        };
         sync(&mut drive, 1000, &mut out);
         let ramp: Vec<f64> = (0..12)
             .map(|_| drive.position_loop_tick(1e-4).unwrap())

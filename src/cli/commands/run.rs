@@ -851,6 +851,11 @@ fn drive_devices(
     )
 }
 
+/// How far the balance's rate, as its samples arrive over a run, may be
+/// off the configured one before the run says so: far above a crystal's
+/// error and the arrival jitter over a second, far below a wrong rate.
+const DEVICE_RATE_TOLERANCE: f64 = 0.01;
+
 /// How long a SYNC takes from the host's write to the drive: a frame of
 /// 47 bits and its stuffing on a 1 Mbit/s bus, and the drive's wake-up.
 const SYNC_TRANSIT_NS: u64 = 60_000;
@@ -865,6 +870,29 @@ struct CspTargets {
     applied: firmware_proto::latch::StageSetpoint,
     /// The last SYNCs and the first sample each was in force for.
     syncs: [Option<(u64, u64)>; RECENT_SYNCS],
+    /// Per axis, the last cycle's ramp: a SYNC that comes before it ends
+    /// starts the next from where the drive's reference stood.
+    ramps: [Option<CspRamp>; 3],
+}
+
+/// A drive's reference on its way over one cycle: from `from` at the
+/// tick before `first_tick` to `to`, a `ticks`-th of the way a tick.
+#[derive(Clone, Copy, Debug)]
+struct CspRamp {
+    first_tick: u64,
+    from: f64,
+    to: f64,
+    ticks: u32,
+}
+
+impl CspRamp {
+    /// Where the reference stood after the ticks before `tick`.
+    fn before(&self, tick: u64) -> f64 {
+        let taken = tick
+            .saturating_sub(self.first_tick)
+            .min(u64::from(self.ticks));
+        self.from + (self.to - self.from) * taken as f64 / f64::from(self.ticks)
+    }
 }
 
 /// SYNCs whose samples are kept: a TPDO answers its SYNC at once.
@@ -879,6 +907,7 @@ impl CspTargets {
         Self {
             applied: initial,
             syncs: [None; RECENT_SYNCS],
+            ramps: [None; 3],
         }
     }
 
@@ -915,21 +944,41 @@ impl CspTargets {
                     .tick_at(crate::clock::monotonic_ns() + SYNC_TRANSIT_NS)
                     .map_or(0, |tick| tick.ceil().max(0.0) as u64)
                     .max(newest + 1);
-                let Some(&from) = self.applied.position.get(axis) else {
-                    return;
-                };
-                let (from, to) = (f64::from(from), position);
-                let ticks = interpolated_over.clamp(1, MAX_INTERPOLATION_TICKS);
-                for tick in 1..=ticks {
-                    let along = f64::from(tick) / f64::from(ticks);
-                    let mut setpoint = self.applied;
-                    setpoint.position[axis] = (from + (to - from) * along) as f32;
-                    latch.applied_from(reached + u64::from(tick - 1), setpoint);
-                }
-                self.applied.position[axis] = to as f32;
-                self.syncs[sync as usize % RECENT_SYNCS] = Some((sync, reached));
+                self.synced(latch, (axis, position), sync, interpolated_over, reached);
             }
         }
+    }
+
+    /// SYNC `sync` made the drive ramp `axis` to `to` over `ticks` samples
+    /// from sample `reached` on, starting where its reference stood.
+    fn synced(
+        &mut self,
+        latch: &mut SetpointLatch<firmware_proto::latch::StageSetpoint>,
+        (axis, to): (usize, f64),
+        sync: u64,
+        ticks: u32,
+        reached: u64,
+    ) {
+        let (Some(&target), Some(last)) = (self.applied.position.get(axis), self.ramps.get(axis))
+        else {
+            return;
+        };
+        let from = last.map_or(f64::from(target), |ramp| ramp.before(reached));
+        let ticks = ticks.clamp(1, MAX_INTERPOLATION_TICKS);
+        for tick in 1..=ticks {
+            let along = f64::from(tick) / f64::from(ticks);
+            let mut setpoint = self.applied;
+            setpoint.position[axis] = (from + (to - from) * along) as f32;
+            latch.applied_from(reached + u64::from(tick - 1), setpoint);
+        }
+        self.applied.position[axis] = to as f32;
+        self.ramps[axis] = Some(CspRamp {
+            first_tick: reached,
+            from,
+            to,
+            ticks,
+        });
+        self.syncs[sync as usize % RECENT_SYNCS] = Some((sync, reached));
     }
 }
 
@@ -1296,6 +1345,19 @@ fn drive_link(
                         streak as f64 / f64::from(rate)
                     );
                 }
+                if !lockstep
+                    && let Some(arrivals_hz) = device_clock.arrival_rate_hz()
+                {
+                    let off = arrivals_hz / f64::from(rate) - 1.0;
+                    say!("balance samples came at {arrivals_hz:.1} Hz ({:+.3} % against the configured {rate} Hz)", 100.0 * off);
+                    if off.abs() > DEVICE_RATE_TOLERANCE {
+                        say!("BALANCE OFF ITS RATE: the host places the platform's ticks on the configured rate, so every setpoint's timing was off; check the balance's rate setting, or whether the device keeps it");
+                    }
+                    sink.add_metadata(
+                        "balance_rate",
+                        [("arrival_rate_hz".to_string(), arrivals_hz.to_string())].into(),
+                    );
+                }
                 let r = against_feedback.report();
                 say!(
                     "stage model against the platform's feedback: {} frames, worst {:.3} mrad at sequence {}, {} beyond {} mrad{}",
@@ -1479,5 +1541,48 @@ pub fn trial_end_label(end: TrialEnd) -> &'static str {
         TrialEnd::PlatformFault => "PLATFORM FAULT",
         TrialEnd::LogLost => "LOG LOST",
         TrialEnd::Operator => "operator stop",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::cia402_drive::SimDrive;
+    use firmware_proto::latch::StageSetpoint;
+
+    /// The host's model of a CSP drive's interpolation against the
+    /// simulated drive itself, two balance ticks to a cycle. The SYNCs
+    /// come as a loop that stalls and catches up sends them: most a cycle
+    /// apart, some on consecutive ticks, some twice before a tick, some
+    /// after a gap, so many land mid-ramp. At every tick the model is the
+    /// drive's reference (positions in counts, which f32 holds exactly).
+    #[test]
+    fn the_host_models_a_csp_ramp_cut_short_by_the_next_sync_as_the_drive_runs_it() {
+        let tick_s = 5e-4;
+        let mut drive = SimDrive::external_stage_in_csp(1000);
+        let initial = StageSetpoint {
+            position: [0.0; 3],
+            tunnel_m_per_s: 0.0,
+        };
+        let mut latch = SetpointLatch::new(1, 0, initial);
+        let mut host = CspTargets::new(initial);
+        // Ticks before each SYNC (0: on the same tick as the last).
+        let pattern = [2u64, 2, 1, 2, 0, 3, 1, 1, 2, 5, 0, 0, 2, 1, 2, 2];
+        let mut tick = 0u64;
+        let (mut mid_ramp, mut worst) = (0, 0.0f64);
+        for (sync, &apart) in (1u64..).zip(pattern.iter().cycle().take(200)) {
+            for _ in 0..apart {
+                let reference = drive.position_loop_tick(tick_s).expect("enabled in CSP");
+                let modelled = f64::from(latch.in_force_at(tick).position[0]);
+                worst = worst.max((reference - modelled).abs());
+                tick += 1;
+            }
+            mid_ramp += usize::from(apart < 2);
+            let target = ((sync * 7919) % 4000) as i32 - 2000;
+            drive.sync_to(target);
+            host.synced(&mut latch, (0, f64::from(target)), sync, 2, tick);
+        }
+        assert!(mid_ramp > 50, "{mid_ramp} SYNCs mid-ramp");
+        assert!(worst < 1e-3, "the model was {worst} counts off the drive");
     }
 }
