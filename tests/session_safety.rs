@@ -83,6 +83,8 @@ fn a_saturated_channel_stops_motion_at_once() {
         session.trials.last().map(|t| t.end),
         Some(TrialEnd::SensorFault)
     );
+    // The summary names the trigger.
+    assert_eq!(session.fault_cause(), Some(TrialEnd::SensorFault));
 }
 
 #[test]

@@ -145,6 +145,9 @@ pub struct Session {
     flying_since: Option<u64>,
     steady_flight_samples: u64,
     payload_calibration: Option<Result<PayloadFit, PayloadFitError>>,
+    /// What stopped the session in [`Phase::Fault`], where a trigger
+    /// stopped it (a failed payload calibration leaves it `None`).
+    fault_cause: Option<TrialEnd>,
     /// An operator's hold: no trial starts while it lasts.
     held: bool,
     /// Every trial's summary, up to [`MAX_TRIAL_SUMMARIES`]: reserved up
@@ -180,6 +183,7 @@ impl Session {
             flying_since: None,
             steady_flight_samples: (STEADY_FLIGHT_S / dt).round() as u64,
             payload_calibration: None,
+            fault_cause: None,
             held: false,
             detector: FlightDetector::new(
                 FlightDetectorConfig::default(),
@@ -204,6 +208,13 @@ impl Session {
         self
     }
 
+    /// What stopped the session, when a fault did: the trigger, or `None`
+    /// for a payload calibration that failed (see
+    /// [`payload_calibration`](Self::payload_calibration)).
+    pub fn fault_cause(&self) -> Option<TrialEnd> {
+        self.fault_cause
+    }
+
     /// What the payload-calibration phase found, once it has finished.
     pub fn payload_calibration(&self) -> Option<Result<PayloadFit, PayloadFitError>> {
         self.payload_calibration
@@ -216,6 +227,7 @@ impl Session {
             trial.end = reason;
             self.record_trial(trial);
         }
+        self.fault_cause.get_or_insert(reason);
         self.phase = Phase::Fault {
             sample: self.sample,
         };
@@ -356,6 +368,7 @@ impl Session {
                     // home: a state outside the envelope moves the insect
                     // no further than the one sample it took to see it.
                     if matches!(end, TrialEnd::SensorFault | TrialEnd::NonFiniteMeasurement) {
+                        self.fault_cause.get_or_insert(end);
                         self.phase = Phase::Fault { sample: k };
                     } else {
                         self.command = out.command;
@@ -391,6 +404,7 @@ impl Session {
             Phase::Done | Phase::Fault { .. } => {}
         }
         if sensor_fault && !matches!(self.phase, Phase::Fault { .. } | Phase::Done) {
+            self.fault_cause.get_or_insert(TrialEnd::SensorFault);
             self.phase = Phase::Fault { sample: k };
         }
         if !cued {

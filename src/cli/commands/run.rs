@@ -1404,7 +1404,14 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
             match session.phase() {
                 Phase::Done => {}
                 Phase::Fault { sample } => {
-                    say!("STOPPED ON A FAULT at sample {sample}: motion frozen, session ended")
+                    let cause = match (session.fault_cause(), session.payload_calibration()) {
+                        (Some(end), _) => trial_end_label(end).to_string(),
+                        (None, Some(Err(e))) => format!("payload calibration failed: {e}"),
+                        (None, _) => "a fault".to_string(),
+                    };
+                    say!(
+                        "STOPPED ON A FAULT at sample {sample} ({cause}): motion frozen, session ended"
+                    )
                 }
                 other => {
                     say!("the run ended with the session {other:?} (sample budget spent)")
