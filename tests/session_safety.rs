@@ -156,3 +156,58 @@ fn a_hold_before_the_first_sample_keeps_the_first_trial() {
         session.trials
     );
 }
+
+/// A gap on the platform's link longer than its latch rides out, found
+/// mid-trial by the loop, ends that trial as a link gap: the stages
+/// return to trim and rest, and the next trial flies, where a fault
+/// would have ended the session.
+#[test]
+fn a_link_gap_mid_trial_ends_that_trial_and_the_next_flies() {
+    let (mut session, mut rig) = session_and_rig(|_| {});
+    let mut command = session.command();
+    let mut gap_at = None;
+    let mut phases_after = Vec::new();
+    for k in 0..30_000u64 {
+        if gap_at.is_none()
+            && matches!(session.phase(), Phase::Running { trial: 0, since } if k > since + 500)
+        {
+            session.end_trial(TrialEnd::LinkGap);
+            assert!(
+                matches!(session.phase(), Phase::Returning { trial: 0 }),
+                "{:?}",
+                session.phase()
+            );
+            gap_at = Some(k);
+        }
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        let step = session.step(&sample.counts, sample.status, &truth.kinematics);
+        if gap_at.is_some() {
+            phases_after.push(step.phase);
+        }
+        command = step.command;
+    }
+    let gap_at = gap_at.expect("trial 0 ran for 500 samples");
+    let first = session.trials[0];
+    assert_eq!(first.end, TrialEnd::LinkGap, "{first:?}");
+    // It ended at the gap: 500 samples in, 0.05 s.
+    assert!(
+        (first.duration - 0.05).abs() < 2e-4,
+        "{first:?} (gap at {gap_at})"
+    );
+    assert!(
+        phases_after
+            .iter()
+            .any(|p| matches!(p, Phase::Resting { trial: 0, .. }))
+    );
+    assert!(
+        phases_after
+            .iter()
+            .any(|p| matches!(p, Phase::Running { trial: 1, .. }))
+    );
+    assert!(
+        !phases_after
+            .iter()
+            .any(|p| matches!(p, Phase::Fault { .. }))
+    );
+    assert_eq!(session.fault_cause(), None);
+}

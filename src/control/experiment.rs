@@ -457,6 +457,12 @@ impl Experiment {
                 OperatorCommand::Hold => self.hold(true),
                 OperatorCommand::Resume => self.hold(false),
             },
+            // A gap on the platform's link ends the trial, not the session.
+            (EventKind::Fault { external: true }, EventDetail::TrialEnd(TrialEnd::LinkGap)) => {
+                if let Self::ClosedLoop(c) = self {
+                    c.session.end_trial(TrialEnd::LinkGap);
+                }
+            }
             (EventKind::Fault { external: true }, EventDetail::TrialEnd(reason)) => {
                 self.stop_on_fault(reason)
             }

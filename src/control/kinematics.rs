@@ -220,6 +220,7 @@ pub struct SetpointBridge {
     last_tick: u64,
     previous_tick: Option<u64>,
     bridged: u64,
+    gaps_beyond_extrapolation: u64,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -262,7 +263,14 @@ impl SetpointBridge {
             last_tick: 0,
             previous_tick: None,
             bridged: 0,
+            gaps_beyond_extrapolation: 0,
         }
+    }
+
+    /// Gaps in what was sent longer than the latch continues the line
+    /// through: each left the stages standing while the plan moved on.
+    pub fn gaps_beyond_extrapolation(&self) -> u64 {
+        self.gaps_beyond_extrapolation
     }
 
     /// Setpoints that went out changed from the plan.
@@ -288,6 +296,7 @@ impl SetpointBridge {
             .map_or(1, |t| self.last_tick.saturating_sub(t).max(1)) as f64;
         let along = missed.min(self.extrapolation_ticks) as f64;
         let moving = missed <= self.extrapolation_ticks;
+        self.gaps_beyond_extrapolation += u64::from(!moving);
         let mut out = [0.0; 3];
         let mut changed = false;
         for ((axis, wanted), (limit, sent)) in self
@@ -557,6 +566,8 @@ mod tests {
             }
         }
         assert_eq!(bridge.bridged(), 0);
+        // The latch rode the gap out: no trial need end for it.
+        assert_eq!(bridge.gaps_beyond_extrapolation(), 0);
     }
 
     /// After a long gap the latch held the stages while the plan moved on
@@ -621,6 +632,8 @@ mod tests {
             landed,
             "bridged from the gap until it landed"
         );
+        // The one gap the latch could not ride out, which ends a trial.
+        assert_eq!(bridge.gaps_beyond_extrapolation(), 1);
     }
 
     /// The comparison pairs each report with the model's pitch for the

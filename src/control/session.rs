@@ -53,6 +53,11 @@ pub enum TrialEnd {
     LogLost,
     /// An operator's stop.
     Operator,
+    /// Setpoints lost on the platform's link for longer than its latch
+    /// rides out: the stages stood while the flight moved on, so the
+    /// trial no longer moved the insect as it would fly. Return and rest,
+    /// as for an envelope exit.
+    LinkGap,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -247,10 +252,18 @@ impl Session {
     /// the platform returns to trim and rests there until released.
     pub fn hold(&mut self, held: bool) {
         self.held = held;
-        if held && let Phase::Running { trial, .. } = self.phase {
+        if held {
+            self.end_trial(TrialEnd::Operator);
+        }
+    }
+
+    /// Ends the trial under way for `reason`, found outside the samples:
+    /// the stages return to trim and rest, and the next trial follows.
+    pub fn end_trial(&mut self, reason: TrialEnd) {
+        if let Phase::Running { trial, .. } = self.phase {
             match self.current.take() {
                 Some(mut summary) => {
-                    summary.end = TrialEnd::Operator;
+                    summary.end = reason;
                     self.record_trial(summary);
                 }
                 // The first trial had not begun: it waits, and keeps its

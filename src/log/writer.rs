@@ -622,6 +622,7 @@ pub fn trial_end_code(end: TrialEnd) -> i64 {
         TrialEnd::Operator => 9,
         TrialEnd::StreamGap => 10,
         TrialEnd::StreamDegraded => 11,
+        TrialEnd::LinkGap => 12,
     }
 }
 
@@ -639,6 +640,7 @@ pub fn trial_end_from_code(code: i64) -> Option<TrialEnd> {
         TrialEnd::Operator,
         TrialEnd::StreamGap,
         TrialEnd::StreamDegraded,
+        TrialEnd::LinkGap,
     ]
     .into_iter()
     .find(|&end| trial_end_code(end) == code)

@@ -1034,6 +1034,7 @@ fn drive_link(
                 let mut drive_latch = CspTargets::new(initial);
                 let mut device_clock = SampleClock::new(rate);
                 let mut withheld: u64 = 0;
+                let mut link_gap_trials: u64 = 0;
                 // What goes out after withheld ticks catches the plan from
                 // where the latch left the stages, within a share of the
                 // balance's range.
@@ -1238,10 +1239,28 @@ fn drive_link(
                             newest.is_some_and(|n| due > n)
                         };
                         if in_time {
+                            let gaps_before = bridge.gaps_beyond_extrapolation();
                             let sent = bridge.send(due, &command);
                             let delivery = platform.command(sequence, &sent)?;
                             let newest = newest.unwrap_or(wide);
                             drive_latch.took(&mut latch, delivery, (wide, newest), &sent, &device_clock);
+                            // A firmware-proto latch held the stages through
+                            // that gap: a trial under way no longer moves the
+                            // insect as it would fly, so it ends.
+                            if drops_late
+                                && bridge.gaps_beyond_extrapolation() > gaps_before
+                                && let Experiment::ClosedLoop(closed) = &*experiment
+                                && matches!(closed.session.phase(), Phase::Running { .. })
+                            {
+                                link_gap_trials += 1;
+                                external(
+                                    sink,
+                                    experiment,
+                                    k,
+                                    EventKind::Fault { external: true },
+                                    EventDetail::TrialEnd(TrialEnd::LinkGap),
+                                );
+                            }
                         } else {
                             bridge.withheld(&command);
                             withheld += 1;
@@ -1380,12 +1399,13 @@ fn drive_link(
                 );
                 if !lockstep {
                     let bridged = bridge.bridged();
-                    say!("setpoints withheld (they would have reached the platform after their tick): {withheld}; sent catching the plan after them: {bridged}");
+                    say!("setpoints withheld (they would have reached the platform after their tick): {withheld}; sent catching the plan after them: {bridged}; trials ended by a gap longer than the latch rides out: {link_gap_trials}");
                     sink.add_metadata(
                         "setpoint_link",
                         [
                             ("withheld".to_string(), withheld.to_string()),
                             ("bridged".to_string(), bridged.to_string()),
+                            ("link_gap_trials".to_string(), link_gap_trials.to_string()),
                         ]
                         .into(),
                     );
@@ -1548,6 +1568,7 @@ pub fn trial_end_label(end: TrialEnd) -> &'static str {
         TrialEnd::PlatformFault => "PLATFORM FAULT",
         TrialEnd::LogLost => "LOG LOST",
         TrialEnd::Operator => "operator stop",
+        TrialEnd::LinkGap => "LINK GAP",
     }
 }
 
