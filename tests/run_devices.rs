@@ -184,6 +184,43 @@ fn the_real_rig_config_runs_the_angle_series_on_a_free_running_device() {
     common::replay_report(&log_path);
 }
 
+/// Class 3 on the free-running device: the closed loop is held until the
+/// link keeps up, its trials fly, and the log replays bit for bit. The
+/// loop logs the events it raises after a batch (the gate's release, a
+/// link gap) before that batch's samples; replay must apply each at its
+/// own sample, not drop it (it did: "replay flew no trial").
+#[test]
+fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
+    let _turn = one_mock_at_a_time();
+    let dir = test_dir("closed");
+    let (device, balance, platform) = start_device(&dir, 60.0);
+    let config = rig_config(&dir, &balance, &platform);
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--rig", unique_rig().as_str(), "--trials", "3"])
+        .args(["--stream-watchdog-ms", "3000"])
+        .arg("--config")
+        .arg(&config)
+        .arg("--out-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    drop(device);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success() && stdout.contains("closed loop released at sample"),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let flown = stdout
+        .lines()
+        .filter(|l| l.contains("envelope exit") || l.contains("LINK GAP"))
+        .count();
+    assert!(flown >= 1, "{stdout}");
+    let report = common::replay_report(&dir.join("run.mcap"));
+    assert!(!report.contains(" 0 external events"), "{report}");
+    println!("{flown} trials flown; {report}");
+}
+
 /// `tether run` on `config` with `extra` arguments must fail before any
 /// motion, with an error (not a panic) that says all of `says`.
 fn refused(dir: &Path, config: &Path, extra: &[&str], says: &[&str]) {

@@ -209,8 +209,8 @@ fn external_event(e: &pb::Event) -> Option<EventRecord> {
 }
 
 /// Walks a log's samples in order: each raw sample with its feedback, the
-/// logged state and command, and the external events before it. `step`
-/// gets the sample, the logged state and the logged command.
+/// logged state and command, and the external events due at it (`on_event`,
+/// just before `step` gets the sample, the logged state and command).
 pub fn walk_samples(
     log: &LogContents,
     mut on_event: impl FnMut(EventRecord),
@@ -226,6 +226,9 @@ pub fn walk_samples(
     );
     let mut current = LoggedSample::default();
     let mut counts = [0u64; topics::ALL.len()];
+    // External events wait for their sample: a free-running loop logs an
+    // event raised after a batch before that batch's samples.
+    let mut waiting: Vec<EventRecord> = Vec::new();
     log.for_each_message(|m| -> Result<(), ReplayError> {
         let n = counts[m.topic];
         counts[m.topic] += 1;
@@ -250,11 +253,18 @@ pub fn walk_samples(
                     problem: "its command has no raw sample before it".into(),
                 });
             }
+            waiting.retain(|e| {
+                let due = e.sample <= current.sample;
+                if due {
+                    on_event(*e);
+                }
+                !due
+            });
             step(&current, &command)?;
         } else if topic == events_i {
             let event: pb::Event = log.decode(&m, n)?;
             if let Some(e) = external_event(&event) {
-                on_event(e);
+                waiting.push(e);
             }
         }
         Ok(())
@@ -291,10 +301,8 @@ pub fn verify(
                 });
             }
             for event in externals.borrow_mut().drain(..) {
-                if event.sample <= raw.sample {
-                    experiment.apply_external(&event);
-                    report.external_events += 1;
-                }
+                experiment.apply_external(&event);
+                report.external_events += 1;
             }
             let outcome = replay_sample(&mut experiment, raw, feedback)?;
             let mismatch = |what: String| ReplayError::Mismatch {
