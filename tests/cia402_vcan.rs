@@ -512,14 +512,18 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
     // The model is the stage to the encoder's count wherever the host
     // placed the SYNC on the sample the drive applied it at; a sample off
     // (the VM waking the drive's thread late) it differs by a sample's
-    // motion: 0.6-3.6 mrad at worst over nine runs at 1 kHz. At 2 kHz
-    // (two samples a cycle; the ramp cut short by a SYNC is unit-tested
-    // in run.rs) four local runs on two emulated CPUs gave 2.8-4.6 mrad,
-    // but one clean-clone CI run gave 31 mrad: its loop superseded 6 111
-    // commands within their batches and the bridge, which treats those as
-    // late setpoints, changed 58 from the plan. That is the CSP command
-    // path's open item, so this test stays at 1 kHz until it is mended.
+    // motion, and a VM stall of a few milliseconds mid-move by that much
+    // motion: 0.6-3.6 mrad at worst over nine runs on one emulated CPU,
+    // 2.2-20 mrad on two (whose threads run side by side, so batches and
+    // late wake-ups are more common). A wrong model is far worse: a ramp
+    // started from the last target instead of where the drive stood, or
+    // SYNCs placed on a clock that ran ahead of the device, gave 100-244
+    // mrad (the full 14 degrees of the series). 50 mrad parts the two.
+    // (At 2 kHz, two samples a cycle, the ramp cut short by a SYNC is
+    // unit-tested in run.rs against the drive's code; in the VM one CI
+    // run gave 31 mrad there, with 6 111 commands superseded in their
+    // batches: the CSP command path's open item, so this runs at 1 kHz.)
     assert!(frames > 1_000.0, "{line}");
-    assert!(worst_mrad < 10.0, "{line}");
+    assert!(worst_mrad < 50.0, "{line}");
     println!("{beyond} of {frames} frames beyond 0.01 mrad");
 }
