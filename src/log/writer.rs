@@ -16,6 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use super::reader::{LOG_NEXT_RECORD, LOG_PART_RECORD};
 use super::record::{EventDetail, EventKind, EventRecord, LogRecord, SampleRecord};
 use super::schema as pb;
 use super::{FILE_DESCRIPTOR_SET, topics};
@@ -45,6 +46,11 @@ pub struct LogOptions {
     /// Fails every write once this many bytes are written: a disk that
     /// fills mid-run, for tests of the write-failure path.
     pub fail_after_bytes: Option<u64>,
+    /// Starts a new part of the log every this many seconds of samples.
+    /// The `mcap` writer keeps an index entry for every chunk until its
+    /// file is finished, so one file for a long run grows the writer by
+    /// about 2 MiB an hour; a part's index is freed when the part is.
+    pub split_every_s: Option<f64>,
 }
 
 impl Default for LogOptions {
@@ -56,6 +62,7 @@ impl Default for LogOptions {
             compression_level: 0,
             throttle: None,
             fail_after_bytes: None,
+            split_every_s: None,
         }
     }
 }
@@ -166,6 +173,8 @@ pub struct WriterReport {
     pub samples: u64,
     /// Records the queue refused.
     pub dropped: u64,
+    /// The files the log was written to, first to last.
+    pub parts: Vec<PathBuf>,
     /// Samples lost or rejected on the wire: missing from the sequence, or
     /// stood in for by the gap policy.
     pub wire_lost: u64,
@@ -343,19 +352,20 @@ impl Channels {
 }
 
 /// The log file, with an optional byte budget after which writes fail
-/// as on a full disk.
+/// as on a full disk; the parts of a split log share one budget.
 struct LogFile {
     file: File,
-    budget: Option<u64>,
+    budget: Option<Arc<AtomicU64>>,
 }
 
 impl std::io::Write for LogFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        if let Some(budget) = &mut self.budget {
-            if *budget < buf.len() as u64 {
+        if let Some(budget) = &self.budget {
+            let left = budget.load(Ordering::Relaxed);
+            if left < buf.len() as u64 {
                 return Err(std::io::Error::from_raw_os_error(libc::ENOSPC));
             }
-            *budget -= buf.len() as u64;
+            budget.store(left - buf.len() as u64, Ordering::Relaxed);
         }
         self.file.write(buf)
     }
@@ -747,10 +757,11 @@ fn create_mcap(
     path: &Path,
     header: &LogHeader,
     options: &LogOptions,
+    budget: Option<Arc<AtomicU64>>,
 ) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
     let file = LogFile {
         file: File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?,
-        budget: options.fail_after_bytes,
+        budget,
     };
     let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
     let mut mcap = mcap::WriteOptions::new()
@@ -808,7 +819,7 @@ pub fn write_state_log(
     header: &LogHeader,
     trajectories: &[StateTrajectory<'_>],
 ) -> Result<u64, String> {
-    let (mcap, channels) = create_mcap(path, header, &LogOptions::default())?;
+    let (mcap, channels) = create_mcap(path, header, &LogOptions::default(), None)?;
     let mut encoder = Encoder {
         mcap,
         channels,
@@ -872,7 +883,10 @@ impl LogWriter {
         options: LogOptions,
         tap: Option<TapFactory>,
     ) -> Result<(Self, LogSink), String> {
-        let (mcap, channels) = create_mcap(path, &header, &options)?;
+        let budget = options
+            .fail_after_bytes
+            .map(|bytes| Arc::new(AtomicU64::new(bytes)));
+        let (mcap, channels) = create_mcap(path, &header, &options, budget.clone())?;
         let (producer, consumer) = rtrb::RingBuffer::new(options.queue_capacity.max(2));
         let shared = Arc::new(Shared::default());
         let encoder = Encoder {
@@ -888,11 +902,32 @@ impl LogWriter {
         let thread_shared = Arc::clone(&shared);
         let path = path.to_owned();
         let rate = u64::from(header.sample_rate_hz.max(1));
+        let split_every = options
+            .split_every_s
+            .filter(|s| s.is_finite() && *s > 0.0)
+            .map(|s| ((s * rate as f64).round() as u64).max(1));
+        let parts = Parts {
+            first: path.clone(),
+            written: vec![path.clone()],
+            split_every,
+            next_split: split_every,
+            budget,
+            sample_rate_hz: header.sample_rate_hz,
+            start_unix_ns: header.start_unix_ns,
+        };
         let thread = std::thread::Builder::new()
             .name("tether-log".into())
             .spawn(move || {
                 let tap = tap.and_then(|make| make());
-                drain(encoder, consumer, &thread_shared, &options, rate, path, tap)
+                drain(
+                    encoder,
+                    consumer,
+                    &thread_shared,
+                    &options,
+                    rate,
+                    parts,
+                    tap,
+                )
             })
             .map_err(|e| format!("cannot start the log writer thread: {e}"))?;
         Ok((
@@ -916,6 +951,86 @@ impl LogWriter {
     }
 }
 
+/// The files of a log being written, and when the next begins.
+struct Parts {
+    first: PathBuf,
+    written: Vec<PathBuf>,
+    split_every: Option<u64>,
+    /// The sample that starts the next part.
+    next_split: Option<u64>,
+    budget: Option<Arc<AtomicU64>>,
+    sample_rate_hz: u32,
+    start_unix_ns: u64,
+}
+
+/// Part `n` (from 2) of the log at `first`: `run.mcap` goes on in
+/// `run.002.mcap`, `run.003.mcap`, …
+pub fn part_path(first: &Path, n: usize) -> PathBuf {
+    let stem = first
+        .file_stem()
+        .map_or_else(|| "log".to_string(), |s| s.to_string_lossy().into_owned());
+    first.with_file_name(format!("{stem}.{n:03}.mcap"))
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+}
+
+/// Finishes a part's file: the summary, then the buffer to the file, so a
+/// failed last write is an error here, not lost in a drop.
+fn close(mut mcap: mcap::Writer<BufWriter<LogFile>>, path: &Path) -> Result<(), String> {
+    mcap.finish()
+        .map_err(|e| format!("cannot write {}: {}", path.display(), with_cause(&e)))?;
+    mcap.into_inner()
+        .into_inner()
+        .map_err(|e| format!("cannot write {}: {}", path.display(), e.error()))?;
+    Ok(())
+}
+
+impl Parts {
+    /// Finishes the current part, linked to the next, and starts the next
+    /// at `sample`.
+    fn split(
+        &mut self,
+        encoder: &mut Encoder,
+        sample: u64,
+        options: &LogOptions,
+    ) -> Result<(), String> {
+        let every = self.split_every.unwrap_or(u64::MAX).max(1);
+        self.next_split = Some((sample / every).saturating_add(1).saturating_mul(every));
+        let current = self.written.last().cloned().unwrap_or_default();
+        let number = self.written.len() + 1;
+        let next = part_path(&self.first, number);
+        encoder
+            .mcap
+            .write_metadata(&mcap::records::Metadata {
+                name: LOG_NEXT_RECORD.to_string(),
+                metadata: [("next".to_string(), file_name(&next))].into(),
+            })
+            .map_err(|e| format!("cannot write {}: {}", current.display(), with_cause(&e)))?;
+        let header = LogHeader {
+            sample_rate_hz: self.sample_rate_hz,
+            start_unix_ns: self.start_unix_ns,
+            metadata: vec![(
+                LOG_PART_RECORD.to_string(),
+                [
+                    ("first".to_string(), file_name(&self.first)),
+                    ("part".to_string(), number.to_string()),
+                    ("first_sample".to_string(), sample.to_string()),
+                ]
+                .into(),
+            )],
+            attachments: Vec::new(),
+        };
+        let (mcap, channels) = create_mcap(&next, &header, options, self.budget.clone())?;
+        let finished = std::mem::replace(&mut encoder.mcap, mcap);
+        encoder.channels = channels;
+        self.written.push(next);
+        close(finished, &current)
+    }
+}
+
 /// The writer thread: drain, encode, flush on time; on a failed write,
 /// raise the flag and keep draining so the loop never blocks.
 fn drain(
@@ -924,11 +1039,11 @@ fn drain(
     shared: &Shared,
     options: &LogOptions,
     rate: u64,
-    path: PathBuf,
+    mut parts: Parts,
     mut tap: Option<Box<dyn RecordTap>>,
 ) -> WriterReport {
     let mut report = WriterReport {
-        path,
+        path: parts.first.clone(),
         ..WriterReport::default()
     };
     let mut window = StatsWindow::new(0);
@@ -1025,6 +1140,13 @@ fn drain(
                     }
                     last_arrival = Some(r.host_receive_ns);
                 }
+                if parts.next_split.is_some_and(|at| r.sample >= at)
+                    && let Err(e) = parts.split(&mut encoder, r.sample, options)
+                {
+                    failure = Some(e);
+                    shared.failed.store(true, Ordering::Relaxed);
+                    continue;
+                }
                 gather(&mut report, &mut window, r);
                 let mut result = encoder.sample(r);
                 if result.is_ok() && window.samples >= rate {
@@ -1070,7 +1192,6 @@ fn drain(
                     tap.stats(&stats);
                 }
             }
-            encoder.mcap.finish()?;
             Ok(())
         };
         if let Err(e) = finish() {
@@ -1078,7 +1199,17 @@ fn drain(
         }
     }
     report.messages = encoder.messages;
-    report.bytes = std::fs::metadata(&report.path).map_or(0, |m| m.len());
+    if failure.is_none()
+        && let Err(e) = close(encoder.mcap, parts.written.last().unwrap_or(&parts.first))
+    {
+        failure = Some(e);
+    }
+    report.bytes = parts
+        .written
+        .iter()
+        .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
+        .sum();
+    report.parts = parts.written;
     report.error = failure;
     report
 }

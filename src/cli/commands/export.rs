@@ -78,9 +78,8 @@ pub fn run(args: ExportArgs) -> Result<()> {
     let log = read_log(&args.log)?;
     if let Some(t) = &log.truncation {
         println!(
-            "{} is truncated: exporting its complete records ({} trailing bytes lost)",
+            "{} is truncated ({t}): exporting its complete records",
             args.log.display(),
-            t.trailing_bytes
         );
     }
     let pool = DescriptorPool::decode(FILE_DESCRIPTOR_SET).context("the embedded schema")?;
