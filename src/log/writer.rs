@@ -1023,6 +1023,12 @@ impl Parts {
             )],
             attachments: Vec::new(),
         };
+        // The finished writer lets go of its compressor before the next
+        // makes its own: two at once would grow the heap by one for good.
+        encoder
+            .mcap
+            .finish()
+            .map_err(|e| format!("cannot write {}: {}", current.display(), with_cause(&e)))?;
         let (mcap, channels) = create_mcap(&next, &header, options, self.budget.clone())?;
         let finished = std::mem::replace(&mut encoder.mcap, mcap);
         encoder.channels = channels;
@@ -1048,6 +1054,13 @@ fn drain(
     };
     let mut window = StatsWindow::new(0);
     let mut last_flush = Instant::now();
+    // A chunk also ends after a flush interval's worth of samples: when the
+    // writer drains a backlog, a chunk of wall-clock time would hold many
+    // seconds of samples, and the mcap writer's per-chunk message index
+    // (16 B a message) would grow the heap to that once and keep it.
+    let samples_per_chunk =
+        ((options.flush_interval.as_secs_f64() * rate as f64).round() as u64).max(1);
+    let mut samples_in_chunk = 0u64;
     let mut dropped_logged = 0u64;
     let mut next_sample = 0u64;
     let mut last_sequence: Option<u64> = None;
@@ -1073,6 +1086,7 @@ fn drain(
                         fail(e, &mut failure);
                     }
                     last_flush = Instant::now();
+                    samples_in_chunk = 0;
                 }
                 continue;
             }
@@ -1165,11 +1179,13 @@ fn drain(
             fail(e, &mut failure);
             continue;
         }
-        if last_flush.elapsed() >= options.flush_interval {
+        samples_in_chunk += u64::from(matches!(record, LogRecord::Sample(_)));
+        if last_flush.elapsed() >= options.flush_interval || samples_in_chunk >= samples_per_chunk {
             if let Err(e) = encoder.mcap.flush() {
                 fail(e, &mut failure);
             }
             last_flush = Instant::now();
+            samples_in_chunk = 0;
         }
     }
     report.dropped = shared.dropped.load(Ordering::Relaxed);
