@@ -114,7 +114,10 @@ fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
     std::fs::rename(&parts[3], dir.join("elsewhere.mcap")).unwrap();
     let log = read_log(&first).unwrap();
     let cut = log.truncation.clone().unwrap();
-    assert!(cut.missing && cut.path == parts[3], "{cut:?}");
+    assert!(
+        cut.unread.as_deref() == Some("is missing") && cut.path == parts[3],
+        "{cut:?}"
+    );
     assert_eq!(
         log.decode_all::<pb::RawSample>(topics::RAW).unwrap().len(),
         15_000
@@ -131,6 +134,32 @@ fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
             parts[3].display()
         )),
         "{text}"
+    );
+    // An empty file in its place (a disk that filled as the part was
+    // begun), or another run's part 4: read up to it, and said.
+    std::fs::write(&parts[3], b"").unwrap();
+    let cut = read_log(&first).unwrap().truncation.unwrap();
+    assert!(
+        cut.unread
+            .as_deref()
+            .is_some_and(|why| why.starts_with("cannot be read: ") && why.contains("not an MCAP")),
+        "{cut:?}"
+    );
+    let other = dir.join("other");
+    run(&other, &["--duration", "2", "--log-split-s", "0.5"]);
+    std::fs::copy(other.join("run.004.mcap"), &parts[3]).unwrap();
+    let log = read_log(&first).unwrap();
+    let cut = log.truncation.clone().unwrap();
+    assert_eq!(
+        cut.to_string(),
+        format!(
+            "the log continues in {}, which is not part 4 of this log (another run's file?)",
+            parts[3].display()
+        )
+    );
+    assert_eq!(
+        log.decode_all::<pb::RawSample>(topics::RAW).unwrap().len(),
+        15_000
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -157,13 +186,20 @@ fn a_full_disk_stops_a_split_log_at_its_budget_across_parts() {
         stdout.contains("LOG WRITE FAILED") && stdout.contains("No space left on device"),
         "{stdout}"
     );
+    // The error names the part the disk filled in, not the first.
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let last = log.part_paths().last().unwrap().to_owned();
+    assert!(last != dir.join("run.mcap"));
+    assert!(
+        stdout.contains(&format!("cannot write {}", last.display())),
+        "{stdout}"
+    );
     let written: u64 = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok())
         .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
         .map(|e| e.metadata().unwrap().len())
         .sum();
-    let log = read_log(&dir.join("run.mcap")).unwrap();
     println!(
         "{} parts, {written} bytes against a budget of {budget}",
         log.part_paths().count()

@@ -55,17 +55,19 @@ pub struct Truncation {
     pub complete_bytes: u64,
     /// Bytes after it: a partial record, lost.
     pub trailing_bytes: u64,
-    /// The part before named `path` as its continuation, and it is not
-    /// there: the run was killed as it split the log, or the file is gone.
-    pub missing: bool,
+    /// The part before named `path` as its continuation, and it was not
+    /// read: why ("is missing", "cannot be read: …", "is not part 3 of
+    /// this log"). The run was killed or the disk filled as it split the
+    /// log, or the file is gone or another's.
+    pub unread: Option<String>,
 }
 
 impl std::fmt::Display for Truncation {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        if self.missing {
+        if let Some(why) = &self.unread {
             write!(
                 f,
-                "the log continues in {}, which is missing",
+                "the log continues in {}, which {why}",
                 self.path.display()
             )
         } else {
@@ -152,30 +154,51 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
         truncation: None,
         bytes: 0,
     };
-    let mut next = Some(path.to_owned());
-    while let Some(part_path) = next.take() {
-        if !contents.parts.is_empty() && !part_path.exists() {
-            contents.truncation = Some(Truncation {
-                path: part_path,
-                complete_bytes: 0,
-                trailing_bytes: 0,
-                missing: true,
-            });
-            break;
-        }
-        let (part, mut metadata, attachments, truncation) = read_part(&part_path)?;
+    let first_name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+    let mut next: Option<(PathBuf, Option<String>)> = Some((path.to_owned(), None));
+    while let Some((part_path, run)) = next.take() {
+        let unread = |why: String| Truncation {
+            path: part_path.clone(),
+            complete_bytes: 0,
+            trailing_bytes: 0,
+            unread: Some(why),
+        };
+        // What the parts before it read stays read, whatever this one is.
+        let (part, mut metadata, attachments, truncation) = match read_part(&part_path) {
+            Ok(read) => read,
+            Err(e) if contents.parts.is_empty() => return Err(e),
+            Err(LogReadError::Read { cause, .. })
+                if cause.kind() == std::io::ErrorKind::NotFound =>
+            {
+                contents.truncation = Some(unread("is missing".into()));
+                break;
+            }
+            Err(e) => {
+                contents.truncation = Some(unread(format!("cannot be read: {e}")));
+                break;
+            }
+        };
         let link = metadata.remove(LOG_PART_RECORD).unwrap_or_default();
-        let next_name = metadata
-            .remove(LOG_NEXT_RECORD)
-            .and_then(|mut next| next.remove("next"));
-        if contents.parts.is_empty()
-            && let Some(first) = link.get("first")
-        {
-            return Err(LogReadError::NotFirstPart {
-                path: part_path,
-                part: link.get("part").cloned().unwrap_or_default(),
-                first: first.clone(),
-            });
+        let next_link = metadata.remove(LOG_NEXT_RECORD).unwrap_or_default();
+        if contents.parts.is_empty() {
+            if let Some(first) = link.get("first") {
+                return Err(LogReadError::NotFirstPart {
+                    path: part_path,
+                    part: link.get("part").cloned().unwrap_or_default(),
+                    first: first.clone(),
+                });
+            }
+        } else {
+            let number = (contents.parts.len() + 1).to_string();
+            if link.get("first") != first_name.as_ref()
+                || link.get("part") != Some(&number)
+                || link.get("run") != run.as_ref()
+            {
+                contents.truncation = Some(unread(format!(
+                    "is not part {number} of this log (another run's file?)"
+                )));
+                break;
+            }
         }
         contents.bytes += part.data.len() as u64;
         contents.metadata.extend(metadata);
@@ -185,7 +208,7 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
             contents.truncation = truncation;
             break;
         }
-        if let Some(name) = &next_name {
+        if let Some(name) = next_link.get("next") {
             let plain = Path::new(name)
                 .file_name()
                 .is_some_and(|f| f == std::ffi::OsStr::new(name));
@@ -202,7 +225,10 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
                     ),
                 });
             }
-            next = Some(part_path.with_file_name(name));
+            next = Some((
+                part_path.with_file_name(name),
+                next_link.get("run").cloned(),
+            ));
         }
     }
     Ok(contents)
@@ -274,7 +300,7 @@ fn read_part(path: &Path) -> Result<PartRead, LogReadError> {
         path: path.to_owned(),
         complete_bytes: offset as u64,
         trailing_bytes: (data.len() - offset) as u64,
-        missing: false,
+        unread: None,
     });
     let part = LogPart {
         path: path.to_owned(),

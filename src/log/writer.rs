@@ -753,16 +753,28 @@ fn with_cause(error: &dyn std::error::Error) -> String {
     text
 }
 
+fn create_file(path: &Path) -> Result<File, String> {
+    File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))
+}
+
 fn create_mcap(
     path: &Path,
     header: &LogHeader,
     options: &LogOptions,
     budget: Option<Arc<AtomicU64>>,
 ) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
-    let file = LogFile {
-        file: File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?,
-        budget,
-    };
+    start_mcap(path, create_file(path)?, header, options, budget)
+}
+
+/// Writes a log file's header records into `file`, just created at `path`.
+fn start_mcap(
+    path: &Path,
+    file: File,
+    header: &LogHeader,
+    options: &LogOptions,
+    budget: Option<Arc<AtomicU64>>,
+) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
+    let file = LogFile { file, budget };
     let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
     let mut mcap = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
@@ -999,16 +1011,32 @@ impl Parts {
     ) -> Result<(), String> {
         let every = self.split_every.unwrap_or(u64::MAX).max(1);
         self.next_split = Some((sample / every).saturating_add(1).saturating_mul(every));
-        let current = self.written.last().cloned().unwrap_or_default();
+        let current = self.current().to_owned();
         let number = self.written.len() + 1;
         let next = part_path(&self.first, number);
+        let written =
+            |e: mcap::McapError| format!("cannot write {}: {}", current.display(), with_cause(&e));
+        // The next file first: a part names its successor only once it
+        // exists. If it cannot be made, this part ends the log.
+        let file = match create_file(&next) {
+            Ok(file) => file,
+            Err(e) => {
+                encoder.mcap.finish().map_err(written)?;
+                return Err(e);
+            }
+        };
+        let run = self.start_unix_ns.to_string();
         encoder
             .mcap
             .write_metadata(&mcap::records::Metadata {
                 name: LOG_NEXT_RECORD.to_string(),
-                metadata: [("next".to_string(), file_name(&next))].into(),
+                metadata: [
+                    ("next".to_string(), file_name(&next)),
+                    ("run".to_string(), run.clone()),
+                ]
+                .into(),
             })
-            .map_err(|e| format!("cannot write {}: {}", current.display(), with_cause(&e)))?;
+            .map_err(written)?;
         let header = LogHeader {
             sample_rate_hz: self.sample_rate_hz,
             start_unix_ns: self.start_unix_ns,
@@ -1018,6 +1046,7 @@ impl Parts {
                     ("first".to_string(), file_name(&self.first)),
                     ("part".to_string(), number.to_string()),
                     ("first_sample".to_string(), sample.to_string()),
+                    ("run".to_string(), run),
                 ]
                 .into(),
             )],
@@ -1025,15 +1054,17 @@ impl Parts {
         };
         // The finished writer lets go of its compressor before the next
         // makes its own: two at once would grow the heap by one for good.
-        encoder
-            .mcap
-            .finish()
-            .map_err(|e| format!("cannot write {}: {}", current.display(), with_cause(&e)))?;
-        let (mcap, channels) = create_mcap(&next, &header, options, self.budget.clone())?;
+        encoder.mcap.finish().map_err(written)?;
+        let (mcap, channels) = start_mcap(&next, file, &header, options, self.budget.clone())?;
         let finished = std::mem::replace(&mut encoder.mcap, mcap);
         encoder.channels = channels;
         self.written.push(next);
         close(finished, &current)
+    }
+
+    /// The part being written.
+    fn current(&self) -> &Path {
+        self.written.last().unwrap_or(&self.first)
     }
 }
 
@@ -1066,10 +1097,13 @@ fn drain(
     let mut last_sequence: Option<u64> = None;
     let mut last_arrival: Option<u64> = None;
     let mut failure: Option<String> = None;
-    let shown = report.path.display().to_string();
-    let fail = |error: mcap::McapError, failure: &mut Option<String>| {
+    let fail = |error: mcap::McapError, failure: &mut Option<String>, part: &Path| {
         if failure.is_none() {
-            *failure = Some(format!("cannot write {shown}: {}", with_cause(&error)));
+            *failure = Some(format!(
+                "cannot write {}: {}",
+                part.display(),
+                with_cause(&error)
+            ));
             shared.failed.store(true, Ordering::Relaxed);
         }
     };
@@ -1083,7 +1117,7 @@ fn drain(
                 std::thread::sleep(Duration::from_micros(500));
                 if failure.is_none() && last_flush.elapsed() >= options.flush_interval {
                     if let Err(e) = encoder.mcap.flush() {
-                        fail(e, &mut failure);
+                        fail(e, &mut failure, parts.current());
                     }
                     last_flush = Instant::now();
                     samples_in_chunk = 0;
@@ -1103,7 +1137,7 @@ fn drain(
                         .mcap
                         .write_metadata(&mcap::records::Metadata { name, metadata })
                 {
-                    fail(e, &mut failure);
+                    fail(e, &mut failure, parts.current());
                 }
             }
         }
@@ -1120,7 +1154,7 @@ fn drain(
                 detail: EventDetail::Dropped(dropped),
             };
             if let Err(e) = encoder.event(&event, crate::clock::monotonic_ns()) {
-                fail(e, &mut failure);
+                fail(e, &mut failure, parts.current());
             }
             dropped_logged = dropped;
         }
@@ -1154,12 +1188,13 @@ fn drain(
                     }
                     last_arrival = Some(r.host_receive_ns);
                 }
-                if parts.next_split.is_some_and(|at| r.sample >= at)
-                    && let Err(e) = parts.split(&mut encoder, r.sample, options)
-                {
-                    failure = Some(e);
-                    shared.failed.store(true, Ordering::Relaxed);
-                    continue;
+                if parts.next_split.is_some_and(|at| r.sample >= at) {
+                    if let Err(e) = parts.split(&mut encoder, r.sample, options) {
+                        failure = Some(e);
+                        shared.failed.store(true, Ordering::Relaxed);
+                        continue;
+                    }
+                    samples_in_chunk = 0;
                 }
                 gather(&mut report, &mut window, r);
                 let mut result = encoder.sample(r);
@@ -1176,13 +1211,13 @@ fn drain(
             LogRecord::Event(e, host_ns) => encoder.event(e, *host_ns),
         };
         if let Err(e) = written {
-            fail(e, &mut failure);
+            fail(e, &mut failure, parts.current());
             continue;
         }
         samples_in_chunk += u64::from(matches!(record, LogRecord::Sample(_)));
         if last_flush.elapsed() >= options.flush_interval || samples_in_chunk >= samples_per_chunk {
             if let Err(e) = encoder.mcap.flush() {
-                fail(e, &mut failure);
+                fail(e, &mut failure, parts.current());
             }
             last_flush = Instant::now();
             samples_in_chunk = 0;
@@ -1211,12 +1246,12 @@ fn drain(
             Ok(())
         };
         if let Err(e) = finish() {
-            fail(e, &mut failure);
+            fail(e, &mut failure, parts.current());
         }
     }
     report.messages = encoder.messages;
     if failure.is_none()
-        && let Err(e) = close(encoder.mcap, parts.written.last().unwrap_or(&parts.first))
+        && let Err(e) = close(encoder.mcap, parts.current())
     {
         failure = Some(e);
     }

@@ -120,7 +120,7 @@ pub fn run(args: ExportArgs) -> Result<()> {
         let message = DynamicMessage::decode(descriptor.clone(), m.data).map_err(|e| {
             anyhow!(
                 "{}: message {rows} on {} in the chunk at byte {}: {e}",
-                args.log.display(),
+                log.part_paths().nth(m.part).unwrap_or(&args.log).display(),
                 topics::ALL[m.topic].0,
                 m.chunk_offset
             )
