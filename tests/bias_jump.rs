@@ -72,6 +72,63 @@ fn a_bias_jump_is_warned_of_once_naming_its_channel() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Full virtual free flight on realistic stages (`sim.toml`, with its rest
+/// bouts): trials of a few tenths of a second, each followed by the
+/// return and a 0.5 s rest, so the only steady stretches are the rests,
+/// 3.4 s apart. A +2 mN step on Fz at 30 s is warned of at the rest after
+/// it; the same 40 s without it give no warning.
+#[test]
+fn a_bias_jump_across_the_short_trials_of_a_coupled_loop_is_warned_of() {
+    let dir = std::env::temp_dir().join(format!("tether-bias-coupled-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sim = include_str!("../rig-config/sim.toml");
+    let fault = "\n[[sim.faults]]\nkind = \"bias_jump\"\nstep = [0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]\nat_s = 30.0\n";
+    let mut found = Vec::new();
+    for (name, config_text) in [("step", format!("{sim}{fault}")), ("none", sim.to_string())] {
+        let config = dir.join(format!("{name}.toml"));
+        std::fs::write(&config, config_text).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["run", "--rig", unique_rig().as_str()])
+            .args(["--trials", "1000", "--duration", "40", "--name", name])
+            .arg("--config")
+            .arg(&config)
+            .arg("--out-dir")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(out.status.success(), "{stdout}");
+        let trials = stdout.matches("envelope exit").count();
+        assert!(trials >= 5, "a coupled loop of short trials: {stdout}");
+        let log = read_log(&dir.join(format!("{name}.mcap"))).unwrap();
+        let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+        found.push(
+            events
+                .into_iter()
+                .filter(|e| e.kind == pb::event::Kind::Warning as i32)
+                .collect::<Vec<_>>(),
+        );
+    }
+    let [with_step, without] = &found[..] else {
+        unreachable!()
+    };
+    assert!(without.is_empty(), "{without:?}");
+    assert_eq!(with_step.len(), 1, "{with_step:?}");
+    let warning = &with_step[0];
+    assert_eq!(warning.code, 1, "channel Z: {warning:?}");
+    assert!(
+        warning.text.contains("stepped by +1.") || warning.text.contains("stepped by +2."),
+        "{warning:?}"
+    );
+    // At the first or second rest after the step (3.4 s apart).
+    assert!(
+        (300_000..300_000 + 70_000).contains(&warning.sample),
+        "warned at sample {}",
+        warning.sample
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn steady_flight_and_a_rest_bout_are_not_bias_jumps() {
     let dir = std::env::temp_dir().join(format!("tether-bias-none-{}", std::process::id()));

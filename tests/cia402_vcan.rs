@@ -27,8 +27,22 @@ fn node() -> NodeId {
     NodeId::new(5).unwrap()
 }
 
-fn drive(extra: &[&str]) -> Child {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
+/// A drive process that dies with its test: a test that fails must not
+/// leave a second server on node 5 answering the next test's SDO requests
+/// (one CI run failed two more tests that way).
+struct DriveChild(Option<Child>);
+
+impl Drop for DriveChild {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.0.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+fn drive(extra: &[&str]) -> DriveChild {
+    let child = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "mock-cia402",
             "--can",
@@ -43,16 +57,17 @@ fn drive(extra: &[&str]) -> Child {
         .spawn()
         .expect("start tether mock-cia402 in the VM");
     // It announces itself once its socket is open.
+    let mut drive = DriveChild(Some(child));
     let mut line = String::new();
-    let stdout = child.stdout.as_mut().unwrap();
+    let stdout = drive.0.as_mut().and_then(|c| c.stdout.as_mut()).unwrap();
     BufReader::new(stdout).read_line(&mut line).unwrap();
     assert!(line.starts_with("cia402 drive: node 5"), "{line:?}");
-    child
+    drive
 }
 
 /// The drive's closing report: `syncs N missed N stale N late N ...`.
-fn report(child: Child) -> Vec<(String, String)> {
-    let out = child.wait_with_output().unwrap();
+fn report(mut drive: DriveChild) -> Vec<(String, String)> {
+    let out = drive.0.take().unwrap().wait_with_output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     println!("drive: {}", text.trim());
@@ -218,8 +233,14 @@ fn an_injected_fault_on_vcan_stops_within_a_cycle_and_recovers() {
     assert!(stop_sync - fault_sync <= 1);
     let seen = platform.enable().unwrap();
     println!("recovered through {seen:?}");
+    // The master may find the drive still reacting to its fault: a state
+    // the drive leaves for Fault on its own, which the master observes.
+    let recovery = match seen.first() {
+        Some(State::FaultReactionActive) => &seen[1..],
+        _ => &seen[..],
+    };
     assert_eq!(
-        seen,
+        recovery,
         [
             State::Fault,
             State::SwitchOnDisabled,

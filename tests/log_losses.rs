@@ -81,7 +81,8 @@ fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
     assert!(inspect.status.success(), "{report}");
     assert!(
         report.contains(&format!(
-            "TRUNCATED: complete records end at byte {}",
+            "TRUNCATED: {}: complete records end at byte {}",
+            dir.join("run.mcap").display(),
             truncation.complete_bytes
         )) && report.contains(&format!("last sample read: {}", last.sample)),
         "{report}"

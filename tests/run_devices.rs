@@ -95,18 +95,18 @@ fn the_real_rig_config_runs_the_angle_series_on_a_free_running_device() {
     let dir = test_dir("fly");
     let (device, balance, platform) = start_device(&dir, 60.0);
     let config = rig_config(&dir, &balance, &platform);
-    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--rig", unique_rig().as_str()])
-        .arg("--protocol")
-        .arg(ANGLE_SERIES)
-        .args(["--time-scale", "0.01"])
-        .args(["--stream-watchdog-ms", "3000"])
-        .arg("--config")
-        .arg(&config)
-        .arg("--out-dir")
-        .arg(&dir)
-        .output()
-        .unwrap();
+    let out = tether_run(
+        &dir,
+        &config,
+        &[
+            "--protocol",
+            ANGLE_SERIES,
+            "--time-scale",
+            "0.01",
+            "--stream-watchdog-ms",
+            "3000",
+        ],
+    );
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
         out.status.success(),
@@ -195,15 +195,11 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
     let dir = test_dir("closed");
     let (device, balance, platform) = start_device(&dir, 60.0);
     let config = rig_config(&dir, &balance, &platform);
-    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--rig", unique_rig().as_str(), "--trials", "3"])
-        .args(["--stream-watchdog-ms", "3000"])
-        .arg("--config")
-        .arg(&config)
-        .arg("--out-dir")
-        .arg(&dir)
-        .output()
-        .unwrap();
+    let out = tether_run(
+        &dir,
+        &config,
+        &["--trials", "3", "--stream-watchdog-ms", "3000"],
+    );
     drop(device);
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
@@ -221,10 +217,9 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
     println!("{flown} trials flown; {report}");
 }
 
-/// `tether run` on `config` with `extra` arguments must fail before any
-/// motion, with an error (not a panic) that says all of `says`.
-fn refused(dir: &Path, config: &Path, extra: &[&str], says: &[&str]) {
-    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+/// `tether run` on `config` with `extra` arguments, its log in `dir`.
+fn tether_run(dir: &Path, config: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(["run", "--rig", unique_rig().as_str()])
         .args(extra)
         .arg("--config")
@@ -232,7 +227,13 @@ fn refused(dir: &Path, config: &Path, extra: &[&str], says: &[&str]) {
         .arg("--out-dir")
         .arg(dir)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// `tether run` on `config` with `extra` arguments must fail before any
+/// motion, with an error (not a panic) that says all of `says`.
+fn refused(dir: &Path, config: &Path, extra: &[&str], says: &[&str]) {
+    let out = tether_run(dir, config, extra);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(

@@ -71,12 +71,7 @@ fn fly(dir: &Path, extra: &str, seconds: f64) -> Run {
         .arg(&truth_path)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = common::succeeded(&out);
     let log = read_log(&dir.join("run.mcap")).unwrap();
     let truth = parse_truth(&std::fs::read(&truth_path).unwrap())
         .into_iter()

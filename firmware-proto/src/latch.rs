@@ -35,6 +35,29 @@ pub trait Extrapolate: Copy {
     fn extrapolate(previous: &Self, last: &Self, apart: u32, ahead: u32) -> Self;
 }
 
+/// The latch's line: what a tick `since` ticks after the last setpoint
+/// that took effect (`last`, `apart` ticks after `previous`) is given when
+/// no setpoint of its own came. It continues the line for at most
+/// `extrapolation_ticks`, then holds where the line ended. The host's
+/// setpoint bridge calls this too, so both follow one rule.
+pub fn continue_line<S: Extrapolate>(
+    previous: &S,
+    last: &S,
+    apart: u32,
+    since: u32,
+    extrapolation_ticks: u32,
+) -> S {
+    S::extrapolate(previous, last, apart.max(1), since.min(extrapolation_ticks))
+}
+
+/// A single coordinate in the host's own precision.
+impl Extrapolate for f64 {
+    fn extrapolate(previous: &Self, last: &Self, apart: u32, ahead: u32) -> Self {
+        let fraction = f64::from(ahead) / f64::from(apart);
+        last + (last - previous) * fraction
+    }
+}
+
 /// The stages' setpoint as it crosses the wire: pitch (rad), surge and
 /// heave (m), with the tunnel's speed (m/s), which is held, never
 /// extrapolated (the fan is slow and its speed must stay a setpoint).
@@ -204,9 +227,9 @@ impl<S: Extrapolate> SetpointLatch<S> {
                 } else {
                     self.counts.held += 1;
                 }
-                let apart = last_tick.wrapping_sub(previous_tick).max(1);
-                let ahead = since.min(self.extrapolation_ticks);
-                self.in_force = S::extrapolate(&previous, &last, apart, ahead);
+                let apart = last_tick.wrapping_sub(previous_tick);
+                self.in_force =
+                    continue_line(&previous, &last, apart, since, self.extrapolation_ticks);
             }
             // Fewer than two setpoints so far: no line to continue.
             _ => self.counts.held += 1,

@@ -314,6 +314,12 @@ pub struct RunArgs {
     /// Records the log queue holds.
     #[arg(long, default_value_t = 1 << 16)]
     pub log_queue: usize,
+    /// Start a new part of the log (run.002.mcap, …) every this many
+    /// seconds of samples, so the writer's index stays bounded (0: one
+    /// file). Every part is a whole MCAP file; `inspect`, `replay` and
+    /// `fit` read the parts from the first on.
+    #[arg(long, default_value_t = 600.0)]
+    pub log_split_s: f64,
     /// Silence on the balance stream for longer than this stops motion, ms.
     /// (Tests on a loaded machine, whose subject is not the watchdog,
     /// raise it: there the simulated device is starved, not failed.)

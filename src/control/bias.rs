@@ -21,12 +21,18 @@ const WINDOW_S: f64 = 0.25;
 /// (about six standard deviations for a normal scatter).
 const THRESHOLD: f64 = 8.0;
 /// Smallest step that counts, N (and N m for the moment, times 0.02 m):
-/// 2% of a locust's lift. Below it, an insect's own slow changes of force
-/// (seed §4.4's drifting c_0 terms) are as likely.
-const FLOOR_N: f64 = 3e-4;
+/// about 3% of a locust's lift. Below it, an insect's own slow changes of
+/// force (seed §4.4's drifting c_0 terms) are as likely: across the 3 s
+/// between the rests of a fully coupled closed loop on `sim.toml`, the
+/// mock locust's drift gave one false alarm of 0.34 mN in 300 s at a
+/// floor of 0.3 mN, none at 0.5 mN.
+const FLOOR_N: f64 = 5e-4;
 /// Windows further apart than this are not compared, s: the insect's own
-/// force level drifts over longer times.
-const MAX_SPAN_S: f64 = 2.0;
+/// force level drifts over longer times. A fully coupled closed loop on
+/// realistic stages rests for 0.5 s every 3.4 s (a trial of 0.3 s, the
+/// return, the rest), so its steady windows are up to about 3.5 s apart;
+/// at 2 s they were never compared and a step went unseen.
+const MAX_SPAN_S: f64 = 4.0;
 /// Pairs of steady windows learned from before steps are judged.
 const LEARNING_PAIRS: u32 = 6;
 /// The flow may move this much inside a steady window: rad, m/s.
@@ -298,11 +304,13 @@ mod tests {
         let mut monitor = BiasMonitor::new(10_000);
         assert!(feed(&mut monitor, 20.0, None).is_empty());
         let mut monitor = BiasMonitor::new(10_000);
-        let found = feed(&mut monitor, 20.0, Some((1, 10.0, 5e-4)));
+        // Twice the smallest step that counts.
+        let size = 2.0 * FLOOR_N;
+        let found = feed(&mut monitor, 20.0, Some((1, 10.0, size)));
         assert_eq!(found.len(), 1, "{found:?}");
         let (t, jump) = found[0];
         assert_eq!(jump.channel, 1);
-        assert!((jump.step - 5e-4).abs() < 5e-5, "{jump:?}");
+        assert!((jump.step - size).abs() < 0.1 * size, "{jump:?}");
         // Confirmed at the end of the window after the one it fell in.
         assert!((10.0..10.0 + 3.0 * WINDOW_S).contains(&t), "found at {t} s");
     }

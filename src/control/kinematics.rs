@@ -3,7 +3,7 @@
 //! the ideal stage exactly (same finite differences, same f32 commands),
 //! so with ideal actuators compensation is exact.
 
-use firmware_proto::latch::{Extrapolate, StageSetpoint};
+use firmware_proto::latch::{Extrapolate, StageSetpoint, continue_line};
 use nalgebra::Vector3;
 
 use super::PlatformCommand;
@@ -174,8 +174,7 @@ impl<S: Extrapolate> SetpointLatch<S> {
 /// horizon hold.
 impl Extrapolate for PlatformCommand {
     fn extrapolate(previous: &Self, last: &Self, apart: u32, ahead: u32) -> Self {
-        let fraction = f64::from(ahead) / f64::from(apart);
-        let along = |p: f64, l: f64| l + (l - p) * fraction;
+        let along = |p: f64, l: f64| f64::extrapolate(&p, &l, apart, ahead);
         Self {
             pose: PlatformPose {
                 pitch: along(previous.pose.pitch, last.pose.pitch),
@@ -289,12 +288,14 @@ impl SetpointBridge {
     /// as `planned`.
     pub fn send(&mut self, due: u64, planned: &PlatformCommand) -> PlatformCommand {
         let missed = due.saturating_sub(self.last_tick + 1);
-        // The latch's line: through the last two setpoints sent, `apart`
-        // ticks apart, for at most `extrapolation_ticks`, then held.
-        let apart = self
-            .previous_tick
-            .map_or(1, |t| self.last_tick.saturating_sub(t).max(1)) as f64;
-        let along = missed.min(self.extrapolation_ticks) as f64;
+        // The latch's line through the last two setpoints sent, `apart`
+        // ticks apart (the platform's own rule).
+        let ticks = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
+        let apart = ticks(
+            self.previous_tick
+                .map_or(1, |t| self.last_tick.saturating_sub(t)),
+        );
+        let extrapolation = ticks(self.extrapolation_ticks);
         let moving = missed <= self.extrapolation_ticks;
         self.gaps_beyond_extrapolation += u64::from(!moving);
         let mut out = [0.0; 3];
@@ -305,11 +306,20 @@ impl SetpointBridge {
             .zip(pose_of(planned))
             .zip(self.step_change_limit.iter().zip(out.iter_mut()))
         {
-            let slope = (axis.sent - axis.sent_before) / apart;
             let (position, step) = if missed == 0 {
                 (axis.sent, axis.step)
             } else {
-                (axis.sent + slope * along, if moving { slope } else { 0.0 })
+                let line = |since| {
+                    continue_line(&axis.sent_before, &axis.sent, apart, since, extrapolation)
+                };
+                let position = line(ticks(missed));
+                // Still on the line, the stages step along it each tick.
+                let step = if moving {
+                    position - line(ticks(missed) - 1)
+                } else {
+                    0.0
+                };
+                (position, step)
             };
             // Within the latch's extrapolation the stages kept moving
             // along the line, and the plan's next setpoint steps off it by

@@ -112,10 +112,8 @@ pub fn recordings_from_log(path: &Path) -> Result<LogRecordings, LogInputError> 
     let mut skipped = Vec::new();
     if let Some(cut) = &log.truncation {
         skipped.push(format!(
-            "{}: TRUNCATED at byte {} ({} trailing bytes lost): only the segments complete before the cut are fitted",
+            "{}: TRUNCATED ({cut}): only the segments complete before the cut are fitted",
             path.display(),
-            cut.complete_bytes,
-            cut.trailing_bytes
         ));
     }
     let has_references = segments

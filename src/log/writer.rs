@@ -16,6 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use super::reader::{LOG_NEXT_RECORD, LOG_PART_RECORD};
 use super::record::{EventDetail, EventKind, EventRecord, LogRecord, SampleRecord};
 use super::schema as pb;
 use super::{FILE_DESCRIPTOR_SET, topics};
@@ -45,6 +46,11 @@ pub struct LogOptions {
     /// Fails every write once this many bytes are written: a disk that
     /// fills mid-run, for tests of the write-failure path.
     pub fail_after_bytes: Option<u64>,
+    /// Starts a new part of the log every this many seconds of samples.
+    /// The `mcap` writer keeps an index entry for every chunk until its
+    /// file is finished, so one file for a long run grows the writer by
+    /// about 2 MiB an hour; a part's index is freed when the part is.
+    pub split_every_s: Option<f64>,
 }
 
 impl Default for LogOptions {
@@ -56,6 +62,7 @@ impl Default for LogOptions {
             compression_level: 0,
             throttle: None,
             fail_after_bytes: None,
+            split_every_s: None,
         }
     }
 }
@@ -166,6 +173,8 @@ pub struct WriterReport {
     pub samples: u64,
     /// Records the queue refused.
     pub dropped: u64,
+    /// The files the log was written to, first to last.
+    pub parts: Vec<PathBuf>,
     /// Samples lost or rejected on the wire: missing from the sequence, or
     /// stood in for by the gap policy.
     pub wire_lost: u64,
@@ -343,19 +352,20 @@ impl Channels {
 }
 
 /// The log file, with an optional byte budget after which writes fail
-/// as on a full disk.
+/// as on a full disk; the parts of a split log share one budget.
 struct LogFile {
     file: File,
-    budget: Option<u64>,
+    budget: Option<Arc<AtomicU64>>,
 }
 
 impl std::io::Write for LogFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        if let Some(budget) = &mut self.budget {
-            if *budget < buf.len() as u64 {
+        if let Some(budget) = &self.budget {
+            let left = budget.load(Ordering::Relaxed);
+            if left < buf.len() as u64 {
                 return Err(std::io::Error::from_raw_os_error(libc::ENOSPC));
             }
-            *budget -= buf.len() as u64;
+            budget.store(left - buf.len() as u64, Ordering::Relaxed);
         }
         self.file.write(buf)
     }
@@ -743,15 +753,28 @@ fn with_cause(error: &dyn std::error::Error) -> String {
     text
 }
 
+fn create_file(path: &Path) -> Result<File, String> {
+    File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))
+}
+
 fn create_mcap(
     path: &Path,
     header: &LogHeader,
     options: &LogOptions,
+    budget: Option<Arc<AtomicU64>>,
 ) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
-    let file = LogFile {
-        file: File::create(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?,
-        budget: options.fail_after_bytes,
-    };
+    start_mcap(path, create_file(path)?, header, options, budget)
+}
+
+/// Writes a log file's header records into `file`, just created at `path`.
+fn start_mcap(
+    path: &Path,
+    file: File,
+    header: &LogHeader,
+    options: &LogOptions,
+    budget: Option<Arc<AtomicU64>>,
+) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
+    let file = LogFile { file, budget };
     let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
     let mut mcap = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
@@ -808,7 +831,7 @@ pub fn write_state_log(
     header: &LogHeader,
     trajectories: &[StateTrajectory<'_>],
 ) -> Result<u64, String> {
-    let (mcap, channels) = create_mcap(path, header, &LogOptions::default())?;
+    let (mcap, channels) = create_mcap(path, header, &LogOptions::default(), None)?;
     let mut encoder = Encoder {
         mcap,
         channels,
@@ -872,7 +895,10 @@ impl LogWriter {
         options: LogOptions,
         tap: Option<TapFactory>,
     ) -> Result<(Self, LogSink), String> {
-        let (mcap, channels) = create_mcap(path, &header, &options)?;
+        let budget = options
+            .fail_after_bytes
+            .map(|bytes| Arc::new(AtomicU64::new(bytes)));
+        let (mcap, channels) = create_mcap(path, &header, &options, budget.clone())?;
         let (producer, consumer) = rtrb::RingBuffer::new(options.queue_capacity.max(2));
         let shared = Arc::new(Shared::default());
         let encoder = Encoder {
@@ -888,11 +914,32 @@ impl LogWriter {
         let thread_shared = Arc::clone(&shared);
         let path = path.to_owned();
         let rate = u64::from(header.sample_rate_hz.max(1));
+        let split_every = options
+            .split_every_s
+            .filter(|s| s.is_finite() && *s > 0.0)
+            .map(|s| ((s * rate as f64).round() as u64).max(1));
+        let parts = Parts {
+            first: path.clone(),
+            written: vec![path.clone()],
+            split_every,
+            next_split: split_every,
+            budget,
+            sample_rate_hz: header.sample_rate_hz,
+            start_unix_ns: header.start_unix_ns,
+        };
         let thread = std::thread::Builder::new()
             .name("tether-log".into())
             .spawn(move || {
                 let tap = tap.and_then(|make| make());
-                drain(encoder, consumer, &thread_shared, &options, rate, path, tap)
+                drain(
+                    encoder,
+                    consumer,
+                    &thread_shared,
+                    &options,
+                    rate,
+                    parts,
+                    tap,
+                )
             })
             .map_err(|e| format!("cannot start the log writer thread: {e}"))?;
         Ok((
@@ -916,6 +963,111 @@ impl LogWriter {
     }
 }
 
+/// The files of a log being written, and when the next begins.
+struct Parts {
+    first: PathBuf,
+    written: Vec<PathBuf>,
+    split_every: Option<u64>,
+    /// The sample that starts the next part.
+    next_split: Option<u64>,
+    budget: Option<Arc<AtomicU64>>,
+    sample_rate_hz: u32,
+    start_unix_ns: u64,
+}
+
+/// Part `n` (from 2) of the log at `first`: `run.mcap` goes on in
+/// `run.002.mcap`, `run.003.mcap`, …
+pub fn part_path(first: &Path, n: usize) -> PathBuf {
+    let stem = first
+        .file_stem()
+        .map_or_else(|| "log".to_string(), |s| s.to_string_lossy().into_owned());
+    first.with_file_name(format!("{stem}.{n:03}.mcap"))
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+}
+
+/// Finishes a part's file: the summary, then the buffer to the file, so a
+/// failed last write is an error here, not lost in a drop.
+fn close(mut mcap: mcap::Writer<BufWriter<LogFile>>, path: &Path) -> Result<(), String> {
+    mcap.finish()
+        .map_err(|e| format!("cannot write {}: {}", path.display(), with_cause(&e)))?;
+    mcap.into_inner()
+        .into_inner()
+        .map_err(|e| format!("cannot write {}: {}", path.display(), e.error()))?;
+    Ok(())
+}
+
+impl Parts {
+    /// Finishes the current part, linked to the next, and starts the next
+    /// at `sample`.
+    fn split(
+        &mut self,
+        encoder: &mut Encoder,
+        sample: u64,
+        options: &LogOptions,
+    ) -> Result<(), String> {
+        let every = self.split_every.unwrap_or(u64::MAX).max(1);
+        self.next_split = Some((sample / every).saturating_add(1).saturating_mul(every));
+        let current = self.current().to_owned();
+        let number = self.written.len() + 1;
+        let next = part_path(&self.first, number);
+        let written =
+            |e: mcap::McapError| format!("cannot write {}: {}", current.display(), with_cause(&e));
+        // The next file first: a part names its successor only once it
+        // exists. If it cannot be made, this part ends the log.
+        let file = match create_file(&next) {
+            Ok(file) => file,
+            Err(e) => {
+                encoder.mcap.finish().map_err(written)?;
+                return Err(e);
+            }
+        };
+        let run = self.start_unix_ns.to_string();
+        encoder
+            .mcap
+            .write_metadata(&mcap::records::Metadata {
+                name: LOG_NEXT_RECORD.to_string(),
+                metadata: [
+                    ("next".to_string(), file_name(&next)),
+                    ("run".to_string(), run.clone()),
+                ]
+                .into(),
+            })
+            .map_err(written)?;
+        let header = LogHeader {
+            sample_rate_hz: self.sample_rate_hz,
+            start_unix_ns: self.start_unix_ns,
+            metadata: vec![(
+                LOG_PART_RECORD.to_string(),
+                [
+                    ("first".to_string(), file_name(&self.first)),
+                    ("part".to_string(), number.to_string()),
+                    ("first_sample".to_string(), sample.to_string()),
+                    ("run".to_string(), run),
+                ]
+                .into(),
+            )],
+            attachments: Vec::new(),
+        };
+        // The finished writer lets go of its compressor before the next
+        // makes its own: two at once would grow the heap by one for good.
+        encoder.mcap.finish().map_err(written)?;
+        let (mcap, channels) = start_mcap(&next, file, &header, options, self.budget.clone())?;
+        let finished = std::mem::replace(&mut encoder.mcap, mcap);
+        encoder.channels = channels;
+        self.written.push(next);
+        close(finished, &current)
+    }
+
+    /// The part being written.
+    fn current(&self) -> &Path {
+        self.written.last().unwrap_or(&self.first)
+    }
+}
+
 /// The writer thread: drain, encode, flush on time; on a failed write,
 /// raise the flag and keep draining so the loop never blocks.
 fn drain(
@@ -924,24 +1076,34 @@ fn drain(
     shared: &Shared,
     options: &LogOptions,
     rate: u64,
-    path: PathBuf,
+    mut parts: Parts,
     mut tap: Option<Box<dyn RecordTap>>,
 ) -> WriterReport {
     let mut report = WriterReport {
-        path,
+        path: parts.first.clone(),
         ..WriterReport::default()
     };
     let mut window = StatsWindow::new(0);
     let mut last_flush = Instant::now();
+    // A chunk also ends after a flush interval's worth of samples: when the
+    // writer drains a backlog, a chunk of wall-clock time would hold many
+    // seconds of samples, and the mcap writer's per-chunk message index
+    // (16 B a message) would grow the heap to that once and keep it.
+    let samples_per_chunk =
+        ((options.flush_interval.as_secs_f64() * rate as f64).round() as u64).max(1);
+    let mut samples_in_chunk = 0u64;
     let mut dropped_logged = 0u64;
     let mut next_sample = 0u64;
     let mut last_sequence: Option<u64> = None;
     let mut last_arrival: Option<u64> = None;
     let mut failure: Option<String> = None;
-    let shown = report.path.display().to_string();
-    let fail = |error: mcap::McapError, failure: &mut Option<String>| {
+    let fail = |error: mcap::McapError, failure: &mut Option<String>, part: &Path| {
         if failure.is_none() {
-            *failure = Some(format!("cannot write {shown}: {}", with_cause(&error)));
+            *failure = Some(format!(
+                "cannot write {}: {}",
+                part.display(),
+                with_cause(&error)
+            ));
             shared.failed.store(true, Ordering::Relaxed);
         }
     };
@@ -955,9 +1117,10 @@ fn drain(
                 std::thread::sleep(Duration::from_micros(500));
                 if failure.is_none() && last_flush.elapsed() >= options.flush_interval {
                     if let Err(e) = encoder.mcap.flush() {
-                        fail(e, &mut failure);
+                        fail(e, &mut failure, parts.current());
                     }
                     last_flush = Instant::now();
+                    samples_in_chunk = 0;
                 }
                 continue;
             }
@@ -974,7 +1137,7 @@ fn drain(
                         .mcap
                         .write_metadata(&mcap::records::Metadata { name, metadata })
                 {
-                    fail(e, &mut failure);
+                    fail(e, &mut failure, parts.current());
                 }
             }
         }
@@ -991,7 +1154,7 @@ fn drain(
                 detail: EventDetail::Dropped(dropped),
             };
             if let Err(e) = encoder.event(&event, crate::clock::monotonic_ns()) {
-                fail(e, &mut failure);
+                fail(e, &mut failure, parts.current());
             }
             dropped_logged = dropped;
         }
@@ -1025,6 +1188,14 @@ fn drain(
                     }
                     last_arrival = Some(r.host_receive_ns);
                 }
+                if parts.next_split.is_some_and(|at| r.sample >= at) {
+                    if let Err(e) = parts.split(&mut encoder, r.sample, options) {
+                        failure = Some(e);
+                        shared.failed.store(true, Ordering::Relaxed);
+                        continue;
+                    }
+                    samples_in_chunk = 0;
+                }
                 gather(&mut report, &mut window, r);
                 let mut result = encoder.sample(r);
                 if result.is_ok() && window.samples >= rate {
@@ -1040,14 +1211,16 @@ fn drain(
             LogRecord::Event(e, host_ns) => encoder.event(e, *host_ns),
         };
         if let Err(e) = written {
-            fail(e, &mut failure);
+            fail(e, &mut failure, parts.current());
             continue;
         }
-        if last_flush.elapsed() >= options.flush_interval {
+        samples_in_chunk += u64::from(matches!(record, LogRecord::Sample(_)));
+        if last_flush.elapsed() >= options.flush_interval || samples_in_chunk >= samples_per_chunk {
             if let Err(e) = encoder.mcap.flush() {
-                fail(e, &mut failure);
+                fail(e, &mut failure, parts.current());
             }
             last_flush = Instant::now();
+            samples_in_chunk = 0;
         }
     }
     report.dropped = shared.dropped.load(Ordering::Relaxed);
@@ -1070,15 +1243,24 @@ fn drain(
                     tap.stats(&stats);
                 }
             }
-            encoder.mcap.finish()?;
             Ok(())
         };
         if let Err(e) = finish() {
-            fail(e, &mut failure);
+            fail(e, &mut failure, parts.current());
         }
     }
     report.messages = encoder.messages;
-    report.bytes = std::fs::metadata(&report.path).map_or(0, |m| m.len());
+    if failure.is_none()
+        && let Err(e) = close(encoder.mcap, parts.current())
+    {
+        failure = Some(e);
+    }
+    report.bytes = parts
+        .written
+        .iter()
+        .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
+        .sum();
+    report.parts = parts.written;
     report.error = failure;
     report
 }

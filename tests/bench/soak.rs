@@ -3,7 +3,8 @@
 //! `cargo bench --bench soak` (`TETHER_SOAK_SECONDS` to change the length;
 //! `.ci/run` runs two minutes; `TETHER_SOAK_BIN` and `TETHER_SOAK_DIR`
 //! name the binary and the log's folder, and `TETHER_SOAK_KEEP` keeps
-//! the log). Prints lost samples, the controller's
+//! the log; `TETHER_SOAK_SPLIT_S` sets `--log-split-s`, the run's
+//! default otherwise). Prints lost samples, the controller's
 //! resident memory after warm-up and at the end, the log's size, the
 //! latency and stall figures, and the replay's verdict.
 
@@ -33,6 +34,9 @@ fn main() {
         std::path::PathBuf::from,
     );
     let _ = std::fs::remove_dir_all(&dir);
+    let split: Vec<String> = std::env::var("TETHER_SOAK_SPLIT_S")
+        .map(|s| vec!["--log-split-s".to_string(), s])
+        .unwrap_or_default();
     let mut child = Command::new(&tether)
         .args([
             "run",
@@ -54,6 +58,7 @@ fn main() {
             "--out-dir",
         ])
         .arg(&dir)
+        .args(&split)
         .stdout(Stdio::piped())
         .spawn()
         .expect("start tether run");
@@ -120,11 +125,22 @@ fn main() {
         mib(peak)
     );
     let log_path = dir.join("run.mcap");
-    let size = std::fs::metadata(&log_path).map(|m| m.len()).unwrap_or(0);
+    // The first part and its continuations (run.002.mcap, …).
+    let parts: Vec<u64> = std::fs::read_dir(&dir)
+        .expect("the log's folder")
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with("run.") && name.ends_with(".mcap")
+        })
+        .map(|e| e.metadata().map_or(0, |m| m.len()))
+        .collect();
+    let size: u64 = parts.iter().sum();
     println!(
-        "log: {:.1} MB for {seconds} s ({:.1} MB per minute)",
+        "log: {:.1} MB for {seconds} s ({:.1} MB per minute), in {} part(s)",
         size as f64 / 1e6,
-        size as f64 / 1e6 / (seconds / 60.0)
+        size as f64 / 1e6 / (seconds / 60.0),
+        parts.len()
     );
     let inspect = Command::new(&tether)
         .arg("inspect")

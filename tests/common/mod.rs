@@ -17,6 +17,19 @@ pub fn one_mock_at_a_time() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// A run's standard output, once its exit status says it succeeded (else
+/// a panic with both of its outputs).
+#[allow(dead_code)]
+pub fn succeeded(out: &std::process::Output) -> String {
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 /// `tether replay` on a log: it must rebuild the run from the log alone
 /// and find every state and command identical. Returns its report.
 #[allow(dead_code)]

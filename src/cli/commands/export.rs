@@ -78,9 +78,8 @@ pub fn run(args: ExportArgs) -> Result<()> {
     let log = read_log(&args.log)?;
     if let Some(t) = &log.truncation {
         println!(
-            "{} is truncated: exporting its complete records ({} trailing bytes lost)",
+            "{} is truncated ({t}): exporting its complete records",
             args.log.display(),
-            t.trailing_bytes
         );
     }
     let pool = DescriptorPool::decode(FILE_DESCRIPTOR_SET).context("the embedded schema")?;
@@ -121,7 +120,7 @@ pub fn run(args: ExportArgs) -> Result<()> {
         let message = DynamicMessage::decode(descriptor.clone(), m.data).map_err(|e| {
             anyhow!(
                 "{}: message {rows} on {} in the chunk at byte {}: {e}",
-                args.log.display(),
+                log.part_paths().nth(m.part).unwrap_or(&args.log).display(),
                 topics::ALL[m.topic].0,
                 m.chunk_offset
             )

@@ -30,12 +30,14 @@ fn bucket_percentile(counts: &[u64], max_ns: u64, q: f64) -> f64 {
 pub fn run(args: InspectArgs) -> Result<()> {
     let log = read_log(&args.log)?;
     println!("log {} ({} bytes)", args.log.display(), log.bytes);
+    let parts: Vec<_> = log.part_paths().collect();
+    if parts.len() > 1 {
+        let names: Vec<_> = parts.iter().map(|p| p.display().to_string()).collect();
+        println!("split into {} parts: {}", parts.len(), names.join(", "));
+    }
     match &log.truncation {
         None => println!("complete: ends in an MCAP footer"),
-        Some(t) => println!(
-            "TRUNCATED: complete records end at byte {}; {} trailing bytes (a partial chunk) are lost",
-            t.complete_bytes, t.trailing_bytes
-        ),
+        Some(t) => println!("TRUNCATED: {t}"),
     }
     for (record, pairs) in &log.metadata {
         for (key, value) in pairs {

@@ -128,9 +128,8 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let log = read_log(&args.log)?;
     if let Some(t) = &log.truncation {
         println!(
-            "{} is truncated ({} trailing bytes lost): replaying its complete records",
+            "{} is truncated ({t}): replaying its complete records",
             args.log.display(),
-            t.trailing_bytes
         );
     }
     let stem = args

@@ -245,6 +245,12 @@ pub fn run(args: RunArgs) -> Result<()> {
     // A second handler cannot be installed; ignoring that keeps a repeated
     // call (in tests) harmless.
     let _ = ctrlc::set_handler(|| STOP_REQUESTED.store(true, std::sync::atomic::Ordering::Relaxed));
+    if !(args.log_split_s.is_finite() && args.log_split_s >= 0.0) {
+        bail!(
+            "--log-split-s must be 0 (one file) or a positive number of seconds, found {}",
+            args.log_split_s
+        );
+    }
     let inputs = inputs_from_args(&args)?;
     // The config's [run] section, unless the command line overrides it.
     let section =
@@ -294,6 +300,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             throttle: (args.log_throttle_us > 0)
                 .then(|| Duration::from_micros(args.log_throttle_us)),
             fail_after_bytes: args.log_fail_after_bytes,
+            split_every_s: (args.log_split_s > 0.0).then_some(args.log_split_s),
             ..LogOptions::default()
         },
     };
@@ -478,10 +485,14 @@ fn drive_and_report(
             report.bytes as f64 / 1e6
         ),
         None => say!(
-            "wrote {} ({} messages, {:.1} MB)",
+            "wrote {} ({} messages, {:.1} MB{})",
             log_path.display(),
             report.messages,
-            report.bytes as f64 / 1e6
+            report.bytes as f64 / 1e6,
+            match report.parts.len() {
+                0 | 1 => String::new(),
+                n => format!(", in {n} parts to {}", report.parts[n - 1].display()),
+            }
         ),
     }
     if inputs.plan.class == ExperimentClass::ClosedLoop && report.error.is_none() {

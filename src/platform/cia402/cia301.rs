@@ -523,6 +523,7 @@ enum Transfer {
         sent: usize,
         toggle: bool,
         segmented: bool,
+        initiated: bool,
     },
     Upload {
         address: Address,
@@ -554,6 +555,7 @@ pub struct SdoClient {
     transfer: Transfer,
     timeout_ns: u64,
     deadline_ns: u64,
+    stale_answers: u64,
 }
 
 impl SdoClient {
@@ -563,6 +565,7 @@ impl SdoClient {
             transfer: Transfer::Idle,
             timeout_ns,
             deadline_ns: 0,
+            stale_answers: 0,
         }
     }
 
@@ -613,6 +616,7 @@ impl SdoClient {
             sent: 0,
             toggle: false,
             segmented,
+            initiated: false,
         };
         self.deadline_ns = now_ns + self.timeout_ns;
         Ok(self.frame(d))
@@ -654,6 +658,35 @@ impl SdoClient {
         ))
     }
 
+    /// Answers the client ignored as late ones to an earlier transfer.
+    pub fn stale_answers(&self) -> u64 {
+        self.stale_answers
+    }
+
+    /// Whether a frame answers an earlier transfer, not this one. Until the
+    /// initiate answer comes, only that answer, or an abort, naming this
+    /// transfer's object counts: a server can answer a request after the
+    /// client's timeout, or cross its abort on the bus, and the late answer
+    /// must not be taken for the next request's. Once segments flow, the
+    /// toggle bit guards the exchange instead.
+    fn is_stale(&self, scs: u8, named: Address) -> bool {
+        let (address, expected_scs) = match &self.transfer {
+            Transfer::Idle => return false,
+            Transfer::Download {
+                address,
+                initiated: false,
+                ..
+            } => (*address, 3),
+            Transfer::Upload {
+                address,
+                initiated: false,
+                ..
+            } => (*address, 2),
+            Transfer::Download { .. } | Transfer::Upload { .. } => return false,
+        };
+        named != address || (scs != expected_scs && scs != 4)
+    }
+
     fn fail(&mut self, address: Address, what: String, abort: Option<AbortCode>) -> SdoEvent {
         self.transfer = Transfer::Idle;
         let frame = abort.map(|c| self.frame(sdo_abort(address, c)));
@@ -677,6 +710,10 @@ impl SdoClient {
             );
         }
         let scs = d[0] >> 5;
+        if self.is_stale(scs, Address::get(d)) {
+            self.stale_answers += 1;
+            return SdoEvent::Ignored;
+        }
         if scs == 4 {
             // An abort; a well-behaved server names our object.
             self.transfer = Transfer::Idle;
@@ -692,17 +729,12 @@ impl SdoClient {
                 sent,
                 toggle,
                 segmented,
+                initiated,
                 ..
             } => {
-                let initiate_answer = scs == 3 && *sent == 0 && !*toggle;
-                if initiate_answer {
-                    if Address::get(d) != address {
-                        return self.fail(
-                            address,
-                            format!("initiate answer for {:?}", Address::get(d)),
-                            Some(AbortCode::GENERAL),
-                        );
-                    }
+                if !*initiated {
+                    // `is_stale` let only our initiate answer through.
+                    *initiated = true;
                     if !*segmented {
                         self.transfer = Transfer::Idle;
                         return SdoEvent::Downloaded;
@@ -745,20 +777,7 @@ impl SdoClient {
                 ..
             } => {
                 if !*initiated {
-                    if scs != 2 {
-                        return self.fail(
-                            address,
-                            format!("unexpected server command specifier {scs}"),
-                            Some(AbortCode::COMMAND_SPECIFIER),
-                        );
-                    }
-                    if Address::get(d) != address {
-                        return self.fail(
-                            address,
-                            format!("initiate answer for {:?}", Address::get(d)),
-                            Some(AbortCode::GENERAL),
-                        );
-                    }
+                    // `is_stale` let only our initiate answer through.
                     let expedited = d[0] & 0x02 != 0;
                     let sized = d[0] & 0x01 != 0;
                     if expedited {
@@ -1436,6 +1455,63 @@ mod tests {
                 },
                 None
             )
+        ));
+    }
+
+    /// A server that answers after the client's timeout, or whose answer
+    /// crosses the client's abort: the late answer, abort or segment is
+    /// not the next request's, and the real answer still completes it.
+    /// The old client failed the next transfer on the late answer
+    /// ("initiate answer for 0x1000:00", "unexpected server command
+    /// specifier 2"), as two vcan runs in CI did.
+    #[test]
+    fn a_late_answer_to_a_timed_out_request_is_not_taken_for_the_next() {
+        let mut od = TestOd::default();
+        let mut server = SdoServer::new(N1);
+        let mut client = SdoClient::new(N1, 1_000);
+        // The device type read times out; the server answers it late.
+        let slow = client.upload(Address::new(0x1000, 0), 0).unwrap();
+        let late_upload = server.on_frame(&slow, &mut od).unwrap();
+        assert!(client.check_timeout(1_000).is_some());
+        let late_abort = f(0x581, &[0x80, 0x00, 0x10, 0x00, 0x00, 0x00, 0x04, 0x05]);
+        let late_segment = f(0x581, &[0x00, 0x00, 0x10, 0x00, 1, 2, 3, 4]);
+        // The next transfers: a download, then an upload of another
+        // object, each fed every late frame before its own answer.
+        let first = client
+            .download(Address::new(0x2000, 0), &[7, 8], 2_000)
+            .unwrap();
+        for late in [&late_upload, &late_abort, &late_segment] {
+            assert_eq!(client.on_frame(late, 2_001), SdoEvent::Ignored);
+        }
+        assert_eq!(
+            exchange(&mut client, &mut server, &mut od, first),
+            SdoEvent::Downloaded
+        );
+        let first = client.upload(Address::new(0x2000, 0), 3_000).unwrap();
+        for late in [&late_upload, &late_abort] {
+            assert_eq!(client.on_frame(late, 3_001), SdoEvent::Ignored);
+        }
+        assert_eq!(
+            exchange(&mut client, &mut server, &mut od, first),
+            SdoEvent::Uploaded(vec![7, 8])
+        );
+        assert_eq!(client.stale_answers(), 5);
+        // A segmented download's first segment answer is not stale: the
+        // initiate answer came, and the toggle bit guards from there.
+        let first = client
+            .download(Address::new(0x2000, 0), &[1; 12], 4_000)
+            .unwrap();
+        assert_eq!(
+            exchange(&mut client, &mut server, &mut od, first),
+            SdoEvent::Downloaded
+        );
+        assert_eq!((od.blob.len(), client.stale_answers()), (12, 5));
+        // An abort for our own object still fails the transfer.
+        client.upload(Address::new(0x6041, 0), 5_000).unwrap();
+        let ours = f(0x581, &[0x80, 0x41, 0x60, 0x00, 0x00, 0x00, 0x02, 0x06]);
+        assert!(matches!(
+            client.on_frame(&ours, 5_001),
+            SdoEvent::Failed(SdoError::Aborted { .. }, None)
         ));
     }
 
