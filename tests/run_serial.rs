@@ -44,6 +44,34 @@ fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::pro
         .unwrap()
 }
 
+/// The seed's angle series, recording times scaled to 0.15 s.
+const ANGLE_SERIES: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/rig-config/protocols/angle-series.toml"
+);
+
+/// Class 1, the angle series, over the mock process with this rig config.
+fn angle_series_over_the_mock(
+    dir: &std::path::Path,
+    config: &std::path::Path,
+) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args([
+            "run",
+            "--rig",
+            unique_rig().as_str(),
+            "--transport",
+            "mock-serial",
+        ])
+        .args(["--stream-watchdog-ms", "10000", "--time-scale", "0.01"])
+        .args(["--protocol", ANGLE_SERIES, "--config"])
+        .arg(config)
+        .arg("--out-dir")
+        .arg(dir)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
     let _turn = one_mock_at_a_time();
@@ -184,36 +212,16 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
     let _turn = one_mock_at_a_time();
     let dir = std::env::temp_dir().join(format!("tether-run-protocol-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let protocol_path = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/rig-config/protocols/angle-series.toml"
+    let out = angle_series_over_the_mock(
+        &dir,
+        std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/rig-config/sim-ideal.toml"
+        )),
     );
-    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args([
-            "run",
-            "--rig",
-            unique_rig().as_str(),
-            "--transport",
-            "mock-serial",
-            "--stream-watchdog-ms",
-            "10000",
-            "--protocol",
-            protocol_path,
-            "--time-scale",
-            "0.01",
-        ])
-        .args([
-            "--config",
-            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
-            "--out-dir",
-        ])
-        .arg(&dir)
-        .output()
-        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
-    let protocol =
-        tether_rig::control::Protocol::load(std::path::Path::new(protocol_path)).unwrap();
+    let protocol = tether_rig::control::Protocol::load(std::path::Path::new(ANGLE_SERIES)).unwrap();
     let log = read_log(&dir.join("run.mcap")).unwrap();
     let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
     let feedback: Vec<pb::PlatformFeedback> = log.decode_all(topics::FEEDBACK).unwrap();
@@ -369,6 +377,34 @@ fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
     assert_eq!(sample, outside);
     assert!(wall_ms < 100.0, "{wall_ms} ms");
     let _ = std::fs::remove_dir_all(&envelope);
+}
+
+/// Class 1 ends on a saturated channel too, and says at which sample and
+/// on which channel: a protocol has no trial table to show it in (one CI
+/// run printed a bare "STOPPED ON A FAULT").
+#[test]
+fn a_protocol_stopped_by_a_saturated_channel_names_the_sample_and_channel() {
+    let _turn = one_mock_at_a_time();
+    let dir =
+        std::env::temp_dir().join(format!("tether-run-protocol-fault-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("rig.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "{}\n[[sim.faults]]\nkind = \"saturate_channel\"\nchannel = 4\nduration_s = 0.1\nat_s = 0.2\n",
+            sim_ideal()
+        ),
+    )
+    .unwrap();
+    let out = angle_series_over_the_mock(&dir, &config);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("STOPPED ON A FAULT: SENSOR FAULT at sample 2000 (saturated My)"),
+        "{stdout}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Class 2: a flow recorded by `tether sim` played back on the mock over

@@ -41,6 +41,29 @@ impl SampleStatus {
     }
 }
 
+/// Names the channels, so a stop on a sensor fault says which.
+impl core::fmt::Display for SampleStatus {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        const CHANNELS: [&str; 6] = ["Fx", "Fy", "Fz", "Mx", "My", "Mz"];
+        let mut first = true;
+        for (channel, name) in CHANNELS.iter().enumerate() {
+            if self.saturated(channel) {
+                f.write_str(if first { "saturated " } else { ", " })?;
+                f.write_str(name)?;
+                first = false;
+            }
+        }
+        if self.adc_fault() {
+            f.write_str(if first { "ADC fault" } else { "; ADC fault" })?;
+            first = false;
+        }
+        if first {
+            f.write_str("good")?;
+        }
+        Ok(())
+    }
+}
+
 /// What the balance says about itself when asked.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BalanceIdentity {

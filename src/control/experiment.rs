@@ -240,6 +240,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
         detector: FlightDetector::new(FlightDetectorConfig::default(), rate),
         bias: BiasMonitor::new(rate),
         faulted: false,
+        sensor_fault: None,
         last_flying: None,
         calibration: payload_calibration.as_ref().map(|plan| {
             Box::new(PayloadCalibration::new(
@@ -677,6 +678,9 @@ pub struct OpenLoopMeasure {
     detector: FlightDetector,
     bias: BiasMonitor,
     pub faulted: bool,
+    /// The sample that ended the measurement on a sensor fault, and what
+    /// the balance flagged in it.
+    pub sensor_fault: Option<(u64, firmware_proto::SampleStatus)>,
     last_flying: Option<bool>,
     calibration: Option<Box<PayloadCalibration>>,
     /// What the payload-calibration phase found, once it has finished.
@@ -785,6 +789,7 @@ impl OpenLoopMeasure {
         }
         if !self.faulted && (input.raw.status.any_saturated() || input.raw.status.adc_fault()) {
             self.faulted = true;
+            self.sensor_fault = Some((input.sample, input.raw.status));
             events.push(EventRecord {
                 sample: input.sample,
                 kind: EventKind::Fault { external: false },

@@ -1499,7 +1499,10 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                 );
             }
             if prescribed.measure.faulted {
-                say!("STOPPED ON A FAULT");
+                say!(
+                    "STOPPED ON A FAULT{}",
+                    sensor_fault_text(&prescribed.measure)
+                );
             }
         }
         Experiment::Playback(playback) => {
@@ -1509,9 +1512,12 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                 playback.trajectory.duration(),
                 playback.started.map_or("-".to_string(), |s| s.to_string()),
                 if playback.measure.faulted {
-                    "; STOPPED ON A FAULT"
+                    format!(
+                        "; STOPPED ON A FAULT{}",
+                        sensor_fault_text(&playback.measure)
+                    )
                 } else {
-                    ""
+                    String::new()
                 }
             )
         }
@@ -1564,6 +1570,16 @@ fn say_payload_calibration(measure: &crate::control::OpenLoopMeasure) {
         Some(Err(e)) => say!("PAYLOAD CALIBRATION FAILED: {e}; nothing was recorded"),
         None => {}
     }
+}
+
+/// A sensor fault names its sample and flags; a fault from outside the
+/// samples was announced where it happened.
+fn sensor_fault_text(measure: &crate::control::OpenLoopMeasure) -> String {
+    measure
+        .sensor_fault
+        .map_or(String::new(), |(sample, status)| {
+            format!(": SENSOR FAULT at sample {sample} ({status})")
+        })
 }
 
 pub fn trial_end_label(end: TrialEnd) -> &'static str {
