@@ -495,6 +495,11 @@ fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
 #[test]
 #[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
 fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
+    // (Before the shared drive took its frames on the balance's sample
+    // thread, a VM stall of one thread or the other put tens of
+    // milliseconds of SYNCs on one sample: the stage jumped, its inertial
+    // load saturated My, and 4 runs in 10 on two emulated CPUs stopped on
+    // that sensor fault in their first seconds.)
     let (out, _, _) = run_rig_can("cia402-shared", DriveProcess::SharedStage, 1000);
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
@@ -532,11 +537,12 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
     println!("{line}");
     // The model is the stage to the encoder's count wherever the host
     // placed the SYNC on the sample the drive applied it at; a sample off
-    // (the VM waking the drive's thread late) it differs by a sample's
-    // motion, and a VM stall of a few milliseconds mid-move by that much
-    // motion: 0.6-3.6 mrad at worst over nine runs on one emulated CPU,
-    // 2.2-20 mrad on two (whose threads run side by side, so batches and
-    // late wake-ups are more common). A wrong model is far worse: a ramp
+    // (a SYNC that reached the drive just after the host's estimate of
+    // the sample) it differs by a sample's motion, and a VM stall of a
+    // few milliseconds mid-move by that much motion: 1.3-6.9 mrad at
+    // worst over ten runs on two emulated CPUs since the drive takes its
+    // frames on the sample thread (2.2-26 mrad before, when it took them
+    // on a thread of its own, in wall time). A wrong model is far worse: a ramp
     // started from the last target instead of where the drive stood, or
     // SYNCs placed on a clock that ran ahead of the device, gave 100-244
     // mrad (the full 14 degrees of the series). 50 mrad parts the two.

@@ -970,31 +970,10 @@ pub fn report_line(c: &DriveCounts, state: State) -> String {
     )
 }
 
-/// How [`serve`] reaches the drive: a drive of its own, or one shared
-/// with the simulated balance that carries its stage.
-pub trait DriveAccess {
-    fn with<R>(&mut self, f: impl FnOnce(&mut SimDrive) -> R) -> R;
-}
-
-impl DriveAccess for &mut SimDrive {
-    fn with<R>(&mut self, f: impl FnOnce(&mut SimDrive) -> R) -> R {
-        f(self)
-    }
-}
-
-impl DriveAccess for &std::sync::Mutex<SimDrive> {
-    fn with<R>(&mut self, f: impl FnOnce(&mut SimDrive) -> R) -> R {
-        // A panicked holder leaves a drive whose state is still whole.
-        f(&mut self
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner))
-    }
-}
-
 /// Runs the drive on a bus until a limit ends it; returns its counts.
 pub fn serve(
     bus: &mut dyn CanBus,
-    mut drive: impl DriveAccess,
+    drive: &mut SimDrive,
     limits: ServeLimits,
 ) -> std::io::Result<DriveCounts> {
     let start = monotonic_ns();
@@ -1012,12 +991,12 @@ pub fn serve(
         {
             break;
         }
-        let mut out = drive.with(|d| d.tick(now));
+        let mut out = drive.tick(now);
         match bus.recv(Duration::from_millis(1)) {
             Ok(Some(frame)) => {
                 let now = monotonic_ns();
                 last_frame_ns = Some(now);
-                out.extend(drive.with(|d| d.on_frame(&frame, now)));
+                out.extend(drive.on_frame(&frame, now));
             }
             Ok(None) => {}
             Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => break,
@@ -1028,13 +1007,13 @@ pub fn serve(
                 Ok(()) => {}
                 // The other end is gone: the test or master is done.
                 Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {
-                    return Ok(drive.with(|d| d.counts()));
+                    return Ok(drive.counts());
                 }
                 Err(e) => return Err(e),
             }
         }
     }
-    Ok(drive.with(|d| d.counts()))
+    Ok(drive.counts())
 }
 
 #[cfg(test)]

@@ -76,58 +76,75 @@ impl SharedDrive {
     }
 }
 
-/// The shared drive while the balance runs.
+/// The shared drive while the balance runs. Its frames are taken in on
+/// the balance's sample thread, each before the first sample made after
+/// the kernel received it, so that the stage sees every SYNC's ramp where
+/// it fell on the sample clock. A drive on a thread of its own took SYNCs
+/// in wall time while the stage ticked on samples: when the VM stalled one
+/// of the two, the SYNCs of tens of milliseconds fell on one sample and
+/// the stage jumped (its inertial load saturated the balance's My).
 struct DriveOnStage {
-    drive: std::sync::Arc<std::sync::Mutex<super::cia402_drive::SimDrive>>,
+    drive: super::cia402_drive::SimDrive,
+    bus: crate::platform::cia402::bus::SocketCanBus,
+    /// A frame read that came after the sample being made: it waits for
+    /// the sample it came before.
+    early: Option<(crate::platform::cia402::cia301::CanFrame, u64)>,
     counts_per_rad: f64,
 }
 
 impl DriveOnStage {
     fn start(shared: &SharedDrive, rig: &RigConfig) -> std::io::Result<Self> {
-        use super::cia402_drive::{ServeLimits, SimDrive, serve};
+        use super::cia402_drive::SimDrive;
         let mut config = shared.config.clone();
         config.external_stage = true;
         let initial = (rig.initial_pose.pitch * shared.counts_per_rad).round();
         config.initial_counts = initial.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
-        let drive = std::sync::Arc::new(std::sync::Mutex::new(SimDrive::new(config)));
-        let mut bus = crate::platform::cia402::bus::SocketCanBus::open(&shared.interface)?;
-        let served = drive.clone();
-        std::thread::Builder::new()
-            .name("cia402-drive".into())
-            .spawn(move || {
-                // Until the process ends with the balance.
-                let limits = ServeLimits {
-                    duration: None,
-                    idle_exit: None,
-                };
-                if let Err(e) = serve(&mut bus, &*served, limits) {
-                    eprintln!("mock cia402 drive: {e}");
-                }
-            })?;
+        let bus = crate::platform::cia402::bus::SocketCanBus::open(&shared.interface)?;
+        bus.enable_receive_times()?;
         Ok(Self {
-            drive,
+            drive: SimDrive::new(config),
+            bus,
+            early: None,
             counts_per_rad: shared.counts_per_rad,
         })
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, super::cia402_drive::SimDrive> {
-        self.drive
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    /// Takes in, in order, every frame the kernel received by `until_ns`
+    /// (a sample's due time, or now between streams), and sends what the
+    /// drive answers.
+    fn take_frames_until(&mut self, until_ns: u64) -> std::io::Result<()> {
+        use crate::platform::cia402::bus::CanBus;
+        let mut out = self.drive.tick(until_ns);
+        loop {
+            let next = match self.early.take() {
+                Some(frame) => Some(frame),
+                None => self.bus.try_recv_stamped()?,
+            };
+            let Some((frame, received)) = next else { break };
+            if received > until_ns {
+                self.early = Some((frame, received));
+                break;
+            }
+            out.extend(self.drive.on_frame(&frame, received));
+        }
+        for frame in &out {
+            self.bus.send(frame)?;
+        }
+        Ok(())
     }
 
     /// Where the drive's position loop, ticking with the balance's
     /// samples (`tick_s` apart), drives the stage for the next sample; or,
     /// unpowered, where the stage stands.
-    fn pitch_command(&self, tick_s: f64, standing: f64) -> f64 {
-        self.lock()
+    fn pitch_command(&mut self, tick_s: f64, standing: f64) -> f64 {
+        self.drive
             .position_loop_tick(tick_s)
             .map_or(standing, |c| c / self.counts_per_rad)
     }
 
     /// The stage after the sample, as the drive's encoder reads it.
-    fn stage_moved(&self, (position, velocity): (f64, f64)) {
-        self.lock().set_stage(
+    fn stage_moved(&mut self, (position, velocity): (f64, f64)) {
+        self.drive.set_stage(
             position * self.counts_per_rad,
             velocity * self.counts_per_rad,
         );
@@ -139,8 +156,7 @@ impl DriveOnStage {
         super::cia402_drive::DriveCounts,
         crate::platform::cia402::drive::State,
     ) {
-        let d = self.lock();
-        (d.counts(), d.state())
+        (self.drive.counts(), self.drive.state())
     }
 }
 
@@ -672,7 +688,7 @@ pub fn serve_can(
     socket.set_nonblocking(true)?;
     let send = |message: &Message| crate::platform::send_fd_message(&socket, message);
     let mut rig_config = options.rig.clone();
-    let drive = match &options.drive {
+    let mut drive = match &options.drive {
         Some(shared) => {
             rig_config.ideal_actuators = false;
             rig_config.pitch_stage = shared.pitch_stage();
@@ -712,6 +728,9 @@ pub fn serve_can(
             }
         }
         if !streaming {
+            if let Some(drive) = &mut drive {
+                drive.take_frames_until(monotonic_ns())?;
+            }
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
@@ -739,17 +758,21 @@ pub fn serve_can(
             report.sent_late += 1;
         }
         sleep_until_ns(next_due_ns);
+        let due_ns = next_due_ns;
         next_due_ns += period_ns;
         inputs.tick(
             k,
             rig.faults().platform_faults(k).setpoints_held,
             &mut report,
         );
-        if let Some(drive) = &drive {
+        if let Some(drive) = &mut drive {
+            // What reached the drive before this sample's conversion, even
+            // when this thread is catching up after a stall.
+            drive.take_frames_until(due_ns)?;
             inputs.pose.pitch = drive.pitch_command(rig.sample_interval(), rig.pitch_stage().0);
         }
         let (sample, _) = rig.step(inputs.pose, inputs.tunnel);
-        if let Some(drive) = &drive {
+        if let Some(drive) = &mut drive {
             drive.stage_moved(rig.pitch_stage());
         }
         truth.write(&sample)?;

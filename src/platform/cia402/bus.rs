@@ -34,6 +34,42 @@ impl SocketCanBus {
         }
         Ok(Self { socket })
     }
+
+    /// Has the kernel stamp each frame with its receive time, for
+    /// [`Self::try_recv_stamped`].
+    pub fn enable_receive_times(&self) -> io::Result<()> {
+        use socketcan::SocketOptions;
+        self.socket.set_recv_timestamp(true)
+    }
+
+    /// The next frame already received, with the kernel's receive time on
+    /// the monotonic clock; `None` at once when there is none. For a reader
+    /// that may run late and must still place each frame when it came.
+    pub fn try_recv_stamped(&mut self) -> io::Result<Option<(CanFrame, u64)>> {
+        use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+        loop {
+            let fd = std::os::fd::AsFd::as_fd(&self.socket);
+            if poll(&mut [PollFd::new(fd, PollFlags::POLLIN)], PollTimeout::ZERO)? == 0 {
+                return Ok(None);
+            }
+            let (frame, received) = self.socket.read_frame_with_timestamp()?;
+            let socketcan::CanFrame::Data(f) = frame else {
+                continue;
+            };
+            if f.is_extended() {
+                continue;
+            }
+            if let Some(frame) = CanFrame::new(f.raw_id() as u16, f.data()) {
+                // The stamp is wall-clock time: its age now, taken off the
+                // monotonic clock now.
+                let age = std::time::SystemTime::now()
+                    .duration_since(received)
+                    .unwrap_or_default();
+                let now = crate::clock::monotonic_ns();
+                return Ok(Some((frame, now.saturating_sub(age.as_nanos() as u64))));
+            }
+        }
+    }
 }
 
 impl CanBus for SocketCanBus {
