@@ -4,7 +4,7 @@
 //!
 //! The crate's `unsafe` blocks are here: `sched_setscheduler`, which
 //! neither std nor nix wraps, restoring SIGPIPE's default action, and
-//! asking the C allocator what it holds.
+//! asking the C allocator what it holds and holding its mmap threshold.
 
 use nix::sched::{CpuSet, sched_setaffinity};
 use nix::sys::mman::{MlockAllFlags, mlockall};
@@ -106,6 +106,26 @@ pub fn heap_usage() -> HeapUsage {
     HeapUsage {
         in_use: (info.uordblks + info.hblkhd) as u64,
         free_in_arenas: info.fordblks as u64,
+    }
+}
+
+/// Blocks at least this large are mapped on their own and unmapped when
+/// freed: glibc's default (128 KiB), held fixed.
+const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
+
+/// Holds glibc's mmap threshold fixed, so memory freed from large blocks
+/// goes back to the kernel. By default glibc raises the threshold to the
+/// largest block freed so far, after which blocks such as a log part's
+/// write buffer and compressor come from an arena, whose freed memory it
+/// keeps: resident for good under `mlockall`. Call before threads start.
+pub fn hold_mmap_threshold() -> Result<(), String> {
+    // SAFETY: `mallopt` takes two integers and changes allocator settings;
+    // called before other threads exist, nothing allocates concurrently.
+    let status = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) };
+    if status == 1 {
+        Ok(())
+    } else {
+        Err("mallopt(M_MMAP_THRESHOLD) refused".to_string())
     }
 }
 

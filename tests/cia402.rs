@@ -242,6 +242,15 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
         "fault at drive SYNC {fault_sync}, stop latched at master SYNC {stop_sync}: {latency} cycle(s); {text}"
     );
     assert!(latency <= 1, "{latency}");
+    // The drive here answers each SYNC before the next: at the latch at
+    // most the fault's own SYNC is unanswered (its EMCY comes before its
+    // TPDO). The VM test leans on this count to split latency between
+    // master and drive.
+    assert!(
+        platform.unanswered_at_stop() <= 1,
+        "{}",
+        platform.unanswered_at_stop()
+    );
     assert_eq!(
         platform.poll().unwrap().heartbeat.unwrap().fault_code,
         0x4310

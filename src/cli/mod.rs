@@ -567,6 +567,11 @@ pub struct SimArgs {
 
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before any thread: memory freed from large blocks goes back to the
+    // kernel instead of staying resident (and locked) in an arena.
+    if let Err(e) = crate::rt::hold_mmap_threshold() {
+        eprintln!("warning: {e}; freed large blocks may stay resident");
+    }
     // Reports end quietly when piped into `head`. Never for the processes
     // of a running rig: a closed stdout must not kill the controller.
     if matches!(cli.command, Command::Inspect(_) | Command::Export(_)) {

@@ -250,7 +250,8 @@ pub struct DriveView {
     pub nmt: Option<NmtState>,
     pub position_counts: i32,
     pub following_error_counts: i32,
-    /// TPDO1s received, and the SYNC count when the last came.
+    /// TPDO1s received, and the SYNC the last answered (TPDO i answers
+    /// SYNC i, however late it comes).
     pub tpdos: u64,
     pub last_tpdo_sync: u64,
     pub emcys: Vec<(u64, Emcy)>,
@@ -273,6 +274,9 @@ pub struct Cia402Platform<B: CanBus> {
     last_heartbeat_ns: u64,
     view: DriveView,
     stop: Option<(u64, StopReason)>,
+    /// SYNCs the drive had not yet answered when the stop latched: the
+    /// share of the stop's latency that was the drive's, not the master's.
+    unanswered_at_stop: u64,
     status: PlatformStatus,
     /// Start-up notes: what was configured, the states walked.
     pub notes: Vec<String>,
@@ -307,6 +311,7 @@ impl<B: CanBus> Cia402Platform<B> {
             last_heartbeat_ns: monotonic_ns(),
             view: DriveView::default(),
             stop: None,
+            unanswered_at_stop: 0,
             status: PlatformStatus::default(),
             notes: Vec::new(),
             bus_load,
@@ -332,6 +337,11 @@ impl<B: CanBus> Cia402Platform<B> {
     /// The stop latched, with the SYNC count when it was seen.
     pub fn stopped(&self) -> Option<&(u64, StopReason)> {
         self.stop.as_ref()
+    }
+    /// SYNCs the master had sent that the drive had not answered when the
+    /// stop latched (0 before any stop).
+    pub fn unanswered_at_stop(&self) -> u64 {
+        self.unanswered_at_stop
     }
     /// Keeps every TPDO1 position from now on (for tests and logs).
     pub fn record(&mut self) {
@@ -627,7 +637,9 @@ impl<B: CanBus> Cia402Platform<B> {
                 if let Some(h) = &mut self.view.history {
                     h.push(self.view.position_counts);
                 }
-                self.view.last_tpdo_sync = self.syncs_sent;
+                // Not the SYNCs sent by now: a drive running late answers
+                // an earlier one, and its position belongs to that SYNC.
+                self.view.last_tpdo_sync = self.view.tpdos.min(self.syncs_sent);
                 if matches!(
                     self.view.state,
                     Some(State::Fault | State::FaultReactionActive)
@@ -660,7 +672,10 @@ impl<B: CanBus> Cia402Platform<B> {
         // The first cause is the one reported; an EMCY outranks the
         // statusword of the same fault, which says less.
         match &self.stop {
-            None => self.stop = Some((self.syncs_sent, reason)),
+            None => {
+                self.stop = Some((self.syncs_sent, reason));
+                self.unanswered_at_stop = self.syncs_sent.saturating_sub(self.view.tpdos);
+            }
             Some((at, StopReason::Fault { .. })) if matches!(reason, StopReason::Emcy(_)) => {
                 self.stop = Some((*at, reason))
             }
