@@ -32,11 +32,32 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    // The signal comes a second into the flight, not a fixed time after
+    // the start: one CI run spent more than 1.5 s starting (both runs
+    // logged under 100 samples before their signal).
+    let mut child = child;
+    let reader = std::io::BufReader::new(child.stdout.take().unwrap());
+    let (lines_tx, lines_rx) = std::sync::mpsc::channel();
+    let forwarder = std::thread::spawn(move || {
+        for line in std::io::BufRead::lines(reader).map_while(Result::ok) {
+            let _ = lines_tx.send(line);
+        }
+    });
+    let mut lines = Vec::new();
+    while let Ok(line) = lines_rx.recv_timeout(Duration::from_secs(60)) {
+        let flying = line.starts_with("live: state on");
+        lines.push(line);
+        if flying {
+            break;
+        }
+    }
+    std::thread::sleep(Duration::from_millis(1000));
     kill(Pid::from_raw(child.id() as i32), signal).unwrap();
-    let out = child.wait_with_output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
+    let status = child.wait().unwrap();
+    forwarder.join().unwrap();
+    lines.extend(lines_rx.try_iter());
+    let stdout = lines.join("\n");
+    assert!(status.success(), "{stdout}");
     assert!(stdout.contains("stopped by the operator"), "{stdout}");
     assert!(
         stdout.contains("cueing error") && stdout.contains("wrote"),
