@@ -22,10 +22,13 @@ fn sim_ideal() -> String {
     .unwrap()
 }
 
-/// One trial of `tether run` over the mock process with this rig config.
-fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::process::Output {
-    let config = dir.join("rig.toml");
-    std::fs::write(&config, config_text).unwrap();
+/// `tether run` over the mock process with the rig config at `config`,
+/// writing into `dir`, with the experiment's own arguments.
+fn run_over_the_mock(
+    dir: &std::path::Path,
+    config: &std::path::Path,
+    experiment: &[&str],
+) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
@@ -33,15 +36,21 @@ fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::pro
             unique_rig().as_str(),
             "--transport",
             "mock-serial",
-            "--trials",
-            "1",
-            "--config",
         ])
-        .arg(&config)
+        .args(experiment)
+        .arg("--config")
+        .arg(config)
         .arg("--out-dir")
         .arg(dir)
         .output()
         .unwrap()
+}
+
+/// One trial of `tether run` over the mock process with this rig config.
+fn one_trial_over_the_mock(dir: &std::path::Path, config_text: &str) -> std::process::Output {
+    let config = dir.join("rig.toml");
+    std::fs::write(&config, config_text).unwrap();
+    run_over_the_mock(dir, &config, &["--trials", "1"])
 }
 
 /// The seed's angle series, recording times scaled to 0.15 s.
@@ -55,21 +64,12 @@ fn angle_series_over_the_mock(
     dir: &std::path::Path,
     config: &std::path::Path,
 ) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args([
-            "run",
-            "--rig",
-            unique_rig().as_str(),
-            "--transport",
-            "mock-serial",
-        ])
-        .args(["--stream-watchdog-ms", "10000", "--time-scale", "0.01"])
-        .args(["--protocol", ANGLE_SERIES, "--config"])
-        .arg(config)
-        .arg("--out-dir")
-        .arg(dir)
-        .output()
-        .unwrap()
+    let experiment = ["--stream-watchdog-ms", "10000", "--time-scale", "0.01"];
+    run_over_the_mock(
+        dir,
+        config,
+        &[&experiment[..], &["--protocol", ANGLE_SERIES]].concat(),
+    )
 }
 
 #[test]
