@@ -109,6 +109,31 @@ pub fn heap_usage() -> HeapUsage {
     }
 }
 
+/// The process's resident memory, bytes: now (`VmRSS`) and the most it
+/// has held (`VmHWM`). The high-water mark catches a peak that comes and
+/// goes between two readings, such as a log split's. Both are the
+/// kernel's per-CPU counters read without locking: good to a batch of
+/// pages a CPU (a few hundred KiB).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ResidentMemory {
+    pub now: u64,
+    pub peak: u64,
+}
+
+/// Reads [`ResidentMemory`] from `/proc/self/status`; `None` where the
+/// file or its lines are missing (not Linux, or a kernel without them).
+pub fn resident_memory() -> Option<ResidentMemory> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib = |key: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(key))?;
+        line[key.len()..].split_whitespace().next()?.parse().ok()
+    };
+    Some(ResidentMemory {
+        now: kib("VmRSS:")? * 1024,
+        peak: kib("VmHWM:")? * 1024,
+    })
+}
+
 /// Blocks at least this large are mapped on their own and unmapped when
 /// freed: glibc's default (128 KiB), held fixed.
 const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
@@ -156,6 +181,20 @@ mod tests {
         );
         assert!(report.pinned.is_some());
         println!("real-time here: {text}");
+    }
+
+    /// A second method: touching a fresh block raises resident memory,
+    /// and the high-water mark, by about its size.
+    #[test]
+    fn resident_memory_grows_by_a_touched_block() {
+        let before = resident_memory().expect("/proc/self/status");
+        let block = vec![1u8; 16 << 20];
+        let during = resident_memory().expect("/proc/self/status");
+        assert!(
+            during.now >= before.now + (15 << 20) && during.peak >= during.now,
+            "{before:?} then {during:?}"
+        );
+        drop(std::hint::black_box(block));
     }
 
     /// A second method: a live allocation moves the allocator's own count

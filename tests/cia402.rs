@@ -4,13 +4,15 @@
 
 mod cia402_support;
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
 use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
-use tether_rig::platform::cia402::bus::{MemoryBus, memory_bus_pair};
-use tether_rig::platform::cia402::cia301::{AbortCode, Address, NodeId};
+use tether_rig::platform::cia402::bus::{CanBus, MemoryBus, memory_bus_pair};
+use tether_rig::platform::cia402::cia301::{AbortCode, Address, CanFrame, NodeId};
 use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
 use tether_rig::platform::{Delivery, Platform};
@@ -512,4 +514,81 @@ fn the_cueing_stage_model_carries_the_one_cycle_latency_and_the_interpolation() 
     assert!((model.delay_s - 1e-3).abs() < 1e-15, "{}", model.delay_s);
     assert_eq!((model.position_min, model.position_max), (-0.6, 0.6));
     assert_eq!(tether_rig::platform::cia402::LATENCY_CYCLES, 1);
+}
+
+/// A bus end that loses the next frame it receives once told to, as a
+/// socket whose queue overflowed, and counts it as the kernel would.
+struct LossyBus {
+    inner: MemoryBus,
+    lose_next: Arc<AtomicBool>,
+    dropped: u64,
+}
+
+impl CanBus for LossyBus {
+    fn send(&mut self, frame: &CanFrame) -> std::io::Result<()> {
+        self.inner.send(frame)
+    }
+    fn recv(&mut self, timeout: Duration) -> std::io::Result<Option<CanFrame>> {
+        let frame = self.inner.recv(timeout)?;
+        if frame.is_some() && self.lose_next.swap(false, Ordering::Relaxed) {
+            self.dropped += 1;
+            return self.inner.recv(timeout);
+        }
+        Ok(frame)
+    }
+    fn frames_dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+/// A frame the master's queue lost might have been a TPDO, and every
+/// later position would then be credited to the SYNC after its own: the
+/// stop comes at once, as for an EMCY.
+#[test]
+fn a_frame_lost_by_the_masters_receive_queue_stops_the_drive() {
+    let (bus, handle) = spawn_drive(DriveConfig::new(node()));
+    let lose_next = Arc::new(AtomicBool::new(false));
+    let lossy = LossyBus {
+        inner: bus,
+        lose_next: lose_next.clone(),
+        dropped: 0,
+    };
+    let mut platform = Cia402Platform::start(lossy, "memory", config()).unwrap();
+    let period = (platform.config().cycle_s * 1e9) as u64;
+    let t0 = monotonic_ns();
+    let mut stopped_at = None;
+    for k in 0..400u64 {
+        sleep_until_ns(t0 + period * k);
+        if platform.poll().unwrap().heartbeat.unwrap().state == firmware_proto::DriveState::Fault {
+            stopped_at = Some(k);
+            break;
+        }
+        if k == 200 {
+            lose_next.store(true, Ordering::Relaxed);
+        }
+        let target = 0.01 * (k as f64 * 0.02).sin();
+        platform.command(k as u32, &command(target)).unwrap();
+        // Each SYNC answered (or the stop latched) before the next.
+        let until = monotonic_ns() + 3_000_000_000;
+        while platform.view().tpdos < platform.syncs_sent()
+            && platform.stopped().is_none()
+            && monotonic_ns() < until
+        {
+            std::thread::sleep(Duration::from_micros(50));
+            platform.receive().unwrap();
+        }
+    }
+    // Lost while answering SYNC 201, seen before the next command.
+    assert_eq!(stopped_at, Some(201));
+    assert!(!lose_next.load(Ordering::Relaxed), "a frame was lost");
+    let (_, reason) = platform.stopped().unwrap();
+    assert_eq!(*reason, StopReason::FramesLost { total: 1 });
+    assert_eq!(
+        platform.poll().unwrap().heartbeat.unwrap().fault_code,
+        0x8110
+    );
+    let text = platform.fault_text().unwrap();
+    assert!(text.contains("dropped 1 frame"), "{text}");
+    drop(platform);
+    handle.join().unwrap();
 }

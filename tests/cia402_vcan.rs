@@ -527,28 +527,7 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
         !stdout.contains("BALANCE OFF ITS RATE"),
         "the VM did not keep the balance's rate: give it two CPUs (TETHER_VCAN_SMP=2)\n{stdout}"
     );
-    // "stage model against the platform's feedback: N frames, worst X
-    // mrad at sequence S, K beyond 0.01 mrad"
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with("stage model against the platform's feedback"))
-        .unwrap_or_else(|| panic!("{stdout}"));
-    let number = |after: &str| -> f64 {
-        line.split(after)
-            .nth(1)
-            .and_then(|t| t.split_whitespace().next())
-            .and_then(|t| t.trim_end_matches(',').parse().ok())
-            .unwrap_or_else(|| panic!("{after:?} in {line}"))
-    };
-    let frames = number("feedback: ");
-    let worst_mrad = number("worst ");
-    let beyond: f64 = line
-        .split(", ")
-        .find(|part| part.contains(" beyond "))
-        .and_then(|part| part.split_whitespace().next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no count beyond in {line}"));
-    println!("{line}");
+    let (frames, worst_mrad, beyond) = stage_model_against_feedback(&stdout);
     // The model is the stage to the encoder's count wherever the host
     // placed the SYNC on the sample the drive applied it at; a sample off
     // (a SYNC that reached the drive just after the host's estimate of
@@ -564,7 +543,73 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
     // unit-tested in run.rs against the drive's code; in the VM one CI
     // run gave 31 mrad there, with 6 111 commands superseded in their
     // batches: the CSP command path's open item, so this runs at 1 kHz.)
-    assert!(frames > 1_000.0, "{line}");
-    assert!(worst_mrad < 50.0, "{line}");
+    assert!(frames > 1_000.0, "{stdout}");
+    assert!(worst_mrad < 50.0, "{stdout}");
     println!("{beyond} of {frames} frames beyond 0.01 mrad");
+}
+
+/// The run's line "stage model against the platform's feedback: N
+/// frames, worst X mrad at sequence S, K beyond 0.01 mrad": N, X and K.
+fn stage_model_against_feedback(stdout: &str) -> (f64, f64, f64) {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("stage model against the platform's feedback"))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    println!("{line}");
+    let number = |after: &str| -> f64 {
+        line.split(after)
+            .nth(1)
+            .and_then(|t| t.split_whitespace().next())
+            .and_then(|t| t.trim_end_matches(',').parse().ok())
+            .unwrap_or_else(|| panic!("{after:?} in {line}"))
+    };
+    let beyond: f64 = line
+        .split(", ")
+        .find(|part| part.contains(" beyond "))
+        .and_then(|part| part.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count beyond in {line}"));
+    (number("feedback: "), number("worst "), beyond)
+}
+
+/// The kernel's own count of frames a full receive queue dropped
+/// (`SO_RXQ_OVFL`), against the frames sent: what a reader that does not
+/// read keeps is the first frames, in order, and the rest are counted,
+/// told with the first frame queued after them.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn a_socket_that_overflows_counts_every_frame_it_dropped() {
+    use tether_rig::platform::cia402::bus::CanBus;
+    use tether_rig::platform::cia402::cia301::CanFrame;
+    let mut reader = SocketCanBus::open(INTERFACE).expect("open vcan0");
+    reader.set_receive_buffer(4096).unwrap();
+    let mut writer = SocketCanBus::open(INTERFACE).expect("open vcan0");
+    const SENT: u32 = 2000;
+    for k in 0..SENT {
+        writer
+            .send(&CanFrame::new(0x321, &k.to_le_bytes()).unwrap())
+            .unwrap();
+    }
+    let mut received = Vec::new();
+    while let Some(frame) = reader.recv(std::time::Duration::from_millis(50)).unwrap() {
+        if frame.id == 0x321 {
+            let d = frame.data();
+            received.push(u32::from_le_bytes([d[0], d[1], d[2], d[3]]));
+        }
+    }
+    // The kernel stamps each frame with the drops before it was queued:
+    // the frames that filled the queue say 0, and the next to get in
+    // carries the count.
+    assert_eq!(reader.frames_dropped(), 0);
+    writer.send(&CanFrame::new(0x322, &[]).unwrap()).unwrap();
+    let after = reader.recv(std::time::Duration::from_millis(500)).unwrap();
+    assert_eq!(after.map(|f| f.id), Some(0x322));
+    let dropped = reader.frames_dropped();
+    println!(
+        "sent {SENT}, received {}, dropped {dropped}",
+        received.len()
+    );
+    assert!(dropped > 0 && !received.is_empty());
+    assert_eq!(received.len() as u64 + dropped, u64::from(SENT));
+    assert!(received.iter().zip(0..).all(|(&r, k)| r == k));
 }

@@ -99,7 +99,25 @@ fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
     assert!(!states.is_empty(), "the closed loop flew");
     let report = replay_report(&first);
     assert!(report.contains("replay: 30000 samples"), "{report}");
-
+    // Every second's figures carry the process's resident memory, the
+    // splits included, with its high-water mark. The kernel sums both
+    // from per-CPU counters it reads without locking, which lag by up to
+    // a batch of pages a CPU: a mark may read a little below a figure.
+    let stats: Vec<pb::LoopStats> = log.decode_all(topics::STATS).unwrap();
+    assert!(stats.len() >= 3, "{}", stats.len());
+    const SLACK: u64 = 512 << 10;
+    assert!(
+        stats.iter().all(
+            |s| s.resident_bytes > 1 << 20 && s.resident_peak_bytes + SLACK >= s.resident_bytes
+        ),
+        "{stats:?}"
+    );
+    assert!(
+        stats
+            .windows(2)
+            .all(|w| w[1].resident_peak_bytes + SLACK >= w[0].resident_peak_bytes),
+        "{stats:?}"
+    );
     // A part other than the first is refused, naming the first.
     let err = read_log(&parts[2]).err().unwrap().to_string();
     assert_eq!(

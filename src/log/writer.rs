@@ -380,8 +380,19 @@ impl std::io::Seek for LogFile {
     }
 }
 
+/// A log part's MCAP writer.
+type PartWriter = mcap::Writer<BufWriter<LogFile>>;
+
+/// The open part, or an error that says there is none.
+fn open_part(mcap: &mut Option<PartWriter>) -> mcap::McapResult<&mut PartWriter> {
+    mcap.as_mut()
+        .ok_or_else(|| std::io::Error::other("no log part is open").into())
+}
+
 struct Encoder {
-    mcap: mcap::Writer<BufWriter<LogFile>>,
+    /// `None` only while a split has closed one part and not yet opened
+    /// the next, or after the next could not be opened.
+    mcap: Option<PartWriter>,
     channels: Channels,
     sequence: u32,
     buffer: Vec<u8>,
@@ -391,6 +402,10 @@ struct Encoder {
 }
 
 impl Encoder {
+    fn part(&mut self) -> mcap::McapResult<&mut PartWriter> {
+        open_part(&mut self.mcap)
+    }
+
     fn log_time(&self, sample: u64) -> u64 {
         self.start_unix_ns + (sample as f64 * self.period_ns).round() as u64
     }
@@ -417,9 +432,10 @@ impl Encoder {
             .expect("a Vec grows to fit any message");
         self.sequence = self.sequence.wrapping_add(1);
         self.messages += 1;
-        self.mcap.write_to_known_channel(
+        let channel_id = self.channels.id(topic);
+        open_part(&mut self.mcap)?.write_to_known_channel(
             &mcap::records::MessageHeader {
-                channel_id: self.channels.id(topic),
+                channel_id,
                 sequence: self.sequence,
                 log_time: time,
                 publish_time: time,
@@ -599,9 +615,11 @@ pub fn event_message(e: &EventRecord, host_ns: u64) -> pb::Event {
 }
 
 impl StatsWindow {
-    /// On the writer's thread: it asks the allocator, which locks.
+    /// On the writer's thread: it asks the allocator, which locks, and
+    /// reads a file from /proc.
     fn to_message(&self, wire_lost: u64, dropped: u64) -> pb::LoopStats {
         let heap = crate::rt::heap_usage();
+        let resident = crate::rt::resident_memory().unwrap_or_default();
         pb::LoopStats {
             first_sample: self.first_sample,
             samples: self.samples,
@@ -614,6 +632,8 @@ impl StatsWindow {
             log_dropped: dropped,
             heap_in_use_bytes: heap.in_use,
             heap_free_bytes: heap.free_in_arenas,
+            resident_bytes: resident.now,
+            resident_peak_bytes: resident.peak,
         }
     }
 }
@@ -762,7 +782,7 @@ fn create_mcap(
     header: &LogHeader,
     options: &LogOptions,
     budget: Option<Arc<AtomicU64>>,
-) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
+) -> Result<(PartWriter, Channels), String> {
     start_mcap(path, create_file(path)?, header, options, budget)
 }
 
@@ -773,7 +793,7 @@ fn start_mcap(
     header: &LogHeader,
     options: &LogOptions,
     budget: Option<Arc<AtomicU64>>,
-) -> Result<(mcap::Writer<BufWriter<LogFile>>, Channels), String> {
+) -> Result<(PartWriter, Channels), String> {
     let file = LogFile { file, budget };
     let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
     let mut mcap = mcap::WriteOptions::new()
@@ -833,7 +853,7 @@ pub fn write_state_log(
 ) -> Result<u64, String> {
     let (mcap, channels) = create_mcap(path, header, &LogOptions::default(), None)?;
     let mut encoder = Encoder {
-        mcap,
+        mcap: Some(mcap),
         channels,
         sequence: 0,
         buffer: Vec::with_capacity(256),
@@ -883,7 +903,9 @@ pub fn write_state_log(
             sample += 1;
         }
     }
-    encoder.mcap.finish().map_err(fail)?;
+    if let Some(part) = encoder.mcap.take() {
+        close(part, path)?;
+    }
     Ok(encoder.messages)
 }
 
@@ -902,7 +924,7 @@ impl LogWriter {
         let (producer, consumer) = rtrb::RingBuffer::new(options.queue_capacity.max(2));
         let shared = Arc::new(Shared::default());
         let encoder = Encoder {
-            mcap,
+            mcap: Some(mcap),
             channels,
             sequence: 0,
             buffer: Vec::with_capacity(256),
@@ -991,7 +1013,7 @@ fn file_name(path: &Path) -> String {
 
 /// Finishes a part's file: the summary, then the buffer to the file, so a
 /// failed last write is an error here, not lost in a drop.
-fn close(mut mcap: mcap::Writer<BufWriter<LogFile>>, path: &Path) -> Result<(), String> {
+fn close(mut mcap: PartWriter, path: &Path) -> Result<(), String> {
     mcap.finish()
         .map_err(|e| format!("cannot write {}: {}", path.display(), with_cause(&e)))?;
     mcap.into_inner()
@@ -1021,20 +1043,24 @@ impl Parts {
         let file = match create_file(&next) {
             Ok(file) => file,
             Err(e) => {
-                encoder.mcap.finish().map_err(written)?;
+                if let Some(part) = encoder.mcap.take() {
+                    close(part, &current)?;
+                }
                 return Err(e);
             }
         };
         let run = self.start_unix_ns.to_string();
         encoder
-            .mcap
-            .write_metadata(&mcap::records::Metadata {
-                name: LOG_NEXT_RECORD.to_string(),
-                metadata: [
-                    ("next".to_string(), file_name(&next)),
-                    ("run".to_string(), run.clone()),
-                ]
-                .into(),
+            .part()
+            .and_then(|part| {
+                part.write_metadata(&mcap::records::Metadata {
+                    name: LOG_NEXT_RECORD.to_string(),
+                    metadata: [
+                        ("next".to_string(), file_name(&next)),
+                        ("run".to_string(), run.clone()),
+                    ]
+                    .into(),
+                })
             })
             .map_err(written)?;
         let header = LogHeader {
@@ -1052,14 +1078,17 @@ impl Parts {
             )],
             attachments: Vec::new(),
         };
-        // The finished writer lets go of its compressor before the next
-        // makes its own: two at once would grow the heap by one for good.
-        encoder.mcap.finish().map_err(written)?;
+        // The finished part is closed, its compressor and write buffer
+        // freed, before the next makes its own: two at once would raise
+        // resident memory by one part's buffers at every split.
+        if let Some(finished) = encoder.mcap.take() {
+            close(finished, &current)?;
+        }
         let (mcap, channels) = start_mcap(&next, file, &header, options, self.budget.clone())?;
-        let finished = std::mem::replace(&mut encoder.mcap, mcap);
+        encoder.mcap = Some(mcap);
         encoder.channels = channels;
         self.written.push(next);
-        close(finished, &current)
+        Ok(())
     }
 
     /// The part being written.
@@ -1116,7 +1145,7 @@ fn drain(
                 }
                 std::thread::sleep(Duration::from_micros(500));
                 if failure.is_none() && last_flush.elapsed() >= options.flush_interval {
-                    if let Err(e) = encoder.mcap.flush() {
+                    if let Err(e) = encoder.part().and_then(|part| part.flush()) {
                         fail(e, &mut failure, parts.current());
                     }
                     last_flush = Instant::now();
@@ -1133,9 +1162,9 @@ fn drain(
         {
             for (name, metadata) in late {
                 if failure.is_none()
-                    && let Err(e) = encoder
-                        .mcap
-                        .write_metadata(&mcap::records::Metadata { name, metadata })
+                    && let Err(e) = encoder.part().and_then(|part| {
+                        part.write_metadata(&mcap::records::Metadata { name, metadata })
+                    })
                 {
                     fail(e, &mut failure, parts.current());
                 }
@@ -1216,7 +1245,7 @@ fn drain(
         }
         samples_in_chunk += u64::from(matches!(record, LogRecord::Sample(_)));
         if last_flush.elapsed() >= options.flush_interval || samples_in_chunk >= samples_per_chunk {
-            if let Err(e) = encoder.mcap.flush() {
+            if let Err(e) = encoder.part().and_then(|part| part.flush()) {
                 fail(e, &mut failure, parts.current());
             }
             last_flush = Instant::now();
@@ -1251,7 +1280,8 @@ fn drain(
     }
     report.messages = encoder.messages;
     if failure.is_none()
-        && let Err(e) = close(encoder.mcap, parts.current())
+        && let Some(part) = encoder.mcap.take()
+        && let Err(e) = close(part, parts.current())
     {
         failure = Some(e);
     }

@@ -12,12 +12,15 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// Resident memory of a process, bytes (`VmRSS`).
-fn resident_bytes(pid: u32) -> Option<u64> {
+/// Resident memory of a process, bytes: now (`VmRSS`) and its
+/// high-water mark (`VmHWM`), which a peak between two readings raises.
+fn resident_bytes(pid: u32) -> Option<(u64, u64)> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
+    let kib = |key: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(key))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    };
+    Some((kib("VmRSS:")? * 1024, kib("VmHWM:")? * 1024))
 }
 
 fn main() {
@@ -88,12 +91,12 @@ fn main() {
         if summarising.load(std::sync::atomic::Ordering::Relaxed) {
             continue;
         }
-        if let Some(rss) = resident_bytes(pid) {
+        if let Some((rss, hwm)) = resident_bytes(pid) {
             peak = peak.max(rss);
             if started.elapsed() >= warm_up && after_warm_up.is_none() {
-                after_warm_up = Some(rss);
+                after_warm_up = Some((rss, hwm));
             }
-            last = Some(rss);
+            last = Some((rss, hwm));
         }
     }
     let status = child.wait().expect("wait");
@@ -115,14 +118,21 @@ fn main() {
         println!("{line}");
     }
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
-    let (warm, end) = (after_warm_up.unwrap_or(0), last.unwrap_or(0));
+    let ((warm, warm_hwm), (end, end_hwm)) =
+        (after_warm_up.unwrap_or_default(), last.unwrap_or_default());
+    // Read from outside every 500 ms; the run's log has its own figure
+    // each second (`inspect: resident:` below), taken before the run
+    // winds down.
     println!(
-        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the loop's end (growth {:+.3} MiB), peak {:.2} MiB",
+        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the last reading before the summary (growth {:+.3} MiB), peak reading {:.2} MiB; high-water mark {:.2} then {:.2} MiB ({:+.3} MiB)",
         mib(warm),
         warm_up.as_secs_f64(),
         mib(end),
         mib(end) - mib(warm),
-        mib(peak)
+        mib(peak),
+        mib(warm_hwm),
+        mib(end_hwm),
+        mib(end_hwm) - mib(warm_hwm)
     );
     let log_path = dir.join("run.mcap");
     // The first part and its continuations (run.002.mcap, …).
@@ -149,7 +159,11 @@ fn main() {
         .expect("inspect");
     for line in String::from_utf8_lossy(&inspect.stdout)
         .lines()
-        .filter(|l| l.starts_with("gaps:") || l.starts_with("duration") || l.starts_with("heap:"))
+        .filter(|l| {
+            ["gaps:", "duration", "heap:", "resident:"]
+                .iter()
+                .any(|key| l.starts_with(key))
+        })
     {
         println!("inspect: {line}");
     }

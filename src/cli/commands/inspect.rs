@@ -203,30 +203,57 @@ pub fn run(args: InspectArgs) -> Result<()> {
             longest as f64 / 1e6
         );
     }
-    // Logs from before the heap figures carry zeros, and the last window is
-    // written as the run winds down and frees its buffers: only full
-    // one-second windows before it count. Growth is counted from the end of the
-    // first minute (the first second of a short run), as a soak counts
-    // resident memory after its warm-up, and its trend is the least-squares
-    // slope over those windows, since the queues' fill makes the figure
-    // wander by a fraction of a MiB from second to second.
+    print_memory(&stats, rate);
+    if let Some(plan) = log.meta("run", "plan") {
+        println!("plan:");
+        for line in plan.lines() {
+            println!("  {line}");
+        }
+    }
+    Ok(())
+}
+
+/// Endurance from the per-second windows: the heap and resident memory
+/// after warm-up against the last full second, the heap's trend, and how
+/// far the resident high-water mark rose after warm-up.
+///
+/// Logs from before these figures carry zeros, and the last window is
+/// written as the run winds down and frees its buffers: only full
+/// one-second windows before it count. Growth is counted from the end of
+/// the first minute (the first second of a short run), as a soak counts
+/// resident memory after its warm-up, and the heap's trend is the
+/// least-squares slope over those windows, since the queues' fill makes
+/// the figure wander by a fraction of a MiB from second to second.
+fn print_memory(stats: &[pb::LoopStats], rate: f64) {
     let wound_down = stats.len().saturating_sub(1);
-    let with_heap: Vec<_> = stats[..wound_down]
+    let full: Vec<_> = stats[..wound_down]
         .iter()
-        .filter(|s| s.heap_in_use_bytes > 0 && s.samples as f64 >= rate)
+        .filter(|s| s.samples as f64 >= rate)
         .collect();
-    if let Some(last) = with_heap.last() {
-        let warm_index = if with_heap.len() > 120 {
-            with_heap
-                .iter()
+    let after_warm_up = |known: &dyn Fn(&pb::LoopStats) -> bool| -> Vec<&pb::LoopStats> {
+        let with: Vec<_> = full.iter().copied().filter(|s| known(s)).collect();
+        let warm_index = if with.len() > 120 {
+            with.iter()
                 .position(|s| s.first_sample as f64 >= 60.0 * rate)
                 .unwrap_or(0)
         } else {
             0
         };
-        let warm = with_heap[warm_index];
-        let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
-        let points: Vec<(f64, f64)> = with_heap[warm_index..]
+        with[warm_index..].to_vec()
+    };
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    let growth = |at_warm: u64, at_last: u64, warm: &pb::LoopStats| {
+        format!(
+            "{:.3} MiB at {:.0} s, {:.3} MiB at the last full second ({:+.3} MiB)",
+            mib(at_warm),
+            warm.first_sample as f64 / rate,
+            mib(at_last),
+            mib(at_last) - mib(at_warm)
+        )
+    };
+    let heap = after_warm_up(&|s| s.heap_in_use_bytes > 0);
+    if let (Some(warm), Some(last)) = (heap.first(), heap.last()) {
+        let points: Vec<(f64, f64)> = heap
             .iter()
             .map(|s| (s.first_sample as f64 / rate, mib(s.heap_in_use_bytes)))
             .collect();
@@ -251,20 +278,20 @@ pub fn run(args: InspectArgs) -> Result<()> {
             String::new()
         };
         println!(
-            "heap: in use {:.3} MiB at {:.0} s, {:.3} MiB at the last full second ({:+.3} MiB){trend}; free in the allocator's arenas {:.3} then {:.3} MiB",
-            mib(warm.heap_in_use_bytes),
-            warm.first_sample as f64 / rate,
-            mib(last.heap_in_use_bytes),
-            mib(last.heap_in_use_bytes) - mib(warm.heap_in_use_bytes),
+            "heap: in use {}{trend}; free in the allocator's arenas {:.3} then {:.3} MiB",
+            growth(warm.heap_in_use_bytes, last.heap_in_use_bytes, warm),
             mib(warm.heap_free_bytes),
             mib(last.heap_free_bytes)
         );
     }
-    if let Some(plan) = log.meta("run", "plan") {
-        println!("plan:");
-        for line in plan.lines() {
-            println!("  {line}");
-        }
+    let resident = after_warm_up(&|s| s.resident_bytes > 0);
+    if let (Some(warm), Some(last)) = (resident.first(), resident.last()) {
+        println!(
+            "resident: {}; high-water mark {:.3} then {:.3} MiB ({:+.3} MiB)",
+            growth(warm.resident_bytes, last.resident_bytes, warm),
+            mib(warm.resident_peak_bytes),
+            mib(last.resident_peak_bytes),
+            mib(last.resident_peak_bytes) - mib(warm.resident_peak_bytes),
+        );
     }
-    Ok(())
 }

@@ -5,7 +5,7 @@ use std::io;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, TryRecvError, channel};
 use std::time::Duration;
 
-use socketcan::{CanSocket, EmbeddedFrame, Frame, Socket, StandardId};
+use socketcan::{CanSocket, EmbeddedFrame, Socket, StandardId};
 
 use super::cia301::CanFrame;
 
@@ -13,26 +13,42 @@ pub trait CanBus: Send {
     fn send(&mut self, frame: &CanFrame) -> io::Result<()>;
     /// The next frame, waiting at most `timeout` (zero: no wait).
     fn recv(&mut self, timeout: Duration) -> io::Result<Option<CanFrame>>;
+    /// Frames this end's receive queue dropped so far. A reader that lost
+    /// one may have lost an EMCY, and no longer knows which SYNC a TPDO
+    /// answers.
+    fn frames_dropped(&self) -> u64 {
+        0
+    }
 }
 
-/// A classic CAN raw socket. Error and remote frames are skipped.
+/// A classic CAN raw socket. Error, remote and extended frames are
+/// skipped.
 pub struct SocketCanBus {
     socket: CanSocket,
+    /// The kernel's count of frames dropped from this socket's receive
+    /// queue (`SO_RXQ_OVFL`), as stamped on the last frame read: the drops
+    /// before that frame was queued. A drop is told by the next frame in.
+    dropped: u64,
 }
+
+/// `struct can_frame`: the 32-bit ID and flags, the length, three bytes
+/// of padding, then 8 data bytes.
+const CAN_FRAME_BYTES: usize = 16;
+const CAN_ID_FLAGS: u32 = 0xE000_0000;
 
 impl SocketCanBus {
     pub fn open(interface: &str) -> io::Result<Self> {
+        use nix::sys::socket::{setsockopt, sockopt};
         let socket = CanSocket::open(interface)?;
+        let fd = std::os::fd::AsFd::as_fd(&socket);
         // A stalled reader must cost latency, not frames (as the balance).
-        {
-            use nix::sys::socket::{setsockopt, sockopt};
-            const RECEIVE_BUFFER_BYTES: usize = 4 << 20;
-            let fd = std::os::fd::AsFd::as_fd(&socket);
-            if setsockopt(&fd, sockopt::RcvBufForce, &RECEIVE_BUFFER_BYTES).is_err() {
-                let _ = setsockopt(&fd, sockopt::RcvBuf, &RECEIVE_BUFFER_BYTES);
-            }
+        const RECEIVE_BUFFER_BYTES: usize = 4 << 20;
+        if setsockopt(&fd, sockopt::RcvBufForce, &RECEIVE_BUFFER_BYTES).is_err() {
+            let _ = setsockopt(&fd, sockopt::RcvBuf, &RECEIVE_BUFFER_BYTES);
         }
-        Ok(Self { socket })
+        // And if frames are lost all the same, the kernel says how many.
+        setsockopt(&fd, sockopt::RxqOvfl, &1)?;
+        Ok(Self { socket, dropped: 0 })
     }
 
     /// Has the kernel stamp each frame with its receive time, for
@@ -42,31 +58,98 @@ impl SocketCanBus {
         self.socket.set_recv_timestamp(true)
     }
 
+    /// Sets the receive queue's size (the kernel doubles it and holds it
+    /// to its own limits): a small queue makes the drop count testable.
+    pub fn set_receive_buffer(&self, bytes: usize) -> io::Result<()> {
+        use nix::sys::socket::{setsockopt, sockopt};
+        let fd = std::os::fd::AsFd::as_fd(&self.socket);
+        setsockopt(&fd, sockopt::RcvBuf, &bytes)?;
+        Ok(())
+    }
+
     /// The next frame already received, with the kernel's receive time on
     /// the monotonic clock; `None` at once when there is none. For a reader
     /// that may run late and must still place each frame when it came.
     pub fn try_recv_stamped(&mut self) -> io::Result<Option<(CanFrame, u64)>> {
+        let Some((frame, received)) = self.read(Duration::ZERO)? else {
+            return Ok(None);
+        };
+        let received = received.ok_or_else(|| {
+            io::Error::new(
+                io::ErrorKind::InvalidData,
+                "a frame came without its receive time: call enable_receive_times first",
+            )
+        })?;
+        // The stamp is wall-clock time: its age now, taken off the
+        // monotonic clock now.
+        let age = std::time::SystemTime::now()
+            .duration_since(received)
+            .unwrap_or_default();
+        let now = crate::clock::monotonic_ns();
+        Ok(Some((frame, now.saturating_sub(age.as_nanos() as u64))))
+    }
+
+    /// One data frame if one comes within `wait`, with its receive time
+    /// when stamping is on; the kernel's drop count is taken on the way.
+    fn read(
+        &mut self,
+        wait: Duration,
+    ) -> io::Result<Option<(CanFrame, Option<std::time::SystemTime>)>> {
         use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+        use nix::sys::socket::{ControlMessageOwned, MsgFlags, recvmsg};
+        use std::os::fd::AsRawFd;
+        let wait_ms = i32::try_from(wait.as_nanos().div_ceil(1_000_000)).unwrap_or(i32::MAX);
         loop {
             let fd = std::os::fd::AsFd::as_fd(&self.socket);
-            if poll(&mut [PollFd::new(fd, PollFlags::POLLIN)], PollTimeout::ZERO)? == 0 {
-                return Ok(None);
+            match poll(
+                &mut [PollFd::new(fd, PollFlags::POLLIN)],
+                PollTimeout::try_from(wait_ms).unwrap_or(PollTimeout::MAX),
+            ) {
+                Ok(0) | Err(nix::errno::Errno::EINTR) => return Ok(None),
+                Ok(_) => {}
+                Err(e) => return Err(e.into()),
             }
-            let (frame, received) = self.socket.read_frame_with_timestamp()?;
-            let socketcan::CanFrame::Data(f) = frame else {
-                continue;
+            let mut raw = [0u8; CAN_FRAME_BYTES];
+            let mut control = nix::cmsg_space!(u32, nix::sys::time::TimeSpec);
+            let mut received = None;
+            let bytes = {
+                let mut iov = [io::IoSliceMut::new(&mut raw)];
+                let message = recvmsg::<()>(
+                    self.socket.as_raw_fd(),
+                    &mut iov,
+                    Some(&mut control),
+                    MsgFlags::MSG_DONTWAIT,
+                );
+                let message = match message {
+                    Err(nix::errno::Errno::EAGAIN | nix::errno::Errno::EINTR) => continue,
+                    other => other?,
+                };
+                for c in message.cmsgs()? {
+                    match c {
+                        ControlMessageOwned::RxqOvfl(count) => {
+                            self.dropped = self.dropped.max(u64::from(count));
+                        }
+                        ControlMessageOwned::ScmTimestampns(t) => {
+                            received = Some(
+                                std::time::UNIX_EPOCH
+                                    + Duration::new(t.tv_sec() as u64, t.tv_nsec() as u32),
+                            );
+                        }
+                        _ => {}
+                    }
+                }
+                message.bytes
             };
-            if f.is_extended() {
+            if bytes != CAN_FRAME_BYTES {
                 continue;
             }
-            if let Some(frame) = CanFrame::new(f.raw_id() as u16, f.data()) {
-                // The stamp is wall-clock time: its age now, taken off the
-                // monotonic clock now.
-                let age = std::time::SystemTime::now()
-                    .duration_since(received)
-                    .unwrap_or_default();
-                let now = crate::clock::monotonic_ns();
-                return Ok(Some((frame, now.saturating_sub(age.as_nanos() as u64))));
+            let id = u32::from_ne_bytes([raw[0], raw[1], raw[2], raw[3]]);
+            if id & CAN_ID_FLAGS != 0 {
+                continue;
+            }
+            let len = usize::from(raw[4]).min(8);
+            if let Some(frame) = CanFrame::new(id as u16, &raw[8..8 + len]) {
+                return Ok(Some((frame, received)));
             }
         }
     }
@@ -82,25 +165,11 @@ impl CanBus for SocketCanBus {
     }
 
     fn recv(&mut self, timeout: Duration) -> io::Result<Option<CanFrame>> {
-        loop {
-            match self.socket.read_frame_timeout(timeout) {
-                Ok(socketcan::CanFrame::Data(f)) if !f.is_extended() => {
-                    if let Some(frame) = CanFrame::new(f.raw_id() as u16, f.data()) {
-                        return Ok(Some(frame));
-                    }
-                }
-                Ok(_) => {}
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock
-                    ) =>
-                {
-                    return Ok(None);
-                }
-                Err(e) => return Err(e),
-            }
-        }
+        Ok(self.read(timeout)?.map(|(frame, _)| frame))
+    }
+
+    fn frames_dropped(&self) -> u64 {
+        self.dropped
     }
 }
 

@@ -172,10 +172,19 @@ impl Cia402Config {
 /// Why the master stopped the drive.
 #[derive(Clone, Debug, PartialEq)]
 pub enum StopReason {
-    Fault { statusword: u16 },
+    Fault {
+        statusword: u16,
+    },
     Emcy(Emcy),
-    HeartbeatLost { silent_ms: u64 },
+    HeartbeatLost {
+        silent_ms: u64,
+    },
     LeftOperational(NmtState),
+    /// The master's receive queue dropped frames: a TPDO's SYNC, or an
+    /// EMCY, may be among them.
+    FramesLost {
+        total: u64,
+    },
 }
 
 impl StopReason {
@@ -185,6 +194,8 @@ impl StopReason {
             StopReason::Emcy(e) => e.error_code,
             StopReason::Fault { .. } => 0x1000,
             StopReason::HeartbeatLost { .. } | StopReason::LeftOperational(_) => 0x8130,
+            // CiA 301: CAN overrun, objects lost.
+            StopReason::FramesLost { .. } => 0x8110,
         }
     }
 }
@@ -200,6 +211,10 @@ impl fmt::Display for StopReason {
                 write!(f, "heartbeat lost: none for {silent_ms} ms")
             }
             StopReason::LeftOperational(s) => write!(f, "the drive left NMT operational: {s:?}"),
+            StopReason::FramesLost { total } => write!(
+                f,
+                "the master's CAN receive queue dropped {total} frame(s) so far"
+            ),
         }
     }
 }
@@ -277,6 +292,8 @@ pub struct Cia402Platform<B: CanBus> {
     /// SYNCs the drive had not yet answered when the stop latched: the
     /// share of the stop's latency that was the drive's, not the master's.
     unanswered_at_stop: u64,
+    /// The bus's dropped-frame count last seen: a rise stops the drive.
+    frames_dropped: u64,
     status: PlatformStatus,
     /// Start-up notes: what was configured, the states walked.
     pub notes: Vec<String>,
@@ -312,6 +329,7 @@ impl<B: CanBus> Cia402Platform<B> {
             view: DriveView::default(),
             stop: None,
             unanswered_at_stop: 0,
+            frames_dropped: 0,
             status: PlatformStatus::default(),
             notes: Vec::new(),
             bus_load,
@@ -684,6 +702,13 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     fn check_watchdogs(&mut self) {
+        // Counted by frames, not SYNCs: a lost TPDO would shift every
+        // later position onto the wrong SYNC, for good.
+        let dropped = self.bus.frames_dropped();
+        if dropped > self.frames_dropped {
+            self.frames_dropped = dropped;
+            self.latch(StopReason::FramesLost { total: dropped });
+        }
         let silent_ms = monotonic_ns().saturating_sub(self.last_heartbeat_ns) / 1_000_000;
         if self.config.heartbeat_consumer_ms > 0
             && silent_ms > u64::from(self.config.heartbeat_consumer_ms)
