@@ -123,7 +123,17 @@ pub struct ResidentMemory {
 /// Reads [`ResidentMemory`] from `/proc/self/status`; `None` where the
 /// file or its lines are missing (not Linux, or a kernel without them).
 pub fn resident_memory() -> Option<ResidentMemory> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    resident_memory_at("/proc/self/status")
+}
+
+/// The same for another process, read from outside: a soak bench watches
+/// the controller it started.
+pub fn resident_memory_of(pid: u32) -> Option<ResidentMemory> {
+    resident_memory_at(&format!("/proc/{pid}/status"))
+}
+
+fn resident_memory_at(status_path: &str) -> Option<ResidentMemory> {
+    let status = std::fs::read_to_string(status_path).ok()?;
     let kib = |key: &str| -> Option<u64> {
         let line = status.lines().find(|l| l.starts_with(key))?;
         line[key.len()..].split_whitespace().next()?.parse().ok()

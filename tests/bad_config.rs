@@ -561,6 +561,12 @@ const REAL_CASES: &[(&str, &str, &str, &str)] = &[
     ),
     (
         "can",
+        "servo_update_rate_hz = 10000.0",
+        "servo_update_rate_hz = -1.0",
+        "platform.cia402.servo_update_rate_hz",
+    ),
+    (
+        "can",
         "stages = \"realistic\"",
         "stages = \"realistic\"\nsetpoint_latency_samples = 10",
         "platform.setpoint_latency_samples",

@@ -505,13 +505,20 @@ fn a_sync_without_counter_runs_and_costs_less_bus() {
 fn the_cueing_stage_model_carries_the_one_cycle_latency_and_the_interpolation() {
     // At 10 kHz a 1 ms cycle is 10 commands: the target sent after the
     // SYNC at sample s acts from the SYNC at s + 10 and is reached,
-    // interpolated, at s + 20; a one-sample latch would apply it at s + 1.
+    // interpolated, at s + 20, less the position loop's one update of
+    // lead (a sample, the loop no faster than the samples).
     let mut ten_khz = config();
     ten_khz.commands_per_cycle = 10;
-    let model = ten_khz.stage_model(100.0, 0.7, 20_000.0);
+    let model = ten_khz.stage_model(100.0, 0.7, 20_000.0, 10_000.0);
     assert!((model.delay_s - 19e-4).abs() < 1e-15, "{}", model.delay_s);
-    let model = config().stage_model(100.0, 0.7, 20_000.0);
+    assert!((model.update_period_s - 1e-4).abs() < 1e-15);
+    // At 1 kHz the same drive ramps over ten updates a cycle; a drive
+    // whose loop runs no faster than the cycle holds each target.
+    let model = config().stage_model(100.0, 0.7, 20_000.0, 10_000.0);
+    assert!((model.delay_s - 19e-4).abs() < 1e-15, "{}", model.delay_s);
+    let model = config().stage_model(100.0, 0.7, 20_000.0, 1_000.0);
     assert!((model.delay_s - 1e-3).abs() < 1e-15, "{}", model.delay_s);
+    assert!((model.update_period_s - 1e-3).abs() < 1e-15);
     assert_eq!((model.position_min, model.position_max), (-0.6, 0.6));
     assert_eq!(tether_rig::platform::cia402::LATENCY_CYCLES, 1);
 }

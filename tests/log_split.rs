@@ -226,3 +226,35 @@ fn a_full_disk_stops_a_split_log_at_its_budget_across_parts() {
     assert!(written <= budget, "{written} bytes written");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A part that cannot be created ends the log at the part before it: the
+/// run stops on the error that names the file, and what was written
+/// before is a whole log that replays.
+#[test]
+fn a_part_that_cannot_be_created_ends_the_log_whole_at_the_part_before() {
+    let dir = std::env::temp_dir().join(format!("tether-log-split-create-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    // A directory where the second part's file should go.
+    let blocked = tether_rig::log::writer::part_path(&dir.join("run.mcap"), 2);
+    std::fs::create_dir_all(&blocked).unwrap();
+    let stdout = run(&dir, &["--duration", "2", "--log-split-s", "0.5"]);
+    assert!(
+        stdout.contains("LOG WRITE FAILED")
+            && stdout.contains(&format!("cannot create {}", blocked.display())),
+        "{stdout}"
+    );
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    assert!(log.is_complete());
+    assert_eq!(log.part_paths().count(), 1);
+    // Every sample up to the split (0.5 s at 10 kHz), once and in order.
+    let (samples, chunks) = samples_by_the_mcap_crate(&dir.join("run.mcap"));
+    assert!(chunks > 0);
+    assert!(
+        samples.iter().copied().eq(0..5_000),
+        "{} samples",
+        samples.len()
+    );
+    let report = replay_report(&dir.join("run.mcap"));
+    assert!(report.contains("0 mismatches"), "{report}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

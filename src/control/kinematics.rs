@@ -83,6 +83,7 @@ impl StageEstimate {
                     position_max: m.position_max,
                     rate_limit: f64::INFINITY,
                     acceleration_limit: m.acceleration_limit,
+                    update_rate_hz: 1.0 / m.update_period_s,
                 };
                 SimulatedPlatform::realistic_with_pitch(servo, dt, pose, tunnel_speed)
             }

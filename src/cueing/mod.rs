@@ -32,11 +32,16 @@ pub struct StageModel {
     pub position_max: f64,
     /// The drive's acceleration limit; the cueing brakes at half of it.
     pub acceleration_limit: f64,
-    /// The largest jump in the stage's acceleration one setpoint may ask
-    /// for, rad/s² (or m/s²): a command step Δc jerks a servo by ωn²·Δc
-    /// once its delay has passed, and the balance must measure the
-    /// payload's inertial answer on top of the flight's own loads.
+    /// The largest jump in the stage's acceleration one position-loop
+    /// update may ask for, rad/s² (or m/s²): a target step Δc jerks a
+    /// servo by ωn²·Δc once its delay has passed, and the balance must
+    /// measure the payload's inertial answer on top of the flight's own
+    /// loads.
     pub acceleration_step_limit: f64,
+    /// The period of the stage's position loop, s, over whose updates it
+    /// ramps to each setpoint: a setpoint's step is spread over the
+    /// sample interval's updates.
+    pub update_period_s: f64,
 }
 
 impl StageModel {
@@ -53,11 +58,28 @@ impl StageModel {
             .clamp(self.position_min, self.position_max)
     }
 
-    /// The largest command step, from `acceleration_step_limit`.
-    fn command_step_limit(&self) -> f64 {
+    /// The largest command step over a sample interval `dt`, from
+    /// `acceleration_step_limit`: the stage takes it in
+    /// `dt / update_period_s` updates (one at least).
+    fn command_step_limit(&self, dt: f64) -> f64 {
         let wn = 2.0 * std::f64::consts::PI * self.bandwidth_hz;
-        self.acceleration_step_limit / (wn * wn)
+        let updates = (dt / self.update_period_s).round().max(1.0);
+        updates * self.acceleration_step_limit / (wn * wn)
     }
+}
+
+/// A position loop running at `update_rate_hz` within sample intervals of
+/// `dt`: its updates an interval (a whole number, one at least) and their
+/// period. A servo drive ramps to each setpoint over these updates.
+pub fn position_loop_updates(update_rate_hz: f64, dt: f64) -> (u32, f64) {
+    let wanted = (update_rate_hz * dt).round();
+    // A rate that is not a number gives one update.
+    let per_sample = if wanted >= 1.0 {
+        wanted.min(1000.0) as u32
+    } else {
+        1
+    };
+    (per_sample, dt / f64::from(per_sample))
 }
 
 /// The controller's model of the tunnel fan: a first-order lag.
@@ -223,7 +245,7 @@ impl Cueing {
     fn within_step(&self, stage: &StageModel, wanted: f64) -> f64 {
         // (max and min, not clamp: bounds that are not numbers must not
         // panic the loop.)
-        let step = stage.command_step_limit();
+        let step = stage.command_step_limit(self.dt);
         wanted
             .max(self.pitch_command - step)
             .min(self.pitch_command + step)
@@ -450,6 +472,38 @@ mod tests {
                 0.0
             )
         );
+    }
+
+    /// At 1 kHz a stage with a 10 kHz position loop takes a setpoint in
+    /// ten updates, so one setpoint may step ten times as far for the
+    /// same jerk; a stage whose loop is no faster than the samples may not.
+    #[test]
+    fn the_step_limit_spreads_over_the_position_loops_updates() {
+        let mut stage = ServoConfig::pitch_stage().model(1_000);
+        stage.acceleration_step_limit = 2000.0;
+        let wn = 2.0 * std::f64::consts::PI * stage.bandwidth_hz;
+        let per_update = 2000.0 / (wn * wn);
+        assert!((stage.update_period_s - 1e-4).abs() < 1e-15);
+        assert!((stage.command_step_limit(1e-3) - 10.0 * per_update).abs() < 1e-15);
+        assert!((stage.command_step_limit(1e-4) - per_update).abs() < 1e-15);
+        let held = StageModel {
+            update_period_s: 1e-3,
+            ..stage
+        };
+        assert!((held.command_step_limit(1e-3) - per_update).abs() < 1e-15);
+        // The delay the cueing extrapolates over: the 0.5 ms line less one
+        // update, at either rate.
+        assert!((stage.delay_s - 4e-4).abs() < 1e-15, "{}", stage.delay_s);
+        let ten_khz = ServoConfig::pitch_stage().model(10_000);
+        assert!(
+            (ten_khz.delay_s - 4e-4).abs() < 1e-15,
+            "{}",
+            ten_khz.delay_s
+        );
+        // A rate that is not a number, or slower than the samples: one.
+        assert_eq!(position_loop_updates(f64::NAN, 1e-3), (1, 1e-3));
+        assert_eq!(position_loop_updates(200.0, 1e-3), (1, 1e-3));
+        assert_eq!(position_loop_updates(1e9, 1e-3).0, 1000);
     }
 
     #[test]

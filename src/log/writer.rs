@@ -1042,11 +1042,13 @@ impl Parts {
         // exists. If it cannot be made, this part ends the log.
         let file = match create_file(&next) {
             Ok(file) => file,
-            Err(e) => {
-                if let Some(part) = encoder.mcap.take() {
-                    close(part, &current)?;
-                }
-                return Err(e);
+            Err(cannot_create) => {
+                // The first cause is the one to report; a failed close
+                // after it (the same full disk, say) is added, not swapped in.
+                return match encoder.mcap.take().map(|part| close(part, &current)) {
+                    Some(Err(cannot_close)) => Err(format!("{cannot_create}; then {cannot_close}")),
+                    _ => Err(cannot_create),
+                };
             }
         };
         let run = self.start_unix_ns.to_string();

@@ -194,6 +194,7 @@ struct RawCia402 {
     servo_bandwidth_hz: f64,
     servo_damping: f64,
     acceleration_limit_rad_per_s2: f64,
+    servo_update_rate_hz: f64,
 }
 
 /// What the loop assumes of the stages it commands: that they follow
@@ -806,6 +807,11 @@ fn platform_device(
                     invalid,
                     &key("acceleration_limit_rad_per_s2"),
                     c.acceleration_limit_rad_per_s2,
+                )?,
+                positive(
+                    invalid,
+                    &key("servo_update_rate_hz"),
+                    c.servo_update_rate_hz,
                 )?,
             );
             Ok((

@@ -2,7 +2,10 @@
 //!
 //! Each stage is a second-order servo with bandwidth, damping, transport
 //! delay and position, rate and acceleration limits, reporting its
-//! following error; the tunnel is a fan, a first-order lag. The "ideal"
+//! following error; the tunnel is a fan, a first-order lag. A servo runs
+//! its own position loop faster than the balance samples, as drives do,
+//! and spreads each setpoint linearly over its updates: at a low sample
+//! rate a setpoint is a ramp, not a jerk. The "ideal"
 //! profile follows every command exactly and at once, so a closed loop
 //! through it is mathematically free flight.
 //!
@@ -26,7 +29,12 @@ pub struct ServoConfig {
     pub position_max: f64,
     pub rate_limit: f64,
     pub acceleration_limit: f64,
+    /// The position loop's rate, Hz: never slower than the setpoints.
+    pub update_rate_hz: f64,
 }
+
+/// The reference stages' position loops: 10 kHz, a common servo drive's.
+pub const SERVO_UPDATE_RATE_HZ: f64 = 10_000.0;
 
 impl ServoConfig {
     /// A fast pitch stage (a galvanometer-class rotary drive): 100 Hz,
@@ -42,23 +50,30 @@ impl ServoConfig {
             position_max: 40f64.to_radians(),
             rate_limit: 60.0,
             acceleration_limit: 20_000.0,
+            update_rate_hz: SERVO_UPDATE_RATE_HZ,
         }
     }
+    fn updates(&self, dt: f64) -> (u32, f64) {
+        crate::cueing::position_loop_updates(self.update_rate_hz, dt)
+    }
+
     /// What the controller's cueing knows of this stage stepped at
-    /// `sample_rate_hz`, as an identification would find it: the servo's
-    /// update acts on its target with the position of the sample before,
-    /// so its effective delay is one sample shorter than its delay line.
+    /// `sample_rate_hz`, as an identification would find it: each update
+    /// acts on its target with the position of the update before, so the
+    /// effective delay is one update shorter than the delay line.
     pub fn model(&self, sample_rate_hz: u32) -> crate::cueing::StageModel {
         let dt = 1.0 / f64::from(sample_rate_hz.max(1));
-        let delay_samples = (self.delay_s / dt).round();
+        let (_, update_s) = self.updates(dt);
+        let delay_updates = (self.delay_s / update_s).round();
         crate::cueing::StageModel {
             bandwidth_hz: self.bandwidth_hz,
             damping: self.damping,
-            delay_s: ((delay_samples - 1.0) * dt).max(0.0),
+            delay_s: ((delay_updates - 1.0) * update_s).max(0.0),
             position_min: self.position_min,
             position_max: self.position_max,
             acceleration_limit: self.acceleration_limit,
             acceleration_step_limit: f64::INFINITY,
+            update_period_s: update_s,
         }
     }
 
@@ -72,11 +87,13 @@ impl ServoConfig {
             position_max: 0.02,
             rate_limit: 1.0,
             acceleration_limit: 50.0,
+            update_rate_hz: SERVO_UPDATE_RATE_HZ,
         }
     }
 }
 
-/// One servo axis, stepped at the sample interval.
+/// One servo axis, stepped at the sample interval and updated within it
+/// at its position loop's rate.
 #[derive(Clone, Debug)]
 pub struct ServoAxis {
     config: ServoConfig,
@@ -84,8 +101,10 @@ pub struct ServoAxis {
     position: f64,
     velocity: f64,
     acceleration: f64,
+    /// Targets on their way through the transport delay, one an update.
     delay_line: VecDeque<f64>,
-    delay_samples: usize,
+    updates_per_step: u32,
+    /// The last setpoint: the next one's ramp starts there.
     command: f64,
     /// Added to the position (a following-error fault), m or rad.
     pub disturbance: f64,
@@ -93,15 +112,16 @@ pub struct ServoAxis {
 
 impl ServoAxis {
     pub fn new(config: ServoConfig, dt: f64, initial: f64) -> Self {
-        let delay_samples = (config.delay_s / dt).round().max(0.0) as usize;
+        let (updates_per_step, update_s) = config.updates(dt);
+        let delay_updates = (config.delay_s / update_s).round().max(0.0) as usize;
         Self {
             config,
             ideal: false,
             position: initial,
             velocity: 0.0,
             acceleration: 0.0,
-            delay_line: VecDeque::from(vec![initial; delay_samples]),
-            delay_samples,
+            delay_line: VecDeque::from(vec![initial; delay_updates]),
+            updates_per_step,
             command: initial,
             disturbance: 0.0,
         }
@@ -117,6 +137,7 @@ impl ServoAxis {
             position_max: f64::INFINITY,
             rate_limit: f64::INFINITY,
             acceleration_limit: f64::INFINITY,
+            update_rate_hz: 1.0,
         };
         Self {
             ideal: true,
@@ -137,8 +158,10 @@ impl ServoAxis {
         self.command - self.position()
     }
 
+    /// One sample interval `dt` under a new setpoint, ramped to from the
+    /// last over the interval's updates.
     pub fn step(&mut self, dt: f64, command: f64) {
-        self.command = command;
+        let previous = std::mem::replace(&mut self.command, command);
         if self.ideal {
             let velocity = (command - self.position) / dt;
             self.acceleration = (velocity - self.velocity) / dt;
@@ -146,12 +169,29 @@ impl ServoAxis {
             self.position = command;
             return;
         }
-        let target = if self.delay_samples == 0 {
-            command
-        } else {
-            self.delay_line.push_back(command);
-            self.delay_line.pop_front().unwrap_or(command)
-        };
+        let n = self.updates_per_step;
+        let update_s = dt / f64::from(n);
+        for j in 1..=n {
+            // At the last update exactly the setpoint.
+            let ramp = if j == n {
+                command
+            } else {
+                previous + (command - previous) * f64::from(j) / f64::from(n)
+            };
+            // Out of the delay line first, so that it never grows.
+            let target = match self.delay_line.pop_front() {
+                Some(delayed) => {
+                    self.delay_line.push_back(ramp);
+                    delayed
+                }
+                None => ramp,
+            };
+            self.update(update_s, target);
+        }
+    }
+
+    /// One update of the position loop, `dt` long.
+    fn update(&mut self, dt: f64, target: f64) {
         let c = &self.config;
         let wn = 2.0 * std::f64::consts::PI * c.bandwidth_hz;
         let wanted = wn * wn * (target - self.position) - 2.0 * c.damping * wn * self.velocity;
@@ -354,6 +394,76 @@ mod tests {
             peak / 0.1
         );
         assert!((trace.last().unwrap() - 0.1).abs() < 1e-6);
+    }
+
+    /// A second method: a servo stepped at 1 kHz is the same servo
+    /// stepped at its 10 kHz position loop's rate, fed the linear ramp
+    /// between the 1 kHz setpoints, bit for bit, delay included.
+    #[test]
+    fn a_setpoint_at_1_khz_is_the_10_khz_servo_fed_its_ramp() {
+        let config = ServoConfig::pitch_stage();
+        let (slow_dt, fast_dt) = (1e-3, 1e-4);
+        let mut slow = ServoAxis::new(config, slow_dt, 0.1);
+        let mut fast = ServoAxis::new(config, fast_dt, 0.1);
+        let mut previous = 0.1;
+        for k in 1..400 {
+            let t = f64::from(k) * slow_dt;
+            let setpoint = 0.1 + 0.2 * (2.0 * std::f64::consts::PI * 15.0 * t).sin();
+            slow.step(slow_dt, setpoint);
+            for j in 1..=10 {
+                let ramp = if j == 10 {
+                    setpoint
+                } else {
+                    previous + (setpoint - previous) * f64::from(j) / 10.0
+                };
+                fast.step(fast_dt, ramp);
+            }
+            previous = setpoint;
+            assert_eq!(
+                (slow.position(), slow.velocity(), slow.acceleration()),
+                (fast.position(), fast.velocity(), fast.acceleration()),
+                "at sample {k}"
+            );
+        }
+        // And it moved: the 15 Hz motion through a 100 Hz servo.
+        assert!(slow.velocity().abs() > 1.0, "{}", slow.velocity());
+    }
+
+    /// A step in the setpoint at 1 kHz is a ramp to the servo, so its
+    /// acceleration changes by a tenth of a held step's jerk each update.
+    #[test]
+    fn a_setpoint_step_at_1_khz_jerks_the_servo_a_tenth_as_hard() {
+        let config = ServoConfig {
+            delay_s: 0.0,
+            ..ServoConfig::pitch_stage()
+        };
+        let held = ServoConfig {
+            update_rate_hz: 1_000.0,
+            ..config
+        };
+        let wn = 2.0 * std::f64::consts::PI * config.bandwidth_hz;
+        let step = 1e-3;
+        let mut ramped = ServoAxis::new(config, 1e-3, 0.0);
+        let mut stepped = ServoAxis::new(held, 1e-3, 0.0);
+        ramped.step(1e-3, step);
+        stepped.step(1e-3, step);
+        // The held servo answers with the whole ωn²·Δc at once. The ramp's
+        // updates, seen through the 10 kHz servo it equals (above), each
+        // change the acceleration by a tenth of that at most.
+        assert!((stepped.acceleration() - wn * wn * step).abs() < 1e-9);
+        let mut jumps = ServoAxis::new(config, 1e-4, 0.0);
+        let mut largest_jump = 0.0f64;
+        let mut last = 0.0;
+        for j in 1..=10 {
+            jumps.step(1e-4, step * f64::from(j) / 10.0);
+            largest_jump = largest_jump.max((jumps.acceleration() - last).abs());
+            last = jumps.acceleration();
+        }
+        assert!(
+            largest_jump <= 0.1 * wn * wn * step * (1.0 + 1e-9),
+            "{largest_jump}"
+        );
+        assert_eq!(ramped.acceleration(), jumps.acceleration());
     }
 
     #[test]

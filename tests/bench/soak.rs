@@ -12,17 +12,6 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// Resident memory of a process, bytes: now (`VmRSS`) and its
-/// high-water mark (`VmHWM`), which a peak between two readings raises.
-fn resident_bytes(pid: u32) -> Option<(u64, u64)> {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let kib = |key: &str| -> Option<u64> {
-        let line = status.lines().find(|l| l.starts_with(key))?;
-        line.split_whitespace().nth(1)?.parse().ok()
-    };
-    Some((kib("VmRSS:")? * 1024, kib("VmHWM:")? * 1024))
-}
-
 fn main() {
     let seconds: f64 = std::env::var("TETHER_SOAK_SECONDS")
         .ok()
@@ -91,12 +80,12 @@ fn main() {
         if summarising.load(std::sync::atomic::Ordering::Relaxed) {
             continue;
         }
-        if let Some((rss, hwm)) = resident_bytes(pid) {
-            peak = peak.max(rss);
+        if let Some(resident) = tether_rig::rt::resident_memory_of(pid) {
+            peak = peak.max(resident.now);
             if started.elapsed() >= warm_up && after_warm_up.is_none() {
-                after_warm_up = Some((rss, hwm));
+                after_warm_up = Some(resident);
             }
-            last = Some((rss, hwm));
+            last = Some(resident);
         }
     }
     let status = child.wait().expect("wait");
@@ -118,8 +107,8 @@ fn main() {
         println!("{line}");
     }
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
-    let ((warm, warm_hwm), (end, end_hwm)) =
-        (after_warm_up.unwrap_or_default(), last.unwrap_or_default());
+    let (warm, end) = (after_warm_up.unwrap_or_default(), last.unwrap_or_default());
+    let (warm, warm_hwm, end, end_hwm) = (warm.now, warm.peak, end.now, end.peak);
     // Read from outside every 500 ms; the run's log has its own figure
     // each second (`inspect: resident:` below), taken before the run
     // winds down.

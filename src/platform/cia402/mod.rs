@@ -133,26 +133,31 @@ impl Cia402Config {
     }
 
     /// The cueing's model of a stage on this drive: its servo, and the
-    /// software limits as the stroke. Its delay, beyond the next sample at
-    /// which a latch of one sample would apply a command, is the CSP
-    /// latency (a target sent after SYNC k applies at SYNC k+1; the
-    /// replayed servo in the tests confirms it) and the cycle over which
-    /// the drive interpolates to it (0x60C2): two cycles less a sample.
+    /// software limits as the stroke. Its delay is the CSP latency (a
+    /// target sent after SYNC k applies at SYNC k+1; the replayed servo in
+    /// the tests confirms it) and the cycle over which the drive
+    /// interpolates to it (0x60C2), less one update of its position loop
+    /// (`update_rate_hz`, never slower than the samples), which acts on
+    /// its target with the position of the update before: two cycles
+    /// less an update.
     pub fn stage_model(
         &self,
         bandwidth_hz: f64,
         damping: f64,
         acceleration_limit: f64,
+        update_rate_hz: f64,
     ) -> crate::cueing::StageModel {
+        let sample_s = self.cycle_s / f64::from(self.commands_per_cycle.max(1));
+        let (_, update_s) = crate::cueing::position_loop_updates(update_rate_hz, sample_s);
         crate::cueing::StageModel {
             bandwidth_hz,
             damping,
-            delay_s: f64::from(LATENCY_CYCLES + 1) * self.cycle_s
-                - self.cycle_s / f64::from(self.commands_per_cycle.max(1)),
+            delay_s: f64::from(LATENCY_CYCLES + 1) * self.cycle_s - update_s,
             position_min: self.limits[0],
             position_max: self.limits[1],
             acceleration_limit,
             acceleration_step_limit: f64::INFINITY,
+            update_period_s: update_s,
         }
     }
 
