@@ -1069,12 +1069,12 @@ fn drive_link(
                 // and its release are logged, so replay re-applies them.
                 let settle_samples = (LINK_SETTLE_S * f64::from(rate)) as u64;
                 let transit_ticks = SETPOINT_TRANSIT_NS as f64 * f64::from(rate) / 1e9;
-                // (A CiA 402 drive has no tick a target can miss: it takes
-                // each at its next SYNC, so there is nothing to wait for.)
-                let mut in_time_streak: Option<u64> = (!lockstep
-                    && drops_late
-                    && matches!(experiment, Experiment::ClosedLoop(_)))
-                .then_some(0);
+                // A CiA 402 drive waits too: it takes a late target at its
+                // next SYNC, but the backlog's targets are withheld all the
+                // same (their SYNCs have passed), and a trial begun behind
+                // it flew tens of samples with the stage standing still.
+                let mut in_time_streak: Option<u64> =
+                    (!lockstep && matches!(experiment, Experiment::ClosedLoop(_))).then_some(0);
                 if in_time_streak.is_some() {
                     say!("closed loop held until the link keeps up for {LINK_SETTLE_S} s");
                     external(
