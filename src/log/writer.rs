@@ -802,6 +802,10 @@ fn start_mcap(
         // One core is the loop's: compression stays on this thread.
         .compression_threads(0)
         .chunk_size(Some(4 << 20))
+        // No message indexes: nothing here seeks inside a chunk (readers
+        // take each chunk whole), and they were 40 % of the file and the
+        // writer's largest buffer, 16 B a message until the chunk ends.
+        .emit_message_indexes(false)
         .profile("")
         .library(format!("tether {}", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::with_capacity(1 << 20, file))
