@@ -1122,8 +1122,8 @@ fn drain(
     let mut last_flush = Instant::now();
     // A chunk also ends after a flush interval's worth of samples: when the
     // writer drains a backlog, a chunk of wall-clock time would hold many
-    // seconds of samples, and the mcap writer's per-chunk message index
-    // (16 B a message) would grow the heap to that once and keep it.
+    // seconds of samples, and its buffers would grow the heap to that once
+    // and keep it.
     let samples_per_chunk =
         ((options.flush_interval.as_secs_f64() * rate as f64).round() as u64).max(1);
     let mut samples_in_chunk = 0u64;
