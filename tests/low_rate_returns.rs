@@ -2,7 +2,11 @@
 //! take a core whole, and beside the signal tests of `cli_run.rs` they
 //! starved those runs of the samples they count on.
 
+mod common;
+
 use std::process::Command;
+
+use common::{succeeded, unique_rig};
 
 /// Four trials on the realistic rig of sim.toml at `rate_hz`, in process
 /// on the sample clock (deterministic): the summary, once the run has
@@ -20,17 +24,12 @@ fn four_trials_at(rate_hz: u32) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(["run", "--trials", "4", "--config"])
         .arg(&config)
-        .args([
-            "--rig",
-            &format!("{rate_hz}hz-{}", std::process::id()),
-            "--out-dir",
-        ])
+        .args(["--rig", unique_rig().as_str(), "--out-dir"])
         .arg(&dir)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let stdout = succeeded(&out);
     println!("{stdout}");
-    assert!(out.status.success(), "{stdout}");
     assert!(!stdout.contains("FAULT"), "{stdout}");
     let trials = stdout
         .lines()
