@@ -5,6 +5,10 @@
 
 use std::path::Path;
 
+use tether_rig::control::{
+    ExperimentClass, ExperimentInputs, ExperimentPlan, FirstTrial, ForceHoldSetting,
+    build_experiment,
+};
 use tether_rig::rig::RigSpec;
 
 const SIM: &str = include_str!("../rig-config/sim.toml");
@@ -606,26 +610,56 @@ fn a_missing_config_or_section_says_which() {
     assert!(e.to_string().contains("balance"), "{e}");
 }
 
+fn closed_loop_plan(coupling_speed: f64, first_trial: Option<FirstTrial>) -> ExperimentPlan {
+    ExperimentPlan {
+        class: ExperimentClass::ClosedLoop,
+        trials: 1,
+        trial_time_s: 1.0,
+        rest_s: 0.5,
+        force_hold: ForceHoldSetting::Linear,
+        coupling_alpha: 1.0,
+        coupling_speed,
+        protocol_time_scale: 1.0,
+        duration_s: None,
+        first_trial,
+    }
+}
+
+/// A payload calibration needs the insect still, so a plan that takes it
+/// to fly from the first sample is refused before any motion, naming the
+/// section; starting on steady flight, or a plan from before the choice
+/// existed, builds.
+#[test]
+fn a_first_trial_at_the_first_sample_with_a_payload_calibration_is_refused() {
+    let inputs = |first_trial| ExperimentInputs {
+        plan: closed_loop_plan(1.0, first_trial),
+        config_text: SIM.to_string(),
+        config_name: "rig-config/sim.toml".into(),
+        model_text: None,
+        protocol_text: None,
+        playback_text: None,
+    };
+    let Err(e) = build_experiment(&inputs(Some(FirstTrial::AtFirstSample))) else {
+        panic!("a first trial at the first sample was built with a payload calibration");
+    };
+    let text = e.to_string();
+    assert!(
+        text.contains("sim.toml")
+            && text.contains("payload_calibration")
+            && text.contains("--first-trial at-first-sample"),
+        "{text}"
+    );
+    assert!(build_experiment(&inputs(Some(FirstTrial::OnSteadyFlight))).is_ok());
+    assert!(build_experiment(&inputs(None)).is_ok());
+}
+
 /// A CiA 402 drive moves the pitch stage only: a closed loop on it that
 /// would couple the flow speed is refused before any motion, naming the
 /// drive's section; holding the speed, the same plan builds.
 #[test]
 fn a_closed_loop_coupling_the_speed_on_a_pitch_only_drive_is_refused() {
-    use tether_rig::control::{
-        ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, build_experiment,
-    };
     let inputs = |coupling_speed: f64| ExperimentInputs {
-        plan: ExperimentPlan {
-            class: ExperimentClass::ClosedLoop,
-            trials: 1,
-            trial_time_s: 1.0,
-            rest_s: 0.5,
-            force_hold: ForceHoldSetting::Linear,
-            coupling_alpha: 1.0,
-            coupling_speed,
-            protocol_time_scale: 1.0,
-            duration_s: None,
-        },
+        plan: closed_loop_plan(coupling_speed, None),
         config_text: RIG_CAN.to_string(),
         config_name: "rig-config/rig-can.toml".into(),
         model_text: None,

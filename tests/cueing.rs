@@ -2,7 +2,9 @@
 //! against the ideal rig (the reference) and against commanding the lagging
 //! stages directly; and the envelope-exit reaction on those stages.
 
-use tether_rig::control::{LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialSummary};
+use tether_rig::control::{
+    FirstTrial, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialSummary,
+};
 use tether_rig::cueing::CueingConfig;
 use tether_rig::model::{Envelope, forward_flight, load_builtin};
 use tether_rig::sim::{PlatformPose, RigConfig, SimulatedPlatform, SimulatedRig};
@@ -64,6 +66,7 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
             return_pitch_rate: 1.0,
             return_pitch_acceleration: 2500.0,
             return_speed_rate: 2.0,
+            first_trial: FirstTrial::AtFirstSample,
         },
     );
     let mut command = session.command();

@@ -8,7 +8,8 @@ mod common;
 
 use nalgebra::Vector6;
 use tether_rig::control::{
-    LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase, Session, SessionConfig,
+    FirstTrial, LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase, Session,
+    SessionConfig,
 };
 use tether_rig::model::{forward_flight, load_builtin};
 use tether_rig::sim::{PlatformPose, RigConfig, SimulatedPlatform, SimulatedRig};
@@ -63,6 +64,7 @@ fn holds_at_three_angles_find_the_bias_and_the_payload_and_a_flapped_hold_is_rep
             return_pitch_rate: 1.0,
             return_pitch_acceleration: 2500.0,
             return_speed_rate: 2.0,
+            first_trial: FirstTrial::OnSteadyFlight,
         },
     )
     .with_payload_calibration(PayloadCalibration::new(

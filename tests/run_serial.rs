@@ -106,7 +106,14 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
         );
         quiet = quiet.replace(from, to);
     }
-    let out = one_trial_over_the_mock(&dir, &quiet);
+    // The trial starts at sample 0, as `tether sim` does, at t0 = 0.
+    let config = dir.join("rig.toml");
+    std::fs::write(&config, &quiet).unwrap();
+    let out = run_over_the_mock(
+        &dir,
+        &config,
+        &["--trials", "1", "--first-trial", "at-first-sample"],
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),

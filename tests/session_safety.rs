@@ -3,12 +3,21 @@
 //! that stops flying ends the trial, and the next waits for flight.
 
 use tether_rig::control::{
-    Coupling, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialEnd,
+    Coupling, FirstTrial, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialEnd,
 };
 use tether_rig::model::{Envelope, forward_flight, load_builtin};
 use tether_rig::sim::{Fault, PlatformPose, RigConfig, ScheduledFault, SimulatedRig};
 
+/// A session whose first trial starts at the first sample, so that faults
+/// and bouts scheduled by sample land inside it.
 fn session_and_rig(configure: impl FnOnce(&mut RigConfig)) -> (Session, SimulatedRig) {
+    session_and_rig_starting(FirstTrial::AtFirstSample, configure)
+}
+
+fn session_and_rig_starting(
+    first_trial: FirstTrial,
+    configure: impl FnOnce(&mut RigConfig),
+) -> (Session, SimulatedRig) {
     let model = load_builtin("G").unwrap();
     let trim = forward_flight(&model).unwrap();
     let mut rig_config = RigConfig::reference(&model);
@@ -45,6 +54,7 @@ fn session_and_rig(configure: impl FnOnce(&mut RigConfig)) -> (Session, Simulate
         return_pitch_rate: 1.0,
         return_pitch_acceleration: 1000.0,
         return_speed_rate: 2.0,
+        first_trial,
     };
     (Session::new(core, config), rig)
 }
@@ -117,6 +127,85 @@ fn a_locust_that_stops_flying_ends_the_trial_and_the_next_waits_for_flight() {
         first.duration,
         since as f64 * 1e-4
     );
+}
+
+/// The first trial's start, its first sample as the session reports it,
+/// and every command before it (the session's phases until then).
+fn until_the_first_trial(
+    session: &mut Session,
+    rig: &mut SimulatedRig,
+    samples: u64,
+) -> (
+    Option<u64>,
+    Vec<Phase>,
+    Vec<tether_rig::control::PlatformCommand>,
+) {
+    let mut command = session.command();
+    let (mut phases, mut commands) = (Vec::new(), Vec::new());
+    for _ in 0..samples {
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        let step = session.step(&sample.counts, sample.status, &truth.kinematics);
+        if let Phase::Running { since, .. } = step.phase {
+            return (Some(since), phases, commands);
+        }
+        phases.push(step.phase);
+        commands.push(step.command);
+        command = step.command;
+    }
+    (None, phases, commands)
+}
+
+/// By default no trial starts before the detector has seen flight: a
+/// locust resting for the first second is not moved at all, and its first
+/// trial starts once flight is seen (the hold-off, ~0.1–0.2 s), steady
+/// (0.5 s) and at a wing beat's start (at most one 50 ms beat).
+#[test]
+fn a_locust_resting_at_the_start_is_not_moved_until_it_flies() {
+    let (mut session, mut rig) = session_and_rig_starting(FirstTrial::OnSteadyFlight, |c| {
+        c.locust.bouts = vec![(0.0, 1.0)]
+    });
+    let trim = session.command();
+    let (since, phases, commands) = until_the_first_trial(&mut session, &mut rig, 30_000);
+    let since = since.expect("a trial once the locust flies");
+    let t = since as f64 * 1e-4;
+    assert!(t > 1.5 && t < 1.8, "first trial at {t} s");
+    assert!(phases.iter().all(|p| *p == Phase::Armed), "{phases:?}");
+    assert!(commands.iter().all(|c| *c == trim), "moved before flight");
+    println!("rest 0–1 s: the first trial began at {t:.4} s");
+}
+
+/// A locust flying from the first sample still waits for the detector to
+/// see it: the verdict is earned, not assumed.
+#[test]
+fn a_locust_flying_from_the_start_flies_its_first_trial_once_flight_is_seen() {
+    let (mut session, mut rig) = session_and_rig_starting(FirstTrial::OnSteadyFlight, |_| {});
+    let (since, phases, _) = until_the_first_trial(&mut session, &mut rig, 30_000);
+    let t = since.expect("a first trial") as f64 * 1e-4;
+    assert!(t > 0.5 && t < 0.8, "first trial at {t} s");
+    assert!(phases.iter().all(|p| *p == Phase::Armed), "{phases:?}");
+    println!("flying from 0 s: the first trial began at {t:.4} s");
+}
+
+/// Told the locust flies from the first sample when it rests, the session
+/// starts trial 0 there and ends it as stopped flying once the detector's
+/// hold-off has passed with no beat: a tenth of a second, then a return.
+#[test]
+fn a_first_trial_at_the_first_sample_on_a_resting_locust_ends_as_stopped_flying() {
+    let (mut session, mut rig) = session_and_rig(|c| c.locust.bouts = vec![(0.0, 1.0)]);
+    let mut command = session.command();
+    for _ in 0..5000u64 {
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        command = session
+            .step(&sample.counts, sample.status, &truth.kinematics)
+            .command;
+    }
+    let first = session.trials[0];
+    assert_eq!(
+        (first.first_sample, first.end),
+        (0, TrialEnd::StoppedFlying),
+        "{first:?}"
+    );
+    assert!(first.duration >= 0.1 && first.duration < 0.25, "{first:?}");
 }
 
 /// A session held before its first sample (as `tether run` holds a closed

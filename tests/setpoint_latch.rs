@@ -137,6 +137,9 @@ fn a_setpoint_applied_late_costs_cueing_error_not_the_session() {
         std::fs::write(&path, config).unwrap();
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
             .args(["run", "--rig", unique_rig().as_str(), "--trials", "3"])
+            // The locust flies from the first sample, and the fault is
+            // scheduled by sample into the first trial.
+            .args(["--first-trial", "at-first-sample"])
             .args(["--transport", "mock-serial", "--name", name])
             .arg("--config")
             .arg(&path)

@@ -246,6 +246,12 @@ pub enum HoldArg {
     Zero,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FirstTrialArg {
+    OnSteadyFlight,
+    AtFirstSample,
+}
+
 #[derive(Args, Debug)]
 pub struct RunArgs {
     /// Rig config (default: the embedded rig-config/sim.toml, the simulated rig in process).
@@ -270,6 +276,12 @@ pub struct RunArgs {
     /// Coupling of the flow speed.
     #[arg(long, default_value_t = 1.0)]
     pub coupling_speed: f64,
+    /// When the first trial starts: once the flight detector has seen
+    /// steady flight, or at the first sample with the insect taken to fly
+    /// from there (to line up with `tether sim`). A payload calibration
+    /// needs the former.
+    #[arg(long, value_enum, default_value_t = FirstTrialArg::OnSteadyFlight)]
+    pub first_trial: FirstTrialArg,
     /// Where the rig is: the simulated rig in this process, or the mock
     /// balance as a separate process over real ptys or CAN (lockstep).
     /// Default: the config's `run.transport`, else in process.

@@ -10,10 +10,10 @@ use firmware_proto::BalanceSample;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    BiasMonitor, CalibrationProgress, Coupling, FlightDetector, FlightDetectorConfig, FlightStatus,
-    FlowTrajectory, ForceHold, LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan,
-    Phase, PlatformCommand, Protocol, ProtocolRunner, Ramp, Session, SessionConfig, TrialEnd,
-    step_toward,
+    BiasMonitor, CalibrationProgress, Coupling, FirstTrial, FlightDetector, FlightDetectorConfig,
+    FlightStatus, FlowTrajectory, ForceHold, LoopConfig, LoopCore, PayloadCalibration,
+    PayloadCalibrationPlan, Phase, PlatformCommand, Protocol, ProtocolRunner, Ramp, Session,
+    SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
@@ -47,6 +47,10 @@ pub struct ExperimentPlan {
     /// the experiment's own length.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
+    /// When a closed loop's first trial starts. Absent in logs written
+    /// before it was a choice, which all started at the first sample.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_trial: Option<FirstTrial>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -154,6 +158,14 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     }
     let model = spec.model;
     let payload_calibration = spec.payload_calibration;
+    if payload_calibration.is_some() && plan.first_trial == Some(FirstTrial::AtFirstSample) {
+        return Err(FileError::invalid(
+            config_path,
+            "payload_calibration",
+            "the payload calibration needs the insect still, so the first trial cannot start \
+             at the first sample (--first-trial at-first-sample): drop one of the two",
+        ));
+    }
     let trim = forward_flight(&model)
         .map_err(|e| FileError::invalid(config_path, "model", e.to_string()))?;
     let initial_pose = PlatformPose {
@@ -222,6 +234,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             return_pitch_rate: 1.0,
             return_pitch_acceleration: 2500.0,
             return_speed_rate: 2.0,
+            first_trial: plan.first_trial.unwrap_or(FirstTrial::AtFirstSample),
         },
     );
     let session = match &payload_calibration {

@@ -5,7 +5,9 @@
 //! it (the seed's own wing-beat marker, §4.2) for the frequency, and a
 //! running mean of |Z − mean| for the amplitude. Flying means both are
 //! in their bands; the verdict changes only after a hold-off, so one odd
-//! beat does not stop a trial.
+//! beat does not stop a trial. The first verdict is earned the same way:
+//! the detector starts from "not flying", since a trial begun on a resting
+//! insect would move it along a trajectory of no flight at all.
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FlightDetectorConfig {
@@ -55,7 +57,20 @@ pub struct FlightDetector {
 }
 
 impl FlightDetector {
+    /// Starts from "not flying": flight counts once it has been seen for
+    /// the hold-off.
     pub fn new(config: FlightDetectorConfig, sample_rate_hz: u32) -> Self {
+        Self::starting_from(config, sample_rate_hz, false)
+    }
+
+    /// Starts from "flying", for a run told the insect flies from its first
+    /// sample: the verdict holds through the hold-off, time for the first
+    /// beats to confirm it.
+    pub fn assuming_flight(config: FlightDetectorConfig, sample_rate_hz: u32) -> Self {
+        Self::starting_from(config, sample_rate_hz, true)
+    }
+
+    fn starting_from(config: FlightDetectorConfig, sample_rate_hz: u32, flying: bool) -> Self {
         Self {
             config,
             dt: 1.0 / f64::from(sample_rate_hz.max(1)),
@@ -65,7 +80,7 @@ impl FlightDetector {
             last_crossing: None,
             samples: 0,
             frequency: 0.0,
-            flying: true,
+            flying,
             beat_start: false,
             disagreeing_since: None,
         }
@@ -152,7 +167,9 @@ mod tests {
                 assert!(status.flying, "lost the flight at {t} s");
                 frequency_while_flying.push(status.frequency_hz);
             }
-            if !status.flying && stopped_at.is_none() {
+            // The first verdict is earned (below), so the stop counts only
+            // after flight was seen.
+            if !status.flying && stopped_at.is_none() && t > 0.5 {
                 stopped_at = Some(t);
             }
             if status.flying && stopped_at.is_some() && resumed_at.is_none() {
@@ -166,5 +183,35 @@ mod tests {
         assert!(resumed > 2.0 && resumed < 2.4, "{resumed}");
         let mean = frequency_while_flying.iter().sum::<f64>() / frequency_while_flying.len() as f64;
         assert!((mean - 20.0).abs() < 1.0, "wing-beat frequency {mean} Hz");
+    }
+
+    /// The verdict is earned: "not flying" until the beats have been seen
+    /// for the hold-off, while a detector told to assume flight says
+    /// "flying" from the first sample and keeps saying it on a flying
+    /// locust.
+    #[test]
+    fn flight_from_the_first_sample_is_seen_after_the_hold_off_unless_assumed() {
+        let model = load_builtin("G").unwrap();
+        let mut locust = SimulatedLocust::new(&model, LocustSimConfig::default(), 5);
+        let config = FlightDetectorConfig::default();
+        let mut earned = FlightDetector::new(config, 10_000);
+        let mut assumed = FlightDetector::assuming_flight(config, 10_000);
+        let mut first_flying = None;
+        for k in 0..5000u64 {
+            let z = locust
+                .step(1e-4, model.alpha_ref, model.speed_ref, 0.0)
+                .forces
+                .z;
+            let (e, a) = (earned.update(z), assumed.update(z));
+            assert!(a.flying, "the assumed verdict dropped at sample {k}");
+            if e.flying {
+                first_flying.get_or_insert(k);
+            } else {
+                assert!(first_flying.is_none(), "flight lost again at sample {k}");
+            }
+        }
+        let t = first_flying.expect("flight never seen") as f64 * 1e-4;
+        // At least the hold-off; at most two 50 ms beats to time one more.
+        assert!(t >= config.hold_off && t < config.hold_off + 0.1, "{t} s");
     }
 }

@@ -32,7 +32,7 @@ pub use kinematics::{
 pub use playback::FlowTrajectory;
 pub use protocol::{Protocol, ProtocolRunner, Segment, SegmentRecord};
 
-pub use session::{Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
+pub use session::{FirstTrial, Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};
 
 pub use crate::cueing::PlatformCommand;
 

@@ -7,6 +7,7 @@
 //! pure function of its samples: no clocks, no I/O.
 
 use firmware_proto::SampleStatus;
+use serde::{Deserialize, Serialize};
 
 use super::calibration::{CalibrationProgress, PayloadCalibration};
 use super::{
@@ -28,6 +29,23 @@ pub struct SessionConfig {
     /// Pitch acceleration allowed on the way back, rad/s².
     pub return_pitch_acceleration: f64,
     pub return_speed_rate: f64,
+    pub first_trial: FirstTrial,
+}
+
+/// When the first trial starts, on a session without a payload calibration
+/// (one with it starts the first trial on steady flight after it).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FirstTrial {
+    /// Once the flight detector has seen steady flight, at a wing beat's
+    /// start: nothing moves the insect before it flies.
+    #[default]
+    OnSteadyFlight,
+    /// At the first sample, the insect taken to fly from there: a trial
+    /// that lines up with `tether sim` from the same state and wing-beat
+    /// phase. If no flight follows within the detector's hold-off, the
+    /// trial ends as stopped flying.
+    AtFirstSample,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -120,9 +138,13 @@ pub const MAX_TRIAL_SUMMARIES: usize = 1 << 16;
 const FAN_TOLERANCE: f64 = 0.005;
 
 /// How long the insect must have flown before a trial starts, s. (Flight
-/// seen from the very first sample counts as steady: the detector starts
-/// from flying.)
+/// assumed from the first sample, [`FirstTrial::AtFirstSample`], counts
+/// as steady.)
 const STEADY_FLIGHT_S: f64 = 0.5;
+
+fn rate_hz(sample_interval: f64) -> u32 {
+    (1.0 / sample_interval).round() as u32
+}
 
 pub struct Session {
     core: LoopCore,
@@ -166,10 +188,20 @@ impl Session {
     pub fn new(core: LoopCore, config: SessionConfig) -> Self {
         let trim = core.initial_command();
         let dt = core.sample_interval();
-        let phase = if config.trials == 0 {
-            Phase::Done
-        } else {
-            Phase::Running { trial: 0, since: 0 }
+        let rate_hz = rate_hz(dt);
+        let (phase, detector) = match config.first_trial {
+            _ if config.trials == 0 => (
+                Phase::Done,
+                FlightDetector::new(FlightDetectorConfig::default(), rate_hz),
+            ),
+            FirstTrial::OnSteadyFlight => (
+                Phase::Armed,
+                FlightDetector::new(FlightDetectorConfig::default(), rate_hz),
+            ),
+            FirstTrial::AtFirstSample => (
+                Phase::Running { trial: 0, since: 0 },
+                FlightDetector::assuming_flight(FlightDetectorConfig::default(), rate_hz),
+            ),
         };
         Self {
             core,
@@ -190,10 +222,7 @@ impl Session {
             payload_calibration: None,
             fault_cause: None,
             held: false,
-            detector: FlightDetector::new(
-                FlightDetectorConfig::default(),
-                (1.0 / dt).round() as u32,
-            ),
+            detector,
             trials: Vec::with_capacity((config.trials as usize).min(MAX_TRIAL_SUMMARIES)),
             trials_not_kept: 0,
         }
@@ -204,10 +233,13 @@ impl Session {
     }
 
     /// The session starts with the payload-calibration phase: the balance's
-    /// bias and the payload's mass and centre of mass come from it.
+    /// bias and the payload's mass and centre of mass come from it. It
+    /// needs the insect still, so flight is not assumed, whatever
+    /// [`FirstTrial`] says: the first trial starts on steady flight after.
     pub fn with_payload_calibration(mut self, calibration: PayloadCalibration) -> Self {
         if self.phase != Phase::Done {
             self.phase = Phase::Calibrating { hold: 0 };
+            self.detector = FlightDetector::new(FlightDetectorConfig::default(), rate_hz(self.dt));
         }
         self.calibration = Some(Box::new(calibration));
         self

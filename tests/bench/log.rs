@@ -44,6 +44,7 @@ fn sample_records(samples: u64) -> Vec<SampleRecord> {
             coupling_speed: 1.0,
             protocol_time_scale: 1.0,
             duration_s: None,
+            first_trial: None,
         },
         config_text: std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -19,14 +19,14 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 
 use crate::balance::{BalanceSource, GapFiller, StreamVerdict, extend_sequence_32};
-use crate::cli::{HoldArg, LogOverflowArg, RunArgs, TransportArg};
+use crate::cli::{FirstTrialArg, HoldArg, LogOverflowArg, RunArgs, TransportArg};
 use crate::clock::SampleClock;
-use crate::control::OperatorCommand;
 use crate::control::{
     Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting,
     MODEL_DIVERGENCE_RAD, ModelAgainstFeedback, Phase, RunSetup, SampleInput, SetpointBridge,
     SetpointLatch, StageEstimate, TrialEnd, build_experiment, stage_setpoint,
 };
+use crate::control::{FirstTrial, OperatorCommand};
 use crate::log::{
     EventDetail, EventKind, EventRecord, LogHeader, LogOptions, LogRecord, LogSink, LogWriter,
     OverflowPolicy, RecordTap, TapFactory, TruthRecord, WriterReport,
@@ -110,6 +110,10 @@ fn inputs_from_args(args: &RunArgs) -> Result<ExperimentInputs> {
         coupling_speed: args.coupling_speed,
         protocol_time_scale: args.time_scale,
         duration_s: args.duration,
+        first_trial: Some(match args.first_trial {
+            FirstTrialArg::OnSteadyFlight => FirstTrial::OnSteadyFlight,
+            FirstTrialArg::AtFirstSample => FirstTrial::AtFirstSample,
+        }),
     };
     plan.validate().map_err(|e| anyhow!("bad arguments: {e}"))?;
     let protocol_text = read(&args.protocol)?;
@@ -1447,6 +1451,16 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                 other => {
                     say!("the run ended with the session {other:?} (sample budget spent)")
                 }
+            }
+            // A trial waits for steady flight (or a payload calibration):
+            // when the first began says how long that took.
+            match session.trials.first() {
+                Some(first) => say!(
+                    "trial 1 began at sample {} ({:.4} s)",
+                    first.first_sample,
+                    first.first_sample as f64 / f64::from(rate)
+                ),
+                None => say!("no trial began: steady flight was never seen"),
             }
             say!(
                 "{:<6} {:>10} {:>16} {:>18} {:>18}",
