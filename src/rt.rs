@@ -146,17 +146,17 @@ fn resident_memory_at(status_path: &str) -> Option<ResidentMemory> {
 
 /// Blocks at least this large are mapped on their own and unmapped when
 /// freed: glibc's default (128 KiB), held fixed.
-const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
+pub const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
 
 /// Holds glibc's mmap threshold fixed, so memory freed from large blocks
 /// goes back to the kernel. By default glibc raises the threshold to the
 /// largest block freed so far, after which blocks such as a log part's
 /// write buffer and compressor come from an arena, whose freed memory it
 /// keeps: resident for good under `mlockall`. Call before threads start.
-pub fn hold_mmap_threshold() -> Result<(), String> {
+pub fn hold_mmap_threshold(bytes: i32) -> Result<(), String> {
     // SAFETY: `mallopt` takes two integers and changes allocator settings;
     // called before other threads exist, nothing allocates concurrently.
-    let status = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) };
+    let status = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, bytes) };
     if status == 1 {
         Ok(())
     } else {

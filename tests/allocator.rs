@@ -2,7 +2,7 @@
 //! splits, against glibc itself. Its own test binary: no other test's
 //! allocations share its arenas.
 
-use tether_rig::rt::{heap_usage, hold_mmap_threshold};
+use tether_rig::rt::{MMAP_THRESHOLD_BYTES, heap_usage, hold_mmap_threshold};
 
 /// A large block freed, then a smaller large one made and freed: with
 /// glibc's dynamic threshold the first free raises the threshold past the
@@ -11,7 +11,7 @@ use tether_rig::rt::{heap_usage, hold_mmap_threshold};
 /// mapped and unmapped, and the arena keeps nothing of them.
 #[test]
 fn with_the_threshold_held_a_freed_large_block_leaves_no_free_arena_memory() {
-    hold_mmap_threshold().expect("glibc takes M_MMAP_THRESHOLD");
+    hold_mmap_threshold(MMAP_THRESHOLD_BYTES).expect("glibc takes M_MMAP_THRESHOLD");
     let touch = |bytes: usize| {
         let block = vec![1u8; bytes];
         std::hint::black_box(&block);

@@ -581,7 +581,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     // Before any thread: memory freed from large blocks goes back to the
     // kernel instead of staying resident (and locked) in an arena.
-    if let Err(e) = crate::rt::hold_mmap_threshold() {
+    if let Err(e) = crate::rt::hold_mmap_threshold(crate::rt::MMAP_THRESHOLD_BYTES) {
         eprintln!("warning: {e}; freed large blocks may stay resident");
     }
     // Reports end quietly when piped into `head`. Never for the processes

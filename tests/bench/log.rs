@@ -12,12 +12,11 @@
 
 use std::time::Instant;
 
-use tether_rig::control::{
-    ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, SampleInput,
-    build_experiment,
-};
-use tether_rig::log::{LogHeader, LogOptions, LogRecord, LogWriter, SampleRecord, read_log};
-use tether_rig::sim::SimulatedRig;
+use tether_rig::log::{LogHeader, LogOptions, LogRecord, LogWriter, read_log};
+
+#[path = "common.rs"]
+mod common;
+use common::sample_records;
 
 const RATE: f64 = 10_000.0;
 
@@ -28,56 +27,6 @@ fn median_and_spread(mut values: Vec<f64>) -> (f64, f64, f64) {
         values[0],
         values[values.len() - 1],
     )
-}
-
-/// Real records: the closed loop on the simulated rig (sensor noise,
-/// turbulence, wander), as `tether run` makes them.
-fn sample_records(samples: u64) -> Vec<SampleRecord> {
-    let inputs = ExperimentInputs {
-        plan: ExperimentPlan {
-            class: ExperimentClass::ClosedLoop,
-            trials: 1_000_000,
-            trial_time_s: 5.0,
-            rest_s: 0.5,
-            force_hold: ForceHoldSetting::Linear,
-            coupling_alpha: 1.0,
-            coupling_speed: 1.0,
-            protocol_time_scale: 1.0,
-            duration_s: None,
-            first_trial: None,
-        },
-        config_text: std::fs::read_to_string(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/rig-config/sim-ideal.toml"
-        ))
-        .unwrap(),
-        config_name: "rig-config/sim-ideal.toml".into(),
-        model_text: None,
-        protocol_text: None,
-        playback_text: None,
-    };
-    let (mut experiment, setup) = build_experiment(&inputs).unwrap();
-    let tether_rig::rig::Hardware::Simulated(rig_config) = &setup.hardware else {
-        panic!("sim-ideal.toml describes the simulated rig");
-    };
-    let mut rig = SimulatedRig::new(&setup.model, (**rig_config).clone());
-    let mut command = experiment.command();
-    (0..samples)
-        .map(|k| {
-            let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
-            let outcome = experiment.on_sample(&SampleInput {
-                sample: k,
-                raw: &sample,
-                sequence: truth.sequence,
-                host_receive_ns: 0,
-                kinematics: truth.kinematics,
-                achieved: (truth.alpha, truth.speed),
-                filled: false,
-            });
-            command = outcome.command;
-            outcome.record
-        })
-        .collect()
 }
 
 fn mcap_crate_alone(messages: u64, path: &std::path::Path) -> f64 {
