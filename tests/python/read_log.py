@@ -25,6 +25,7 @@ def main(log_path, inspect_path):
     counts = {}
     previous_time = {}
     raw_samples = []
+    zero_fz = 0
     states = 0
     events = []
     with open(log_path, "rb") as f:
@@ -37,7 +38,10 @@ def main(log_path, inspect_path):
             assert message.log_time >= previous_time.get(topic, 0), topic
             previous_time[topic] = message.log_time
             if topic == "/balance/raw":
-                assert decoded.fz_counts != 0, decoded
+                # Z crosses zero with every wing beat, so a sample may read
+                # 0 counts; a field that failed to decode would read 0 in
+                # every sample.
+                zero_fz += decoded.fz_counts == 0
                 raw_samples.append(decoded.sample)
             elif topic == "/flight/state":
                 # The flow angle and speed are those of (u, w).
@@ -56,6 +60,7 @@ def main(log_path, inspect_path):
 
     for topic, (_, n) in expected.items():
         assert counts.get(topic, 0) == n, (topic, counts.get(topic, 0), n)
+    assert raw_samples and zero_fz < len(raw_samples) / 100, (zero_fz, len(raw_samples))
     # Every sample from 0, none missing, in order.
     assert raw_samples == list(range(len(raw_samples))), "sample indices are not 0, 1, 2, ..."
     assert {"plan.toml", "rig-config.toml", "model.toml"} <= attachments, attachments
@@ -63,7 +68,8 @@ def main(log_path, inspect_path):
     assert any("trial start" in text for _, text in events), events
     print(
         f"python: decoded {sum(counts.values())} messages on {len(counts)} channels "
-        f"({len(raw_samples)} samples, {states} states, {len(events)} events); "
+        f"({len(raw_samples)} samples, {zero_fz} reading 0 counts in Z, {states} states, "
+        f"{len(events)} events); "
         f"counts match tether inspect"
     )
 
