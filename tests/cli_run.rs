@@ -1,6 +1,8 @@
 //! `tether run` as an operator uses it: Ctrl-C (SIGINT) or a service
 //! manager's SIGTERM ends a run cleanly.
 
+mod common;
+
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -90,4 +92,53 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
         "{report}"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A run that ends before its first trial says why only when it knows:
+/// still armed is waiting for flight, still calibrating is not.
+#[test]
+fn a_run_with_no_trial_says_what_it_was_waiting_for() {
+    let run = |config: &str, seconds: &str| {
+        let rig = common::unique_rig();
+        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args([
+                "run",
+                "--config",
+                config,
+                "--duration",
+                seconds,
+                "--rig",
+                &rig,
+            ])
+            .arg("--out-dir")
+            .arg(std::env::temp_dir().join(format!("tether-no-trial-{rig}")))
+            .output()
+            .unwrap();
+        let stdout = common::succeeded(&out);
+        assert!(!stdout.contains("trial 1 began"), "{stdout}");
+        stdout
+    };
+    // Flight is first seen after the detector's hold-off and must then be
+    // steady for 0.5 s: 0.3 s is too short.
+    let armed = run(
+        concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+        "0.3",
+    );
+    assert!(
+        armed.contains("session Armed")
+            && armed.contains("no trial began: the session was still waiting for steady flight"),
+        "{armed}"
+    );
+    // sim.toml weighs the payload first, on a locust resting for 8 s.
+    let calibrating = run(
+        concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"),
+        "3",
+    );
+    assert!(
+        calibrating.contains("session Calibrating")
+            && calibrating.contains("no trial began")
+            && !calibrating.contains("waiting for steady flight")
+            && !calibrating.contains("ended by"),
+        "{calibrating}"
+    );
 }

@@ -395,6 +395,26 @@ pub struct SampleInput<'a> {
     pub filled: bool,
 }
 
+impl<'a> SampleInput<'a> {
+    /// Sample `sample` of the simulated rig in process: it is never lost,
+    /// and its kinematics and flow are the rig's own truth.
+    pub fn from_simulated(
+        sample: u64,
+        raw: &'a BalanceSample,
+        truth: &crate::sim::RigTruth,
+    ) -> Self {
+        Self {
+            sample,
+            raw,
+            sequence: truth.sequence,
+            host_receive_ns: 0,
+            kinematics: truth.kinematics,
+            achieved: (truth.alpha, truth.speed),
+            filled: false,
+        }
+    }
+}
+
 /// Up to four events a sample can cause, without allocating.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Events {

@@ -189,19 +189,18 @@ impl Session {
         let trim = core.initial_command();
         let dt = core.sample_interval();
         let rate_hz = rate_hz(dt);
-        let (phase, detector) = match config.first_trial {
-            _ if config.trials == 0 => (
-                Phase::Done,
-                FlightDetector::new(FlightDetectorConfig::default(), rate_hz),
-            ),
-            FirstTrial::OnSteadyFlight => (
-                Phase::Armed,
-                FlightDetector::new(FlightDetectorConfig::default(), rate_hz),
-            ),
-            FirstTrial::AtFirstSample => (
-                Phase::Running { trial: 0, since: 0 },
-                FlightDetector::assuming_flight(FlightDetectorConfig::default(), rate_hz),
-            ),
+        let detector = match config.first_trial {
+            FirstTrial::OnSteadyFlight => {
+                FlightDetector::new(FlightDetectorConfig::default(), rate_hz)
+            }
+            FirstTrial::AtFirstSample => {
+                FlightDetector::assuming_flight(FlightDetectorConfig::default(), rate_hz)
+            }
+        };
+        let phase = match config.first_trial {
+            _ if config.trials == 0 => Phase::Done,
+            FirstTrial::OnSteadyFlight => Phase::Armed,
+            FirstTrial::AtFirstSample => Phase::Running { trial: 0, since: 0 },
         };
         Self {
             core,

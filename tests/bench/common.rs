@@ -58,15 +58,7 @@ pub fn sample_records(samples: u64) -> Vec<SampleRecord> {
     (0..samples)
         .map(|k| {
             let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
-            let outcome = experiment.on_sample(&SampleInput {
-                sample: k,
-                raw: &sample,
-                sequence: truth.sequence,
-                host_receive_ns: 0,
-                kinematics: truth.kinematics,
-                achieved: (truth.alpha, truth.speed),
-                filled: false,
-            });
+            let outcome = experiment.on_sample(&SampleInput::from_simulated(k, &sample, &truth));
             command = outcome.command;
             outcome.record
         })

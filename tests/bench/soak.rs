@@ -58,14 +58,14 @@ fn main() {
     // The summary arrives at the end; read it on a thread so the pipe
     // never fills while memory is sampled.
     let stdout = child.stdout.take().expect("piped");
-    // The summary marks the loop's end: memory after it is the figure's
-    // (which reads the whole log back), not the loop's.
-    let summarising = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let seen = summarising.clone();
+    // The run says when its loop ends: memory after that is teardown's
+    // (buffers freed, the log closed and read back), not the loop's.
+    let loop_ended = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let seen = loop_ended.clone();
     let reader = std::thread::spawn(move || {
         let mut lines = Vec::new();
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if line.starts_with("trial ") || line.starts_with("loop compute") {
+            if line == "loop ended" {
                 seen.store(true, std::sync::atomic::Ordering::Relaxed);
             }
             lines.push(line);
@@ -77,7 +77,7 @@ fn main() {
     let (mut after_warm_up, mut last, mut peak) = (None, None, 0u64);
     while child.try_wait().expect("wait").is_none() {
         std::thread::sleep(Duration::from_millis(500));
-        if summarising.load(std::sync::atomic::Ordering::Relaxed) {
+        if loop_ended.load(std::sync::atomic::Ordering::Relaxed) {
             continue;
         }
         if let Some(resident) = tether_rig::rt::resident_memory_of(pid) {
@@ -113,7 +113,7 @@ fn main() {
     // each second (`inspect: resident:` below), taken before the run
     // winds down.
     println!(
-        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the last reading before the summary (growth {:+.3} MiB), peak reading {:.2} MiB; high-water mark {:.2} then {:.2} MiB ({:+.3} MiB)",
+        "resident memory: {:.2} MiB after {:.0} s warm-up, {:.2} MiB at the last reading before the loop ended (growth {:+.3} MiB), peak reading {:.2} MiB; high-water mark {:.2} then {:.2} MiB ({:+.3} MiB)",
         mib(warm),
         warm_up.as_secs_f64(),
         mib(end),

@@ -593,15 +593,7 @@ fn drive_in_process(
             }));
         }
         injected_seen = rig.faults().log.len();
-        let input = SampleInput {
-            sample: k,
-            raw: &sample,
-            sequence: truth.sequence,
-            host_receive_ns: 0,
-            kinematics: truth.kinematics,
-            achieved: (truth.alpha, truth.speed),
-            filled: false,
-        };
+        let input = SampleInput::from_simulated(k, &sample, &truth);
         let mut outcome = experiment.on_sample_timed(&input);
         outcome.record.truth = Some(TruthRecord {
             wingbeat_phase: truth.locust.phase,
@@ -621,6 +613,7 @@ fn drive_in_process(
             break;
         }
     }
+    say!("loop ended");
     Ok(drive)
 }
 
@@ -1370,6 +1363,9 @@ fn drive_link(
                         break 'run;
                     }
                 }
+                // Marks the end of the loop for a reader measuring it (the
+                // soak): what follows is teardown.
+                say!("loop ended");
                 let _ = balance.send(&firmware_proto::Message::BalanceCommand(
                     firmware_proto::BalanceCommand::StopStream,
                 ));
@@ -1460,16 +1456,23 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                     first.first_sample,
                     first.first_sample as f64 / f64::from(rate)
                 ),
-                None => say!("no trial began: steady flight was never seen"),
+                // Only a session still armed was waiting for flight; a
+                // fault, a failed calibration or a stop ends it sooner.
+                None if session.phase() == Phase::Armed => {
+                    say!("no trial began: the session was still waiting for steady flight")
+                }
+                None => say!("no trial began"),
             }
-            say!(
-                "{:<6} {:>10} {:>16} {:>18} {:>18}",
-                "trial",
-                "duration",
-                "ended by",
-                "alpha range (deg)",
-                "U range (m/s)"
-            );
+            if !session.trials.is_empty() {
+                say!(
+                    "{:<6} {:>10} {:>16} {:>18} {:>18}",
+                    "trial",
+                    "duration",
+                    "ended by",
+                    "alpha range (deg)",
+                    "U range (m/s)"
+                );
+            }
             for t in &session.trials {
                 say!(
                     "{:<6} {:>9.4}s {:>16} {:>8.2} .. {:>6.2} {:>8.3} .. {:>6.3}",
