@@ -422,6 +422,16 @@ fn the_platform_trait_runs_one_cycle_every_commands_per_cycle() {
         let _ = platform.command(k as u32, &command(0.01)).unwrap();
     }
     assert_eq!(platform.syncs_sent() - before, 100);
+    // A loop catching up sends only the newest of each batch: the cycles
+    // keep to the samples (100 more), not to the 334 commands (34).
+    let before = platform.syncs_sent();
+    let t0 = monotonic_ns();
+    for k in (1000..2000u64).step_by(3) {
+        sleep_until_ns(t0 + period * (k - 1000));
+        platform.poll().unwrap();
+        let _ = platform.command(k as u32, &command(0.01)).unwrap();
+    }
+    assert_eq!(platform.syncs_sent() - before, 100);
     sleep_until_ns(monotonic_ns() + 5_000_000);
     let status = *platform.poll().unwrap();
     // The feedback is in radians, from the counts per radian of the config.

@@ -881,6 +881,25 @@ struct CspTargets {
     /// Per axis, the last cycle's ramp: a SYNC that comes before it ends
     /// starts the next from where the drive's reference stood.
     ramps: [Option<CspRamp>; 3],
+    /// SYNCs placed, and the samples of the first and the last: whether
+    /// the cycles kept to the sample clock.
+    cycles: Option<CspCycles>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct CspCycles {
+    syncs: u64,
+    first: u64,
+    last: u64,
+    samples_per_cycle: u32,
+}
+
+impl CspCycles {
+    /// Samples between SYNCs on average; the cycle asks for
+    /// `samples_per_cycle`.
+    fn mean_spacing(&self) -> Option<f64> {
+        (self.syncs > 1).then(|| (self.last - self.first) as f64 / (self.syncs - 1) as f64)
+    }
 }
 
 /// A drive's reference on its way over one cycle: from `from` at the
@@ -916,6 +935,7 @@ impl CspTargets {
             applied: initial,
             syncs: [None; RECENT_SYNCS],
             ramps: [None; 3],
+            cycles: None,
         }
     }
 
@@ -987,6 +1007,14 @@ impl CspTargets {
             ticks,
         });
         self.syncs[sync as usize % RECENT_SYNCS] = Some((sync, reached));
+        let cycles = self.cycles.get_or_insert(CspCycles {
+            syncs: 0,
+            first: reached,
+            last: reached,
+            samples_per_cycle: ticks,
+        });
+        cycles.syncs += 1;
+        cycles.last = reached;
     }
 }
 
@@ -1386,6 +1414,26 @@ fn drive_link(
                     sink.add_metadata(
                         "balance_rate",
                         [("arrival_rate_hz".to_string(), arrivals_hz.to_string())].into(),
+                    );
+                }
+                if let Some(cycles) = drive_latch.cycles {
+                    let spacing = cycles.mean_spacing().unwrap_or(f64::NAN);
+                    say!(
+                        "CSP cycles: {} SYNCs from sample {} to {}, one every {spacing:.3} samples (the cycle is {})",
+                        cycles.syncs,
+                        cycles.first,
+                        cycles.last,
+                        cycles.samples_per_cycle
+                    );
+                    sink.add_metadata(
+                        "csp_cycles",
+                        [
+                            ("syncs".to_string(), cycles.syncs.to_string()),
+                            ("first_sample".to_string(), cycles.first.to_string()),
+                            ("last_sample".to_string(), cycles.last.to_string()),
+                            ("samples_per_cycle".to_string(), cycles.samples_per_cycle.to_string()),
+                        ]
+                        .into(),
                     );
                 }
                 let r = against_feedback.report();

@@ -290,7 +290,9 @@ pub struct Cia402Platform<B: CanBus> {
     target_counts: i32,
     velocity_counts: i32,
     syncs_sent: u64,
-    commands: u64,
+    /// The sample sequence from which the next CSP cycle is due: cycles
+    /// keep to the sample clock, whatever commands a backlog withheld.
+    next_cycle_at: Option<u32>,
     last_heartbeat_ns: u64,
     view: DriveView,
     stop: Option<(u64, StopReason)>,
@@ -329,7 +331,7 @@ impl<B: CanBus> Cia402Platform<B> {
             target_counts: 0,
             velocity_counts: 0,
             syncs_sent: 0,
-            commands: 0,
+            next_cycle_at: None,
             last_heartbeat_ns: monotonic_ns(),
             view: DriveView::default(),
             stop: None,
@@ -817,6 +819,8 @@ impl<B: CanBus> Cia402Platform<B> {
     /// (fault reset is part of the walk when the drive is in fault).
     pub fn enable(&mut self) -> Result<Vec<State>, Cia402Error> {
         self.stop = None;
+        // The walk sent SYNCs of its own: the next command starts a grid.
+        self.next_cycle_at = None;
         self.last_heartbeat_ns = monotonic_ns();
         let seen = self.walk(Goal::OperationEnabled)?;
         // The fault the walk reset is over; only what comes after counts.
@@ -856,18 +860,35 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 }
 
+/// Whether the command from sample `sequence` starts a CSP cycle, moving
+/// `next` on to the next cycle's first sample. A stall that spans cycles
+/// sends one SYNC late, not the missed ones back to back, and keeps the
+/// grid. Sequences compare modulo 2^32, as the device counts them.
+fn cycle_due(next: &mut Option<u32>, sequence: u32, per_cycle: u32) -> bool {
+    let per_cycle = per_cycle.max(1);
+    let due = next.is_none_or(|at| sequence.wrapping_sub(at) as i32 >= 0);
+    if due {
+        let at = next.unwrap_or(sequence);
+        let cycles_passed = sequence.wrapping_sub(at) / per_cycle;
+        *next = Some(at.wrapping_add((cycles_passed + 1).wrapping_mul(per_cycle)));
+    }
+    due
+}
+
 impl<B: CanBus> Platform for Cia402Platform<B> {
-    /// One CSP cycle every `commands_per_cycle` commands.
+    /// One CSP cycle every `commands_per_cycle` samples, on the grid of
+    /// the first command's sample. Counting commands instead would stretch
+    /// the SYNC period whenever the loop withholds a backlog's commands.
     fn command(
         &mut self,
-        _sequence: u32,
+        sequence: u32,
         command: &PlatformCommand,
     ) -> Result<Delivery, PlatformError> {
-        let due = self
-            .commands
-            .is_multiple_of(u64::from(self.config.commands_per_cycle));
-        self.commands += 1;
-        if !due {
+        if !cycle_due(
+            &mut self.next_cycle_at,
+            sequence,
+            self.config.commands_per_cycle,
+        ) {
             return Ok(Delivery::Skipped);
         }
         // What the drive said since the last cycle first: an EMCY or a
@@ -935,5 +956,58 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
         });
         self.status.messages = self.view.tpdos;
         Ok(&self.status)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cycle_due;
+
+    fn cycles(sequences: impl IntoIterator<Item = u32>, per_cycle: u32) -> Vec<u32> {
+        let mut next = None;
+        sequences
+            .into_iter()
+            .filter(|&s| cycle_due(&mut next, s, per_cycle))
+            .collect()
+    }
+
+    #[test]
+    fn every_command_sent_keeps_one_cycle_in_per_cycle_samples() {
+        let due = cycles(0..100, 10);
+        assert_eq!(due, (0..100).step_by(10).collect::<Vec<_>>());
+        // The grid is the first command's, wherever the stream started.
+        assert_eq!(cycles(7..40, 10), [7, 17, 27, 37]);
+    }
+
+    /// A backlog's commands withheld (only every third sent) must not
+    /// stretch the SYNC period: counting commands gave 4 cycles here.
+    #[test]
+    fn withheld_commands_do_not_stretch_the_cycle() {
+        let due = cycles((0..100).step_by(3), 10);
+        assert_eq!(due, [0, 12, 21, 30, 42, 51, 60, 72, 81, 90]);
+    }
+
+    /// A stall over several cycles sends one late SYNC and keeps the
+    /// grid: the next is due at the grid's next point, not a cycle on.
+    #[test]
+    fn a_stall_over_cycles_sends_one_late_cycle_on_the_grid() {
+        let sequences = (0..25).chain(57..75);
+        assert_eq!(cycles(sequences, 10), [0, 10, 20, 57, 60, 70]);
+    }
+
+    #[test]
+    fn the_device_sequence_wraps() {
+        let start = u32::MAX - 14;
+        let sequences = (0..40u32).map(|k| start.wrapping_add(k));
+        let due = cycles(sequences, 10);
+        assert_eq!(
+            due,
+            [
+                start,
+                start.wrapping_add(10),
+                start.wrapping_add(20),
+                start.wrapping_add(30)
+            ]
+        );
     }
 }
