@@ -100,6 +100,7 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
 fn a_run_with_no_trial_says_what_it_was_waiting_for() {
     let run = |config: &str, seconds: &str| {
         let rig = common::unique_rig();
+        let dir = std::env::temp_dir().join(format!("tether-no-trial-{rig}"));
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
             .args([
                 "run",
@@ -111,9 +112,10 @@ fn a_run_with_no_trial_says_what_it_was_waiting_for() {
                 &rig,
             ])
             .arg("--out-dir")
-            .arg(std::env::temp_dir().join(format!("tether-no-trial-{rig}")))
+            .arg(&dir)
             .output()
             .unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
         let stdout = common::succeeded(&out);
         assert!(!stdout.contains("trial 1 began"), "{stdout}");
         stdout

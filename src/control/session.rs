@@ -189,13 +189,12 @@ impl Session {
         let trim = core.initial_command();
         let dt = core.sample_interval();
         let rate_hz = rate_hz(dt);
+        // Flight is assumed only for a trial that starts at once.
         let detector = match config.first_trial {
-            FirstTrial::OnSteadyFlight => {
-                FlightDetector::new(FlightDetectorConfig::default(), rate_hz)
-            }
-            FirstTrial::AtFirstSample => {
+            FirstTrial::AtFirstSample if config.trials > 0 => {
                 FlightDetector::assuming_flight(FlightDetectorConfig::default(), rate_hz)
             }
+            _ => FlightDetector::new(FlightDetectorConfig::default(), rate_hz),
         };
         let phase = match config.first_trial {
             _ if config.trials == 0 => Phase::Done,

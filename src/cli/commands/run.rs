@@ -972,6 +972,14 @@ impl CspTargets {
                     .tick_at(crate::clock::monotonic_ns() + SYNC_TRANSIT_NS)
                     .map_or(0, |tick| tick.ceil().max(0.0) as u64)
                     .max(newest + 1);
+                let cycles = self.cycles.get_or_insert(CspCycles {
+                    syncs: 0,
+                    first: reached,
+                    last: reached,
+                    samples_per_cycle: interpolated_over,
+                });
+                cycles.syncs += 1;
+                cycles.last = reached;
                 self.synced(latch, (axis, position), sync, interpolated_over, reached);
             }
         }
@@ -1007,14 +1015,6 @@ impl CspTargets {
             ticks,
         });
         self.syncs[sync as usize % RECENT_SYNCS] = Some((sync, reached));
-        let cycles = self.cycles.get_or_insert(CspCycles {
-            syncs: 0,
-            first: reached,
-            last: reached,
-            samples_per_cycle: ticks,
-        });
-        cycles.syncs += 1;
-        cycles.last = reached;
     }
 }
 
@@ -1506,6 +1506,9 @@ fn print_summary(experiment: &Experiment, report: &WriterReport, rate: u32, driv
                 ),
                 // Only a session still armed was waiting for flight; a
                 // fault, a failed calibration or a stop ends it sooner.
+                None if session.phase() == Phase::Armed && session.is_held() => {
+                    say!("no trial began: the closed loop was held")
+                }
                 None if session.phase() == Phase::Armed => {
                     say!("no trial began: the session was still waiting for steady flight")
                 }
