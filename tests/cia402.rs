@@ -210,24 +210,7 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
     platform
         .read_object(vendor::SYNCS, 0)
         .expect("SDO works while enabled");
-    let period = 1_000_000u64;
-    let t0 = monotonic_ns();
-    let mut stopped_at = None;
-    for k in 0..300u64 {
-        sleep_until_ns(t0 + period * k);
-        let status = *platform.poll().unwrap();
-        if status.heartbeat.unwrap().state == firmware_proto::DriveState::Fault {
-            stopped_at = Some(k);
-            break;
-        }
-        if k == 100 {
-            inject(&mut platform, 0x4310);
-        }
-        let _ = platform
-            .command(k as u32, &command(0.01 * (k as f64 / 100.0)))
-            .unwrap();
-        settle(&mut platform);
-    }
+    let stopped_at = cycle_until_fault(&mut platform, false, |platform| inject(platform, 0x4310));
     assert!(stopped_at.is_some(), "no stop");
     let (stop_sync, reason) = platform.stopped().unwrap().clone();
     let StopReason::Emcy(emcy) = reason else {
@@ -282,6 +265,39 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
     platform.disable().unwrap();
     let counts = handle.join().unwrap();
     assert_eq!(counts.faults, 1);
+}
+
+/// 300 CSP cycles at 1 kHz on a slow ramp, with `at_100` done before
+/// cycle 100's command: the first cycle whose status shows the drive in
+/// fault. `through` runs every cycle; otherwise the run ends there.
+fn cycle_until_fault(
+    platform: &mut Cia402Platform<MemoryBus>,
+    through: bool,
+    mut at_100: impl FnMut(&mut Cia402Platform<MemoryBus>),
+) -> Option<u64> {
+    let period = 1_000_000u64;
+    let t0 = monotonic_ns();
+    let mut stopped_at = None;
+    for k in 0..300u64 {
+        sleep_until_ns(t0 + period * k);
+        let status = *platform.poll().unwrap();
+        if stopped_at.is_none()
+            && status.heartbeat.unwrap().state == firmware_proto::DriveState::Fault
+        {
+            stopped_at = Some(k);
+            if !through {
+                break;
+            }
+        }
+        if k == 100 {
+            at_100(platform);
+        }
+        let _ = platform
+            .command(k as u32, &command(0.01 * (k as f64 / 100.0)))
+            .unwrap();
+        settle(platform);
+    }
+    stopped_at
 }
 
 fn inject(platform: &mut Cia402Platform<MemoryBus>, code: u16) {
@@ -607,5 +623,37 @@ fn a_frame_lost_by_the_masters_receive_queue_stops_the_drive() {
     let text = platform.fault_text().unwrap();
     assert!(text.contains("dropped 1 frame"), "{text}");
     drop(platform);
+    handle.join().unwrap();
+}
+
+/// A drive that leaves operation enabled by itself (its quick-stop input
+/// tripped, no fault) stops the run within a cycle or two, and the master
+/// then holds it in quick stop: sending enable operation on would take it
+/// back to operation enabled, jumping it to the target.
+#[test]
+fn a_drive_that_leaves_operation_enabled_by_itself_stops_the_run_and_stays_stopped() {
+    let (bus, handle) = spawn_drive(DriveConfig::new(node()));
+    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+    let stopped_at = cycle_until_fault(&mut platform, true, |platform| {
+        platform
+            .write_object(vendor::QUICK_STOP_INPUT, 0, &[1])
+            .unwrap()
+    });
+    let k = stopped_at.expect("no stop");
+    assert!((101..=103).contains(&k), "stopped at cycle {k}");
+    let (_, reason) = platform.stopped().unwrap();
+    assert!(
+        matches!(
+            reason,
+            StopReason::LeftOperationEnabled {
+                state: Some(State::QuickStopActive),
+                ..
+            }
+        ),
+        "{reason:?}"
+    );
+    // 200 cycles on, the drive is where its input put it.
+    assert_eq!(platform.view().state, Some(State::QuickStopActive));
+    platform.disable().unwrap();
     handle.join().unwrap();
 }

@@ -143,6 +143,9 @@ pub mod vendor {
     pub const LATE_SYNCS: u16 = 0x2103;
     /// Writing a code injects that fault at the next SYNC.
     pub const INJECT_FAULT: u16 = 0x2200;
+    /// Writing 1 trips the drive's quick-stop input at the next SYNC:
+    /// operation enabled goes to quick stop active with no fault.
+    pub const QUICK_STOP_INPUT: u16 = 0x2201;
 }
 
 #[derive(Clone, Debug)]
@@ -210,6 +213,7 @@ struct Od {
     servo: ServoModel,
     counts: DriveCounts,
     pending_fault: Option<u16>,
+    pending_quick_stop: bool,
     limit_active: bool,
 }
 
@@ -267,6 +271,7 @@ impl Od {
             servo,
             counts: DriveCounts::default(),
             pending_fault: None,
+            pending_quick_stop: false,
             limit_active: false,
         };
         od.target = od.actual();
@@ -524,6 +529,7 @@ impl Od {
                 int(v, 2)?;
             }
             (vendor::INJECT_FAULT, 0) => self.pending_fault = Some(int(v, 2)? as u16),
+            (vendor::QUICK_STOP_INPUT, 0) => self.pending_quick_stop = int(v, 1)? == 1,
             _ => {
                 return Err(match self.read_value(a) {
                     Ok(_) => AbortCode::READ_ONLY,
@@ -892,6 +898,11 @@ impl SimDrive {
             .map(|f| f.code);
         if let Some(code) = scheduled.or(self.od.pending_fault.take()) {
             self.fault(code, out);
+        }
+        if std::mem::take(&mut self.od.pending_quick_stop)
+            && self.od.state == State::OperationEnabled
+        {
+            self.od.state = State::QuickStopActive;
         }
         let od = &mut self.od;
         let enabled = od.state == State::OperationEnabled && od.mode_display() == MODE_CSP;

@@ -892,6 +892,11 @@ struct CspCycles {
     first: u64,
     last: u64,
     samples_per_cycle: u32,
+    /// Samples each SYNC reached the drive after the one following its
+    /// command's sample, summed and at most: delay the cueing's stage
+    /// model does not lead by.
+    late_total: u64,
+    late_max: u64,
 }
 
 impl CspCycles {
@@ -899,6 +904,10 @@ impl CspCycles {
     /// `samples_per_cycle`.
     fn mean_spacing(&self) -> Option<f64> {
         (self.syncs > 1).then(|| (self.last - self.first) as f64 / (self.syncs - 1) as f64)
+    }
+
+    fn mean_lateness(&self) -> f64 {
+        self.late_total as f64 / self.syncs.max(1) as f64
     }
 }
 
@@ -977,9 +986,14 @@ impl CspTargets {
                     first: reached,
                     last: reached,
                     samples_per_cycle: interpolated_over,
+                    late_total: 0,
+                    late_max: 0,
                 });
                 cycles.syncs += 1;
                 cycles.last = reached;
+                let late = reached.saturating_sub(from + 1);
+                cycles.late_total += late;
+                cycles.late_max = cycles.late_max.max(late);
                 self.synced(latch, (axis, position), sync, interpolated_over, reached);
             }
         }
@@ -1419,11 +1433,13 @@ fn drive_link(
                 if let Some(cycles) = drive_latch.cycles {
                     let spacing = cycles.mean_spacing().unwrap_or(f64::NAN);
                     say!(
-                        "CSP cycles: {} SYNCs from sample {} to {}, one every {spacing:.3} samples (the cycle is {})",
+                        "CSP cycles: {} SYNCs from sample {} to {}, one every {spacing:.3} samples (the cycle is {}); each reached the drive a mean {:.3} and at most {} samples after the sample following its command's, delay the cueing does not lead by",
                         cycles.syncs,
                         cycles.first,
                         cycles.last,
-                        cycles.samples_per_cycle
+                        cycles.samples_per_cycle,
+                        cycles.mean_lateness(),
+                        cycles.late_max
                     );
                     sink.add_metadata(
                         "csp_cycles",
@@ -1432,6 +1448,8 @@ fn drive_link(
                             ("first_sample".to_string(), cycles.first.to_string()),
                             ("last_sample".to_string(), cycles.last.to_string()),
                             ("samples_per_cycle".to_string(), cycles.samples_per_cycle.to_string()),
+                            ("mean_late_samples".to_string(), cycles.mean_lateness().to_string()),
+                            ("max_late_samples".to_string(), cycles.late_max.to_string()),
                         ]
                         .into(),
                     );

@@ -98,8 +98,14 @@ impl SocketCanBus {
         use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
         use nix::sys::socket::{ControlMessageOwned, MsgFlags, recvmsg};
         use std::os::fd::AsRawFd;
-        let wait_ms = i32::try_from(wait.as_nanos().div_ceil(1_000_000)).unwrap_or(i32::MAX);
+        // One deadline for the call: frames skipped below (remote, error,
+        // extended, CAN FD) must not restart the wait.
+        let deadline = std::time::Instant::now().checked_add(wait);
         loop {
+            let left = deadline.map_or(wait, |d| {
+                d.saturating_duration_since(std::time::Instant::now())
+            });
+            let wait_ms = i32::try_from(left.as_nanos().div_ceil(1_000_000)).unwrap_or(i32::MAX);
             let fd = std::os::fd::AsFd::as_fd(&self.socket);
             match poll(
                 &mut [PollFd::new(fd, PollFlags::POLLIN)],

@@ -408,6 +408,7 @@ impl AbortCode {
     pub const INVALID_VALUE: Self = Self(0x0609_0030);
     pub const VALUE_TOO_HIGH: Self = Self(0x0609_0031);
     pub const VALUE_TOO_LOW: Self = Self(0x0609_0032);
+    pub const OUT_OF_MEMORY: Self = Self(0x0504_0005);
     pub const GENERAL: Self = Self(0x0800_0000);
     pub const DEVICE_STATE: Self = Self(0x0800_0022);
 
@@ -658,6 +659,15 @@ impl SdoClient {
         ))
     }
 
+    /// Ends the transfer under way, if any, for a caller that gave up on
+    /// it (its bus failed): the abort to send the server, so the next
+    /// transfer is not refused as busy.
+    pub fn cancel(&mut self) -> Option<CanFrame> {
+        let address = self.address()?;
+        self.transfer = Transfer::Idle;
+        Some(self.frame(sdo_abort(address, AbortCode::GENERAL)))
+    }
+
     /// Answers the client ignored as late ones to an earlier transfer.
     pub fn stale_answers(&self) -> u64 {
         self.stale_answers
@@ -810,6 +820,15 @@ impl SdoClient {
                     *toggle = !*toggle;
                     let n = usize::from((d[0] >> 1) & 0x07);
                     data.extend_from_slice(&d[1..8 - n]);
+                    // A server that never ends its segments must not
+                    // hold the client for ever.
+                    if data.len() > MAX_SEGMENTED {
+                        return self.fail(
+                            address,
+                            format!("more than {MAX_SEGMENTED} bytes uploaded"),
+                            Some(AbortCode::OUT_OF_MEMORY),
+                        );
+                    }
                     let last = d[0] & 0x01 != 0;
                     if let Some(s) = *size
                         && (data.len() > s || (last && data.len() != s))
@@ -858,7 +877,7 @@ enum ServerTransfer {
     },
 }
 
-/// The longest value the server takes by segmented download; a client
+/// The longest value taken by a segmented transfer, either way: a peer
 /// that sends more is aborted with "out of memory".
 pub const MAX_SEGMENTED: usize = 4096;
 
@@ -1353,6 +1372,53 @@ mod tests {
             client.on_frame(&f(0x581, &[0x43, 0x41]), 1),
             SdoEvent::Failed(..)
         ));
+    }
+
+    /// A transfer its caller gave up on (the bus failed under it) is
+    /// cancelled with an abort 0x08000000, and the next one starts: the
+    /// client is not left busy for good.
+    #[test]
+    fn a_cancelled_transfer_frees_the_client() {
+        let mut client = SdoClient::new(N1, 100_000_000);
+        assert!(client.cancel().is_none(), "nothing to cancel");
+        client
+            .download(Address::new(0x6065, 0), &[1, 0, 0, 0], 0)
+            .unwrap();
+        assert!(matches!(
+            client.upload(Address::new(0x6041, 0), 1),
+            Err(SdoError::Busy { .. })
+        ));
+        assert_eq!(
+            client.cancel(),
+            Some(f(0x601, &[0x80, 0x65, 0x60, 0x00, 0x00, 0x00, 0x00, 0x08]))
+        );
+        assert!(client.is_idle());
+        client.upload(Address::new(0x6041, 0), 2).unwrap();
+    }
+
+    /// A segmented upload with no announced size that never ends is
+    /// aborted past MAX_SEGMENTED, not collected for ever.
+    #[test]
+    fn an_endless_segmented_upload_is_aborted() {
+        let mut client = SdoClient::new(N1, 100_000_000);
+        client.upload(Address::new(0x1008, 0), 0).unwrap();
+        // Initiate answer: scs 2, segmented, no size.
+        let initiate = f(0x581, &[0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0]);
+        assert!(matches!(client.on_frame(&initiate, 1), SdoEvent::Send(_)));
+        let mut toggle = 0u8;
+        for k in 0.. {
+            let segment = f(0x581, &[toggle, b'x', b'x', b'x', b'x', b'x', b'x', b'x']);
+            toggle ^= 0x10;
+            match client.on_frame(&segment, 2 + k) {
+                SdoEvent::Send(_) => assert!(k * 7 <= MAX_SEGMENTED as u64),
+                SdoEvent::Failed(_, Some(abort)) => {
+                    assert_eq!(abort.data()[4..8], 0x0504_0005u32.to_le_bytes());
+                    break;
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+        assert!(client.is_idle());
     }
 
     // Parker COMPAX-S CANopen manual, §6.7.3: 0x1600:01 default 0x60400010

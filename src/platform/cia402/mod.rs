@@ -190,6 +190,19 @@ pub enum StopReason {
     FramesLost {
         total: u64,
     },
+    /// The drive left operation enabled without a fault (its own quick
+    /// stop input, a drop of the power stage): enable operation, sent on,
+    /// could bring it back and jump it to the target.
+    LeftOperationEnabled {
+        statusword: u16,
+        state: Option<State>,
+    },
+    /// A TPDO or EMCY of the drive's that does not decode: a TPDO not
+    /// counted would put every later position on the wrong SYNC.
+    BadFrame {
+        id: u16,
+        len: usize,
+    },
 }
 
 impl StopReason {
@@ -201,6 +214,12 @@ impl StopReason {
             StopReason::HeartbeatLost { .. } | StopReason::LeftOperational(_) => 0x8130,
             // CiA 301: CAN overrun, objects lost.
             StopReason::FramesLost { .. } => 0x8110,
+            // CiA 402: device-specific, generic.
+            StopReason::LeftOperationEnabled { .. } => 0xff00,
+            // CiA 301: PDO not processed due to a length error; protocol
+            // error for any other frame.
+            StopReason::BadFrame { id, .. } if *id & 0x780 == 0x080 => 0x8200,
+            StopReason::BadFrame { .. } => 0x8210,
         }
     }
 }
@@ -219,6 +238,14 @@ impl fmt::Display for StopReason {
             StopReason::FramesLost { total } => write!(
                 f,
                 "the master's CAN receive queue dropped {total} frame(s) so far"
+            ),
+            StopReason::LeftOperationEnabled { statusword, state } => write!(
+                f,
+                "the drive left operation enabled by itself: {state:?} (statusword {statusword:#06x})"
+            ),
+            StopReason::BadFrame { id, len } => write!(
+                f,
+                "a frame of the drive's on {id:#05x} ({len} bytes) does not decode"
             ),
         }
     }
@@ -301,6 +328,9 @@ pub struct Cia402Platform<B: CanBus> {
     unanswered_at_stop: u64,
     /// The bus's dropped-frame count last seen: a rise stops the drive.
     frames_dropped: u64,
+    /// Enabled and cycling: from here any state but operation enabled is
+    /// a stop (during a walk the states change by request).
+    in_operation: bool,
     status: PlatformStatus,
     /// Start-up notes: what was configured, the states walked.
     pub notes: Vec<String>,
@@ -322,7 +352,19 @@ impl<B: CanBus> Cia402Platform<B> {
                     .into(),
             ));
         }
-        let mut me = Self {
+        let mut me = Self::unstarted(bus, label, config, bus_load);
+        me.notes.push(format!("bus load: {}", me.bus_load));
+        me.boot()?;
+        me.configure()?;
+        me.operational()?;
+        let seen = me.enable()?;
+        me.notes.push(format!("enabled through {seen:?}"));
+        Ok(me)
+    }
+
+    /// The master before start-up: nothing sent, nothing known.
+    fn unstarted(bus: B, label: &str, config: Cia402Config, bus_load: BusLoad) -> Self {
+        Self {
             bus,
             label: label.to_owned(),
             sdo: SdoClient::new(config.node, config.sdo_timeout.as_nanos() as u64),
@@ -337,17 +379,11 @@ impl<B: CanBus> Cia402Platform<B> {
             stop: None,
             unanswered_at_stop: 0,
             frames_dropped: 0,
+            in_operation: false,
             status: PlatformStatus::default(),
             notes: Vec::new(),
             bus_load,
-        };
-        me.notes.push(format!("bus load: {}", me.bus_load));
-        me.boot()?;
-        me.configure()?;
-        me.operational()?;
-        let seen = me.enable()?;
-        me.notes.push(format!("enabled through {seen:?}"));
-        Ok(me)
+        }
     }
 
     pub fn config(&self) -> &Cia402Config {
@@ -404,7 +440,23 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     /// One SDO transfer to completion, taking in other frames meanwhile.
+    /// A bus error ends the transfer too, so the next one can start.
     fn sdo(
+        &mut self,
+        what: &str,
+        write: Option<&[u8]>,
+        a: Address,
+    ) -> Result<Vec<u8>, Cia402Error> {
+        let result = self.sdo_transfer(what, write, a);
+        if result.is_err()
+            && let Some(abort) = self.sdo.cancel()
+        {
+            let _ = self.bus.send(&abort);
+        }
+        result
+    }
+
+    fn sdo_transfer(
         &mut self,
         what: &str,
         write: Option<&[u8]>,
@@ -653,37 +705,50 @@ impl<B: CanBus> Cia402Platform<B> {
     /// Takes in one frame: TPDOs, EMCY, heartbeat.
     fn take(&mut self, f: &CanFrame) {
         let node = self.config.node;
+        let bad = StopReason::BadFrame {
+            id: f.id,
+            len: f.data().len(),
+        };
         if Some(f.id) == tpdo_id(node, 0) {
-            if let Ok(v) = unpack_pdo(&TPDO1, f.data()) {
-                self.view.statusword = v[0] as u16;
-                self.view.state = decode_statusword(self.view.statusword);
-                self.view.position_counts = v[1] as i32;
-                self.view.tpdos += 1;
-                if let Some(h) = &mut self.view.history {
-                    h.push(self.view.position_counts);
+            let Ok(v) = unpack_pdo(&TPDO1, f.data()) else {
+                self.latch(bad);
+                return;
+            };
+            self.view.statusword = v[0] as u16;
+            self.view.state = decode_statusword(self.view.statusword);
+            self.view.position_counts = v[1] as i32;
+            self.view.tpdos += 1;
+            if let Some(h) = &mut self.view.history {
+                h.push(self.view.position_counts);
+            }
+            // Not the SYNCs sent by now: a drive running late answers
+            // an earlier one, and its position belongs to that SYNC.
+            self.view.last_tpdo_sync = self.view.tpdos.min(self.syncs_sent);
+            let statusword = self.view.statusword;
+            match self.view.state {
+                Some(State::Fault | State::FaultReactionActive) => {
+                    self.latch(StopReason::Fault { statusword })
                 }
-                // Not the SYNCs sent by now: a drive running late answers
-                // an earlier one, and its position belongs to that SYNC.
-                self.view.last_tpdo_sync = self.view.tpdos.min(self.syncs_sent);
-                if matches!(
-                    self.view.state,
-                    Some(State::Fault | State::FaultReactionActive)
-                ) {
-                    self.latch(StopReason::Fault {
-                        statusword: self.view.statusword,
-                    });
+                Some(State::OperationEnabled) => {}
+                state if self.in_operation => {
+                    self.latch(StopReason::LeftOperationEnabled { statusword, state })
                 }
+                _ => {}
             }
         } else if Some(f.id) == tpdo_id(node, 1) {
-            if let Ok(v) = unpack_pdo(&TPDO2, f.data()) {
-                self.view.following_error_counts = v[0] as i32;
+            match unpack_pdo(&TPDO2, f.data()) {
+                Ok(v) => self.view.following_error_counts = v[0] as i32,
+                Err(_) => self.latch(bad),
             }
         } else if f.id == emcy_id(node) {
-            if let Ok((_, emcy)) = Emcy::decode(f) {
-                self.view.emcys.push((self.syncs_sent, emcy));
-                if !emcy.is_error_reset() {
-                    self.latch(StopReason::Emcy(emcy));
+            match Emcy::decode(f) {
+                Ok((_, emcy)) => {
+                    self.view.emcys.push((self.syncs_sent, emcy));
+                    if !emcy.is_error_reset() {
+                        self.latch(StopReason::Emcy(emcy));
+                    }
                 }
+                Err(_) => self.latch(bad),
             }
         } else if f.id == heartbeat_id(node)
             && let Ok((_, state)) = decode_heartbeat(f)
@@ -785,6 +850,7 @@ impl<B: CanBus> Cia402Platform<B> {
     /// Walks the state machine to `goal`, one cycle at a time at the cycle
     /// rate, holding the target at the drive's position.
     fn walk(&mut self, goal: Goal) -> Result<Vec<State>, Cia402Error> {
+        self.in_operation = false;
         let mut enabler = Enabler::new(goal);
         let period = (self.config.cycle_s * 1e9) as u64;
         let mut next = monotonic_ns();
@@ -826,6 +892,7 @@ impl<B: CanBus> Cia402Platform<B> {
         // The fault the walk reset is over; only what comes after counts.
         self.stop = None;
         self.controlword = Command::EnableOperation.controlword();
+        self.in_operation = true;
         self.receive()?;
         if let Some((_, reason)) = &self.stop {
             return Err(Cia402Error::Stopped(reason.clone()));
@@ -961,7 +1028,40 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
 
 #[cfg(test)]
 mod tests {
-    use super::cycle_due;
+    use super::bus::memory_bus_pair;
+    use super::cia301::{CanFrame, NodeId, emcy_id, tpdo_id};
+    use super::{Cia402Config, Cia402Platform, StopReason, cycle_due};
+
+    /// A TPDO or EMCY of the drive's that does not decode stops the drive:
+    /// a TPDO1 not counted would put every later position on the wrong
+    /// SYNC. A well-formed one after it does not clear the stop.
+    #[test]
+    fn a_drive_frame_that_does_not_decode_latches_a_stop() {
+        let node = NodeId::new(5).unwrap();
+        let config = Cia402Config::pitch(node, 1e5);
+        for (id, data, code) in [
+            (tpdo_id(node, 0).unwrap(), &[0x27, 0, 0, 0, 0][..], 0x8210),
+            (tpdo_id(node, 1).unwrap(), &[0, 0][..], 0x8210),
+            (emcy_id(node), &[0x10, 0x43, 0x01][..], 0x8200),
+        ] {
+            let (bus, _drive_end) = memory_bus_pair();
+            let load = config.bus_plan().check().unwrap();
+            let mut master = Cia402Platform::unstarted(bus, "memory", config.clone(), load);
+            master.take(&CanFrame::new(id, data).unwrap());
+            let (_, reason) = master.stopped().expect("a stop").clone();
+            assert_eq!(
+                reason,
+                StopReason::BadFrame {
+                    id,
+                    len: data.len()
+                }
+            );
+            assert_eq!(reason.code(), code);
+            let whole = [0x37, 0x02, 0, 0, 0, 0];
+            master.take(&CanFrame::new(tpdo_id(node, 0).unwrap(), &whole).unwrap());
+            assert_eq!(master.stopped().map(|(_, r)| r), Some(&reason));
+        }
+    }
 
     fn cycles(sequences: impl IntoIterator<Item = u32>, per_cycle: u32) -> Vec<u32> {
         let mut next = None;
