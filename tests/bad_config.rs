@@ -547,6 +547,18 @@ const REAL_CASES: &[(&str, &str, &str, &str)] = &[
     ),
     (
         "can",
+        "sync_counter_overflow = 240",
+        "sync_counter_overflow = 1",
+        "platform.cia402.sync_counter_overflow",
+    ),
+    (
+        "can",
+        "sync_counter_overflow = 240",
+        "sync_counter_overflow = 241",
+        "platform.cia402.sync_counter_overflow",
+    ),
+    (
+        "can",
         "servo_bandwidth_hz = 100.0",
         "servo_bandwidth_hz = 0.0",
         "platform.cia402.servo_bandwidth_hz",

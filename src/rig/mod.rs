@@ -110,6 +110,10 @@ struct RawCanBalance {
     max_bus_load: f64,
 }
 
+fn default_sync_counter_overflow() -> u8 {
+    crate::platform::cia402::SYNC_OVERFLOW
+}
+
 fn default_max_bus_load() -> f64 {
     0.9
 }
@@ -190,6 +194,10 @@ struct RawCia402 {
     bit_rate: u32,
     max_bus_load: f64,
     velocity_feed_forward: bool,
+    /// 0x1019: the SYNC counter's overflow (2..=240), or 0 for SYNCs
+    /// without data; absent (configs before the key), 240.
+    #[serde(default = "default_sync_counter_overflow")]
+    sync_counter_overflow: u8,
     /// The drive's position loop, as its tuning sheet gives it.
     servo_bandwidth_hz: f64,
     servo_damping: f64,
@@ -777,6 +785,16 @@ fn platform_device(
             if c.bit_rate == 0 {
                 return Err(invalid(&key("bit_rate"), "must be positive".into()));
             }
+            let sync_counter = match c.sync_counter_overflow {
+                0 => None,
+                n @ 2..=240 => Some(n),
+                n => {
+                    return Err(invalid(
+                        &key("sync_counter_overflow"),
+                        format!("must be 0 (SYNCs without data) or 2..=240, found {n}"),
+                    ));
+                }
+            };
             let config = Cia402Config {
                 cycle_s: cycle,
                 limits: c.limits_rad,
@@ -791,6 +809,7 @@ fn platform_device(
                 max_bus_load: c.max_bus_load,
                 commands_per_cycle: per_cycle.round() as u32,
                 velocity_feed_forward: c.velocity_feed_forward,
+                sync_counter,
                 ..Cia402Config::pitch(
                     node,
                     positive(invalid, &key("counts_per_rad"), c.counts_per_rad)?,
@@ -912,5 +931,25 @@ mod tests {
         let stage = can.host.pitch_stage.unwrap();
         assert_eq!(stage.bandwidth_hz, 100.0);
         assert!((stage.delay_s - 1.9e-3).abs() < 1e-15, "{}", stage.delay_s);
+        assert_eq!(config.sync_counter, Some(240));
+        // 0 sends SYNCs without data; a config from before the key counts
+        // to 240, as its runs did.
+        let text = include_str!("../../rig-config/rig-can.toml");
+        for (edited, expected) in [
+            (
+                text.replace("sync_counter_overflow = 240", "sync_counter_overflow = 0"),
+                None,
+            ),
+            (text.replace("sync_counter_overflow = 240", ""), Some(240)),
+        ] {
+            let spec = RigSpec::parse(&edited, Path::new("rig-can.toml")).unwrap();
+            let Hardware::Devices(devices) = &spec.hardware else {
+                panic!()
+            };
+            let PlatformDevice::Cia402 { config, .. } = &devices.platform else {
+                panic!()
+            };
+            assert_eq!(config.sync_counter, expected);
+        }
     }
 }

@@ -199,6 +199,8 @@ struct Od {
     error_register: u8,
     error_code: u16,
     sync_period_us: u32,
+    /// 0x1019: the SYNC counter's overflow; 0 for SYNCs without data.
+    sync_overflow: u8,
     heartbeat_ms: u16,
     rpdo: [Pdo; 2],
     tpdo: [Pdo; 2],
@@ -245,6 +247,7 @@ impl Od {
             error_register: 0,
             error_code: 0,
             sync_period_us: 0,
+            sync_overflow: 0,
             heartbeat_ms: 0,
             rpdo: [
                 Pdo::new(
@@ -364,6 +367,7 @@ impl Od {
             (0x1000, 0) => 0x0002_0192u32.to_le_bytes().to_vec(),
             (0x1001, 0) => vec![self.error_register],
             (0x1006, 0) => self.sync_period_us.to_le_bytes().to_vec(),
+            (0x1019, 0) => vec![self.sync_overflow],
             (0x1008, 0) => b"tether simulated CiA 402 drive".to_vec(),
             (0x1017, 0) => self.heartbeat_ms.to_le_bytes().to_vec(),
             (0x1018, 0) => vec![1],
@@ -395,7 +399,7 @@ impl Od {
             (0x1000..=0x1fff | 0x6000..=0x6fff | 0x2000..=0x2fff, 0) => {
                 return Err(AbortCode::NO_OBJECT);
             }
-            (0x1000 | 0x1001 | 0x1006 | 0x1008 | 0x1017 | 0x6040 | 0x6041 | 0x6060, _) => {
+            (0x1000 | 0x1001 | 0x1006 | 0x1008 | 0x1017 | 0x1019 | 0x6040 | 0x6041 | 0x6060, _) => {
                 return Err(AbortCode::NO_SUBINDEX);
             }
             _ => return Err(AbortCode::NO_OBJECT),
@@ -506,6 +510,12 @@ impl Od {
         }
         match (a.index, a.sub) {
             (0x1006, 0) => self.sync_period_us = int(v, 4)? as u32,
+            // CiA 301: only while the SYNC cycle is stopped (0x1006 = 0).
+            (0x1019, 0) if self.sync_period_us != 0 => return Err(AbortCode::DEVICE_STATE),
+            (0x1019, 0) => match int(v, 1)? {
+                c @ (0 | 2..=240) => self.sync_overflow = c as u8,
+                _ => return Err(AbortCode::INVALID_VALUE),
+            },
             (0x1017, 0) => self.heartbeat_ms = int(v, 2)? as u16,
             (0x1400..=0x1401, _) => return self.write_pdo(a, v, true, false),
             (0x1600..=0x1601, _) => return self.write_pdo(a, v, true, true),
@@ -788,9 +798,13 @@ impl SimDrive {
         }
         if frame.id == cob::SYNC {
             if self.od.nmt == NmtState::Operational {
+                // A SYNC whose length 0x1019 does not ask for is the
+                // consumer's EMCY 0x8240 (unexpected SYNC data length).
                 match decode_sync(frame) {
-                    Ok(counter) => self.on_sync(counter, now_ns, &mut out),
-                    Err(_) => self.emcy(0x8240, 0x11, &mut out),
+                    Ok(counter) if counter.is_some() == (self.od.sync_overflow != 0) => {
+                        self.on_sync(counter, now_ns, &mut out)
+                    }
+                    _ => self.emcy(0x8240, 0x11, &mut out),
                 }
             }
             return out;
@@ -839,11 +853,11 @@ impl SimDrive {
         let od = &mut self.od;
         od.counts.syncs = od.counts.syncs.wrapping_add(1);
         if let (Some(c), Some(last)) = (counter, self.last_sync_counter) {
-            // The counter runs 1..=overflow; a gap is SYNCs lost.
-            let expected = if c < last { c } else { last.wrapping_add(1) };
-            if c > expected {
-                od.counts.missed_syncs += u32::from(c - expected);
-            }
+            // The counter runs 1..=overflow (0x1019); a gap, counted
+            // across the wrap, is SYNCs lost.
+            let overflow = u32::from(od.sync_overflow.max(1));
+            let expected = u32::from(last) % overflow + 1;
+            od.counts.missed_syncs += (u32::from(c) + overflow - expected) % overflow;
         }
         self.last_sync_counter = counter;
         if let Some(last) = self.last_sync_ns
@@ -1148,6 +1162,64 @@ mod tests {
             client.on_frame(answer, 0),
             SdoEvent::Uploaded(vec![0x92, 0x01, 0x02, 0x00])
         );
+    }
+
+    /// 0x1019 as CiA 301 has it: set only while the SYNC cycle is stopped,
+    /// to 0 or 2..=240; and a SYNC of a length it does not ask for is an
+    /// EMCY 0x8240, not a SYNC.
+    #[test]
+    fn the_sync_counter_overflow_sets_the_sync_length_the_drive_takes() {
+        use crate::platform::cia402::cia301::{
+            Address, Emcy, NmtCommand, SdoClient, SdoError, SdoEvent, emcy_id, nmt_frame,
+            sync_frame,
+        };
+        let node = NodeId::new(3).unwrap();
+        let mut drive = SimDrive::new(DriveConfig::new(node));
+        let _ = drive.tick(0);
+        let mut client = SdoClient::new(node, 1);
+        // What a write came to: downloaded (None) or the abort's code.
+        let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {
+            let request = client.download(Address::new(index, 0), value, 0).unwrap();
+            let answers = drive.on_frame(&request, 0);
+            let answer = answers.iter().find(|f| f.id == 0x583).unwrap();
+            match client.on_frame(answer, 0) {
+                SdoEvent::Downloaded => None,
+                SdoEvent::Failed(SdoError::Aborted { code, .. }, _) => Some(code),
+                other => panic!("{other:?}"),
+            }
+        };
+        assert_eq!(write(&mut drive, 0x1006, &1000u32.to_le_bytes()), None);
+        // Not while the cycle runs.
+        assert_eq!(
+            write(&mut drive, 0x1019, &[240]),
+            Some(AbortCode::DEVICE_STATE)
+        );
+        assert_eq!(write(&mut drive, 0x1006, &0u32.to_le_bytes()), None);
+        assert_eq!(
+            write(&mut drive, 0x1019, &[1]),
+            Some(AbortCode::INVALID_VALUE)
+        );
+        let start = NmtCommand::Start;
+        let _ = drive.on_frame(&nmt_frame(start, Some(node)), 0);
+        let emcys = |frames: Vec<CanFrame>| {
+            frames
+                .iter()
+                .filter(|f| f.id == emcy_id(node))
+                .map(|f| Emcy::decode(f).unwrap().1.error_code)
+                .collect::<Vec<_>>()
+        };
+        // 0x1019 = 0: a SYNC with a counter is refused, one without taken.
+        assert_eq!(emcys(drive.on_frame(&sync_frame(Some(1)), 0)), [0x8240]);
+        assert_eq!(emcys(drive.on_frame(&sync_frame(None), 0)), [0u16; 0]);
+        let _ = drive.on_frame(&nmt_frame(NmtCommand::EnterPreOperational, Some(node)), 0);
+        assert_eq!(write(&mut drive, 0x1019, &[240]), None);
+        let _ = drive.on_frame(&nmt_frame(start, Some(node)), 0);
+        assert_eq!(emcys(drive.on_frame(&sync_frame(None), 0)), [0x8240]);
+        // Counting 239, 240, 1, 3 across the wrap: one SYNC lost (2).
+        for c in [239, 240, 1, 3] {
+            assert_eq!(emcys(drive.on_frame(&sync_frame(Some(c)), 0)), [0u16; 0]);
+        }
+        assert_eq!(drive.counts().missed_syncs, 1);
     }
 
     #[test]

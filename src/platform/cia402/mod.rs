@@ -606,6 +606,23 @@ impl<B: CanBus> Cia402Platform<B> {
             Address::new(0x1017, 0),
             &c.heartbeat_producer_ms.to_le_bytes(),
         )?;
+        // A consumer answers a SYNC of a length it does not expect with
+        // EMCY 0x8240, so a counter is set up in 0x1019, which may change
+        // only while the SYNC cycle is stopped (CiA 301). Without one, the
+        // drive's 0x1019 is left at its default, 0, or absent.
+        if let Some(overflow) = c.sync_counter {
+            self.write(
+                "stopping the communication cycle (0x1006 = 0) to set 0x1019",
+                Address::new(0x1006, 0),
+                &0u32.to_le_bytes(),
+            )?;
+            self.write(
+                "setting the SYNC counter overflow 0x1019 (a drive without it needs \
+                 sync_counter_overflow = 0)",
+                Address::new(0x1019, 0),
+                &[overflow],
+            )?;
+        }
         let cycle_us = (c.cycle_s * 1e6).round() as u32;
         self.write(
             "setting the communication cycle period 0x1006",
