@@ -823,9 +823,9 @@ impl SimDrive {
                         Ok(values) => {
                             if p.transmission <= 240 {
                                 self.pending_rpdo.retain(|(k, _)| *k != n);
-                                self.pending_rpdo.push((n, values));
+                                self.pending_rpdo.push((n, values.as_slice().to_vec()));
                             } else {
-                                self.apply_rpdo(n, &values);
+                                self.apply_rpdo(n, values.as_slice());
                             }
                         }
                         Err(_) => self.emcy(0x8210, 0x11, &mut out),

@@ -1069,22 +1069,47 @@ pub fn mapping_bytes(entries: &[MappingEntry]) -> Option<usize> {
         .then_some(bits as usize / 8)
 }
 
-/// Packs values (little-endian, each truncated to its entry's width).
-pub fn pack_pdo(entries: &[MappingEntry], values: &[i64]) -> Option<Vec<u8>> {
-    mapping_bytes(entries)?;
+/// Up to eight of a PDO's bytes or fields, held without allocating (the
+/// loop packs and unpacks PDOs every cycle). A mapping of whole bytes in
+/// 8 has at most eight fields.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PdoParts<T> {
+    items: [T; 8],
+    len: usize,
+}
+
+impl<T> PdoParts<T> {
+    pub fn as_slice(&self) -> &[T] {
+        &self.items[..self.len]
+    }
+}
+
+/// A PDO's data bytes.
+pub type PdoBytes = PdoParts<u8>;
+/// A PDO's fields, sign-extended.
+pub type PdoFields = PdoParts<i64>;
+
+/// Packs `values` by `entries` (little-endian, each cut to its width);
+/// `None` for a mapping that is not whole bytes of at most 8, or values
+/// that do not match it.
+pub fn pack_pdo(entries: &[MappingEntry], values: &[i64]) -> Option<PdoBytes> {
+    let len = mapping_bytes(entries)?;
     if values.len() != entries.len() {
         return None;
     }
-    let mut out = Vec::with_capacity(8);
+    let mut out = PdoBytes { items: [0; 8], len };
+    let mut at = 0;
     for (e, v) in entries.iter().zip(values) {
-        out.extend_from_slice(&v.to_le_bytes()[..usize::from(e.bits / 8)]);
+        let n = usize::from(e.bits / 8);
+        out.items[at..at + n].copy_from_slice(&v.to_le_bytes()[..n]);
+        at += n;
     }
     Some(out)
 }
 
 /// Unpacks a PDO, sign-extending each field; an error for a frame whose
 /// length is not the mapping's.
-pub fn unpack_pdo(entries: &[MappingEntry], data: &[u8]) -> Result<Vec<i64>, String> {
+pub fn unpack_pdo(entries: &[MappingEntry], data: &[u8]) -> Result<PdoFields, String> {
     let len = mapping_bytes(entries).ok_or("mapping is not whole bytes of at most 8")?;
     if data.len() != len {
         return Err(format!(
@@ -1093,13 +1118,16 @@ pub fn unpack_pdo(entries: &[MappingEntry], data: &[u8]) -> Result<Vec<i64>, Str
         ));
     }
     let mut at = 0;
-    let mut out = Vec::with_capacity(entries.len());
-    for e in entries {
+    let mut out = PdoFields {
+        items: [0; 8],
+        len: entries.len(),
+    };
+    for (e, value) in entries.iter().zip(out.items.iter_mut()) {
         let n = usize::from(e.bits / 8);
         let mut raw = [0u8; 8];
         raw[..n].copy_from_slice(&data[at..at + n]);
         let shift = 64 - 8 * n as u32;
-        out.push((i64::from_le_bytes(raw) << shift) >> shift);
+        *value = (i64::from_le_bytes(raw) << shift) >> shift;
         at += n;
     }
     Ok(out)
@@ -1442,9 +1470,10 @@ mod tests {
         ];
         assert_eq!(mapping_bytes(&rpdo), Some(6));
         let data = pack_pdo(&rpdo, &[0x000f, -2]).unwrap();
-        assert_eq!(data, [0x0f, 0x00, 0xfe, 0xff, 0xff, 0xff]);
-        assert_eq!(unpack_pdo(&rpdo, &data), Ok(vec![0x000f, -2]));
-        assert!(unpack_pdo(&rpdo, &data[..5]).is_err());
+        assert_eq!(data.as_slice(), [0x0f, 0x00, 0xfe, 0xff, 0xff, 0xff]);
+        let fields = unpack_pdo(&rpdo, data.as_slice()).unwrap();
+        assert_eq!(fields.as_slice(), [0x000f, -2]);
+        assert!(unpack_pdo(&rpdo, &data.as_slice()[..5]).is_err());
         let too_long = [MappingEntry::new(0x607a, 0, 32); 3];
         assert_eq!(mapping_bytes(&too_long), None);
         assert_eq!(mapping_bytes(&[MappingEntry::new(0x6040, 0, 0)]), None);

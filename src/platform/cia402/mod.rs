@@ -727,10 +727,11 @@ impl<B: CanBus> Cia402Platform<B> {
             len: f.data().len(),
         };
         if Some(f.id) == tpdo_id(node, 0) {
-            let Ok(v) = unpack_pdo(&TPDO1, f.data()) else {
+            let Ok(fields) = unpack_pdo(&TPDO1, f.data()) else {
                 self.latch(bad);
                 return;
             };
+            let v = fields.as_slice();
             self.view.statusword = v[0] as u16;
             self.view.state = decode_statusword(self.view.statusword);
             self.view.position_counts = v[1] as i32;
@@ -754,7 +755,7 @@ impl<B: CanBus> Cia402Platform<B> {
             }
         } else if Some(f.id) == tpdo_id(node, 1) {
             match unpack_pdo(&TPDO2, f.data()) {
-                Ok(v) => self.view.following_error_counts = v[0] as i32,
+                Ok(v) => self.view.following_error_counts = v.as_slice()[0] as i32,
                 Err(_) => self.latch(bad),
             }
         } else if f.id == emcy_id(node) {
@@ -851,14 +852,15 @@ impl<B: CanBus> Cia402Platform<B> {
         )
         .ok_or_else(|| Cia402Error::Config("RPDO1 does not pack".into()))?;
         let id = rpdo_id(self.config.node, 0).unwrap_or(0);
-        let frame = CanFrame::new(id, &data).ok_or_else(|| Cia402Error::Config("RPDO1".into()))?;
+        let frame = CanFrame::new(id, data.as_slice())
+            .ok_or_else(|| Cia402Error::Config("RPDO1".into()))?;
         self.bus.send(&frame)?;
         if self.config.velocity_feed_forward {
             let data = pack_pdo(&RPDO2, &[i64::from(self.velocity_counts)])
                 .ok_or_else(|| Cia402Error::Config("RPDO2 does not pack".into()))?;
             let id = rpdo_id(self.config.node, 1).unwrap_or(0);
-            let frame =
-                CanFrame::new(id, &data).ok_or_else(|| Cia402Error::Config("RPDO2".into()))?;
+            let frame = CanFrame::new(id, data.as_slice())
+                .ok_or_else(|| Cia402Error::Config("RPDO2".into()))?;
             self.bus.send(&frame)?;
         }
         Ok(())
