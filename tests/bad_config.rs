@@ -523,6 +523,12 @@ const REAL_CASES: &[(&str, &str, &str, &str)] = &[
     ),
     (
         "can",
+        "heartbeat_producer_ms = 50",
+        "heartbeat_producer_ms = 0",
+        "platform.cia402.heartbeat_producer_ms",
+    ),
+    (
+        "can",
         "bit_rate = 1000000",
         "bit_rate = 125000",
         "platform.cia402",

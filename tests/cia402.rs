@@ -254,14 +254,10 @@ fn an_injected_fault_stops_within_a_cycle_and_recovers() {
     );
     fly(&mut platform, &[0.02; 100]);
     assert!(platform.stopped().is_none());
-    // The reset was announced with EMCY 0x0000.
-    assert!(
-        platform
-            .view()
-            .emcys
-            .iter()
-            .any(|(_, e)| e.is_error_reset())
-    );
+    // The fault's EMCY, then the reset's, announced with EMCY 0x0000.
+    let view = platform.view();
+    assert_eq!(view.emcys, 2);
+    assert!(view.last_emcy.is_some_and(|(_, e)| e.is_error_reset()));
     platform.disable().unwrap();
     let counts = handle.join().unwrap();
     assert_eq!(counts.faults, 1);

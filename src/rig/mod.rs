@@ -767,6 +767,14 @@ fn platform_device(
                     format!("needs [low, high] with low < high, found [{low}, {high}]"),
                 ));
             }
+            if c.heartbeat_producer_ms == 0 {
+                return Err(invalid(
+                    &key("heartbeat_producer_ms"),
+                    "must be positive: the master stops the run when the drive's heartbeat \
+                     stops, and 0 tells the drive to send none"
+                        .into(),
+                ));
+            }
             if c.heartbeat_consumer_ms <= c.heartbeat_producer_ms {
                 return Err(invalid(
                     &key("heartbeat_consumer_ms"),

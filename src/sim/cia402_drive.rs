@@ -732,23 +732,27 @@ impl SimDrive {
     }
 
     /// Boot-up: (re)initialisation ends in pre-operational with the boot-up
-    /// message. `application` also resets the 402 side.
+    /// message. As CiA 301 has it, a reset of communication returns only
+    /// the communication area (0x1000–0x1FFF) to its power-on values; a
+    /// reset of the application (`application`) returns everything, the
+    /// 402 side with it. The motor stays where it is either way.
     fn reset(&mut self, application: bool, out: &mut Vec<CanFrame>) {
-        let config = self.od.config.clone();
-        let keep = (
-            self.od.servo,
-            self.od.counts,
-            self.od.state,
-            self.od.mode,
-            self.od.error_code,
-        );
-        self.od = Od::new(config);
-        self.od.servo = keep.0;
-        self.od.servo.velocity = 0.0;
-        self.od.target = self.od.actual();
-        self.od.counts = keep.1;
-        if !application {
-            (self.od.state, self.od.mode, self.od.error_code) = (keep.2, keep.3, keep.4);
+        let fresh = Od::new(self.od.config.clone());
+        if application {
+            let (servo, counts) = (self.od.servo, self.od.counts);
+            self.od = fresh;
+            self.od.servo = servo;
+            self.od.servo.velocity = 0.0;
+            self.od.target = self.od.actual();
+            self.od.counts = counts;
+        } else {
+            let od = &mut self.od;
+            od.nmt = fresh.nmt;
+            od.sync_period_us = fresh.sync_period_us;
+            od.sync_overflow = fresh.sync_overflow;
+            od.heartbeat_ms = fresh.heartbeat_ms;
+            od.rpdo = fresh.rpdo;
+            od.tpdo = fresh.tpdo;
         }
         self.pending_rpdo.clear();
         self.last_sync_counter = None;
@@ -1220,6 +1224,29 @@ mod tests {
             assert_eq!(emcys(drive.on_frame(&sync_frame(Some(c)), 0)), [0u16; 0]);
         }
         assert_eq!(drive.counts().missed_syncs, 1);
+    }
+
+    #[test]
+    fn a_reset_of_communication_keeps_the_application_objects() {
+        use crate::platform::cia402::cia301::{NmtCommand, nmt_frame};
+        let node = NodeId::new(3).unwrap();
+        let mut drive = SimDrive::new(DriveConfig::new(node));
+        let _ = drive.tick(0);
+        let window = Address::new(0x6065, 0);
+        let heartbeat = Address::new(0x1017, 0);
+        let power_on = (drive.od.read(window), drive.od.read(heartbeat));
+        drive.od.write(window, &1234u32.to_le_bytes()).unwrap();
+        drive.od.write(heartbeat, &50u16.to_le_bytes()).unwrap();
+        let reset = |drive: &mut SimDrive, command| {
+            let out = drive.on_frame(&nmt_frame(command, Some(node)), 0);
+            assert_eq!(out, [heartbeat_frame(node, NmtState::BootUp)], "boot-up");
+        };
+        reset(&mut drive, NmtCommand::ResetCommunication);
+        assert_eq!(drive.od.read(window), Ok(1234u32.to_le_bytes().to_vec()));
+        assert_eq!(drive.od.read(heartbeat), power_on.1);
+        drive.od.write(heartbeat, &50u16.to_le_bytes()).unwrap();
+        reset(&mut drive, NmtCommand::ResetNode);
+        assert_eq!((drive.od.read(window), drive.od.read(heartbeat)), power_on);
     }
 
     #[test]

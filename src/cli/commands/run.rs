@@ -900,6 +900,27 @@ struct CspCycles {
 }
 
 impl CspCycles {
+    fn starting_at(reached: u64, samples_per_cycle: u32) -> Self {
+        Self {
+            syncs: 0,
+            first: reached,
+            last: reached,
+            samples_per_cycle,
+            late_total: 0,
+            late_max: 0,
+        }
+    }
+
+    /// A SYNC that reached the drive at sample `reached`, carrying the
+    /// command computed from sample `from`.
+    fn placed(&mut self, reached: u64, from: u64) {
+        self.syncs += 1;
+        self.last = reached;
+        let late = reached.saturating_sub(from + 1);
+        self.late_total += late;
+        self.late_max = self.late_max.max(late);
+    }
+
     /// Samples between SYNCs on average; the cycle asks for
     /// `samples_per_cycle`.
     fn mean_spacing(&self) -> Option<f64> {
@@ -981,19 +1002,9 @@ impl CspTargets {
                     .tick_at(crate::clock::monotonic_ns() + SYNC_TRANSIT_NS)
                     .map_or(0, |tick| tick.ceil().max(0.0) as u64)
                     .max(newest + 1);
-                let cycles = self.cycles.get_or_insert(CspCycles {
-                    syncs: 0,
-                    first: reached,
-                    last: reached,
-                    samples_per_cycle: interpolated_over,
-                    late_total: 0,
-                    late_max: 0,
-                });
-                cycles.syncs += 1;
-                cycles.last = reached;
-                let late = reached.saturating_sub(from + 1);
-                cycles.late_total += late;
-                cycles.late_max = cycles.late_max.max(late);
+                self.cycles
+                    .get_or_insert(CspCycles::starting_at(reached, interpolated_over))
+                    .placed(reached, from);
                 self.synced(latch, (axis, position), sync, interpolated_over, reached);
             }
         }

@@ -277,16 +277,35 @@ pub enum Cia402Error {
         last: Option<NmtState>,
         ms: u128,
     },
-    #[error("the drive did not reach {goal:?} within {cycles} cycles; states seen: {seen:?}")]
+    #[error(
+        "the drive did not reach {goal:?} within {cycles} cycles; {}{}",
+        states_seen(.seen),
+        emcy_during(.emcy)
+    )]
     Transition {
         goal: Goal,
         cycles: u32,
         seen: Vec<State>,
+        /// The last EMCY the drive sent during the walk: often the reason.
+        emcy: Option<Emcy>,
     },
     #[error("the statusword {0:#06x} codes no CiA 402 state")]
     Statusword(u16),
     #[error("the drive stopped: {0}")]
     Stopped(StopReason),
+}
+
+fn states_seen(seen: &[State]) -> String {
+    if seen.is_empty() {
+        "no TPDO answered its SYNCs".to_owned()
+    } else {
+        format!("states seen: {seen:?}")
+    }
+}
+
+fn emcy_during(emcy: &Option<Emcy>) -> String {
+    emcy.map(|e| format!("; the drive sent {e} during it"))
+        .unwrap_or_default()
 }
 
 /// What the master knows of the drive.
@@ -301,7 +320,10 @@ pub struct DriveView {
     /// SYNC i, however late it comes).
     pub tpdos: u64,
     pub last_tpdo_sync: u64,
-    pub emcys: Vec<(u64, Emcy)>,
+    /// EMCYs received, and the last with the SYNC count when it came
+    /// (counted, not kept: a drive may send them without end).
+    pub emcys: u64,
+    pub last_emcy: Option<(u64, Emcy)>,
     /// Every TPDO1 position in order when recording: the TPDOs of every
     /// SYNC since SYNC `history_from` (TPDO i answers SYNC i).
     pub history: Option<Vec<i32>>,
@@ -345,10 +367,12 @@ impl<B: CanBus> Cia402Platform<B> {
             || config.commands_per_cycle == 0
             || config.limits[0] >= config.limits[1]
             || config.sync_counter.is_some_and(|c| !(2..=240).contains(&c))
+            || (config.heartbeat_consumer_ms > 0 && config.heartbeat_producer_ms == 0)
         {
             return Err(Cia402Error::Config(
                 "counts per unit must be positive, limits ordered, commands per cycle at least 1, \
-                 a SYNC counter overflow within 2..=240"
+                 a SYNC counter overflow within 2..=240, and a drive whose heartbeat is watched \
+                 must send one"
                     .into(),
             ));
         }
@@ -367,7 +391,10 @@ impl<B: CanBus> Cia402Platform<B> {
         Self {
             bus,
             label: label.to_owned(),
-            sdo: SdoClient::new(config.node, config.sdo_timeout.as_nanos() as u64),
+            sdo: SdoClient::new(
+                config.node,
+                u64::try_from(config.sdo_timeout.as_nanos()).unwrap_or(u64::MAX),
+            ),
             config,
             controlword: 0,
             target_counts: 0,
@@ -761,7 +788,8 @@ impl<B: CanBus> Cia402Platform<B> {
         } else if f.id == emcy_id(node) {
             match Emcy::decode(f) {
                 Ok((_, emcy)) => {
-                    self.view.emcys.push((self.syncs_sent, emcy));
+                    self.view.emcys += 1;
+                    self.view.last_emcy = Some((self.syncs_sent, emcy));
                     if !emcy.is_error_reset() {
                         self.latch(StopReason::Emcy(emcy));
                     }
@@ -874,7 +902,8 @@ impl<B: CanBus> Cia402Platform<B> {
         let period = (self.config.cycle_s * 1e9) as u64;
         let mut next = monotonic_ns();
         let mut seen_tpdos = self.view.tpdos;
-        for _ in 0..self.config.transition_cycles * 4 {
+        let emcys_before = self.view.emcys;
+        for _ in 0..self.walk_cycles() {
             self.target_counts = self.view.position_counts;
             self.velocity_counts = 0;
             self.send_cycle()?;
@@ -895,9 +924,19 @@ impl<B: CanBus> Cia402Platform<B> {
         }
         Err(Cia402Error::Transition {
             goal,
-            cycles: self.config.transition_cycles * 4,
+            cycles: self.walk_cycles(),
             seen: enabler.seen,
+            emcy: self
+                .view
+                .last_emcy
+                .filter(|_| self.view.emcys > emcys_before)
+                .map(|(_, emcy)| emcy),
         })
+    }
+
+    /// A walk's bound: room for every transition, with retries.
+    fn walk_cycles(&self) -> u32 {
+        self.config.transition_cycles.saturating_mul(4)
     }
 
     /// Enables operation, from any state; clears a latched stop first
@@ -1047,9 +1086,48 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
 
 #[cfg(test)]
 mod tests {
-    use super::bus::memory_bus_pair;
-    use super::cia301::{CanFrame, NodeId, emcy_id, tpdo_id};
-    use super::{Cia402Config, Cia402Platform, StopReason, cycle_due};
+    use super::bus::{CanBus, memory_bus_pair};
+    use super::cia301::{CanFrame, Emcy, NodeId, emcy_id, tpdo_id};
+    use super::{Cia402Config, Cia402Error, Cia402Platform, StopReason, cycle_due};
+
+    /// A walk that times out names what the drive said during it: here
+    /// an EMCY, and no TPDO at all.
+    #[test]
+    fn a_walk_that_times_out_names_the_emcy_sent_during_it() {
+        let node = NodeId::new(5).unwrap();
+        let mut config = Cia402Config::pitch(node, 1e5);
+        config.transition_cycles = 2;
+        let (bus, mut drive_end) = memory_bus_pair();
+        let load = config.bus_plan().check().unwrap();
+        let mut master = Cia402Platform::unstarted(bus, "memory", config, load);
+        let emcy = Emcy {
+            error_code: 0x3210,
+            error_register: 0x05,
+            manufacturer: [0; 5],
+        };
+        drive_end.send(&emcy.frame(node)).unwrap();
+        let error = master.enable().unwrap_err();
+        let Cia402Error::Transition {
+            seen, emcy: got, ..
+        } = &error
+        else {
+            panic!("{error}");
+        };
+        assert_eq!((seen.as_slice(), *got), (&[][..], Some(emcy)));
+        let text = error.to_string();
+        assert!(
+            text.contains(
+                "within 8 cycles; no TPDO answered its SYNCs; the drive sent EMCY 0x3210"
+            ),
+            "{text}"
+        );
+        // An EMCY from before the walk is not blamed on it.
+        let error = master.enable().unwrap_err();
+        assert!(
+            matches!(error, Cia402Error::Transition { emcy: None, .. }),
+            "{error}"
+        );
+    }
 
     /// A TPDO or EMCY of the drive's that does not decode stops the drive:
     /// a TPDO1 not counted would put every later position on the wrong
