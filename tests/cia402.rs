@@ -653,3 +653,64 @@ fn a_drive_that_leaves_operation_enabled_by_itself_stops_the_run_and_stays_stopp
     platform.disable().unwrap();
     handle.join().unwrap();
 }
+
+/// The drive in a thread on a fresh in-memory bus, handed back when the
+/// master's end is gone: a second master can then find it as the first
+/// left it.
+fn serve_until_dropped(mut drive: SimDrive) -> (MemoryBus, JoinHandle<SimDrive>) {
+    let (master, mut drive_end) = memory_bus_pair();
+    let handle = std::thread::spawn(move || {
+        let limits = ServeLimits {
+            duration: Some(Duration::from_secs(120)),
+            idle_exit: Some(Duration::from_millis(300)),
+        };
+        serve(&mut drive_end, &mut drive, limits).unwrap();
+        drive
+    });
+    (master, handle)
+}
+
+/// A master started on a drive that an earlier one left enabled (a run
+/// that ended without disabling, a host that crashed) takes it over where
+/// it stands. A reset of communication leaves the drive enabled, so the
+/// walk must not send a target or a controlword before a TPDO has told
+/// it the drive's position and state: target 0 would be a jump of
+/// 0.3 rad, controlword 0 would switch the drive off under the run. The
+/// velocity offset the first master's feed-forward left is cleared.
+#[test]
+fn a_master_takes_over_a_drive_left_enabled_where_it_stands() {
+    let mut drive = DriveConfig::new(node());
+    drive.initial_counts = 30_000; // 0.3 rad
+    let (bus, handle) = serve_until_dropped(SimDrive::new(drive));
+    let mut first = config();
+    first.velocity_feed_forward = true;
+    let mut platform = Cia402Platform::start(bus, "memory", first).unwrap();
+    // Leaves while moving: the last RPDO2 carried 0.2 rad/s.
+    let ramp: Vec<f64> = (0..100).map(|k| 0.28 + 2e-4 * k as f64).collect();
+    fly(&mut platform, &ramp);
+    assert_ne!(platform.read_object(0x60b1, 0).unwrap(), 0);
+    drop(platform);
+    let left = handle.join().unwrap();
+    assert_eq!(left.state(), State::OperationEnabled);
+
+    let (bus, handle) = serve_until_dropped(left);
+    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+    let walked = platform.notes.last().cloned().unwrap_or_default();
+    assert!(walked.contains("[OperationEnabled]"), "{walked}");
+    assert_eq!(platform.read_object(0x60b1, 0).unwrap(), 0);
+    platform.record();
+    fly(&mut platform, &[0.3; 200]);
+    assert_eq!(platform.stopped(), None);
+    let history = platform.view().history.clone().unwrap();
+    let worst = history
+        .iter()
+        .map(|c| (f64::from(*c) / COUNTS_PER_RAD - 0.3).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 5e-4,
+        "the drive strayed {worst} rad from where it stood"
+    );
+    platform.disable().unwrap();
+    drop(platform);
+    assert_eq!(handle.join().unwrap().state(), State::SwitchOnDisabled);
+}

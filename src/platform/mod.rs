@@ -70,6 +70,11 @@ pub trait Platform {
     ) -> Result<Delivery, PlatformError>;
     /// Takes in whatever the platform has sent, without waiting.
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError>;
+    /// Leaves the platform safe at the run's end; what was done, for the
+    /// run's output.
+    fn finish(&mut self) -> Result<Option<String>, PlatformError> {
+        Ok(None)
+    }
     /// Why the platform reports a fault, decoded, where its protocol says
     /// more than a code (a CiA 402 drive's EMCY).
     fn fault_text(&self) -> Option<String> {

@@ -770,8 +770,8 @@ fn platform_device(
             if c.heartbeat_producer_ms == 0 {
                 return Err(invalid(
                     &key("heartbeat_producer_ms"),
-                    "must be positive: the master stops the run when the drive's heartbeat \
-                     stops, and 0 tells the drive to send none"
+                    "must be positive: 0 tells the drive to send no heartbeat, and the master \
+                     sees the drive operational in it at start-up and stops the run when it stops"
                         .into(),
                 ));
             }

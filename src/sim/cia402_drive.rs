@@ -824,7 +824,7 @@ impl SimDrive {
                 let p = &self.od.rpdo[n];
                 if p.valid() && p.cob_id & 0x7ff == u32::from(frame.id) {
                     match unpack_pdo(&p.mapping(), frame.data()) {
-                        Ok(values) => {
+                        Some(values) => {
                             if p.transmission <= 240 {
                                 self.pending_rpdo.retain(|(k, _)| *k != n);
                                 self.pending_rpdo.push((n, values.as_slice().to_vec()));
@@ -832,7 +832,7 @@ impl SimDrive {
                                 self.apply_rpdo(n, values.as_slice());
                             }
                         }
-                        Err(_) => self.emcy(0x8210, 0x11, &mut out),
+                        None => self.emcy(0x8210, 0x11, &mut out),
                     }
                 }
             }

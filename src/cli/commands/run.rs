@@ -817,6 +817,7 @@ fn drive_mock(
         (cpu, stream_watchdog),
         sink,
     );
+    finish_platform(platform.as_mut(), sink);
     let mut mock = mock;
     // A link that fails is often the device gone: say so, and how.
     let outcome = outcome.map_err(|e| match mock.0.try_wait() {
@@ -849,14 +850,28 @@ fn drive_devices(
             .map(|(i, n)| (format!("{i:02}"), n.clone()))
             .collect(),
     );
-    drive_link(
+    let outcome = drive_link(
         experiment,
         setup,
         (balance.as_mut(), platform.as_mut()),
         false,
         (cpu, stream_watchdog),
         sink,
-    )
+    );
+    finish_platform(platform.as_mut(), sink);
+    outcome
+}
+
+/// Leaves the platform safe once the loop is over, however it ended, and
+/// says what was done in the output and the log.
+fn finish_platform(platform: &mut (dyn Platform + Send), sink: &LogSink) {
+    let note = match platform.finish() {
+        Ok(None) => return,
+        Ok(Some(note)) => note,
+        Err(e) => format!("NOT LEFT SAFE at the end: {e}"),
+    };
+    say!("platform: {note}");
+    sink.add_metadata("platform_finish", [("note".to_string(), note)].into());
 }
 
 /// How far the balance's rate, as its samples arrive over a run, may be

@@ -25,6 +25,9 @@ pub trait CanBus: Send {
 /// skipped.
 pub struct SocketCanBus {
     socket: CanSocket,
+    /// Room for a frame's control messages (drop count, receive time),
+    /// made once: the loop reads frames every cycle and must not allocate.
+    control: Vec<u8>,
     /// The kernel's count of frames dropped from this socket's receive
     /// queue (`SO_RXQ_OVFL`), as stamped on the last frame read: the drops
     /// before that frame was queued. A drop is told by the next frame in.
@@ -48,7 +51,11 @@ impl SocketCanBus {
         }
         // And if frames are lost all the same, the kernel says how many.
         setsockopt(&fd, sockopt::RxqOvfl, &1)?;
-        Ok(Self { socket, dropped: 0 })
+        Ok(Self {
+            socket,
+            control: nix::cmsg_space!(u32, nix::sys::time::TimeSpec),
+            dropped: 0,
+        })
     }
 
     /// Has the kernel stamp each frame with its receive time, for
@@ -116,14 +123,13 @@ impl SocketCanBus {
                 Err(e) => return Err(e.into()),
             }
             let mut raw = [0u8; CAN_FRAME_BYTES];
-            let mut control = nix::cmsg_space!(u32, nix::sys::time::TimeSpec);
             let mut received = None;
             let bytes = {
                 let mut iov = [io::IoSliceMut::new(&mut raw)];
                 let message = recvmsg::<()>(
                     self.socket.as_raw_fd(),
                     &mut iov,
-                    Some(&mut control),
+                    Some(&mut self.control),
                     MsgFlags::MSG_DONTWAIT,
                 );
                 let message = match message {

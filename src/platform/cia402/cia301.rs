@@ -1107,15 +1107,13 @@ pub fn pack_pdo(entries: &[MappingEntry], values: &[i64]) -> Option<PdoBytes> {
     Some(out)
 }
 
-/// Unpacks a PDO, sign-extending each field; an error for a frame whose
-/// length is not the mapping's.
-pub fn unpack_pdo(entries: &[MappingEntry], data: &[u8]) -> Result<PdoFields, String> {
-    let len = mapping_bytes(entries).ok_or("mapping is not whole bytes of at most 8")?;
+/// Unpacks a PDO, sign-extending each field; `None` for a mapping that
+/// is not whole bytes of at most 8, or a frame whose length is not the
+/// mapping's (which the caller reports: nothing is allocated here).
+pub fn unpack_pdo(entries: &[MappingEntry], data: &[u8]) -> Option<PdoFields> {
+    let len = mapping_bytes(entries)?;
     if data.len() != len {
-        return Err(format!(
-            "PDO of {} bytes, the mapping has {len}",
-            data.len()
-        ));
+        return None;
     }
     let mut at = 0;
     let mut out = PdoFields {
@@ -1130,7 +1128,7 @@ pub fn unpack_pdo(entries: &[MappingEntry], data: &[u8]) -> Result<PdoFields, St
         *value = (i64::from_le_bytes(raw) << shift) >> shift;
         at += n;
     }
-    Ok(out)
+    Some(out)
 }
 
 #[cfg(test)]
@@ -1473,7 +1471,7 @@ mod tests {
         assert_eq!(data.as_slice(), [0x0f, 0x00, 0xfe, 0xff, 0xff, 0xff]);
         let fields = unpack_pdo(&rpdo, data.as_slice()).unwrap();
         assert_eq!(fields.as_slice(), [0x000f, -2]);
-        assert!(unpack_pdo(&rpdo, &data.as_slice()[..5]).is_err());
+        assert!(unpack_pdo(&rpdo, &data.as_slice()[..5]).is_none());
         let too_long = [MappingEntry::new(0x607a, 0, 32); 3];
         assert_eq!(mapping_bytes(&too_long), None);
         assert_eq!(mapping_bytes(&[MappingEntry::new(0x6040, 0, 0)]), None);

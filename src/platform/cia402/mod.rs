@@ -31,9 +31,9 @@ use firmware_proto::{DriveState, PlatformFeedback, PlatformHeartbeat};
 use self::budget::{BudgetError, BusLoad, BusPlan};
 use self::bus::CanBus;
 use self::cia301::{
-    Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID, SdoClient,
-    SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id, mapping_bytes, nmt_frame,
-    pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
+    AbortCode, Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID,
+    SdoClient, SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id, mapping_bytes,
+    nmt_frame, pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
 };
 use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statusword};
 use super::{Delivery, Platform, PlatformError, PlatformStatus};
@@ -304,7 +304,7 @@ fn states_seen(seen: &[State]) -> String {
 }
 
 fn emcy_during(emcy: &Option<Emcy>) -> String {
-    emcy.map(|e| format!("; the drive sent {e} during it"))
+    emcy.map(|e| format!("; during the walk the drive sent {e}"))
         .unwrap_or_default()
 }
 
@@ -324,6 +324,9 @@ pub struct DriveView {
     /// (counted, not kept: a drive may send them without end).
     pub emcys: u64,
     pub last_emcy: Option<(u64, Emcy)>,
+    /// The last that was not an error reset (0x0000): after a fault
+    /// reset, the drive's reset EMCY would hide the reason.
+    pub last_error_emcy: Option<(u64, Emcy)>,
     /// Every TPDO1 position in order when recording: the TPDOs of every
     /// SYNC since SYNC `history_from` (TPDO i answers SYNC i).
     pub history: Option<Vec<i32>>,
@@ -367,12 +370,12 @@ impl<B: CanBus> Cia402Platform<B> {
             || config.commands_per_cycle == 0
             || config.limits[0] >= config.limits[1]
             || config.sync_counter.is_some_and(|c| !(2..=240).contains(&c))
-            || (config.heartbeat_consumer_ms > 0 && config.heartbeat_producer_ms == 0)
+            || config.heartbeat_producer_ms == 0
         {
             return Err(Cia402Error::Config(
                 "counts per unit must be positive, limits ordered, commands per cycle at least 1, \
-                 a SYNC counter overflow within 2..=240, and a drive whose heartbeat is watched \
-                 must send one"
+                 a SYNC counter overflow within 2..=240, and a heartbeat producer time above 0 \
+                 (start-up sees the drive operational in its heartbeat)"
                     .into(),
             ));
         }
@@ -607,6 +610,27 @@ impl<B: CanBus> Cia402Platform<B> {
         )
     }
 
+    /// 0x60B1 = 0: an earlier run with feed-forward leaves its last
+    /// velocity offset in force, through any reset of communication. A
+    /// drive without the object (it is optional) has none to clear.
+    fn clear_velocity_offset(&mut self) -> Result<(), Cia402Error> {
+        match self.write(
+            "clearing the velocity offset 0x60B1",
+            Address::new(0x60b1, 0),
+            &0i32.to_le_bytes(),
+        ) {
+            Err(Cia402Error::Sdo {
+                source:
+                    SdoError::Aborted {
+                        code: AbortCode::NO_OBJECT,
+                        ..
+                    },
+                ..
+            }) => Ok(()),
+            other => other,
+        }
+    }
+
     fn configure(&mut self) -> Result<(), Cia402Error> {
         let c = self.config.clone();
         let node = c.node;
@@ -697,6 +721,8 @@ impl<B: CanBus> Cia402Platform<B> {
         if c.velocity_feed_forward {
             let id = rpdo_id(node, 1).unwrap_or(0);
             self.map("RPDO2", 0x1401, 0x1601, id, &RPDO2)?;
+        } else {
+            self.clear_velocity_offset()?;
         }
         self.write(
             "selecting cyclic synchronous position mode (0x6060 = 8)",
@@ -754,7 +780,7 @@ impl<B: CanBus> Cia402Platform<B> {
             len: f.data().len(),
         };
         if Some(f.id) == tpdo_id(node, 0) {
-            let Ok(fields) = unpack_pdo(&TPDO1, f.data()) else {
+            let Some(fields) = unpack_pdo(&TPDO1, f.data()) else {
                 self.latch(bad);
                 return;
             };
@@ -782,8 +808,8 @@ impl<B: CanBus> Cia402Platform<B> {
             }
         } else if Some(f.id) == tpdo_id(node, 1) {
             match unpack_pdo(&TPDO2, f.data()) {
-                Ok(v) => self.view.following_error_counts = v.as_slice()[0] as i32,
-                Err(_) => self.latch(bad),
+                Some(v) => self.view.following_error_counts = v.as_slice()[0] as i32,
+                None => self.latch(bad),
             }
         } else if f.id == emcy_id(node) {
             match Emcy::decode(f) {
@@ -791,6 +817,7 @@ impl<B: CanBus> Cia402Platform<B> {
                     self.view.emcys += 1;
                     self.view.last_emcy = Some((self.syncs_sent, emcy));
                     if !emcy.is_error_reset() {
+                        self.view.last_error_emcy = Some((self.syncs_sent, emcy));
                         self.latch(StopReason::Emcy(emcy));
                     }
                 }
@@ -868,12 +895,23 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     fn send_cycle(&mut self) -> Result<(), Cia402Error> {
+        self.send_sync()?;
+        self.send_setpoint()
+    }
+
+    fn send_sync(&mut self) -> Result<(), Cia402Error> {
         let counter = self
             .config
             .sync_counter
             .map(|overflow| (self.syncs_sent % u64::from(overflow)) as u8 + 1);
         self.bus.send(&sync_frame(counter))?;
         self.syncs_sent += 1;
+        Ok(())
+    }
+
+    /// RPDO1 (controlword, target), and RPDO2 with feed-forward: the
+    /// setpoint the drive takes at the next SYNC.
+    fn send_setpoint(&mut self) -> Result<(), Cia402Error> {
         let data = pack_pdo(
             &RPDO1,
             &[i64::from(self.controlword), i64::from(self.target_counts)],
@@ -895,18 +933,26 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     /// Walks the state machine to `goal`, one cycle at a time at the cycle
-    /// rate, holding the target at the drive's position.
+    /// rate, holding the target at the drive's position. Until a TPDO has
+    /// told the drive's state and position, SYNCs go out alone: a drive
+    /// left enabled by an earlier master, which a reset of communication
+    /// leaves enabled, would take a guessed target as one to move to, and
+    /// a guessed controlword as a command.
     fn walk(&mut self, goal: Goal) -> Result<Vec<State>, Cia402Error> {
         self.in_operation = false;
         let mut enabler = Enabler::new(goal);
         let period = (self.config.cycle_s * 1e9) as u64;
         let mut next = monotonic_ns();
         let mut seen_tpdos = self.view.tpdos;
-        let emcys_before = self.view.emcys;
+        let syncs_before = self.syncs_sent;
         for _ in 0..self.walk_cycles() {
             self.target_counts = self.view.position_counts;
             self.velocity_counts = 0;
-            self.send_cycle()?;
+            if self.view.tpdos == 0 {
+                self.send_sync()?;
+            } else {
+                self.send_cycle()?;
+            }
             next += period;
             sleep_until_ns(next);
             while let Some(f) = self.bus.recv(Duration::ZERO)? {
@@ -928,8 +974,8 @@ impl<B: CanBus> Cia402Platform<B> {
             seen: enabler.seen,
             emcy: self
                 .view
-                .last_emcy
-                .filter(|_| self.view.emcys > emcys_before)
+                .last_error_emcy
+                .filter(|(sync, _)| *sync > syncs_before)
                 .map(|(_, emcy)| emcy),
         })
     }
@@ -1043,6 +1089,23 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
         false
     }
 
+    /// Disables the drive, so that no target stays in force once the
+    /// master is gone. A drive in fault stays there, for the operator to
+    /// read: the walk to switch on disabled would reset it.
+    fn finish(&mut self) -> Result<Option<String>, PlatformError> {
+        self.receive().map_err(|e| self.io(e))?;
+        if matches!(
+            self.view.state,
+            Some(State::Fault | State::FaultReactionActive)
+        ) {
+            return Ok(Some("the drive is left in fault".into()));
+        }
+        let seen = self.disable().map_err(|e| self.io(e))?;
+        Ok(Some(format!(
+            "the drive is disabled through {seen:?}, and pre-operational"
+        )))
+    }
+
     fn fault_text(&self) -> Option<String> {
         self.stop
             .as_ref()
@@ -1117,7 +1180,7 @@ mod tests {
         let text = error.to_string();
         assert!(
             text.contains(
-                "within 8 cycles; no TPDO answered its SYNCs; the drive sent EMCY 0x3210"
+                "within 8 cycles; no TPDO answered its SYNCs; during the walk the drive sent EMCY 0x3210"
             ),
             "{text}"
         );
