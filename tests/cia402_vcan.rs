@@ -4,6 +4,7 @@
 //! `tests/vcan/run.sh` (the binary comes in with `TETHER_VCAN_FILES`).
 
 mod cia402_support;
+mod counting_alloc;
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -612,4 +613,39 @@ fn a_socket_that_overflows_counts_every_frame_it_dropped() {
     assert!(dropped > 0 && !received.is_empty());
     assert_eq!(received.len() as u64 + dropped, u64::from(SENT));
     assert!(received.iter().zip(0..).all(|(&r, k)| r == k));
+}
+
+/// The master's socket allocates nothing per frame, sending or receiving
+/// (nix's control-message buffer, made per call, allocated once a frame):
+/// 2,000 frames each way on vcan0, watched. The positive control shows
+/// the counter live in this binary.
+#[test]
+#[ignore = "needs vcan0 in the VM: run through tests/vcan/run.sh"]
+fn the_master_socket_allocates_nothing_per_frame() {
+    use counting_alloc::allocations_in;
+    use tether_rig::platform::cia402::bus::CanBus;
+    use tether_rig::platform::cia402::cia301::CanFrame;
+    let mut reader = SocketCanBus::open(INTERFACE).expect("open vcan0");
+    let mut writer = SocketCanBus::open(INTERFACE).expect("open vcan0");
+    let ((), control) = allocations_in(|| {
+        std::hint::black_box(vec![0u8; 16]);
+    });
+    assert_eq!(control, 1, "the counter is live");
+    const FRAMES: u32 = 2000;
+    let (received, allocations) = allocations_in(|| {
+        let mut received = 0u32;
+        for k in 0..FRAMES {
+            writer
+                .send(&CanFrame::new(0x321, &k.to_le_bytes()).unwrap())
+                .unwrap();
+            match reader.recv(std::time::Duration::from_millis(100)) {
+                Ok(Some(f)) if f.id == 0x321 && f.data() == k.to_le_bytes() => received += 1,
+                _ => {}
+            }
+        }
+        received
+    });
+    println!("{received} of {FRAMES} frames through vcan0, {allocations} allocations");
+    assert_eq!(received, FRAMES);
+    assert_eq!(allocations, 0);
 }
