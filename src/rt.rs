@@ -194,14 +194,15 @@ mod tests {
     }
 
     /// A second method: touching a fresh block raises resident memory,
-    /// and the high-water mark, by about its size.
+    /// and the high-water mark, by about its size. The margin is for the
+    /// tests beside it, which free memory of their own meanwhile.
     #[test]
     fn resident_memory_grows_by_a_touched_block() {
         let before = resident_memory().expect("/proc/self/status");
-        let block = vec![1u8; 16 << 20];
+        let block = vec![1u8; 64 << 20];
         let during = resident_memory().expect("/proc/self/status");
         assert!(
-            during.now >= before.now + (15 << 20) && during.peak >= during.now,
+            during.now >= before.now + (56 << 20) && during.peak >= during.now,
             "{before:?} then {during:?}"
         );
         drop(std::hint::black_box(block));

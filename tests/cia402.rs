@@ -12,7 +12,7 @@ use std::time::Duration;
 use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
 use tether_rig::platform::cia402::bus::{CanBus, MemoryBus, memory_bus_pair};
-use tether_rig::platform::cia402::cia301::{AbortCode, Address, CanFrame, NodeId};
+use tether_rig::platform::cia402::cia301::{AbortCode, Address, CanFrame, NmtState, NodeId};
 use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
 use tether_rig::platform::{Delivery, Platform};
@@ -21,7 +21,7 @@ use tether_rig::sim::cia402_drive::{
     DriveConfig, DriveCounts, ServeLimits, SimDrive, serve, vendor,
 };
 
-use cia402_support::{closed_loop_pitch, replay_servo};
+use cia402_support::{DISABLE_WALK, closed_loop_pitch, replay_servo};
 
 const COUNTS_PER_RAD: f64 = 100_000.0;
 
@@ -191,7 +191,7 @@ fn start_up_csp_and_disable_track_the_servo_model_with_no_missed_sync() {
     assert_eq!(u64::from(syncs), platform.syncs_sent());
     assert_eq!((missed, stale), (0, 0));
     let seen = platform.disable().unwrap();
-    assert_eq!(seen, [State::OperationEnabled, State::SwitchOnDisabled]);
+    assert_eq!(seen, DISABLE_WALK);
     let counts = handle.join().unwrap();
     assert_eq!(u64::from(counts.syncs), platform.syncs_sent());
     assert_eq!(
@@ -694,11 +694,29 @@ fn a_master_takes_over_a_drive_left_enabled_where_it_stands() {
     assert_eq!(left.state(), State::OperationEnabled);
 
     let (bus, handle) = serve_until_dropped(left);
-    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+    let mut second = config();
+    second.velocity_feed_forward = true;
+    let mut platform = Cia402Platform::start(bus, "memory", second).unwrap();
     let walked = platform.notes.last().cloned().unwrap_or_default();
     assert!(walked.contains("[OperationEnabled]"), "{walked}");
     assert_eq!(platform.read_object(0x60b1, 0).unwrap(), 0);
     platform.record();
+    // The first cycle starts from where the drive stands: its SYNC
+    // applies that position, and its RPDO2 the velocity from there, not
+    // from 0 (0.3 rad in a cycle, 300 rad/s). Sample u32::MAX is the one
+    // before `fly`'s first.
+    platform.poll().unwrap();
+    let Delivery::Synced { position, .. } = platform.command(u32::MAX, &command(0.3)).unwrap()
+    else {
+        panic!("the first command is a cycle");
+    };
+    assert!(
+        (position - 0.3).abs() < 1e-3,
+        "the first SYNC applied {position}"
+    );
+    settle(&mut platform);
+    let offset = platform.read_object(0x60b1, 0).unwrap() as i32;
+    assert!(offset.abs() < 100_000, "velocity offset {offset} counts/s");
     fly(&mut platform, &[0.3; 200]);
     assert_eq!(platform.stopped(), None);
     let history = platform.view().history.clone().unwrap();
@@ -713,4 +731,39 @@ fn a_master_takes_over_a_drive_left_enabled_where_it_stands() {
     platform.disable().unwrap();
     drop(platform);
     assert_eq!(handle.join().unwrap().state(), State::SwitchOnDisabled);
+}
+
+/// At a run's end the platform disables the drive through its observed
+/// transitions and leaves it pre-operational; a drive in fault is left in
+/// fault, not reset, with the fault named.
+#[test]
+fn finishing_disables_an_enabled_drive_and_leaves_a_faulted_one_in_fault() {
+    let (bus, handle) = serve_until_dropped(SimDrive::new(DriveConfig::new(node())));
+    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+    fly(&mut platform, &[0.01; 50]);
+    let note = platform.finish().unwrap().unwrap();
+    assert_eq!(
+        note,
+        "the drive is disabled through [OperationEnabled, SwitchedOn, ReadyToSwitchOn, \
+         SwitchOnDisabled], and pre-operational"
+    );
+    drop(platform);
+    let drive = handle.join().unwrap();
+    assert_eq!(
+        (drive.state(), drive.nmt()),
+        (State::SwitchOnDisabled, NmtState::PreOperational)
+    );
+
+    let (bus, handle) = serve_until_dropped(SimDrive::new(DriveConfig::new(node())));
+    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+    let stopped_at = cycle_until_fault(&mut platform, false, |p| inject(p, 0x4310));
+    assert!(stopped_at.is_some(), "the injected fault stops the run");
+    let note = platform.finish().unwrap().unwrap();
+    assert!(
+        note.starts_with("the drive is left in fault, and pre-operational: EMCY 0x4310"),
+        "{note}"
+    );
+    drop(platform);
+    let drive = handle.join().unwrap();
+    assert_eq!((drive.state(), drive.counts().faults), (State::Fault, 1));
 }

@@ -19,7 +19,7 @@ use tether_rig::platform::cia402::{Cia402Config, Cia402Platform, StopReason};
 use tether_rig::sim::PlatformPose;
 use tether_rig::sim::cia402_drive::vendor;
 
-use cia402_support::{closed_loop_pitch, replay_servo};
+use cia402_support::{DISABLE_WALK, closed_loop_pitch, replay_servo};
 
 const INTERFACE: &str = "vcan0";
 const COUNTS_PER_RAD: f64 = 100_000.0;
@@ -160,7 +160,7 @@ fn csp_on_vcan_follows_a_closed_loop_pitch_for_10_s_with_no_missed_sync() {
     // Every SYNC answered, in order: TPDO i is SYNC i's.
     assert_eq!(platform.view().tpdos, platform.syncs_sent());
     let seen = platform.disable().unwrap();
-    assert_eq!(seen, [State::OperationEnabled, State::SwitchOnDisabled]);
+    assert_eq!(seen, DISABLE_WALK);
 
     let counts_sent: Vec<i32> = pitch
         .iter()
@@ -457,6 +457,16 @@ fn a_rig_config_with_a_cia402_drive_runs_the_angle_series_on_vcan() {
         .get("platform_start")
         .expect("the drive's start-up notes are in the log");
     assert!(start.values().any(|n| n.contains("bus load")), "{start:?}");
+    // The run disabled the drive at its end, each transition observed,
+    // and the log says so.
+    let finish = log
+        .meta("platform_finish", "note")
+        .expect("how the run left the drive is in the log");
+    assert_eq!(
+        finish,
+        "the drive is disabled through [OperationEnabled, SwitchedOn, ReadyToSwitchOn, \
+         SwitchOnDisabled], and pre-operational"
+    );
 }
 
 /// Acceptance 2 through `tether run`: the drive faults (EMCY 0x4310, excess
@@ -498,6 +508,12 @@ fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
         .unwrap_or_else(|| panic!("{text}"));
     assert!((3000..=3002).contains(&at_sync), "{text}");
     println!("platform_fault: {fault:?}");
+    // The run's end left the fault for the operator, not reset.
+    let finish = log.meta("platform_finish", "note").unwrap_or_default();
+    assert!(
+        finish.starts_with("the drive is left in fault, and pre-operational: EMCY 0x4310"),
+        "{finish}"
+    );
 }
 
 /// The stage shared: `tether mock-balance --cia402-node 5` serves the

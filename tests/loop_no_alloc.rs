@@ -196,6 +196,7 @@ fn the_cia402_master_does_not_allocate_per_sample() {
         synced
     };
     let syncs_before = platform.syncs_sent();
+    let heartbeats_before = wiring.heartbeats_delivered.load(Ordering::Relaxed);
     let (synced, allocations) = allocations_in(|| run(&mut platform, 0..20_000));
     // The path was the working one: every cycle sent and answered, the
     // drive's heartbeats (50 ms, 2 s of its clock) and the EMCY taken in.
@@ -204,7 +205,7 @@ fn the_cia402_master_does_not_allocate_per_sample() {
     assert_eq!(platform.stopped(), None);
     assert_eq!(platform.view().tpdos, platform.syncs_sent());
     assert_ne!(platform.view().following_error_counts, 0);
-    let heartbeats = wiring.heartbeats_delivered.load(Ordering::Relaxed);
+    let heartbeats = wiring.heartbeats_delivered.load(Ordering::Relaxed) - heartbeats_before;
     assert!(heartbeats >= 38, "{heartbeats} heartbeats");
     assert_eq!(platform.view().emcys, 1);
     assert_eq!(

@@ -1103,6 +1103,20 @@ impl Parts {
     }
 }
 
+/// Writes the metadata added since the last call.
+fn write_late_metadata(encoder: &mut Encoder, shared: &Shared) -> mcap::McapResult<()> {
+    let late = match shared.late_metadata.lock() {
+        Ok(mut queued) => std::mem::take(&mut *queued),
+        Err(_) => return Ok(()),
+    };
+    for (name, metadata) in late {
+        encoder
+            .part()?
+            .write_metadata(&mcap::records::Metadata { name, metadata })?;
+    }
+    Ok(())
+}
+
 /// The writer thread: drain, encode, flush on time; on a failed write,
 /// raise the flag and keep draining so the loop never blocks.
 fn drain(
@@ -1160,21 +1174,10 @@ fn drain(
                 continue;
             }
         };
-        if let Some(late) = shared
-            .late_metadata
-            .lock()
-            .ok()
-            .map(|mut m| std::mem::take(&mut *m))
+        if failure.is_none()
+            && let Err(e) = write_late_metadata(&mut encoder, shared)
         {
-            for (name, metadata) in late {
-                if failure.is_none()
-                    && let Err(e) = encoder.part().and_then(|part| {
-                        part.write_metadata(&mcap::records::Metadata { name, metadata })
-                    })
-                {
-                    fail(e, &mut failure, parts.current());
-                }
-            }
+            fail(e, &mut failure, parts.current());
         }
         if let Some(pause) = options.throttle {
             std::thread::sleep(pause);
@@ -1261,6 +1264,8 @@ fn drain(
     report.dropped = shared.dropped.load(Ordering::Relaxed);
     if failure.is_none() {
         let mut finish = || -> mcap::McapResult<()> {
+            // What the run learned after its last record: how it ended.
+            write_late_metadata(&mut encoder, shared)?;
             if report.dropped > dropped_logged {
                 encoder.event(
                     &EventRecord {
@@ -1345,5 +1350,35 @@ mod distribution_tests {
                 "q {q}: {got} against {exact}"
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod late_metadata_tests {
+    use super::{LogHeader, LogOptions, LogWriter};
+    use crate::log::read_log;
+
+    /// Metadata added once the records have stopped, as a run adds how it
+    /// ended after its loop, is in the finished file: with no record left
+    /// to pop, the writer used to close without it.
+    #[test]
+    fn metadata_added_after_the_last_record_reaches_the_file() {
+        let dir = std::env::temp_dir().join(format!("tether-late-meta-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("late.mcap");
+        let header = LogHeader {
+            sample_rate_hz: 1000,
+            start_unix_ns: 0,
+            metadata: vec![("early".into(), [("k".into(), "v".into())].into())],
+            attachments: Vec::new(),
+        };
+        let (writer, sink) = LogWriter::start(&path, header, LogOptions::default(), None).unwrap();
+        sink.add_metadata("how_it_ended", [("note".into(), "disabled".into())].into());
+        let report = writer.finish(sink);
+        assert_eq!(report.error, None);
+        let log = read_log(&path).unwrap();
+        assert_eq!(log.meta("early", "k"), Some("v"));
+        assert_eq!(log.meta("how_it_ended", "note"), Some("disabled"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

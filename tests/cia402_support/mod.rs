@@ -5,8 +5,18 @@
 
 use tether_rig::control::{ForceHold, LoopConfig, LoopCore};
 use tether_rig::model::{forward_flight, load_builtin};
+use tether_rig::platform::cia402::drive::State;
 use tether_rig::sim::cia402_drive::ServoModel;
 use tether_rig::sim::{PlatformPose, RigConfig, SimulatedRig};
+
+/// The states a disable walks an enabled drive through: disable
+/// operation (the drive's own ramp), shutdown, disable voltage.
+pub const DISABLE_WALK: [State; 4] = [
+    State::OperationEnabled,
+    State::SwitchedOn,
+    State::ReadyToSwitchOn,
+    State::SwitchOnDisabled,
+];
 
 /// The pitch the loop commanded, one value per `1/rate_hz`, for
 /// `seconds`: locust G in virtual free flight on the simulated rig (with

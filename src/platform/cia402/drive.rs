@@ -190,7 +190,11 @@ pub fn interpolation_period(seconds: f64) -> Option<(u8, i8)> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Goal {
     OperationEnabled,
-    SwitchOnDisabled,
+    /// Switch on disabled, by transitions 5, 6 and 7 (disable operation
+    /// first, which a drive takes with its ramp, 0x605C), or fault, which
+    /// has the power stage off already: a disable does not reset a fault,
+    /// which is the operator's to read.
+    Disabled,
 }
 
 /// What the master sends next to move toward its goal.
@@ -229,7 +233,9 @@ impl Enabler {
         }
         let command = match (self.goal, state) {
             (Goal::OperationEnabled, State::OperationEnabled)
-            | (Goal::SwitchOnDisabled, State::SwitchOnDisabled) => return Ok(Step::Reached),
+            | (Goal::Disabled, State::SwitchOnDisabled | State::Fault) => {
+                return Ok(Step::Reached);
+            }
             (_, State::Fault) => {
                 if self.reset_primed {
                     self.reset_primed = false;
@@ -245,7 +251,11 @@ impl Enabler {
             (Goal::OperationEnabled, State::ReadyToSwitchOn) => Command::SwitchOn,
             (Goal::OperationEnabled, State::SwitchedOn) => Command::EnableOperation,
             (Goal::OperationEnabled, State::QuickStopActive) => Command::DisableVoltage,
-            (Goal::SwitchOnDisabled, _) => Command::DisableVoltage,
+            (Goal::Disabled, State::OperationEnabled) => Command::DisableOperation,
+            (Goal::Disabled, State::SwitchedOn) => Command::Shutdown,
+            (Goal::Disabled, State::ReadyToSwitchOn | State::QuickStopActive) => {
+                Command::DisableVoltage
+            }
         };
         Ok(Step::Send(command.controlword()))
     }
@@ -384,9 +394,20 @@ mod tests {
             ]
         );
         assert_eq!(
-            run(Goal::SwitchOnDisabled, S::OperationEnabled),
-            [S::OperationEnabled, S::SwitchOnDisabled]
+            run(Goal::Disabled, S::OperationEnabled),
+            [
+                S::OperationEnabled,
+                S::SwitchedOn,
+                S::ReadyToSwitchOn,
+                S::SwitchOnDisabled
+            ]
         );
+        assert_eq!(
+            run(Goal::Disabled, S::QuickStopActive),
+            [S::QuickStopActive, S::SwitchOnDisabled]
+        );
+        // A disable leaves a fault alone.
+        assert_eq!(run(Goal::Disabled, S::Fault), [S::Fault]);
     }
 
     #[test]

@@ -31,9 +31,9 @@ use firmware_proto::{DriveState, PlatformFeedback, PlatformHeartbeat};
 use self::budget::{BudgetError, BusLoad, BusPlan};
 use self::bus::CanBus;
 use self::cia301::{
-    AbortCode, Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID,
-    SdoClient, SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id, mapping_bytes,
-    nmt_frame, pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
+    Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID, SdoClient,
+    SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id, mapping_bytes, nmt_frame,
+    pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
 };
 use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statusword};
 use super::{Delivery, Platform, PlatformError, PlatformStatus};
@@ -611,22 +611,26 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     /// 0x60B1 = 0: an earlier run with feed-forward leaves its last
-    /// velocity offset in force, through any reset of communication. A
-    /// drive without the object (it is optional) has none to clear.
-    fn clear_velocity_offset(&mut self) -> Result<(), Cia402Error> {
+    /// velocity offset in force, through any reset of communication, until
+    /// the first RPDO2 of this run, or for good without feed-forward. A
+    /// drive that refuses the write is told of in the notes when
+    /// feed-forward is off: the object is optional, and one without it has
+    /// no offset to clear. With feed-forward the mapping needs it anyway.
+    fn clear_velocity_offset(&mut self, feed_forward: bool) -> Result<(), Cia402Error> {
         match self.write(
             "clearing the velocity offset 0x60B1",
             Address::new(0x60b1, 0),
             &0i32.to_le_bytes(),
         ) {
             Err(Cia402Error::Sdo {
-                source:
-                    SdoError::Aborted {
-                        code: AbortCode::NO_OBJECT,
-                        ..
-                    },
+                source: SdoError::Aborted { code, .. },
                 ..
-            }) => Ok(()),
+            }) if !feed_forward => {
+                self.notes.push(format!(
+                    "velocity offset 0x60B1 not cleared: the drive answered {code}"
+                ));
+                Ok(())
+            }
             other => other,
         }
     }
@@ -718,11 +722,10 @@ impl<B: CanBus> Cia402Platform<B> {
         self.map("RPDO1", 0x1400, 0x1600, ids.0, &RPDO1)?;
         self.map("TPDO1", 0x1800, 0x1a00, ids.1, &TPDO1)?;
         self.map("TPDO2", 0x1801, 0x1a01, ids.2, &TPDO2)?;
+        self.clear_velocity_offset(c.velocity_feed_forward)?;
         if c.velocity_feed_forward {
             let id = rpdo_id(node, 1).unwrap_or(0);
             self.map("RPDO2", 0x1401, 0x1601, id, &RPDO2)?;
-        } else {
-            self.clear_velocity_offset()?;
         }
         self.write(
             "selecting cyclic synchronous position mode (0x6060 = 8)",
@@ -995,6 +998,11 @@ impl<B: CanBus> Cia402Platform<B> {
         let seen = self.walk(Goal::OperationEnabled)?;
         // The fault the walk reset is over; only what comes after counts.
         self.stop = None;
+        // The first cycle's setpoint starts from where the drive stands
+        // now: its applied target, and its feed-forward's velocity. A walk
+        // that found the drive enabled at once sent no target at all.
+        self.target_counts = self.view.position_counts;
+        self.velocity_counts = 0;
         self.controlword = Command::EnableOperation.controlword();
         self.in_operation = true;
         self.receive()?;
@@ -1004,10 +1012,11 @@ impl<B: CanBus> Cia402Platform<B> {
         Ok(seen)
     }
 
-    /// Disables the drive (switch on disabled, observed) and leaves it in
-    /// NMT pre-operational.
+    /// Disables the drive (switch on disabled, each transition observed;
+    /// a drive in fault is left in fault) and leaves it in NMT
+    /// pre-operational.
     pub fn disable(&mut self) -> Result<Vec<State>, Cia402Error> {
-        let seen = self.walk(Goal::SwitchOnDisabled)?;
+        let seen = self.walk(Goal::Disabled)?;
         self.bus.send(&nmt_frame(
             NmtCommand::EnterPreOperational,
             Some(self.config.node),
@@ -1091,19 +1100,17 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
 
     /// Disables the drive, so that no target stays in force once the
     /// master is gone. A drive in fault stays there, for the operator to
-    /// read: the walk to switch on disabled would reset it.
+    /// read (the walk does not reset it).
     fn finish(&mut self) -> Result<Option<String>, PlatformError> {
-        self.receive().map_err(|e| self.io(e))?;
-        if matches!(
-            self.view.state,
-            Some(State::Fault | State::FaultReactionActive)
-        ) {
-            return Ok(Some("the drive is left in fault".into()));
-        }
         let seen = self.disable().map_err(|e| self.io(e))?;
-        Ok(Some(format!(
-            "the drive is disabled through {seen:?}, and pre-operational"
-        )))
+        Ok(Some(if seen.last() == Some(&State::Fault) {
+            let why = self
+                .fault_text()
+                .unwrap_or_else(|| "no stop latched".into());
+            format!("the drive is left in fault, and pre-operational: {why}")
+        } else {
+            format!("the drive is disabled through {seen:?}, and pre-operational")
+        }))
     }
 
     fn fault_text(&self) -> Option<String> {
@@ -1169,6 +1176,12 @@ mod tests {
             manufacturer: [0; 5],
         };
         drive_end.send(&emcy.frame(node)).unwrap();
+        // The reset that may follow says nothing of why.
+        let reset = Emcy {
+            error_code: 0,
+            ..emcy
+        };
+        drive_end.send(&reset.frame(node)).unwrap();
         let error = master.enable().unwrap_err();
         let Cia402Error::Transition {
             seen, emcy: got, ..
