@@ -22,6 +22,7 @@ use crate::control::PayloadCalibrationPlan;
 use crate::files::FileError;
 use crate::model::{LocustModel, builtin_model_text, load_builtin};
 use crate::platform::cia402::Cia402Config;
+use crate::platform::cia402::cia301::SYNC_COUNTER_OVERFLOWS;
 use crate::sim::{RawSim, RigConfig, SimulatedRig};
 
 #[derive(Deserialize)]
@@ -795,7 +796,7 @@ fn platform_device(
             }
             let sync_counter = match c.sync_counter_overflow {
                 0 => None,
-                n @ 2..=240 => Some(n),
+                n if SYNC_COUNTER_OVERFLOWS.contains(&n) => Some(n),
                 n => {
                     return Err(invalid(
                         &key("sync_counter_overflow"),

@@ -15,8 +15,8 @@ use crate::clock::monotonic_ns;
 use crate::platform::cia402::bus::CanBus;
 use crate::platform::cia402::cia301::{
     AbortCode, Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId,
-    ObjectDictionary, PDO_INVALID, SdoServer, cob, decode_nmt, decode_sync, heartbeat_frame,
-    rpdo_id, tpdo_id, unpack_pdo,
+    ObjectDictionary, PDO_INVALID, SYNC_COUNTER_OVERFLOWS, SdoServer, cob, decode_nmt, decode_sync,
+    heartbeat_frame, rpdo_id, tpdo_id, unpack_pdo,
 };
 use crate::platform::cia402::drive::{
     Command, MODE_CSP, State, decode_controlword, statusword_state_bits, sw, transition,
@@ -512,8 +512,8 @@ impl Od {
             (0x1006, 0) => self.sync_period_us = int(v, 4)? as u32,
             // CiA 301: only while the SYNC cycle is stopped (0x1006 = 0).
             (0x1019, 0) if self.sync_period_us != 0 => return Err(AbortCode::DEVICE_STATE),
-            (0x1019, 0) => match int(v, 1)? {
-                c @ (0 | 2..=240) => self.sync_overflow = c as u8,
+            (0x1019, 0) => match int(v, 1)? as u8 {
+                c if c == 0 || SYNC_COUNTER_OVERFLOWS.contains(&c) => self.sync_overflow = c,
                 _ => return Err(AbortCode::INVALID_VALUE),
             },
             (0x1017, 0) => self.heartbeat_ms = int(v, 2)? as u16,

@@ -222,6 +222,10 @@ pub fn decode_heartbeat(frame: &CanFrame) -> Result<(NodeId, NmtState), DecodeEr
 
 // ---------------------------------------------------------------- SYNC
 
+/// The overflow values 0x1019 takes for a counting SYNC (CiA 301); 0
+/// there means SYNCs without data.
+pub const SYNC_COUNTER_OVERFLOWS: std::ops::RangeInclusive<u8> = 2..=240;
+
 /// SYNC with no data, or with the counter (1..=0x1019's overflow value).
 pub fn sync_frame(counter: Option<u8>) -> CanFrame {
     match counter {

@@ -31,9 +31,9 @@ use firmware_proto::{DriveState, PlatformFeedback, PlatformHeartbeat};
 use self::budget::{BudgetError, BusLoad, BusPlan};
 use self::bus::CanBus;
 use self::cia301::{
-    Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID, SdoClient,
-    SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id, mapping_bytes, nmt_frame,
-    pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
+    Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID,
+    SYNC_COUNTER_OVERFLOWS, SdoClient, SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id,
+    mapping_bytes, nmt_frame, pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
 };
 use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statusword};
 use super::{Delivery, Platform, PlatformError, PlatformStatus};
@@ -369,7 +369,9 @@ impl<B: CanBus> Cia402Platform<B> {
         if !(config.counts_per_unit.is_finite() && config.counts_per_unit > 0.0)
             || config.commands_per_cycle == 0
             || config.limits[0] >= config.limits[1]
-            || config.sync_counter.is_some_and(|c| !(2..=240).contains(&c))
+            || config
+                .sync_counter
+                .is_some_and(|c| !SYNC_COUNTER_OVERFLOWS.contains(&c))
             || config.heartbeat_producer_ms == 0
         {
             return Err(Cia402Error::Config(
