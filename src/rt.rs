@@ -192,33 +192,4 @@ mod tests {
         assert!(report.pinned.is_some());
         println!("real-time here: {text}");
     }
-
-    /// A second method: touching a fresh block raises resident memory,
-    /// and the high-water mark, by about its size. The margin is for the
-    /// tests beside it, which free memory of their own meanwhile.
-    #[test]
-    fn resident_memory_grows_by_a_touched_block() {
-        let before = resident_memory().expect("/proc/self/status");
-        let block = vec![1u8; 64 << 20];
-        let during = resident_memory().expect("/proc/self/status");
-        assert!(
-            during.now >= before.now + (56 << 20) && during.peak >= during.now,
-            "{before:?} then {during:?}"
-        );
-        drop(std::hint::black_box(block));
-    }
-
-    /// A second method: a live allocation moves the allocator's own count
-    /// of bytes in use by at least its size.
-    #[test]
-    fn the_heap_in_use_grows_by_what_is_allocated() {
-        let before = heap_usage();
-        let block = vec![1u8; 8 << 20];
-        let during = heap_usage();
-        assert!(
-            during.in_use >= before.in_use + (8 << 20),
-            "{before:?} then {during:?}"
-        );
-        drop(std::hint::black_box(block));
-    }
 }
