@@ -15,7 +15,7 @@ use tether_rig::log::{read_log, topics};
 use tether_rig::sim::parse_truth;
 
 mod common;
-use common::{one_mock_at_a_time, unique_rig};
+use common::{STARVED_MOCK_WATCHDOG, one_mock_at_a_time, unique_rig};
 
 const RIG_SERIAL: &str = include_str!("../rig-config/rig-serial.toml");
 const ANGLE_SERIES: &str = concat!(
@@ -103,8 +103,8 @@ fn the_real_rig_config_runs_the_angle_series_on_a_free_running_device() {
             ANGLE_SERIES,
             "--time-scale",
             "0.01",
-            "--stream-watchdog-ms",
-            "3000",
+            STARVED_MOCK_WATCHDOG[0],
+            STARVED_MOCK_WATCHDOG[1],
         ],
     );
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -198,7 +198,7 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
     let out = tether_run(
         &dir,
         &config,
-        &["--trials", "3", "--stream-watchdog-ms", "3000"],
+        &[&["--trials", "3"][..], &STARVED_MOCK_WATCHDOG].concat(),
     );
     drop(device);
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();

@@ -12,7 +12,7 @@ use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
 mod common;
-use common::{one_mock_at_a_time, unique_rig};
+use common::{STARVED_MOCK_WATCHDOG, one_mock_at_a_time, unique_rig};
 
 fn sim_ideal() -> String {
     std::fs::read_to_string(concat!(
@@ -23,12 +23,18 @@ fn sim_ideal() -> String {
 }
 
 /// `tether run` over the mock process with the rig config at `config`,
-/// writing into `dir`, with the experiment's own arguments.
+/// writing into `dir`, with the experiment's own arguments (and the
+/// starved mock's watchdog, unless they set one).
 fn run_over_the_mock(
     dir: &std::path::Path,
     config: &std::path::Path,
     experiment: &[&str],
 ) -> std::process::Output {
+    let watchdog = if experiment.contains(&STARVED_MOCK_WATCHDOG[0]) {
+        &[][..]
+    } else {
+        &STARVED_MOCK_WATCHDOG[..]
+    };
     Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
@@ -37,6 +43,7 @@ fn run_over_the_mock(
             "--transport",
             "mock-serial",
         ])
+        .args(watchdog)
         .args(experiment)
         .arg("--config")
         .arg(config)
@@ -195,7 +202,13 @@ fn a_stalled_stream_stops_motion() {
     let ideal = sim_ideal();
     let stalling =
         format!("{ideal}\n[[sim.faults]]\nkind = \"stall\"\nduration_s = 2.0\nat_s = 0.2\n");
-    let out = one_trial_over_the_mock(&dir, &stalling);
+    let config = dir.join("rig.toml");
+    std::fs::write(&config, stalling).unwrap();
+    let out = run_over_the_mock(
+        &dir,
+        &config,
+        &["--trials", "1", "--stream-watchdog-ms", "500"],
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     assert!(

@@ -141,6 +141,7 @@ fn a_setpoint_applied_late_costs_cueing_error_not_the_session() {
             // scheduled by sample into the first trial.
             .args(["--first-trial", "at-first-sample"])
             .args(["--transport", "mock-serial", "--name", name])
+            .args(common::STARVED_MOCK_WATCHDOG)
             .arg("--config")
             .arg(&path)
             .arg("--out-dir")

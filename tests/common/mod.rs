@@ -17,6 +17,14 @@ pub fn one_mock_at_a_time() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// The stream watchdog for runs over the mock whose subject is not the
+/// watchdog. A loaded machine starves the mock process of the CPU, and the
+/// default of 500 ms then calls it failed: CI once saw a 487 ms silence,
+/// and a run stopped on STREAM STALL in its 4,550th sample. Lockstep
+/// results are clocked by samples, so the wait costs nothing else.
+#[allow(dead_code)]
+pub const STARVED_MOCK_WATCHDOG: [&str; 2] = ["--stream-watchdog-ms", "3000"];
+
 /// A run's standard output, once its exit status says it succeeded (else
 /// a panic with both of its outputs).
 #[allow(dead_code)]
