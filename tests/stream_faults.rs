@@ -62,7 +62,7 @@ fn fly(dir: &Path, extra: &str, seconds: f64) -> Run {
             "0.2",
         ])
         .args(["--duration", &seconds.to_string()])
-        .args(["--stream-watchdog-ms", "3000"])
+        .args(common::STARVED_MOCK_WATCHDOG)
         .arg("--config")
         .arg(&config)
         .arg("--out-dir")
@@ -137,13 +137,15 @@ impl Run {
 
 /// A burst of 20 dropped frames (2 ms at 10 kHz, under the 5 ms default):
 /// the loop fills them by holding the last good sample, logs each filled
-/// sample as filled, counts them as lost, and flies on.
+/// sample as filled, counts them as lost, and flies on. The burst comes
+/// in the first trial (from 0.68 s, once the locust flies steadily), so
+/// the stages are moving through it.
 #[test]
 fn a_burst_of_dropped_frames_is_held_counted_and_flown_through() {
     let dir = test_dir("burst");
     let run = fly(
         &dir,
-        "[[sim.faults]]\nkind = \"drop_frames\"\ncount = 20\nat_s = 0.2",
+        "[[sim.faults]]\nkind = \"drop_frames\"\ncount = 20\nat_s = 0.8",
         1.5,
     );
     let checked = run.check_every_sample_is_true_or_filled();
@@ -156,7 +158,7 @@ fn a_burst_of_dropped_frames_is_held_counted_and_flown_through() {
     // One run of 20, starting at the fault's sample, each the sample
     // before the gap held.
     let start = filled[0].sample;
-    assert_eq!(start, 2000, "the drop was scheduled at 0.2 s");
+    assert_eq!(start, 8000, "the drop was scheduled at 0.8 s");
     let before = &run.raw[start as usize - 1];
     for (i, f) in filled.iter().enumerate() {
         assert_eq!(f.sample, start + i as u64);
@@ -169,6 +171,14 @@ fn a_burst_of_dropped_frames_is_held_counted_and_flown_through() {
         run.stdout
     );
     assert!(!run.stdout.contains("STOPPED ON A FAULT"), "{}", run.stdout);
+    // Through the gap the stages moved as the host modelled them: the
+    // missed tick continued the line. (A mock that held the last
+    // setpoint there was 0.029 mrad from the model, 5 frames beyond.)
+    assert!(
+        run.stdout.contains(", 0 beyond 0.01 mrad"),
+        "{}",
+        run.stdout
+    );
     run.check_replay();
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -250,6 +260,16 @@ fn a_crc_storm_is_flown_through_above_the_good_rate_and_stops_below_it() {
         k = end;
     }
     assert!(run.fault_codes().is_empty(), "{}", run.stdout);
+    // The host's model of the stages agrees with the platform's own
+    // feedback through the storm: at a tick whose setpoint never came (its
+    // sample was lost) both continue the line, as the firmware's latch
+    // does. (A lockstep mock that held the last setpoint there was 22 mrad
+    // from the model, and the run stopped on SENSOR FAULT.)
+    assert!(
+        run.stdout.contains(", 0 beyond 0.01 mrad"),
+        "{}",
+        run.stdout
+    );
     let reported = format!("(filled {})", filled.len());
     assert!(run.stdout.contains(&reported), "{}", run.stdout);
     run.check_replay();

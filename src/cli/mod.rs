@@ -459,8 +459,9 @@ pub struct MockBalanceArgs {
     /// The platform latches the setpoint computed from sample q for sample
     /// q + N, as firmware on the balance's sample clock does (a real rig
     /// config's `platform.setpoint_latency_samples`; default: the config's
-    /// `sim.setpoint_latency_samples`). Without either, a setpoint applies
-    /// when it arrives.
+    /// `sim.setpoint_latency_samples`). Without either, a lockstep device
+    /// latches for the next sample and a free-running one applies a
+    /// setpoint when it arrives.
     #[arg(long, value_name = "N")]
     pub setpoint_latency_samples: Option<u32>,
     /// Write every sample made, before any stream fault, to this file:

@@ -35,8 +35,8 @@ pub struct MockBalanceOptions {
     pub lockstep: bool,
     /// The platform latches the setpoint computed from sample q for its
     /// tick at sample q + this (it shares the balance's sample clock, as
-    /// CiA 402's SYNC does); `None` applies each on arrival (in lockstep,
-    /// the same as 1).
+    /// CiA 402's SYNC does); `None` applies each on arrival and holds it
+    /// through ticks that get none.
     pub setpoint_latency_samples: Option<u32>,
     /// A stable name for the balance pty (a symlink, re-pointed when a
     /// disconnect fault replugs the device), as udev gives USB serial.
