@@ -3,6 +3,8 @@
 //! runs them inside a small VM: `tests/vcan/run.sh` (see its README). On a
 //! machine with vcan0 they run natively with `-- --ignored`.
 
+mod common;
+
 use std::time::{Duration, Instant};
 
 use tether_rig::clock::{monotonic_ns, sleep_until_ns};
@@ -264,6 +266,8 @@ fn a_closed_loop_over_can_fd_equals_the_serial_one_bit_for_bit() {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
             .args(["run", "--transport", transport, "--trials", "1", "--config"])
             .arg(&config)
+            // One emulated CPU runs the host, the mock and the guest kernel.
+            .args(common::STARVED_MOCK_WATCHDOG)
             .args(["--rig", transport, "--name", transport, "--out-dir"])
             .arg(&dir)
             .output()

@@ -2,6 +2,7 @@
 
 /// A rig name of this test's own: runs in parallel must not share one
 /// (a second run on a rig refuses to start).
+#[allow(dead_code)]
 pub fn unique_rig() -> String {
     static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
