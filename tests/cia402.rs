@@ -767,3 +767,59 @@ fn finishing_disables_an_enabled_drive_and_leaves_a_faulted_one_in_fault() {
     let drive = handle.join().unwrap();
     assert_eq!((drive.state(), drive.counts().faults), (State::Fault, 1));
 }
+
+/// A drive that dropped out of NMT operational by itself (a communication
+/// error, under 0x1029's default behaviour) takes no SYNC and sends no
+/// TPDO, so the run's end finds no answer to its disable walk. It then
+/// disables the drive over SDO, each state read back from 0x6041; a drive
+/// that answers nothing but NMT is reported not left safe, with both
+/// walks' reasons.
+#[test]
+fn finishing_a_drive_that_left_operational_disables_it_over_sdo() {
+    let (mut platform, handle) = fly_into_a_communication_error(config(), 0);
+    let note = platform.finish().unwrap().unwrap();
+    assert_eq!(
+        note,
+        "the drive is disabled over SDO through [OperationEnabled, SwitchedOn, ReadyToSwitchOn, \
+         SwitchOnDisabled], and pre-operational (over PDO: the drive did not reach Disabled \
+         within 800 cycles; no TPDO answered its SYNCs)"
+    );
+    drop(platform);
+    let drive = handle.join().unwrap();
+    assert_eq!(
+        (drive.state(), drive.nmt()),
+        (State::SwitchOnDisabled, NmtState::PreOperational)
+    );
+
+    // An SDO timeout shorter than the simulated drive's idle exit (0.3 s).
+    let mut quick_sdo = config();
+    quick_sdo.sdo_timeout = Duration::from_millis(100);
+    let (mut platform, handle) = fly_into_a_communication_error(quick_sdo, 2);
+    let error = platform.finish().unwrap_err().to_string();
+    assert!(
+        error.contains("no TPDO answered its SYNCs; over SDO then: reading the statusword")
+            && error.contains("no answer within 100 ms"),
+        "{error}"
+    );
+    drop(platform);
+    let drive = handle.join().unwrap();
+    assert_eq!(
+        (drive.state(), drive.nmt()),
+        (State::OperationEnabled, NmtState::Stopped)
+    );
+}
+
+/// A drive flown for 50 cycles, then hit by a communication error that it
+/// handles as 0x1029 value `behaviour` says.
+fn fly_into_a_communication_error(
+    config: Cia402Config,
+    behaviour: u8,
+) -> (Cia402Platform<MemoryBus>, JoinHandle<SimDrive>) {
+    let (bus, handle) = serve_until_dropped(SimDrive::new(DriveConfig::new(node())));
+    let mut platform = Cia402Platform::start(bus, "memory", config).unwrap();
+    fly(&mut platform, &[0.01; 50]);
+    platform
+        .write_object(vendor::COMMUNICATION_ERROR, 0, &[behaviour])
+        .unwrap();
+    (platform, handle)
+}

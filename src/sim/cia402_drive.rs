@@ -85,6 +85,19 @@ impl DriveFault {
     }
 }
 
+/// Whether `request` was an expedited SDO download of the controlword
+/// (0x6040:00) that `answer` confirmed (CiA 301 §7.2.4.3.3: ccs 1 in the
+/// request's top bits; scs 3, 0x60, in the answer).
+fn writes_controlword(request: &CanFrame, answer: &CanFrame) -> bool {
+    let (q, a) = (request.data(), answer.data());
+    q.len() >= 4
+        && q[0] >> 5 == 1
+        && q[0] & 0x02 != 0
+        && u16::from_le_bytes([q[1], q[2]]) == 0x6040
+        && q[3] == 0
+        && a.first() == Some(&0x60)
+}
+
 pub fn parse_u32(text: &str) -> Result<u32, String> {
     let t = text.trim();
     match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
@@ -146,6 +159,11 @@ pub mod vendor {
     /// Writing 1 trips the drive's quick-stop input at the next SYNC:
     /// operation enabled goes to quick stop active with no fault.
     pub const QUICK_STOP_INPUT: u16 = 0x2201;
+    /// A communication error, handled as CiA 301's error behaviour
+    /// (0x1029:01) says for the value written: 0 drops the drive to NMT
+    /// pre-operational (no SYNC, no PDO, SDO still answered), 1 changes
+    /// nothing, 2 stops it (nothing but NMT answered).
+    pub const COMMUNICATION_ERROR: u16 = 0x2202;
 }
 
 #[derive(Clone, Debug)]
@@ -540,6 +558,12 @@ impl Od {
             }
             (vendor::INJECT_FAULT, 0) => self.pending_fault = Some(int(v, 2)? as u16),
             (vendor::QUICK_STOP_INPUT, 0) => self.pending_quick_stop = int(v, 1)? == 1,
+            (vendor::COMMUNICATION_ERROR, 0) => match int(v, 1)? {
+                0 if self.nmt == NmtState::Operational => self.nmt = NmtState::PreOperational,
+                0 | 1 => {}
+                2 => self.nmt = NmtState::Stopped,
+                _ => return Err(AbortCode::INVALID_VALUE),
+            },
             _ => {
                 return Err(match self.read_value(a) {
                     Ok(_) => AbortCode::READ_ONLY,
@@ -816,7 +840,11 @@ impl SimDrive {
         if self.od.nmt != NmtState::Stopped
             && let Some(answer) = self.sdo.on_frame(frame, &mut self.od)
         {
+            let controlword_written = writes_controlword(frame, &answer);
             out.push(answer);
+            if controlword_written {
+                self.run_state_machine(&mut out);
+            }
             return out;
         }
         if self.od.nmt == NmtState::Operational {
@@ -850,6 +878,39 @@ impl SimDrive {
         }
     }
 
+    /// The power state machine reads the controlword: at each SYNC, and at
+    /// once when an SDO writes it (a drive's own cycle runs whether or not
+    /// the bus is operational).
+    fn run_state_machine(&mut self, out: &mut Vec<CanFrame>) {
+        let od = &mut self.od;
+        let cw = od.controlword;
+        match od.state {
+            State::FaultReactionActive => od.state = State::Fault,
+            state => {
+                if let Some(command) = decode_controlword(cw, od.last_controlword)
+                    && let Some(next) = transition(state, command)
+                {
+                    if command == Command::FaultReset {
+                        od.error_code = 0;
+                        od.error_register = 0;
+                        od.last_controlword = cw;
+                        let mut reset = Vec::new();
+                        self.emcy(0, 0, &mut reset);
+                        self.od.error_code = 0;
+                        out.extend(reset);
+                    }
+                    let od = &mut self.od;
+                    if next == State::OperationEnabled && state != State::QuickStopActive {
+                        // CSP starts from where the drive stands.
+                        od.servo.velocity = 0.0;
+                    }
+                    od.state = next;
+                }
+            }
+        }
+        self.od.last_controlword = cw;
+    }
+
     fn on_sync(&mut self, counter: Option<u8>, now_ns: u64, out: &mut Vec<CanFrame>) {
         // An external stage's reference as it stands, before this SYNC's
         // target: the next ramp starts there.
@@ -879,34 +940,7 @@ impl SimDrive {
         for (n, values) in std::mem::take(&mut self.pending_rpdo) {
             self.apply_rpdo(n, &values);
         }
-        // The state machine reads the controlword.
-        let od = &mut self.od;
-        let cw = od.controlword;
-        match od.state {
-            State::FaultReactionActive => od.state = State::Fault,
-            state => {
-                if let Some(command) = decode_controlword(cw, od.last_controlword)
-                    && let Some(next) = transition(state, command)
-                {
-                    if command == Command::FaultReset {
-                        od.error_code = 0;
-                        od.error_register = 0;
-                        od.last_controlword = cw;
-                        let mut reset = Vec::new();
-                        self.emcy(0, 0, &mut reset);
-                        self.od.error_code = 0;
-                        out.extend(reset);
-                    }
-                    let od = &mut self.od;
-                    if next == State::OperationEnabled && state != State::QuickStopActive {
-                        // CSP starts from where the drive stands.
-                        od.servo.velocity = 0.0;
-                    }
-                    od.state = next;
-                }
-            }
-        }
-        self.od.last_controlword = cw;
+        self.run_state_machine(out);
         let scheduled = self
             .od
             .config
@@ -1168,29 +1202,49 @@ mod tests {
         );
     }
 
+    /// Node 3 after its boot-up (pre-operational), and an SDO client for it.
+    fn booted_drive() -> (SimDrive, crate::platform::cia402::cia301::SdoClient) {
+        let node = NodeId::new(3).unwrap();
+        let mut drive = SimDrive::new(DriveConfig::new(node));
+        let _ = drive.tick(0);
+        (
+            drive,
+            crate::platform::cia402::cia301::SdoClient::new(node, 1),
+        )
+    }
+
+    /// What an SDO write of `index`:00 came to: downloaded (None) or the
+    /// abort's code.
+    fn sdo_write(
+        client: &mut crate::platform::cia402::cia301::SdoClient,
+        drive: &mut SimDrive,
+        index: u16,
+        value: &[u8],
+    ) -> Option<AbortCode> {
+        use crate::platform::cia402::cia301::{Address, SdoError, SdoEvent};
+        let request = client.download(Address::new(index, 0), value, 0).unwrap();
+        let answers = drive.on_frame(&request, 0);
+        let answer = answers
+            .iter()
+            .find(|f| f.id == 0x580 + u16::from(drive.node().get()))
+            .unwrap();
+        match client.on_frame(answer, 0) {
+            SdoEvent::Downloaded => None,
+            SdoEvent::Failed(SdoError::Aborted { code, .. }, _) => Some(code),
+            other => panic!("{other:?}"),
+        }
+    }
+
     /// 0x1019 as CiA 301 has it: set only while the SYNC cycle is stopped,
     /// to 0 or 2..=240; and a SYNC of a length it does not ask for is an
     /// EMCY 0x8240, not a SYNC.
     #[test]
     fn the_sync_counter_overflow_sets_the_sync_length_the_drive_takes() {
-        use crate::platform::cia402::cia301::{
-            Address, Emcy, NmtCommand, SdoClient, SdoError, SdoEvent, emcy_id, nmt_frame,
-            sync_frame,
-        };
-        let node = NodeId::new(3).unwrap();
-        let mut drive = SimDrive::new(DriveConfig::new(node));
-        let _ = drive.tick(0);
-        let mut client = SdoClient::new(node, 1);
-        // What a write came to: downloaded (None) or the abort's code.
+        use crate::platform::cia402::cia301::{Emcy, NmtCommand, emcy_id, nmt_frame, sync_frame};
+        let (mut drive, mut client) = booted_drive();
+        let node = drive.node();
         let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {
-            let request = client.download(Address::new(index, 0), value, 0).unwrap();
-            let answers = drive.on_frame(&request, 0);
-            let answer = answers.iter().find(|f| f.id == 0x583).unwrap();
-            match client.on_frame(answer, 0) {
-                SdoEvent::Downloaded => None,
-                SdoEvent::Failed(SdoError::Aborted { code, .. }, _) => Some(code),
-                other => panic!("{other:?}"),
-            }
+            sdo_write(&mut client, drive, index, value)
         };
         assert_eq!(write(&mut drive, 0x1006, &1000u32.to_le_bytes()), None);
         // Not while the cycle runs.
@@ -1247,6 +1301,54 @@ mod tests {
         drive.od.write(heartbeat, &50u16.to_le_bytes()).unwrap();
         reset(&mut drive, NmtCommand::ResetNode);
         assert_eq!((drive.od.read(window), drive.od.read(heartbeat)), power_on);
+    }
+
+    /// A controlword written by SDO acts at once, in pre-operational too,
+    /// where no SYNC comes: a drive's own cycle runs whatever the bus
+    /// does. A communication error does what 0x1029's value says.
+    #[test]
+    fn an_sdo_controlword_acts_at_once_and_a_communication_error_leaves_operational() {
+        use crate::platform::cia402::cia301::{Address, NmtCommand, SdoClient, nmt_frame};
+        let (mut drive, mut client) = booted_drive();
+        let node = drive.node();
+        let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {
+            sdo_write(&mut client, drive, index, value)
+        };
+        assert_eq!(
+            (drive.nmt(), drive.state()),
+            (NmtState::PreOperational, State::SwitchOnDisabled)
+        );
+        let shutdown = Command::Shutdown.controlword().to_le_bytes();
+        assert_eq!(write(&mut drive, 0x6040, &shutdown), None);
+        assert_eq!(drive.state(), State::ReadyToSwitchOn);
+        let disable_voltage = Command::DisableVoltage.controlword().to_le_bytes();
+        assert_eq!(write(&mut drive, 0x6040, &disable_voltage), None);
+        assert_eq!(drive.state(), State::SwitchOnDisabled);
+
+        let error = vendor::COMMUNICATION_ERROR;
+        assert_eq!(write(&mut drive, error, &[0]), None);
+        assert_eq!(
+            drive.nmt(),
+            NmtState::PreOperational,
+            "not operational: no change"
+        );
+        let _ = drive.on_frame(&nmt_frame(NmtCommand::Start, Some(node)), 0);
+        assert_eq!(write(&mut drive, error, &[1]), None);
+        assert_eq!(drive.nmt(), NmtState::Operational);
+        assert_eq!(
+            write(&mut drive, error, &[3]),
+            Some(AbortCode::INVALID_VALUE)
+        );
+        assert_eq!(write(&mut drive, error, &[0]), None);
+        assert_eq!(drive.nmt(), NmtState::PreOperational);
+        let _ = drive.on_frame(&nmt_frame(NmtCommand::Start, Some(node)), 0);
+        assert_eq!(write(&mut drive, error, &[2]), None);
+        assert_eq!(drive.nmt(), NmtState::Stopped);
+        // Stopped, it answers no SDO.
+        let request = SdoClient::new(node, 1)
+            .upload(Address::new(0x6041, 0), 0)
+            .unwrap();
+        assert_eq!(drive.on_frame(&request, 0), []);
     }
 
     #[test]

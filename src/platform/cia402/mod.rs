@@ -293,6 +293,13 @@ pub enum Cia402Error {
     Statusword(u16),
     #[error("the drive stopped: {0}")]
     Stopped(StopReason),
+    #[error("{what}: {source}")]
+    SdoAtFinish { what: String, source: SdoError },
+    #[error("{pdo}; over SDO then: {sdo}")]
+    NotDisabled {
+        pdo: Box<Cia402Error>,
+        sdo: Box<Cia402Error>,
+    },
 }
 
 fn states_seen(seen: &[State]) -> String {
@@ -1019,11 +1026,52 @@ impl<B: CanBus> Cia402Platform<B> {
     /// pre-operational.
     pub fn disable(&mut self) -> Result<Vec<State>, Cia402Error> {
         let seen = self.walk(Goal::Disabled)?;
-        self.bus.send(&nmt_frame(
-            NmtCommand::EnterPreOperational,
-            Some(self.config.node),
-        ))?;
+        self.enter_pre_operational()?;
         Ok(seen)
+    }
+
+    fn enter_pre_operational(&mut self) -> Result<(), Cia402Error> {
+        let command = nmt_frame(NmtCommand::EnterPreOperational, Some(self.config.node));
+        Ok(self.bus.send(&command)?)
+    }
+
+    /// The disable walk over SDO, for a drive whose PDOs no longer answer
+    /// (it dropped out of NMT operational, say): SDO still reaches it.
+    /// Each state is read from 0x6041 before the next controlword goes to
+    /// 0x6040, so every transition is observed, as in the PDO walk.
+    pub fn disable_over_sdo(&mut self) -> Result<Vec<State>, Cia402Error> {
+        let at_finish = |e| match e {
+            Cia402Error::Sdo { what, source } => Cia402Error::SdoAtFinish { what, source },
+            other => other,
+        };
+        let mut enabler = Enabler::new(Goal::Disabled);
+        let cycle = Duration::from_secs_f64(self.config.cycle_s);
+        for _ in 0..self.walk_cycles() {
+            let statusword = self
+                .read_u32("reading the statusword", Address::new(0x6041, 0))
+                .map_err(at_finish)? as u16;
+            match enabler.step(statusword) {
+                Ok(Step::Reached) => {
+                    self.enter_pre_operational()?;
+                    return Ok(enabler.seen);
+                }
+                Ok(Step::Send(controlword)) => self
+                    .write(
+                        "writing the controlword",
+                        Address::new(0x6040, 0),
+                        &controlword.to_le_bytes(),
+                    )
+                    .map_err(at_finish)?,
+                Err(sw) => return Err(Cia402Error::Statusword(sw)),
+            }
+            std::thread::sleep(cycle);
+        }
+        Err(Cia402Error::Transition {
+            goal: Goal::Disabled,
+            cycles: self.walk_cycles(),
+            seen: enabler.seen,
+            emcy: None,
+        })
     }
 
     fn io(&self, e: Cia402Error) -> PlatformError {
@@ -1102,16 +1150,33 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
 
     /// Disables the drive, so that no target stays in force once the
     /// master is gone. A drive in fault stays there, for the operator to
-    /// read (the walk does not reset it).
+    /// read (the walk does not reset it). When no TPDO answers the walk,
+    /// it goes over SDO, which reaches a drive that left NMT operational.
     fn finish(&mut self) -> Result<Option<String>, PlatformError> {
-        let seen = self.disable().map_err(|e| self.io(e))?;
+        let (seen, over_sdo) = match self.disable() {
+            Ok(seen) => (seen, None),
+            Err(pdo @ Cia402Error::Transition { .. }) => match self.disable_over_sdo() {
+                Ok(seen) => (seen, Some(pdo)),
+                Err(sdo) => {
+                    return Err(self.io(Cia402Error::NotDisabled {
+                        pdo: Box::new(pdo),
+                        sdo: Box::new(sdo),
+                    }));
+                }
+            },
+            Err(e) => return Err(self.io(e)),
+        };
+        let (how, why_sdo) = match &over_sdo {
+            Some(pdo) => (" over SDO", format!(" (over PDO: {pdo})")),
+            None => ("", String::new()),
+        };
         Ok(Some(if seen.last() == Some(&State::Fault) {
             let why = self
                 .fault_text()
                 .unwrap_or_else(|| "no stop latched".into());
-            format!("the drive is left in fault, and pre-operational: {why}")
+            format!("the drive is left in fault, and pre-operational{why_sdo}: {why}")
         } else {
-            format!("the drive is disabled through {seen:?}, and pre-operational")
+            format!("the drive is disabled{how} through {seen:?}, and pre-operational{why_sdo}")
         }))
     }
 
