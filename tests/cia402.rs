@@ -65,7 +65,7 @@ fn config() -> Cia402Config {
     c
 }
 
-fn settle(platform: &mut Cia402Platform<MemoryBus>) {
+fn settle<B: CanBus>(platform: &mut Cia402Platform<B>) {
     let until = monotonic_ns() + 3_000_000_000;
     while platform.view().tpdos < platform.syncs_sent() && monotonic_ns() < until {
         std::thread::sleep(Duration::from_micros(50));
@@ -76,7 +76,7 @@ fn settle(platform: &mut Cia402Platform<MemoryBus>) {
 /// Runs `targets` at the cycle rate through the Platform trait. Each
 /// command is a cycle, whose SYNC applies the target of the one before
 /// (what the host's model of the stage takes in), as the encoder rounds it.
-fn fly(platform: &mut Cia402Platform<MemoryBus>, targets: &[f64]) {
+fn fly<B: CanBus>(platform: &mut Cia402Platform<B>, targets: &[f64]) {
     let period = (platform.config().cycle_s * 1e9) as u64;
     let t0 = monotonic_ns();
     let mut last: Option<(f64, u64)> = None;
@@ -768,58 +768,84 @@ fn finishing_disables_an_enabled_drive_and_leaves_a_faulted_one_in_fault() {
     assert_eq!((drive.state(), drive.counts().faults), (State::Fault, 1));
 }
 
-/// A drive that dropped out of NMT operational by itself (a communication
-/// error, under 0x1029's default behaviour) takes no SYNC and sends no
-/// TPDO, so the run's end finds no answer to its disable walk. It then
-/// disables the drive over SDO, each state read back from 0x6041; a drive
-/// that answers nothing but NMT is reported not left safe, with both
-/// walks' reasons.
+/// A drive that dropped out of NMT operational by itself on a
+/// communication error (0x1029 = 0, pre-operational; 2, stopped) takes no
+/// SYNC and sends no TPDO, so the run's end finds no answer to its
+/// disable walk. It then sends NMT pre-operational, which a stopped drive
+/// takes too, and disables the drive over SDO, each state read back from
+/// 0x6041. A drive no frame reaches any more is reported not left safe,
+/// with both walks' reasons.
 #[test]
 fn finishing_a_drive_that_left_operational_disables_it_over_sdo() {
-    let (mut platform, handle) = fly_into_a_communication_error(config(), 0);
-    let note = platform.finish().unwrap().unwrap();
-    assert_eq!(
-        note,
-        "the drive is disabled over SDO through [OperationEnabled, SwitchedOn, ReadyToSwitchOn, \
-         SwitchOnDisabled], and pre-operational (over PDO: the drive did not reach Disabled \
-         within 800 cycles; no TPDO answered its SYNCs)"
-    );
-    drop(platform);
-    let drive = handle.join().unwrap();
-    assert_eq!(
-        (drive.state(), drive.nmt()),
-        (State::SwitchOnDisabled, NmtState::PreOperational)
-    );
+    for behaviour in [0, 2] {
+        let (bus, handle) = serve_until_dropped(SimDrive::new(DriveConfig::new(node())));
+        let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+        fly(&mut platform, &[0.01; 50]);
+        platform
+            .write_object(vendor::COMMUNICATION_ERROR, 0, &[behaviour])
+            .unwrap();
+        let note = platform.finish().unwrap().unwrap();
+        assert_eq!(
+            note,
+            "the drive is disabled over SDO through [OperationEnabled, SwitchedOn, \
+             ReadyToSwitchOn, SwitchOnDisabled], and pre-operational (over PDO: the drive did \
+             not reach Disabled within 800 cycles; no TPDO answered its SYNCs)",
+            "0x1029 = {behaviour}"
+        );
+        drop(platform);
+        let drive = handle.join().unwrap();
+        assert_eq!(
+            (drive.state(), drive.nmt()),
+            (State::SwitchOnDisabled, NmtState::PreOperational),
+            "0x1029 = {behaviour}"
+        );
+    }
 
-    // An SDO timeout shorter than the simulated drive's idle exit (0.3 s).
-    let mut quick_sdo = config();
-    quick_sdo.sdo_timeout = Duration::from_millis(100);
-    let (mut platform, handle) = fly_into_a_communication_error(quick_sdo, 2);
+    let (bus, handle) = serve_until_dropped(SimDrive::new(DriveConfig::new(node())));
+    let cut = Arc::new(AtomicBool::new(false));
+    let bus = CuttableBus {
+        inner: bus,
+        cut: Arc::clone(&cut),
+    };
+    let mut platform = Cia402Platform::start(bus, "memory", config()).unwrap();
+    fly(&mut platform, &[0.01; 50]);
+    cut.store(true, Ordering::Relaxed);
     let error = platform.finish().unwrap_err().to_string();
     assert!(
-        error.contains("no TPDO answered its SYNCs; over SDO then: reading the statusword")
-            && error.contains("no answer within 100 ms"),
+        error.ends_with(
+            "no TPDO answered its SYNCs; over SDO then: reading the statusword: \
+             SDO 0x6041:00: no answer within 3000 ms"
+        ),
         "{error}"
     );
     drop(platform);
     let drive = handle.join().unwrap();
     assert_eq!(
         (drive.state(), drive.nmt()),
-        (State::OperationEnabled, NmtState::Stopped)
+        (State::OperationEnabled, NmtState::Operational),
+        "nothing reached the drive"
     );
 }
 
-/// A drive flown for 50 cycles, then hit by a communication error that it
-/// handles as 0x1029 value `behaviour` says.
-fn fly_into_a_communication_error(
-    config: Cia402Config,
-    behaviour: u8,
-) -> (Cia402Platform<MemoryBus>, JoinHandle<SimDrive>) {
-    let (bus, handle) = serve_until_dropped(SimDrive::new(DriveConfig::new(node())));
-    let mut platform = Cia402Platform::start(bus, "memory", config).unwrap();
-    fly(&mut platform, &[0.01; 50]);
-    platform
-        .write_object(vendor::COMMUNICATION_ERROR, 0, &[behaviour])
-        .unwrap();
-    (platform, handle)
+/// The master's end of a cable a test can pull: once cut, what is sent is
+/// lost and nothing arrives.
+struct CuttableBus {
+    inner: MemoryBus,
+    cut: Arc<AtomicBool>,
+}
+
+impl CanBus for CuttableBus {
+    fn send(&mut self, frame: &CanFrame) -> std::io::Result<()> {
+        if self.cut.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        self.inner.send(frame)
+    }
+    fn recv(&mut self, timeout: Duration) -> std::io::Result<Option<CanFrame>> {
+        if self.cut.load(Ordering::Relaxed) {
+            std::thread::sleep(timeout);
+            return Ok(None);
+        }
+        self.inner.recv(timeout)
+    }
 }

@@ -4,6 +4,7 @@
 //! `tests/vcan/run.sh` (the binary comes in with `TETHER_VCAN_FILES`).
 
 mod cia402_support;
+mod common;
 mod counting_alloc;
 
 use std::io::{BufRead, BufReader};
@@ -544,7 +545,7 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
         !stdout.contains("BALANCE OFF ITS RATE"),
         "the VM did not keep the balance's rate: give it two CPUs (TETHER_VCAN_SMP=2)\n{stdout}"
     );
-    let (frames, worst_mrad, beyond) = stage_model_against_feedback(&stdout);
+    let (frames, worst_mrad, beyond) = common::stage_model_against_feedback(&stdout);
     // The model is the stage to the encoder's count wherever the host
     // placed the SYNC on the sample the drive applied it at; a sample off
     // (a SYNC that reached the drive just after the host's estimate of
@@ -563,30 +564,6 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
     assert!(frames > 1_000.0, "{stdout}");
     assert!(worst_mrad < 50.0, "{stdout}");
     println!("{beyond} of {frames} frames beyond 0.01 mrad");
-}
-
-/// The run's line "stage model against the platform's feedback: N
-/// frames, worst X mrad at sequence S, K beyond 0.01 mrad": N, X and K.
-fn stage_model_against_feedback(stdout: &str) -> (f64, f64, f64) {
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with("stage model against the platform's feedback"))
-        .unwrap_or_else(|| panic!("{stdout}"));
-    println!("{line}");
-    let number = |after: &str| -> f64 {
-        line.split(after)
-            .nth(1)
-            .and_then(|t| t.split_whitespace().next())
-            .and_then(|t| t.trim_end_matches(',').parse().ok())
-            .unwrap_or_else(|| panic!("{after:?} in {line}"))
-    };
-    let beyond: f64 = line
-        .split(", ")
-        .find(|part| part.contains(" beyond "))
-        .and_then(|part| part.split_whitespace().next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no count beyond in {line}"));
-    (number("feedback: "), number("worst "), beyond)
 }
 
 /// The kernel's own count of frames a full receive queue dropped

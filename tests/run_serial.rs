@@ -572,14 +572,8 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     // The host's model of the realistic stages is the plant, and in
     // lockstep every setpoint takes effect as modelled: the platform's own
     // feedback (1 kHz) agrees with it to the wire's f32 throughout.
-    let frames: u64 = stdout
-        .split("stage model against the platform's feedback: ")
-        .nth(1)
-        .and_then(|rest| rest.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("{stdout}"));
-    assert!(frames > 100, "{stdout}");
-    assert!(stdout.contains(", 0 beyond 0.01 mrad"), "{stdout}");
+    let (frames, _, beyond) = common::stage_model_against_feedback(&stdout);
+    assert!(frames > 100.0 && beyond == 0.0, "{stdout}");
     let serial_log = read_log(&dir.join("run.mcap")).unwrap();
     let in_process_dir = dir.join("in-process");
     let in_process = Command::new(env!("CARGO_BIN_EXE_tether"))
@@ -628,7 +622,7 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
 }
 
 /// A device unplugged mid-trial: the stream stops, motion stops (a stream
-/// stall), the log is complete with every sample up to the unplug, no
+/// stall, or the gap when it comes back), the log is complete with every sample up to the unplug, no
 /// panic; and a new run afterwards starts and flies cleanly.
 #[test]
 fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {

@@ -174,11 +174,8 @@ fn a_burst_of_dropped_frames_is_held_counted_and_flown_through() {
     // Through the gap the stages moved as the host modelled them: the
     // missed tick continued the line. (A mock that held the last
     // setpoint there was 0.029 mrad from the model, 5 frames beyond.)
-    assert!(
-        run.stdout.contains(", 0 beyond 0.01 mrad"),
-        "{}",
-        run.stdout
-    );
+    let (frames, _, beyond) = common::stage_model_against_feedback(&run.stdout);
+    assert!(frames > 1000.0 && beyond == 0.0, "{}", run.stdout);
     run.check_replay();
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -265,11 +262,8 @@ fn a_crc_storm_is_flown_through_above_the_good_rate_and_stops_below_it() {
     // sample was lost) both continue the line, as the firmware's latch
     // does. (A lockstep mock that held the last setpoint there was 22 mrad
     // from the model, and the run stopped on SENSOR FAULT.)
-    assert!(
-        run.stdout.contains(", 0 beyond 0.01 mrad"),
-        "{}",
-        run.stdout
-    );
+    let (frames, _, beyond) = common::stage_model_against_feedback(&run.stdout);
+    assert!(frames > 1000.0 && beyond == 0.0, "{}", run.stdout);
     let reported = format!("(filled {})", filled.len());
     assert!(run.stdout.contains(&reported), "{}", run.stdout);
     run.check_replay();

@@ -85,19 +85,6 @@ impl DriveFault {
     }
 }
 
-/// Whether `request` was an expedited SDO download of the controlword
-/// (0x6040:00) that `answer` confirmed (CiA 301 §7.2.4.3.3: ccs 1 in the
-/// request's top bits; scs 3, 0x60, in the answer).
-fn writes_controlword(request: &CanFrame, answer: &CanFrame) -> bool {
-    let (q, a) = (request.data(), answer.data());
-    q.len() >= 4
-        && q[0] >> 5 == 1
-        && q[0] & 0x02 != 0
-        && u16::from_le_bytes([q[1], q[2]]) == 0x6040
-        && q[3] == 0
-        && a.first() == Some(&0x60)
-}
-
 pub fn parse_u32(text: &str) -> Result<u32, String> {
     let t = text.trim();
     match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
@@ -162,7 +149,7 @@ pub mod vendor {
     /// A communication error, handled as CiA 301's error behaviour
     /// (0x1029:01) says for the value written: 0 drops the drive to NMT
     /// pre-operational (no SYNC, no PDO, SDO still answered), 1 changes
-    /// nothing, 2 stops it (nothing but NMT answered).
+    /// nothing, 2 stops it (NMT commands and its heartbeat only).
     pub const COMMUNICATION_ERROR: u16 = 0x2202;
 }
 
@@ -224,6 +211,9 @@ struct Od {
     tpdo: [Pdo; 2],
     controlword: u16,
     last_controlword: u16,
+    /// An SDO wrote the controlword: outside NMT operational the state
+    /// machine reads it at once, since no SYNC comes there.
+    controlword_by_sdo: bool,
     mode: i8,
     target: i32,
     velocity_offset: i32,
@@ -283,6 +273,7 @@ impl Od {
             ],
             controlword: 0,
             last_controlword: 0,
+            controlword_by_sdo: false,
             mode: 0,
             target: 0,
             velocity_offset: 0,
@@ -588,8 +579,11 @@ impl ObjectDictionary for Od {
     fn read(&mut self, a: Address) -> Result<Vec<u8>, AbortCode> {
         self.read_value(a)
     }
+    /// An SDO's write; an RPDO's goes straight to `write_value`.
     fn write(&mut self, a: Address, v: &[u8]) -> Result<(), AbortCode> {
-        self.write_value(a, v)
+        self.write_value(a, v)?;
+        self.controlword_by_sdo |= a == Address::new(0x6040, 0);
+        Ok(())
     }
 }
 
@@ -840,9 +834,11 @@ impl SimDrive {
         if self.od.nmt != NmtState::Stopped
             && let Some(answer) = self.sdo.on_frame(frame, &mut self.od)
         {
-            let controlword_written = writes_controlword(frame, &answer);
             out.push(answer);
-            if controlword_written {
+            // In operational the controlword is the RPDO's, read at SYNC.
+            if std::mem::take(&mut self.od.controlword_by_sdo)
+                && self.od.nmt != NmtState::Operational
+            {
                 self.run_state_machine(&mut out);
             }
             return out;
@@ -878,9 +874,9 @@ impl SimDrive {
         }
     }
 
-    /// The power state machine reads the controlword: at each SYNC, and at
-    /// once when an SDO writes it (a drive's own cycle runs whether or not
-    /// the bus is operational).
+    /// The power state machine reads the controlword: at each SYNC, and,
+    /// outside NMT operational, at once when an SDO writes it (a drive's
+    /// own cycle runs whatever the bus does).
     fn run_state_machine(&mut self, out: &mut Vec<CanFrame>) {
         let od = &mut self.od;
         let cw = od.controlword;
@@ -1303,12 +1299,15 @@ mod tests {
         assert_eq!((drive.od.read(window), drive.od.read(heartbeat)), power_on);
     }
 
-    /// A controlword written by SDO acts at once, in pre-operational too,
-    /// where no SYNC comes: a drive's own cycle runs whatever the bus
-    /// does. A communication error does what 0x1029's value says.
+    /// A controlword written by SDO acts at once outside NMT operational,
+    /// where no SYNC comes (a drive's own cycle runs whatever the bus
+    /// does), and at the SYNC in operational, as an RPDO's. A
+    /// communication error does what 0x1029's value says.
     #[test]
     fn an_sdo_controlword_acts_at_once_and_a_communication_error_leaves_operational() {
-        use crate::platform::cia402::cia301::{Address, NmtCommand, SdoClient, nmt_frame};
+        use crate::platform::cia402::cia301::{
+            Address, NmtCommand, SdoClient, nmt_frame, sync_frame,
+        };
         let (mut drive, mut client) = booted_drive();
         let node = drive.node();
         let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {
@@ -1324,6 +1323,17 @@ mod tests {
         let disable_voltage = Command::DisableVoltage.controlword().to_le_bytes();
         assert_eq!(write(&mut drive, 0x6040, &disable_voltage), None);
         assert_eq!(drive.state(), State::SwitchOnDisabled);
+
+        // Operational, the controlword is read at the SYNC.
+        let _ = drive.on_frame(&nmt_frame(NmtCommand::Start, Some(node)), 0);
+        assert_eq!(write(&mut drive, 0x6040, &shutdown), None);
+        assert_eq!(drive.state(), State::SwitchOnDisabled);
+        let _ = drive.on_frame(&sync_frame(None), 0);
+        assert_eq!(drive.state(), State::ReadyToSwitchOn);
+        assert_eq!(write(&mut drive, 0x6040, &disable_voltage), None);
+        let _ = drive.on_frame(&nmt_frame(NmtCommand::EnterPreOperational, Some(node)), 0);
+        let _ = drive.on_frame(&sync_frame(None), 0);
+        assert_eq!(drive.state(), State::ReadyToSwitchOn, "no SYNC taken");
 
         let error = vendor::COMMUNICATION_ERROR;
         assert_eq!(write(&mut drive, error, &[0]), None);

@@ -35,8 +35,8 @@ pub struct MockBalanceOptions {
     pub lockstep: bool,
     /// The platform latches the setpoint computed from sample q for its
     /// tick at sample q + this (it shares the balance's sample clock, as
-    /// CiA 402's SYNC does); `None` applies each on arrival and holds it
-    /// through ticks that get none.
+    /// CiA 402's SYNC does); `None` latches for the next sample in
+    /// lockstep, and free-running applies each on arrival.
     pub setpoint_latency_samples: Option<u32>,
     /// A stable name for the balance pty (a symlink, re-pointed when a
     /// disconnect fault replugs the device), as udev gives USB serial.
@@ -46,6 +46,17 @@ pub struct MockBalanceOptions {
     /// A simulated CiA 402 drive that moves this balance's pitch stage
     /// (over CAN only): the platform of a rig whose stage is a servo drive.
     pub drive: Option<SharedDrive>,
+}
+
+impl MockBalanceOptions {
+    /// The latch the platform runs. In lockstep always one: a setpoint
+    /// applied on arrival is the same as a latch of 1 only while every
+    /// sample reaches the host. At a tick whose sample was lost (a CRC
+    /// storm) the firmware's latch continues the line, as the host models.
+    fn platform_latch(&self) -> Option<u32> {
+        self.setpoint_latency_samples
+            .or(self.lockstep.then_some(self.rig.setpoint_latency_samples))
+    }
 }
 
 /// The pitch stage as a CiA 402 drive's: the drive runs on its own CAN
@@ -498,7 +509,7 @@ pub fn serve_serial(
     let mut period_ns = (1e9 * rig.sample_interval()) as u64;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let mut inputs = PlatformInputs::new(&options.rig, options.setpoint_latency_samples);
+    let mut inputs = PlatformInputs::new(&options.rig, options.platform_latch());
     let mut pending = Vec::new();
     // The newest sample put into `pending` intact, and the newest written
     // out intact: a lockstep device waits for the answer to the latter
@@ -704,7 +715,7 @@ pub fn serve_can(
     let mut streaming = options.autostart;
     let mut next_due_ns = monotonic_ns();
     rig.set_device_clock_origin_us(next_due_ns / 1000);
-    let mut inputs = PlatformInputs::new(&options.rig, options.setpoint_latency_samples);
+    let mut inputs = PlatformInputs::new(&options.rig, options.platform_latch());
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
         while let Ok(frame) = socket.read_frame() {

@@ -99,3 +99,28 @@ pub fn reaction_of(
     );
     (reaction.sample, wall_ms)
 }
+
+/// The run's line "stage model against the platform's feedback: N
+/// frames, worst X mrad at sequence S, K beyond 0.01 mrad": N, X and K.
+#[allow(dead_code)]
+pub fn stage_model_against_feedback(stdout: &str) -> (f64, f64, f64) {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("stage model against the platform's feedback"))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    println!("{line}");
+    let number = |after: &str| -> f64 {
+        line.split(after)
+            .nth(1)
+            .and_then(|t| t.split_whitespace().next())
+            .and_then(|t| t.trim_end_matches(',').parse().ok())
+            .unwrap_or_else(|| panic!("{after:?} in {line}"))
+    };
+    let beyond: f64 = line
+        .split(", ")
+        .find(|part| part.contains(" beyond "))
+        .and_then(|part| part.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count beyond in {line}"));
+    (number("feedback: "), number("worst "), beyond)
+}

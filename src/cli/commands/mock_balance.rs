@@ -83,15 +83,10 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
             "--setpoint-latency-samples must be at least 1: sample q is made before its setpoint exists"
         );
     }
-    // The command line's latch, else the config's when it is one. In
-    // lockstep always a latch: a setpoint applied on arrival is the same
-    // as a latch of 1 only while every sample reaches the host. At a tick
-    // whose setpoint never comes (a CRC storm lost its sample) the
-    // firmware's latch continues the line, and the host models that.
+    // The command line's latch, else the config's when it is one.
     let setpoint_latency_samples = args
         .setpoint_latency_samples
-        .or((args.lockstep || rig.setpoint_latency_samples > 1)
-            .then_some(rig.setpoint_latency_samples));
+        .or((rig.setpoint_latency_samples > 1).then_some(rig.setpoint_latency_samples));
     let drive = match args.cia402_node {
         Some(node) => {
             let node = NodeId::new(node).ok_or_else(|| anyhow!("--cia402-node must be 1..=127"))?;

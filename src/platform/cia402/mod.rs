@@ -1036,10 +1036,13 @@ impl<B: CanBus> Cia402Platform<B> {
     }
 
     /// The disable walk over SDO, for a drive whose PDOs no longer answer
-    /// (it dropped out of NMT operational, say): SDO still reaches it.
-    /// Each state is read from 0x6041 before the next controlword goes to
-    /// 0x6040, so every transition is observed, as in the PDO walk.
+    /// (it dropped out of NMT operational, say). NMT pre-operational goes
+    /// first: it reaches a stopped drive too, and ends the RPDOs, so no
+    /// controlword of theirs undoes one written here. Each state is read
+    /// from 0x6041 before the next controlword goes to 0x6040, so every
+    /// transition is observed, as in the PDO walk.
     pub fn disable_over_sdo(&mut self) -> Result<Vec<State>, Cia402Error> {
+        self.enter_pre_operational()?;
         let at_finish = |e| match e {
             Cia402Error::Sdo { what, source } => Cia402Error::SdoAtFinish { what, source },
             other => other,
@@ -1051,10 +1054,7 @@ impl<B: CanBus> Cia402Platform<B> {
                 .read_u32("reading the statusword", Address::new(0x6041, 0))
                 .map_err(at_finish)? as u16;
             match enabler.step(statusword) {
-                Ok(Step::Reached) => {
-                    self.enter_pre_operational()?;
-                    return Ok(enabler.seen);
-                }
+                Ok(Step::Reached) => return Ok(enabler.seen),
                 Ok(Step::Send(controlword)) => self
                     .write(
                         "writing the controlword",
@@ -1150,8 +1150,9 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
 
     /// Disables the drive, so that no target stays in force once the
     /// master is gone. A drive in fault stays there, for the operator to
-    /// read (the walk does not reset it). When no TPDO answers the walk,
-    /// it goes over SDO, which reaches a drive that left NMT operational.
+    /// read (the walk does not reset it). A walk that does not get there
+    /// over PDO (no TPDO answers a drive that left NMT operational) is
+    /// made again over SDO.
     fn finish(&mut self) -> Result<Option<String>, PlatformError> {
         let (seen, over_sdo) = match self.disable() {
             Ok(seen) => (seen, None),
