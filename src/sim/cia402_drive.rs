@@ -1078,6 +1078,7 @@ pub fn serve(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::platform::cia402::cia301::SdoClient;
 
     /// An external stage's reference ramps linearly from where it stood
     /// at a SYNC to that SYNC's target over one cycle of position-loop
@@ -1199,30 +1200,27 @@ mod tests {
     }
 
     /// Node 3 after its boot-up (pre-operational), and an SDO client for it.
-    fn booted_drive() -> (SimDrive, crate::platform::cia402::cia301::SdoClient) {
+    fn booted_drive() -> (SimDrive, SdoClient) {
         let node = NodeId::new(3).unwrap();
         let mut drive = SimDrive::new(DriveConfig::new(node));
         let _ = drive.tick(0);
-        (
-            drive,
-            crate::platform::cia402::cia301::SdoClient::new(node, 1),
-        )
+        (drive, SdoClient::new(node, 1))
     }
 
     /// What an SDO write of `index`:00 came to: downloaded (None) or the
     /// abort's code.
     fn sdo_write(
-        client: &mut crate::platform::cia402::cia301::SdoClient,
+        client: &mut SdoClient,
         drive: &mut SimDrive,
         index: u16,
         value: &[u8],
     ) -> Option<AbortCode> {
-        use crate::platform::cia402::cia301::{Address, SdoError, SdoEvent};
+        use crate::platform::cia402::cia301::{SdoError, SdoEvent, sdo_response_id};
         let request = client.download(Address::new(index, 0), value, 0).unwrap();
         let answers = drive.on_frame(&request, 0);
         let answer = answers
             .iter()
-            .find(|f| f.id == 0x580 + u16::from(drive.node().get()))
+            .find(|f| f.id == sdo_response_id(drive.node()))
             .unwrap();
         match client.on_frame(answer, 0) {
             SdoEvent::Downloaded => None,
@@ -1305,9 +1303,7 @@ mod tests {
     /// communication error does what 0x1029's value says.
     #[test]
     fn an_sdo_controlword_acts_at_once_and_a_communication_error_leaves_operational() {
-        use crate::platform::cia402::cia301::{
-            Address, NmtCommand, SdoClient, nmt_frame, sync_frame,
-        };
+        use crate::platform::cia402::cia301::{NmtCommand, nmt_frame, sync_frame};
         let (mut drive, mut client) = booted_drive();
         let node = drive.node();
         let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {
