@@ -346,15 +346,64 @@ fn silence_past_the_watchdog_stops_the_run_at_the_sample_reached() {
     bench.deliver(&mut core, &mut platform, &batch, last);
     let sink = bench.sink.as_mut().unwrap();
     assert_eq!(
-        core.on_silence(&mut bench.experiment, sink, last + 499_000_000),
+        core.on_silence(&mut bench.experiment, sink, last + 499_000_000, 0),
         None
     );
     assert_eq!(
-        core.on_silence(&mut bench.experiment, sink, last + 501_000_000),
+        core.on_silence(&mut bench.experiment, sink, last + 501_000_000, 0),
         Some(LinkStop::StreamStall {
             samples: 10,
             silent: Duration::from_millis(500)
         })
+    );
+    bench.finish();
+}
+
+/// A storm in which no frame survives: silence while the decoder keeps
+/// rejecting frames stops the run once the gap policy's window (0.1 s)
+/// has passed with no good sample, at the poll that sees it, not when
+/// the storm ends. The same silence with nothing rejected is a stall,
+/// left to the watchdog.
+#[test]
+fn a_storm_with_no_good_frame_stops_the_run_within_the_good_fraction_window() {
+    let mut bench = Bench::closed_loop();
+    let window_ns = (bench.setup.stream.good_fraction_window_s * 1e9) as u64;
+    assert_eq!(window_ns, 100_000_000, "rig-config/sim-ideal.toml's window");
+    let due = (bench.setup.stream.good_fraction_window_s * f64::from(RATE)) as u64;
+    let mut platform = RecordingPlatform::default();
+    let mut stalled = bench.core(free_running());
+    let mut stormed = bench.core(free_running());
+    let batch = bench.samples(0..10, 20_000);
+    let last = batch[9].host_receive_ns;
+    bench.deliver(&mut stalled, &mut platform, &batch, last);
+    bench.deliver(&mut stormed, &mut platform, &batch, last);
+    let sink = bench.sink.as_mut().unwrap();
+    // Polls every 10 ms: 3 frames rejected in each while storming.
+    let mut storm_stop = None;
+    for poll in 1..=20u64 {
+        let at = last + poll * 10_000_000;
+        assert_eq!(
+            stalled.on_silence(&mut bench.experiment, sink, at, 7),
+            None,
+            "nothing rejected, {poll} polls in"
+        );
+        if storm_stop.is_none() {
+            storm_stop = stormed
+                .on_silence(&mut bench.experiment, sink, at, 7 + 3 * poll)
+                .map(|stop| (poll, stop));
+        }
+    }
+    assert_eq!(
+        storm_stop,
+        Some((
+            10,
+            LinkStop::StreamDegraded {
+                until: 9 + due,
+                good: 0,
+                due
+            }
+        )),
+        "decided at the first poll {window_ns} ns into the storm"
     );
     bench.finish();
 }

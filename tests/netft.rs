@@ -393,12 +393,12 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
         .output()
         .unwrap();
     drop(device);
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    // Exit 0 only: a stall the latch cannot ride out ends a trial as LINK
+    // GAP, never the session on a jerk (tests/gap_recovery.rs).
+    let stdout = common::succeeded(&out);
     assert!(
-        common::ended_as_planned_or_on_the_open_gap_jerk(&out, &stdout)
-            && stdout.contains("closed loop released at sample"),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+        stdout.contains("closed loop released at sample"),
+        "{stdout}"
     );
     assert!(
         stdout.contains("Net F/T at 127.0.0.1") && stdout.contains("bytes granted by the kernel"),

@@ -201,12 +201,12 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
         &[&["--trials", "3"][..], &STARVED_MOCK_WATCHDOG].concat(),
     );
     drop(device);
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    // Exit 0 only: a stall the latch cannot ride out ends a trial as LINK
+    // GAP, never the session on a jerk (tests/gap_recovery.rs).
+    let stdout = common::succeeded(&out);
     assert!(
-        common::ended_as_planned_or_on_the_open_gap_jerk(&out, &stdout)
-            && stdout.contains("closed loop released at sample"),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+        stdout.contains("closed loop released at sample"),
+        "{stdout}"
     );
     let flown = stdout
         .lines()

@@ -273,6 +273,11 @@ impl SetpointBridge {
         self.gaps_beyond_extrapolation
     }
 
+    /// The tick the last setpoint sent was due at (0 before any).
+    pub fn last_due(&self) -> u64 {
+        self.last_tick
+    }
+
     /// Setpoints that went out changed from the plan.
     pub fn bridged(&self) -> u64 {
         self.bridged

@@ -142,6 +142,12 @@ const FAN_TOLERANCE: f64 = 0.005;
 /// as steady.)
 const STEADY_FLIGHT_S: f64 = 0.5;
 
+/// The time a return's pitch acceleration takes to swing by its limit,
+/// s: the command's lead extrapolates the plan's acceleration over the
+/// delay (h²/2 + 1/ωn², about 1.2e-5 s² at a 4 ms latch), so a jump of
+/// the limit in one sample would step the command by 30 mrad.
+const RETURN_JERK_TIME: f64 = 0.002;
+
 fn rate_hz(sample_interval: f64) -> u32 {
     (1.0 / sample_interval).round() as u32
 }
@@ -520,11 +526,20 @@ impl Session {
 
     /// A return begins from where the stages were planned to be and how
     /// they were planned to move (their commands lead that), the fan's
-    /// command from where the fan is.
+    /// command from where the fan is. The trial's pitch acceleration is
+    /// taken only within the return's own limit: a trial can end at
+    /// several times it (8,600 rad/s² against 2,500, seen after a link
+    /// gap), and turning that round at the return's jerk first ran the
+    /// plan away at 50 rad/s into the stage's end stop, which the balance
+    /// felt at full scale. The command's step limit spreads the cut over
+    /// a sample or two.
     fn start_return(&mut self) {
         let motion = self.core.cueing().planned_motion();
+        let a_max = self.config.return_pitch_acceleration;
         self.pitch_velocity = motion.pitch_rate;
-        self.pitch_acceleration = motion.pitch_acceleration;
+        // (max and min, not clamp: a value that is not a number must not
+        // panic the loop.)
+        self.pitch_acceleration = motion.pitch_acceleration.max(-a_max).min(a_max);
         self.surge_ramp.velocity = motion.surge_velocity;
         self.planned = PlatformPose {
             pitch: motion.pitch,
@@ -532,6 +547,27 @@ impl Session {
             heave: self.command.pose.heave,
         };
         self.command.tunnel_speed = motion.fan_speed;
+    }
+
+    /// The pitch acceleration that stops the return within the stage's
+    /// stroke, where its own limit `a_max` would not: a trial can end
+    /// fast near an end of it. Up to half the stage's acceleration limit
+    /// (as the cueing brakes the surge), from a margin of a hundredth of
+    /// the stroke and of the time the return's jerk takes to reach it (a
+    /// wider margin braked sooner and harder: 6,600 rad/s² from 22 rad/s
+    /// at 31°, which the balance felt at full scale with the insect's
+    /// load).
+    /// `None` where `a_max` brakes in time, or the stage is ideal.
+    fn stroke_braking(&self, velocity: f64, a_max: f64) -> Option<f64> {
+        let stage = self.core.cueing().config().pitch?;
+        let margin = 0.01 * (stage.position_max - stage.position_min);
+        let room = if velocity > 0.0 {
+            stage.position_max - margin - self.planned.pitch
+        } else {
+            self.planned.pitch - (stage.position_min + margin)
+        } - velocity.abs() * RETURN_JERK_TIME;
+        let needed = velocity * velocity / (2.0 * room.max(1e-9));
+        (needed > a_max).then(|| -velocity.signum() * needed.min(0.5 * stage.acceleration_limit))
     }
 
     /// Moves the command one sample toward the trim pose at the return
@@ -556,18 +592,18 @@ impl Session {
         let rate = self.config.return_pitch_rate;
         let v = self.pitch_velocity;
         let approach = wn * wn * error - 2.0 * wn * v;
-        let wanted = approach
+        let mut wanted = approach
             .max((-rate - v) / self.dt)
             .min((rate - v) / self.dt)
             .clamp(-a_max, a_max);
-        // From the trial's own acceleration at the exit, changed by at most
-        // the limit per RETURN_JERK_TIME: the command's lead extrapolates
-        // the plan's acceleration over the delay (h²/2 + 1/ωn², about
-        // 1.2e-5 s² at a 4 ms latch), so a jump of the limit in one sample
-        // (or from the trial's acceleration to the return's) would step
-        // the command by 30 mrad.
-        const RETURN_JERK_TIME: f64 = 0.002;
-        let jerk_step = a_max / RETURN_JERK_TIME * self.dt;
+        let mut a_limit = a_max;
+        if let Some(braking) = self.stroke_braking(v, a_max) {
+            wanted = braking;
+            a_limit = braking.abs();
+        }
+        // From the trial's own acceleration at the exit (within the
+        // limit), changed by at most the limit per RETURN_JERK_TIME.
+        let jerk_step = a_limit / RETURN_JERK_TIME * self.dt;
         let accel = self.pitch_acceleration
             + (wanted - self.pitch_acceleration).clamp(-jerk_step, jerk_step);
         self.pitch_acceleration = accel;

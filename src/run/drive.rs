@@ -510,7 +510,12 @@ fn drive_link(
                             balance.send(&start_stream)?;
                             last_start_sent = Instant::now();
                         }
-                        if let Some(stop) = core.on_silence(experiment, sink, now()) {
+                        if let Some(stop) = core.on_silence(
+                            experiment,
+                            sink,
+                            now(),
+                            balance.stats().rejected_frames(),
+                        ) {
                             drive.stop = Some(stop);
                             break;
                         }

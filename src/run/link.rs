@@ -190,6 +190,8 @@ pub struct LinkCore {
     limit: u64,
     kind: LinkKind,
     latency: u32,
+    /// Ticks the platform's latch continues the line after a missed one.
+    extrapolation_ticks: u64,
     stage: StageEstimate,
     latch: SetpointLatch<StageSetpoint>,
     drive_latch: CspTargets,
@@ -227,6 +229,12 @@ pub struct LinkCore {
     last_modelled: Option<u64>,
     /// The last feedback frame held against the bound.
     last_compared: Option<u64>,
+    /// (the last sample's receive time, the decoder's rejections counted
+    /// at the first silent poll after it)
+    rejected_at_silence: Option<(u64, u64)>,
+    /// Silence with frames rejected for this long is a storm (none where
+    /// the gap policy asks for no good fraction).
+    storm_window: Option<Duration>,
 }
 
 impl LinkCore {
@@ -309,6 +317,7 @@ impl LinkCore {
             limit: setup.sample_budget,
             kind,
             latency,
+            extrapolation_ticks: u64::from(extrapolation_ticks),
             stage: StageEstimate::new(
                 host.stages == StageKind::Ideal,
                 host.pitch_stage.as_ref(),
@@ -345,6 +354,9 @@ impl LinkCore {
             rate,
             last_modelled: None,
             last_compared: None,
+            rejected_at_silence: None,
+            storm_window: (setup.stream.min_good_fraction > 0.0)
+                .then(|| Duration::from_secs_f64(setup.stream.good_fraction_window_s)),
         };
         if core.in_time_streak.is_some() {
             external(
@@ -374,16 +386,41 @@ impl LinkCore {
         self.in_time_streak.is_some()
     }
 
-    /// A poll that brought no sample, at `now_ns`: the stream watchdog.
-    /// In lockstep the next sample comes straight after our command, so
-    /// silence means the device or its link has failed.
+    /// A poll that brought no sample, at `now_ns`, the balance's decoder
+    /// having rejected `rejected_frames` frames in all: the stream
+    /// watchdog. In lockstep the next sample comes straight after our
+    /// command, so silence means the device or its link has failed.
+    ///
+    /// Silence while frames keep failing their checks is a storm: with no
+    /// good frame for the gap policy's window, the stream is below any
+    /// good fraction, and the stop is decided now, not when the storm
+    /// ends (its samples, lost, would have shown it only then).
     pub fn on_silence(
         &mut self,
         experiment: &mut Experiment,
         sink: &mut LogSink,
         now_ns: u64,
+        rejected_frames: u64,
     ) -> Option<LinkStop> {
         let silent = Duration::from_nanos(now_ns.saturating_sub(self.last_sample_ns));
+        // The rejections counted at the first silent poll after a sample.
+        let since = *self
+            .rejected_at_silence
+            .get_or_insert((self.last_sample_ns, rejected_frames));
+        if since.0 != self.last_sample_ns {
+            self.rejected_at_silence = Some((self.last_sample_ns, rejected_frames));
+        } else if let Some(window) = self.storm_window
+            && silent >= window
+            && rejected_frames > since.1
+        {
+            self.fault(experiment, sink, TrialEnd::StreamDegraded);
+            let due = (window.as_secs_f64() * f64::from(self.rate)) as u64;
+            return Some(LinkStop::StreamDegraded {
+                until: self.sequence.map_or(due, |s| s + due),
+                good: 0,
+                due,
+            });
+        }
         (silent > self.kind.stream_watchdog).then(|| {
             self.fault(experiment, sink, TrialEnd::StreamStall);
             LinkStop::StreamStall {
@@ -435,6 +472,22 @@ impl LinkCore {
                     break 'samples;
                 }
                 continue;
+            }
+            // A stall the latch could not ride out: the stages have stood
+            // on its hold since its line ended, while the trial's plan flew
+            // on in samples not yet stepped. The trial ends at the first of
+            // them, named for the link, and its return starts from the
+            // plan a few ticks after the stages last followed it (stepped
+            // on to the end of the backlog, it started from a flight the
+            // insect never had, and ran to the end of the stroke).
+            if self.kind.drops_late
+                && !self.kind.lockstep
+                && self.latch_ran_out(now())
+                && let Experiment::ClosedLoop(closed) = &*experiment
+                && matches!(closed.session.phase(), Phase::Running { .. })
+            {
+                self.link_gap_trials += 1;
+                self.fault(experiment, sink, TrialEnd::LinkGap);
             }
             // Lost samples first, filled under the gap policy: the loop
             // runs on the sample clock. Their commands are never sent
@@ -553,6 +606,15 @@ impl LinkCore {
             step.stop = Some(LinkStop::Done);
         }
         Ok(step)
+    }
+
+    /// Whether, at host time `now_ns`, the platform's latch has run past
+    /// the line it continues after the last setpoint sent: it holds the
+    /// stages there.
+    fn latch_ran_out(&self, now_ns: u64) -> bool {
+        self.device_clock
+            .tick_at(now_ns + SETPOINT_TRANSIT_NS)
+            .is_some_and(|tick| tick > (self.bridge.last_due() + self.extrapolation_ticks) as f64)
     }
 
     /// One sample of the slow move to trim: the experiment takes no

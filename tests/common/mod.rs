@@ -140,17 +140,3 @@ pub fn exited(out: &std::process::Output, status: tether_rig::cli::exit::ExitSta
     );
     stdout
 }
-
-/// Whether a free-running closed loop ended as planned (exit 0), or on
-/// the sensor fault that follows a LINK GAP when the machine stalls the
-/// loop mid-trial: the jerk after a gap that issue 27 (item 2) is open
-/// for, which the exit status now reports (10) instead of hiding. Any
-/// other end is a failure.
-#[allow(dead_code)]
-pub fn ended_as_planned_or_on_the_open_gap_jerk(out: &std::process::Output, stdout: &str) -> bool {
-    out.status.success()
-        || (out.status.code() == Some(10)
-            && stdout
-                .find("LINK GAP")
-                .is_some_and(|gap| stdout[gap..].contains("SENSOR FAULT")))
-}
