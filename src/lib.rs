@@ -30,3 +30,4 @@ pub mod rig;
 pub mod rt;
 pub mod run;
 pub mod sim;
+pub mod stages;

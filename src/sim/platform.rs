@@ -15,82 +15,9 @@
 use std::collections::VecDeque;
 
 use nalgebra::Vector3;
-use serde::Deserialize;
 
 use crate::compensation::PlatformKinematics;
-
-#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ServoConfig {
-    pub bandwidth_hz: f64,
-    pub damping: f64,
-    pub delay_s: f64,
-    pub position_min: f64,
-    pub position_max: f64,
-    pub rate_limit: f64,
-    pub acceleration_limit: f64,
-    /// The position loop's rate, Hz: never slower than the setpoints.
-    pub update_rate_hz: f64,
-}
-
-/// The reference stages' position loops: 10 kHz, a common servo drive's.
-pub const SERVO_UPDATE_RATE_HZ: f64 = 10_000.0;
-
-impl ServoConfig {
-    /// A fast pitch stage (a galvanometer-class rotary drive): 100 Hz,
-    /// ζ 0.7, 0.5 ms delay, ±40°, 60 rad/s, 20 000 rad/s². Virtual free
-    /// flight needs this much: the NLTP pitch oscillation at the wing-beat
-    /// frequency reaches ~20 rad/s and ~2500 rad/s².
-    pub fn pitch_stage() -> Self {
-        Self {
-            bandwidth_hz: 100.0,
-            damping: 0.7,
-            delay_s: 0.0005,
-            position_min: -40f64.to_radians(),
-            position_max: 40f64.to_radians(),
-            rate_limit: 60.0,
-            acceleration_limit: 20_000.0,
-            update_rate_hz: SERVO_UPDATE_RATE_HZ,
-        }
-    }
-    fn updates(&self, dt: f64) -> (u32, f64) {
-        crate::cueing::position_loop_updates(self.update_rate_hz, dt)
-    }
-
-    /// What the controller's cueing knows of this stage stepped at
-    /// `sample_rate_hz`, as an identification would find it: each update
-    /// acts on its target with the position of the update before, so the
-    /// effective delay is one update shorter than the delay line.
-    pub fn model(&self, sample_rate_hz: u32) -> crate::cueing::StageModel {
-        let dt = 1.0 / f64::from(sample_rate_hz.max(1));
-        let (_, update_s) = self.updates(dt);
-        let delay_updates = (self.delay_s / update_s).round();
-        crate::cueing::StageModel {
-            bandwidth_hz: self.bandwidth_hz,
-            damping: self.damping,
-            delay_s: ((delay_updates - 1.0) * update_s).max(0.0),
-            position_min: self.position_min,
-            position_max: self.position_max,
-            acceleration_limit: self.acceleration_limit,
-            acceleration_step_limit: f64::INFINITY,
-            update_period_s: update_s,
-        }
-    }
-
-    /// A small fast linear stage: 40 Hz, ±20 mm, 1 m/s, 50 m/s².
-    pub fn linear_stage() -> Self {
-        Self {
-            bandwidth_hz: 40.0,
-            damping: 0.7,
-            delay_s: 0.001,
-            position_min: -0.02,
-            position_max: 0.02,
-            rate_limit: 1.0,
-            acceleration_limit: 50.0,
-            update_rate_hz: SERVO_UPDATE_RATE_HZ,
-        }
-    }
-}
+pub use crate::stages::ServoConfig;
 
 /// One servo axis, stepped at the sample interval and updated within it
 /// at its position loop's rate.
