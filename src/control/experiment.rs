@@ -19,8 +19,8 @@ use crate::compensation::PlatformKinematics;
 use crate::files::FileError;
 use crate::log::{EventDetail, EventKind, EventRecord, SampleRecord, SegmentMark, StateRecord};
 use crate::model::{Equilibrium, LocustModel, forward_flight};
-use crate::rig::{Hardware, HostRig, RigSpec, StageKind};
-use crate::sim::{PlatformPose, SimulatedPlatform};
+use crate::rig::{Hardware, HostRig, RigSpec};
+use crate::sim::PlatformPose;
 
 /// The share of the balance's range one pitch setpoint may spend on the
 /// payload's inertial answer to it. The flight's own loads take up to a
@@ -207,7 +207,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     if payload_calibration.is_some() {
         calibration.bias = nalgebra::Vector6::zeros();
     }
-    let mut cueing = SimulatedPlatform::cueing(host.stages == StageKind::Ideal, rate);
+    let mut cueing = host.stages.cueing(rate);
     if let Some(pitch) = host.pitch_stage {
         cueing.pitch = Some(pitch);
     }

@@ -9,6 +9,7 @@ use nalgebra::Vector3;
 use super::PlatformCommand;
 use crate::compensation::PlatformKinematics;
 use crate::sim::{PlatformPose, SimulatedPlatform};
+use crate::stages::{ServoConfig, Stages};
 
 #[derive(Clone, Copy, Debug)]
 pub struct IdealStageEstimate {
@@ -46,8 +47,8 @@ impl IdealStageEstimate {
 
 /// The stage's motion for compensation and the flow the insect got, as
 /// the loop can know them from the commands it sent: the ideal stage's,
-/// or a model of the realistic stages run on those commands (the same
-/// servo and fan models the simulated rig has). Exact in lockstep with a
+/// or a model of the configured stages run on those commands (the same
+/// servo and fan models the simulated rig runs). Exact in lockstep with a
 /// model that is the plant; a real rig's would be corrected by the
 /// platform's feedback, which is not done yet.
 pub enum StageEstimate {
@@ -61,36 +62,38 @@ pub enum StageEstimate {
 impl StageEstimate {
     /// `drive`: the pitch stage's model when it is a servo drive's (the
     /// cueing's, whose delay is the drive's latch, modelled apart by the
-    /// host's latch); its position loop then replaces the reference
+    /// host's latch); its position loop then replaces the configured
     /// pitch stage.
     pub fn new(
-        ideal: bool,
+        stages: &Stages,
         drive: Option<&crate::cueing::StageModel>,
         dt: f64,
         pose: PlatformPose,
         tunnel_speed: f64,
     ) -> Self {
-        if ideal {
+        let Stages::Modelled(dynamics) = stages else {
             return Self::Ideal(IdealStageEstimate::new(dt, pose.pitch));
-        }
-        let platform = match drive {
-            Some(m) => {
-                let servo = crate::sim::ServoConfig {
-                    bandwidth_hz: m.bandwidth_hz,
-                    damping: m.damping,
-                    delay_s: 0.0,
-                    position_min: m.position_min,
-                    position_max: m.position_max,
-                    rate_limit: f64::INFINITY,
-                    acceleration_limit: m.acceleration_limit,
-                    update_rate_hz: 1.0 / m.update_period_s,
-                };
-                SimulatedPlatform::realistic_with_pitch(servo, dt, pose, tunnel_speed)
-            }
-            None => SimulatedPlatform::realistic(dt, pose, tunnel_speed),
         };
+        let mut dynamics = *dynamics;
+        if let Some(m) = drive {
+            dynamics.pitch = ServoConfig {
+                bandwidth_hz: m.bandwidth_hz,
+                damping: m.damping,
+                delay_s: 0.0,
+                position_min: m.position_min,
+                position_max: m.position_max,
+                rate_limit: f64::INFINITY,
+                acceleration_limit: m.acceleration_limit,
+                update_rate_hz: 1.0 / m.update_period_s,
+            };
+        }
         Self::Modelled {
-            platform: Box::new(platform),
+            platform: Box::new(SimulatedPlatform::modelled(
+                &dynamics,
+                dt,
+                pose,
+                tunnel_speed,
+            )),
             dt,
         }
     }

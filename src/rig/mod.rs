@@ -9,8 +9,10 @@
 
 mod devices;
 mod netft;
+mod stages;
 
 pub use devices::{open_balance, open_platform};
+pub(crate) use stages::{RawStages, stages};
 
 use std::path::Path;
 
@@ -25,6 +27,7 @@ use crate::model::{LocustModel, builtin_model_text, load_builtin};
 use crate::platform::cia402::Cia402Config;
 use crate::platform::cia402::cia301::SYNC_COUNTER_OVERFLOWS;
 use crate::sim::{RawSim, RigConfig, SimulatedRig};
+use crate::stages::Stages;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -174,7 +177,7 @@ pub struct RawMount {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawPlatform {
-    stages: StageKind,
+    stages: RawStages,
     /// The firmware latches the setpoint from sample q for sample q + this.
     setpoint_latency_samples: Option<u32>,
     serial: Option<RawSerialPort>,
@@ -214,25 +217,6 @@ struct RawCia402 {
     servo_update_rate_hz: f64,
 }
 
-/// What the loop assumes of the stages it commands: that they follow
-/// exactly, or the reference rig's servo and fan models.
-#[derive(Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
-#[serde(rename_all = "lowercase")]
-pub enum StageKind {
-    Ideal,
-    Realistic,
-}
-
-impl StageKind {
-    /// As the config spells it, for the banner and the log.
-    pub fn label(self) -> &'static str {
-        match self {
-            Self::Ideal => "ideal",
-            Self::Realistic => "realistic",
-        }
-    }
-}
-
 /// A validated rig config.
 pub struct RigSpec {
     /// The model whose equations of motion the loop integrates (on the
@@ -260,7 +244,9 @@ pub struct HostRig {
     pub mount: SensorMount,
     /// The balance's range: how much of it the stages' motion may spend.
     pub balance_full_scale: BalanceFullScale,
-    pub stages: StageKind,
+    /// What the loop assumes of the stages: the cueing's inverse models and
+    /// the estimate of their motion.
+    pub stages: Stages,
     /// The pitch stage's model when it is a CiA 402 drive's.
     pub pitch_stage: Option<crate::cueing::StageModel>,
     /// The setpoint computed from sample q drives the stages from sample
@@ -394,11 +380,7 @@ impl RigSpec {
                         .clone(),
                     payload: rig.payload,
                     mount: rig.mount,
-                    stages: if rig.ideal_actuators {
-                        StageKind::Ideal
-                    } else {
-                        StageKind::Realistic
-                    },
+                    stages: rig.stages(),
                     pitch_stage: None,
                     setpoint_latency_samples: rig.setpoint_latency_samples,
                 };
@@ -489,6 +471,13 @@ impl RigSpec {
                     invalid("platform", "missing: the platform's link and stages".into())
                 })?;
                 let (platform_device, pitch_stage) = platform_device(&platform, rate, &invalid)?;
+                let stages = stages(&platform.stages, "platform.stages", &invalid)?;
+                if pitch_stage.is_some() && matches!(platform.stages, RawStages::Table(_)) {
+                    return Err(invalid(
+                        "platform.stages",
+                        "is a table, and a CiA 402 drive's pitch stage is its servo keys under [platform.cia402] (it moves no other stage): use \"realistic\" or \"ideal\"".into(),
+                    ));
+                }
                 let latency_key = "platform.setpoint_latency_samples";
                 let setpoint_latency_samples = match (
                     &platform_device,
@@ -523,7 +512,7 @@ impl RigSpec {
                     payload,
                     mount,
                     balance_full_scale,
-                    stages: platform.stages,
+                    stages,
                     pitch_stage,
                     setpoint_latency_samples,
                 };

@@ -28,7 +28,6 @@ use crate::control::{
 };
 use crate::log::{EventDetail, EventKind, EventRecord, LogRecord, LogSink};
 use crate::platform::{Platform, PlatformError, PlatformStatus};
-use crate::rig::StageKind;
 
 use super::csp::{CspCycles, CspTargets};
 use super::trim_move::{MOVE_BALANCE_SHARE, MOVE_SPEED, TrimMove};
@@ -310,7 +309,7 @@ impl LinkCore {
             kind,
             latency,
             stage: StageEstimate::new(
-                host.stages == StageKind::Ideal,
+                &host.stages,
                 host.pitch_stage.as_ref(),
                 1.0 / f64::from(rate),
                 stands_at,

@@ -13,6 +13,7 @@ use super::locust::LocustSimConfig;
 use super::rig::RigConfig;
 use crate::model::LocustModel;
 use crate::rig::{RawMount, RawPayload};
+use crate::stages::Stages;
 
 /// Errors reading a rig config (or the model it names): they name the
 /// file and the key.
@@ -24,7 +25,8 @@ pub struct RawSim {
     /// A built-in locust (R, G, B) or a model file path.
     locust: String,
     seed: u64,
-    actuators: Actuators,
+    /// "ideal", "realistic" or the stages' table, as `[platform] stages`.
+    actuators: crate::rig::RawStages,
     #[serde(default)]
     clock_ppm: f64,
     /// The platform's setpoint latch, samples (default 1, the next sample).
@@ -37,13 +39,6 @@ pub struct RawSim {
     mount: Option<RawMount>,
     #[serde(default)]
     faults: Vec<ScheduledFault>,
-}
-
-#[derive(Deserialize, Clone, Copy, PartialEq, Eq)]
-#[serde(rename_all = "lowercase")]
-enum Actuators {
-    Ideal,
-    Realistic,
 }
 
 #[derive(Deserialize, Default)]
@@ -121,7 +116,13 @@ pub(crate) fn simulated_rig(
         let mut rig = RigConfig::reference(&locust);
         rig.sample_rate_hz = rate;
         rig.seed = sim.seed;
-        rig.ideal_actuators = sim.actuators == Actuators::Ideal;
+        match crate::rig::stages(&sim.actuators, "sim.actuators", &invalid)? {
+            Stages::Ideal => rig.ideal_actuators = true,
+            Stages::Modelled(dynamics) => {
+                rig.ideal_actuators = false;
+                rig.stage_dynamics = dynamics;
+            }
+        }
         if let Some(d) = sim.setpoint_latency_samples {
             if !(1..=1000).contains(&d) {
                 return Err(invalid(

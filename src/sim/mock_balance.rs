@@ -304,7 +304,11 @@ impl PlatformInputs {
             }),
             arrived: VecDeque::with_capacity(64),
             tunnel_setpoint: rig.tunnel_speed as f32,
-            lifecycle: PlatformLifecycle::new(enabled_at_start, &rig.pitch_stage, rig.initial_pose),
+            lifecycle: PlatformLifecycle::new(
+                enabled_at_start,
+                &rig.stage_dynamics,
+                rig.initial_pose,
+            ),
             lifecycle_commands: Vec::new(),
             replies: Vec::new(),
             identity: PlatformIdentity {
@@ -862,7 +866,7 @@ pub fn serve_can(
     let mut drive = match &options.drive {
         Some(shared) => {
             rig_config.ideal_actuators = false;
-            rig_config.pitch_stage = shared.pitch_stage();
+            rig_config.stage_dynamics.pitch = shared.pitch_stage();
             Some(DriveOnStage::start(shared, &rig_config)?)
         }
         None => None,

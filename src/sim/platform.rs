@@ -18,6 +18,7 @@ use nalgebra::Vector3;
 
 use crate::compensation::PlatformKinematics;
 pub use crate::stages::ServoConfig;
+use crate::stages::{StageDynamics, Stages};
 
 /// One servo axis, stepped at the sample interval and updated within it
 /// at its position loop's rate.
@@ -203,49 +204,47 @@ pub struct SimulatedPlatform {
 }
 
 impl SimulatedPlatform {
-    pub fn realistic(dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
-        Self::realistic_with_pitch(ServoConfig::pitch_stage(), dt, initial, tunnel_speed)
+    /// The platform with these stages, ideal or modelled.
+    pub fn new(stages: &Stages, dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
+        match stages {
+            Stages::Ideal => Self::ideal(initial, tunnel_speed),
+            Stages::Modelled(dynamics) => Self::modelled(dynamics, dt, initial, tunnel_speed),
+        }
     }
 
-    /// The realistic platform with another pitch stage: a servo drive's
-    /// position loop, as its tuning sheet gives it.
-    pub fn realistic_with_pitch(
-        pitch: ServoConfig,
+    /// The reference rig's stages.
+    pub fn realistic(dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
+        Self::modelled(&StageDynamics::reference(), dt, initial, tunnel_speed)
+    }
+
+    /// Each stage's servo and the fan as `dynamics` gives them.
+    pub fn modelled(
+        dynamics: &StageDynamics,
         dt: f64,
         initial: PlatformPose,
         tunnel_speed: f64,
     ) -> Self {
         Self {
-            pitch: ServoAxis::new(pitch, dt, initial.pitch),
-            surge: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.surge),
-            heave: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.heave),
+            pitch: ServoAxis::new(dynamics.pitch, dt, initial.pitch),
+            surge: ServoAxis::new(dynamics.surge, dt, initial.surge),
+            heave: ServoAxis::new(dynamics.heave, dt, initial.heave),
             tunnel: TunnelFan::new(
-                Self::REALISTIC_FAN.time_constant_s,
-                Self::REALISTIC_FAN.max_speed,
+                dynamics.fan.time_constant_s,
+                dynamics.fan.max_speed,
                 tunnel_speed,
             ),
         }
     }
 
-    /// The realistic fan: 0.7 s lag, 8 m/s at most.
-    pub const REALISTIC_FAN: crate::cueing::FanModel = crate::cueing::FanModel {
-        time_constant_s: 0.7,
-        max_speed: 8.0,
-    };
-
-    /// The cueing for this platform: the controller's model of the
-    /// realistic stages, or every axis ideal.
+    /// The cueing for the reference platform's realistic stages, or
+    /// every axis ideal.
     pub fn cueing(ideal: bool, sample_rate_hz: u32) -> crate::cueing::CueingConfig {
-        let ideal_config = crate::cueing::CueingConfig::ideal(sample_rate_hz);
         if ideal {
-            return ideal_config;
+            Stages::Ideal
+        } else {
+            Stages::realistic()
         }
-        crate::cueing::CueingConfig {
-            pitch: Some(ServoConfig::pitch_stage().model(sample_rate_hz)),
-            fan: Some(Self::REALISTIC_FAN),
-            surge: Some(ServoConfig::linear_stage().model(sample_rate_hz)),
-            ..ideal_config
-        }
+        .cueing(sample_rate_hz)
     }
 
     pub fn ideal(initial: PlatformPose, tunnel_speed: f64) -> Self {

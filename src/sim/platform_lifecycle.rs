@@ -7,7 +7,8 @@
 
 use firmware_proto::{DriveState, PlatformCommand};
 
-use super::platform::{PlatformPose, ServoConfig};
+use super::platform::PlatformPose;
+use crate::stages::StageDynamics;
 
 /// What a lifecycle command did, for the caller's latch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -41,8 +42,7 @@ impl PlatformLifecycle {
     /// A platform that starts `Enabled` (the compatibility default until
     /// the host sends Enable) or `Disabled`, its quick stop ramping at
     /// the stages' acceleration limits within their travel.
-    pub fn new(enabled_at_start: bool, pitch_stage: &ServoConfig, pose: PlatformPose) -> Self {
-        let linear = ServoConfig::linear_stage();
+    pub fn new(enabled_at_start: bool, stages: &StageDynamics, pose: PlatformPose) -> Self {
         Self {
             state: if enabled_at_start {
                 DriveState::Enabled
@@ -52,16 +52,9 @@ impl PlatformLifecycle {
             fault_code: 0,
             fault_seen: false,
             held: [(pose.pitch, 0.0), (pose.surge, 0.0), (pose.heave, 0.0)],
-            deceleration: [
-                pitch_stage.acceleration_limit,
-                linear.acceleration_limit,
-                linear.acceleration_limit,
-            ],
-            travel: [
-                (pitch_stage.position_min, pitch_stage.position_max),
-                (linear.position_min, linear.position_max),
-                (linear.position_min, linear.position_max),
-            ],
+            deceleration: [stages.pitch, stages.surge, stages.heave].map(|s| s.acceleration_limit),
+            travel: [stages.pitch, stages.surge, stages.heave]
+                .map(|s| (s.position_min, s.position_max)),
         }
     }
 
@@ -176,7 +169,7 @@ mod tests {
     fn at_rest() -> PlatformLifecycle {
         PlatformLifecycle::new(
             false,
-            &ServoConfig::pitch_stage(),
+            &StageDynamics::reference(),
             PlatformPose {
                 pitch: 0.0,
                 surge: 0.0,

@@ -9,11 +9,12 @@ use firmware_proto::{BalanceSample, DriveState, PlatformFeedback, PlatformHeartb
 
 use super::faults::{FaultState, PlatformFaults, ScheduledFault};
 use super::locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
-use super::platform::{PlatformPose, ServoConfig, SimulatedPlatform};
+use super::platform::{PlatformPose, SimulatedPlatform};
 use super::sensor::{SensorConfig, SimulatedSensor, body_to_sensor, payload_sensor_wrench};
 use crate::balance::{SensorMount, Wrench};
 use crate::compensation::{PayloadModel, PlatformKinematics};
 use crate::model::LocustModel;
+use crate::stages::{StageDynamics, Stages};
 
 #[derive(Clone, Debug)]
 pub struct RigConfig {
@@ -31,9 +32,10 @@ pub struct RigConfig {
     pub payload: PayloadModel,
     pub mount: SensorMount,
     pub ideal_actuators: bool,
-    /// The realistic pitch stage (a CiA 402 drive sharing the stage with
-    /// this balance brings its own servo).
-    pub pitch_stage: ServoConfig,
+    /// The stages' servos and the fan, unless the actuators are ideal (a
+    /// CiA 402 drive sharing the stage with this balance brings its own
+    /// pitch servo).
+    pub stage_dynamics: StageDynamics,
     pub initial_pose: PlatformPose,
     pub tunnel_speed: f64,
     pub faults: Vec<ScheduledFault>,
@@ -58,7 +60,7 @@ impl RigConfig {
             },
             mount: SensorMount::pitched(0.0, Vector3::new(0.012, 0.0, 0.004)),
             ideal_actuators: true,
-            pitch_stage: ServoConfig::pitch_stage(),
+            stage_dynamics: StageDynamics::reference(),
             initial_pose: PlatformPose {
                 pitch: model.alpha_ref,
                 surge: 0.0,
@@ -71,6 +73,15 @@ impl RigConfig {
 }
 
 impl RigConfig {
+    /// The stages as the host's model of them would be the truth.
+    pub fn stages(&self) -> Stages {
+        if self.ideal_actuators {
+            Stages::Ideal
+        } else {
+            Stages::Modelled(self.stage_dynamics)
+        }
+    }
+
     /// The same rig with another insect: the payload's insect part, the
     /// held pose and the tunnel move to the new model's reference.
     pub fn retarget(&mut self, model: &LocustModel) {
@@ -116,16 +127,12 @@ impl SimulatedRig {
     pub fn new(model: &LocustModel, config: RigConfig) -> Self {
         let rate = f64::from(config.sample_rate_hz.max(1));
         let dt = 1.0 / (rate * (1.0 + config.clock_ppm * 1e-6));
-        let platform = if config.ideal_actuators {
-            SimulatedPlatform::ideal(config.initial_pose, config.tunnel_speed)
-        } else {
-            SimulatedPlatform::realistic_with_pitch(
-                config.pitch_stage,
-                dt,
-                config.initial_pose,
-                config.tunnel_speed,
-            )
-        };
+        let platform = SimulatedPlatform::new(
+            &config.stages(),
+            dt,
+            config.initial_pose,
+            config.tunnel_speed,
+        );
         Self {
             locust: SimulatedLocust::new(model, config.locust.clone(), config.seed),
             sensor: SimulatedSensor::new(config.sensor.clone(), config.seed),

@@ -4,6 +4,8 @@
 
 use serde::Deserialize;
 
+use crate::cueing::{CueingConfig, FanModel};
+
 #[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServoConfig {
@@ -73,6 +75,85 @@ impl ServoConfig {
             rate_limit: 1.0,
             acceleration_limit: 50.0,
             update_rate_hz: SERVO_UPDATE_RATE_HZ,
+        }
+    }
+}
+
+/// The reference rig's tunnel fan: 0.7 s lag, 8 m/s at most.
+pub const REFERENCE_FAN: FanModel = FanModel {
+    time_constant_s: 0.7,
+    max_speed: 8.0,
+};
+
+/// Every stage's servo and the tunnel's fan: a platform's dynamics, as
+/// its rig config gives them or the reference rig has them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StageDynamics {
+    pub pitch: ServoConfig,
+    pub surge: ServoConfig,
+    pub heave: ServoConfig,
+    pub fan: FanModel,
+}
+
+impl StageDynamics {
+    /// The reference rig's stages, the preset `"realistic"`.
+    pub fn reference() -> Self {
+        Self {
+            pitch: ServoConfig::pitch_stage(),
+            surge: ServoConfig::linear_stage(),
+            heave: ServoConfig::linear_stage(),
+            fan: REFERENCE_FAN,
+        }
+    }
+}
+
+/// What the loop assumes of the stages it commands.
+// Built once a run and copied into the few places that model the stages:
+// the size of the modelled variant costs nothing on the loop.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Stages {
+    /// They follow every command exactly and at once.
+    Ideal,
+    /// They lag and saturate as these servo and fan models do.
+    Modelled(StageDynamics),
+}
+
+impl Stages {
+    /// The reference rig's stages.
+    pub fn realistic() -> Self {
+        Self::Modelled(StageDynamics::reference())
+    }
+
+    /// As the config would spell it, for the banner and the log: a
+    /// preset's name, or "configured" for a table of the stages' own.
+    pub fn label(&self) -> &'static str {
+        match self {
+            Self::Ideal => "ideal",
+            Self::Modelled(d) if *d == StageDynamics::reference() => "realistic",
+            Self::Modelled(_) => "configured",
+        }
+    }
+
+    pub fn dynamics(&self) -> Option<&StageDynamics> {
+        match self {
+            Self::Ideal => None,
+            Self::Modelled(d) => Some(d),
+        }
+    }
+
+    /// The cueing through these stages at `sample_rate_hz`: the inverse of
+    /// the pitch and surge servos and the fan's lag, or every axis ideal.
+    pub fn cueing(&self, sample_rate_hz: u32) -> CueingConfig {
+        let ideal = CueingConfig::ideal(sample_rate_hz);
+        match self {
+            Self::Ideal => ideal,
+            Self::Modelled(d) => CueingConfig {
+                pitch: Some(d.pitch.model(sample_rate_hz)),
+                fan: Some(d.fan),
+                surge: Some(d.surge.model(sample_rate_hz)),
+                ..ideal
+            },
         }
     }
 }

@@ -154,3 +154,48 @@ pub fn ended_as_planned_or_on_the_open_gap_jerk(out: &std::process::Output, stdo
                 .find("LINK GAP")
                 .is_some_and(|gap| stdout[gap..].contains("SENSOR FAULT")))
 }
+
+/// The stages table docs/hardware.md writes out as the preset
+/// "realistic", keyed under `section` (`platform.stages`, or
+/// `sim.actuators` for the simulated rig).
+#[allow(dead_code)]
+pub fn documented_stages_table(section: &str) -> String {
+    let doc =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/hardware.md")).unwrap();
+    let from = doc
+        .find("The preset `\"realistic\"` is exactly this table")
+        .expect("docs/hardware.md no longer writes out the preset");
+    let block = doc[from..]
+        .split("```toml\n")
+        .nth(1)
+        .and_then(|rest| rest.split("```").next())
+        .expect("the preset's toml block");
+    block.replace("[platform.stages.", &format!("[{section}."))
+}
+
+/// `config` with its line `stages_line` (`stages = "realistic"`) replaced
+/// by `table` at its end, where TOML lets a table go.
+#[allow(dead_code)]
+pub fn with_stages_table(config: &str, stages_line: &str, table: &str) -> String {
+    let line = format!("{stages_line}\n");
+    assert!(config.contains(&line), "no {stages_line:?} to replace");
+    format!("{}\n{table}", config.replacen(&line, "", 1))
+}
+
+/// A pitch stage that is not the reference rig's (60 Hz, ζ 0.5, 1 ms
+/// delay; surge, heave and fan the reference's), as a table keyed under
+/// `section`.
+#[allow(dead_code)]
+pub fn third_party_stages_table(section: &str) -> String {
+    let mut table = documented_stages_table(section);
+    // The pitch stage's keys come first in the table.
+    for (from, to) in [
+        ("bandwidth_hz = 100.0", "bandwidth_hz = 60.0"),
+        ("damping = 0.7", "damping = 0.5"),
+        ("delay_s = 0.0005", "delay_s = 0.001"),
+    ] {
+        assert!(table.contains(from), "{from:?}");
+        table = table.replacen(from, to, 1);
+    }
+    table
+}
