@@ -16,6 +16,7 @@ use tether_rig::sim::parse_truth;
 
 mod common;
 use common::{STARVED_MOCK_WATCHDOG, one_mock_at_a_time, unique_rig};
+use tether_rig::cli::exit::ExitStatus;
 
 const RIG_SERIAL: &str = include_str!("../rig-config/rig-serial.toml");
 const ANGLE_SERIES: &str = concat!(
@@ -43,6 +44,16 @@ fn test_dir(name: &str) -> PathBuf {
 /// device (no lockstep: it samples on its own clock), the insect flying
 /// from the start; returns it with its balance and platform ptys.
 fn start_device(dir: &Path, seconds: f64) -> (Mock, String, String) {
+    start_device_with_stages(dir, seconds, None)
+}
+
+/// As [`start_device`], its stages `actuators` (a `[sim.actuators]`
+/// table) instead of the reference rig's.
+fn start_device_with_stages(
+    dir: &Path,
+    seconds: f64,
+    actuators: Option<&str>,
+) -> (Mock, String, String) {
     let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
         .unwrap();
     let flying = sim.replace(
@@ -50,6 +61,10 @@ fn start_device(dir: &Path, seconds: f64) -> (Mock, String, String) {
         "rest_bouts_s = []",
     );
     assert_ne!(flying, sim, "sim.toml's rest bouts changed");
+    let flying = match actuators {
+        Some(table) => common::with_stages_table(&flying, "actuators = \"realistic\"", table),
+        None => flying,
+    };
     let config = dir.join("device.toml");
     std::fs::write(&config, flying).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
@@ -80,10 +95,25 @@ fn start_device(dir: &Path, seconds: f64) -> (Mock, String, String) {
 
 /// rig-serial.toml as shipped, with only its two ports changed.
 fn rig_config(dir: &Path, balance: &str, platform: &str) -> PathBuf {
+    rig_config_with_stages(dir, balance, platform, None)
+}
+
+/// As [`rig_config`], its `[platform] stages` the table `stages` instead
+/// of "realistic".
+fn rig_config_with_stages(
+    dir: &Path,
+    balance: &str,
+    platform: &str,
+    stages: Option<&str>,
+) -> PathBuf {
     let text = RIG_SERIAL
         .replace("\"/dev/ttyUSB0\"", &format!("{balance:?}"))
         .replace("\"/dev/ttyUSB1\"", &format!("{platform:?}"));
     assert!(text.contains(balance) && text.contains(platform));
+    let text = match stages {
+        Some(table) => common::with_stages_table(&text, "stages = \"realistic\"", table),
+        None => text,
+    };
     let path = dir.join("rig.toml");
     std::fs::write(&path, text).unwrap();
     path
@@ -216,6 +246,101 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
     let report = common::replay_report(&dir.join("run.mcap"));
     assert!(!report.contains(" 0 external events"), "{report}");
     println!("{flown} trials flown; {report}");
+}
+
+/// The samples of trials (those with a state) on which the balance said a
+/// channel saturated, and each trial's start: from the log.
+fn saturation_in_trials(log: &Path) -> (Vec<u64>, Vec<u64>) {
+    let log = read_log(log).unwrap();
+    let in_trial: std::collections::HashSet<u64> = log
+        .decode_all::<pb::State>(topics::STATE)
+        .unwrap()
+        .iter()
+        .map(|s| s.sample)
+        .collect();
+    let saturated = log
+        .decode_all::<pb::RawSample>(topics::RAW)
+        .unwrap()
+        .iter()
+        // Bits 0-5: a saturated channel.
+        .filter(|r| r.status & 0x3f != 0 && in_trial.contains(&r.sample))
+        .map(|r| r.sample)
+        .collect();
+    let starts = log
+        .decode_all::<pb::Event>(topics::EVENTS)
+        .unwrap()
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::TrialStart as i32)
+        .map(|e| e.sample)
+        .collect();
+    (saturated, starts)
+}
+
+/// Issue 27 item 5: a platform that is not the reference rig, its pitch
+/// stage 60 Hz, ζ 0.5 and 1 ms of delay (the free-running mock given
+/// that stage by `[sim.actuators]`). With the same table in
+/// `[platform.stages]` the host cues through that stage and its trials
+/// fly, no sample of them saturated; left on "realistic" (the reference
+/// rig's 100 Hz, ζ 0.7, 0.5 ms), the first trial saturates the balance
+/// within milliseconds, as the issue reports.
+#[test]
+fn a_third_party_pitch_stage_flies_on_its_own_dynamics_and_saturates_on_the_reference_rigs() {
+    let _turn = one_mock_at_a_time();
+    let dir = test_dir("third-party");
+    let device_stages = common::third_party_stages_table("sim.actuators");
+    let (device, balance, platform) = start_device_with_stages(&dir, 60.0, Some(&device_stages));
+    let host_stages = common::third_party_stages_table("platform.stages");
+    let config = rig_config_with_stages(&dir, &balance, &platform, Some(&host_stages));
+    let out = tether_run(
+        &dir,
+        &config,
+        &[&["--trials", "2"][..], &STARVED_MOCK_WATCHDOG].concat(),
+    );
+    drop(device);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        common::ended_as_planned_or_on_the_open_gap_jerk(&out, &stdout),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let log = dir.join("run.mcap");
+    let (saturated, starts) = saturation_in_trials(&log);
+    assert!(!starts.is_empty(), "no trial flew\n{stdout}");
+    assert!(
+        saturated.is_empty(),
+        "saturated at samples {saturated:?}\n{stdout}"
+    );
+    common::replay_report(&log);
+
+    // The same stage, the host left on the reference rig's model.
+    let dir = test_dir("third-party-unsaid");
+    let (device, balance, platform) = start_device_with_stages(&dir, 60.0, Some(&device_stages));
+    let config = rig_config(&dir, &balance, &platform);
+    let out = tether_run(
+        &dir,
+        &config,
+        &[&["--trials", "2"][..], &STARVED_MOCK_WATCHDOG].concat(),
+    );
+    drop(device);
+    let stdout = common::exited(&out, ExitStatus::SensorFault);
+    let (saturated, starts) = saturation_in_trials(&dir.join("run.mcap"));
+    let first = *saturated.first().unwrap_or_else(|| panic!("{stdout}"));
+    let start = starts
+        .iter()
+        .copied()
+        .filter(|s| *s <= first)
+        .max()
+        .unwrap();
+    // Measured: 85 samples (8.5 ms) after the first trial's start, the
+    // stage model 13.5 mrad from the feedback (inside the 20 mrad bound,
+    // so the balance, not the model check, stops it). The bound leaves
+    // room for the wing-beat phase the trial starts at.
+    println!("saturated {} samples into its trial", first - start);
+    assert!(
+        first - start <= 300,
+        "saturated {} samples into its trial\n{stdout}",
+        first - start
+    );
 }
 
 /// `tether run` on `config` with `extra` arguments, its log in `dir`.
