@@ -331,10 +331,12 @@ fn a_third_party_pitch_stage_flies_on_its_own_dynamics_and_saturates_on_the_refe
         .filter(|s| *s <= first)
         .max()
         .unwrap();
-    // Measured: 85 samples (8.5 ms) after the first trial's start, the
-    // stage model 13.5 mrad from the feedback (inside the 20 mrad bound,
-    // so the balance, not the model check, stops it). The bound leaves
-    // room for the wing-beat phase the trial starts at.
+    // Measured: 85 to 88 samples after the first trial's start in five
+    // runs, the stage model 13.5 mrad from the feedback (inside the 20 mrad
+    // bound, so the balance, not the model check, stops it). The bound,
+    // over three times that, leaves room for the wing-beat phase the trial
+    // starts at and a stalled loop, and is far short of the 0.2 s and more
+    // a matched trial flies (docs/2026-12-24-stage-dynamics.md).
     println!("saturated {} samples into its trial", first - start);
     assert!(
         first - start <= 300,
