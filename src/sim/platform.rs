@@ -15,82 +15,10 @@
 use std::collections::VecDeque;
 
 use nalgebra::Vector3;
-use serde::Deserialize;
 
 use crate::compensation::PlatformKinematics;
-
-#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ServoConfig {
-    pub bandwidth_hz: f64,
-    pub damping: f64,
-    pub delay_s: f64,
-    pub position_min: f64,
-    pub position_max: f64,
-    pub rate_limit: f64,
-    pub acceleration_limit: f64,
-    /// The position loop's rate, Hz: never slower than the setpoints.
-    pub update_rate_hz: f64,
-}
-
-/// The reference stages' position loops: 10 kHz, a common servo drive's.
-pub const SERVO_UPDATE_RATE_HZ: f64 = 10_000.0;
-
-impl ServoConfig {
-    /// A fast pitch stage (a galvanometer-class rotary drive): 100 Hz,
-    /// ζ 0.7, 0.5 ms delay, ±40°, 60 rad/s, 20 000 rad/s². Virtual free
-    /// flight needs this much: the NLTP pitch oscillation at the wing-beat
-    /// frequency reaches ~20 rad/s and ~2500 rad/s².
-    pub fn pitch_stage() -> Self {
-        Self {
-            bandwidth_hz: 100.0,
-            damping: 0.7,
-            delay_s: 0.0005,
-            position_min: -40f64.to_radians(),
-            position_max: 40f64.to_radians(),
-            rate_limit: 60.0,
-            acceleration_limit: 20_000.0,
-            update_rate_hz: SERVO_UPDATE_RATE_HZ,
-        }
-    }
-    fn updates(&self, dt: f64) -> (u32, f64) {
-        crate::cueing::position_loop_updates(self.update_rate_hz, dt)
-    }
-
-    /// What the controller's cueing knows of this stage stepped at
-    /// `sample_rate_hz`, as an identification would find it: each update
-    /// acts on its target with the position of the update before, so the
-    /// effective delay is one update shorter than the delay line.
-    pub fn model(&self, sample_rate_hz: u32) -> crate::cueing::StageModel {
-        let dt = 1.0 / f64::from(sample_rate_hz.max(1));
-        let (_, update_s) = self.updates(dt);
-        let delay_updates = (self.delay_s / update_s).round();
-        crate::cueing::StageModel {
-            bandwidth_hz: self.bandwidth_hz,
-            damping: self.damping,
-            delay_s: ((delay_updates - 1.0) * update_s).max(0.0),
-            position_min: self.position_min,
-            position_max: self.position_max,
-            acceleration_limit: self.acceleration_limit,
-            acceleration_step_limit: f64::INFINITY,
-            update_period_s: update_s,
-        }
-    }
-
-    /// A small fast linear stage: 40 Hz, ±20 mm, 1 m/s, 50 m/s².
-    pub fn linear_stage() -> Self {
-        Self {
-            bandwidth_hz: 40.0,
-            damping: 0.7,
-            delay_s: 0.001,
-            position_min: -0.02,
-            position_max: 0.02,
-            rate_limit: 1.0,
-            acceleration_limit: 50.0,
-            update_rate_hz: SERVO_UPDATE_RATE_HZ,
-        }
-    }
-}
+pub use crate::stages::ServoConfig;
+use crate::stages::{StageDynamics, Stages};
 
 /// One servo axis, stepped at the sample interval and updated within it
 /// at its position loop's rate.
@@ -276,49 +204,47 @@ pub struct SimulatedPlatform {
 }
 
 impl SimulatedPlatform {
-    pub fn realistic(dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
-        Self::realistic_with_pitch(ServoConfig::pitch_stage(), dt, initial, tunnel_speed)
+    /// The platform with these stages, ideal or modelled.
+    pub fn new(stages: &Stages, dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
+        match stages {
+            Stages::Ideal => Self::ideal(initial, tunnel_speed),
+            Stages::Modelled(dynamics) => Self::modelled(dynamics, dt, initial, tunnel_speed),
+        }
     }
 
-    /// The realistic platform with another pitch stage: a servo drive's
-    /// position loop, as its tuning sheet gives it.
-    pub fn realistic_with_pitch(
-        pitch: ServoConfig,
+    /// The reference rig's stages.
+    pub fn realistic(dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
+        Self::modelled(&StageDynamics::reference(), dt, initial, tunnel_speed)
+    }
+
+    /// Each stage's servo and the fan as `dynamics` gives them.
+    pub fn modelled(
+        dynamics: &StageDynamics,
         dt: f64,
         initial: PlatformPose,
         tunnel_speed: f64,
     ) -> Self {
         Self {
-            pitch: ServoAxis::new(pitch, dt, initial.pitch),
-            surge: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.surge),
-            heave: ServoAxis::new(ServoConfig::linear_stage(), dt, initial.heave),
+            pitch: ServoAxis::new(dynamics.pitch, dt, initial.pitch),
+            surge: ServoAxis::new(dynamics.surge, dt, initial.surge),
+            heave: ServoAxis::new(dynamics.heave, dt, initial.heave),
             tunnel: TunnelFan::new(
-                Self::REALISTIC_FAN.time_constant_s,
-                Self::REALISTIC_FAN.max_speed,
+                dynamics.fan.time_constant_s,
+                dynamics.fan.max_speed,
                 tunnel_speed,
             ),
         }
     }
 
-    /// The realistic fan: 0.7 s lag, 8 m/s at most.
-    pub const REALISTIC_FAN: crate::cueing::FanModel = crate::cueing::FanModel {
-        time_constant_s: 0.7,
-        max_speed: 8.0,
-    };
-
-    /// The cueing for this platform: the controller's model of the
-    /// realistic stages, or every axis ideal.
+    /// The cueing for the reference platform's realistic stages, or
+    /// every axis ideal.
     pub fn cueing(ideal: bool, sample_rate_hz: u32) -> crate::cueing::CueingConfig {
-        let ideal_config = crate::cueing::CueingConfig::ideal(sample_rate_hz);
         if ideal {
-            return ideal_config;
+            Stages::Ideal
+        } else {
+            Stages::realistic()
         }
-        crate::cueing::CueingConfig {
-            pitch: Some(ServoConfig::pitch_stage().model(sample_rate_hz)),
-            fan: Some(Self::REALISTIC_FAN),
-            surge: Some(ServoConfig::linear_stage().model(sample_rate_hz)),
-            ..ideal_config
-        }
+        .cueing(sample_rate_hz)
     }
 
     pub fn ideal(initial: PlatformPose, tunnel_speed: f64) -> Self {
