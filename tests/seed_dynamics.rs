@@ -279,3 +279,41 @@ fn nltp_solution_converges_with_tolerance_and_agrees_across_methods() {
         alpha.to_degrees()
     );
 }
+
+/// Issue 29 item 7: locust G released at half a wing beat leaves the free
+/// flight envelope once, briefly, about 0.400 s in. At tight tolerances
+/// an extrapolation step spans about 5 ms and the exit and return fell
+/// inside one (it reported 0.445 s, the next exit). Both methods, each
+/// at two tolerances, must now agree on the first exit; the second
+/// method and the tolerance convergence are the independent truth.
+#[test]
+fn every_method_finds_the_same_first_exit_from_the_envelope() {
+    let model = load_builtin("G").unwrap();
+    let t0 = 0.5 * model.wingbeat_period();
+    let mut exits = Vec::new();
+    for method in [Method::Dopri5, Method::Extrapolation] {
+        for (rtol, atol) in [(1e-10, 1e-12), (1e-12, 1e-14)] {
+            let run = simulate(&Scenario {
+                t0,
+                integrator: AdaptiveOptions::new(method, rtol, atol),
+                output: Output::EndOnly,
+                ..scenario("G", Dynamics::Nltp, 0.0, Some(Envelope::free_flight()), 5.0)
+            })
+            .unwrap();
+            let exit = run.exit_after.expect("G leaves the free-flight envelope");
+            println!(
+                "{method:?} rtol {rtol:e}: first exit {exit:.9} s after release ({} steps)",
+                run.trajectory.stats.accepted_steps
+            );
+            exits.push((method, rtol, exit));
+        }
+    }
+    let reference = exits[0].2;
+    for (method, rtol, exit) in &exits {
+        assert!(
+            (exit - reference).abs() < 1e-8,
+            "{method:?} rtol {rtol:e}: {exit} vs DOPRI5's {reference}"
+        );
+    }
+    assert!((reference - 0.400).abs() < 5e-4, "{reference}");
+}

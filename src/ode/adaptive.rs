@@ -52,8 +52,9 @@ pub enum Output {
     EndOnly,
 }
 
-/// A stop condition: integration ends where it crosses from positive to
-/// zero or negative, located to round-off by root finding on the
+/// A stop condition: integration ends where it first crosses from
+/// positive to zero or negative, even where it returns to positive
+/// within the same step, located to round-off by root finding on the
 /// method's interpolant.
 pub type EventFn<'a, const N: usize> = &'a dyn Fn(f64, &[f64; N]) -> f64;
 
@@ -189,20 +190,22 @@ impl<'a, const N: usize> Recorder<'a, N> {
         let mut y_stop = *y_new;
         if let Some(g) = self.event {
             let g_new = g(t_new, y_new);
-            if self.event_value > 0.0 && g_new <= 0.0 {
-                t_stop = locate_root(
-                    |t| g(t, &interpolate(t)),
-                    t_old,
-                    t_new,
-                    self.event_value,
-                    g_new,
+            if self.event_value > 0.0 {
+                let mut on_interpolant = |t: f64| g(t, &interpolate(t));
+                let bracket = first_crossing(
+                    &mut on_interpolant,
+                    (t_old, self.event_value),
+                    (t_new, g_new),
                 );
-                y_stop = if t_stop == t_new {
-                    *y_new
-                } else {
-                    interpolate(t_stop)
-                };
-                self.stopped_by_event = true;
+                if let Some(((a, ga), (b, gb))) = bracket {
+                    t_stop = locate_root(&mut on_interpolant, a, b, ga, gb);
+                    y_stop = if t_stop == t_new {
+                        *y_new
+                    } else {
+                        interpolate(t_stop)
+                    };
+                    self.stopped_by_event = true;
+                }
             }
             self.event_value = g_new;
         }
@@ -251,11 +254,84 @@ impl<'a, const N: usize> Recorder<'a, N> {
     }
 }
 
+/// Sub-intervals of each step at which the event function is sampled on
+/// the step's interpolant. A step's ends alone miss an exit and return
+/// inside one step: at tight tolerances an extrapolation step spans
+/// 5 ms, a tenth of a wing beat, and the envelope's margin dips and
+/// recovers within one.
+const EVENT_SCAN_INTERVALS: usize = 8;
+
+/// The first bracket `g(a) > 0 >= g(b)` inside the step from `start` to
+/// `end` (each a time and the event function's value there), or `None`
+/// if the event function stays positive. The step is sampled at
+/// [`EVENT_SCAN_INTERVALS`]; where three samples show a dip, the vertex
+/// of the parabola through them is checked too, when the parabola says
+/// the dip reaches zero between the samples.
+fn first_crossing(
+    g: &mut dyn FnMut(f64) -> f64,
+    start: (f64, f64),
+    end: (f64, f64),
+) -> Option<((f64, f64), (f64, f64))> {
+    const N: usize = EVENT_SCAN_INTERVALS;
+    let (t_old, t_new) = (start.0, end.0);
+    let mut times = [0.0; N + 1];
+    let mut values = [0.0; N + 1];
+    (times[0], values[0]) = start;
+    (times[N], values[N]) = end;
+    for i in 1..N {
+        times[i] = t_old + (t_new - t_old) * i as f64 / N as f64;
+        values[i] = g(times[i]);
+    }
+    for j in 1..=N {
+        // A dip whose bottom lies in (times[j-1], times[j]): from the
+        // parabolas centred on either end of the sub-interval.
+        for centre in [j - 1, j] {
+            if centre == 0 || centre == N {
+                continue;
+            }
+            let Some(t_vertex) = dip_below_zero(&times, &values, centre)
+                .filter(|t| *t > times[j - 1] && *t < times[j])
+            else {
+                continue;
+            };
+            let g_vertex = g(t_vertex);
+            if g_vertex <= 0.0 {
+                return Some(((times[j - 1], values[j - 1]), (t_vertex, g_vertex)));
+            }
+        }
+        if values[j] <= 0.0 {
+            return Some(((times[j - 1], values[j - 1]), (times[j], values[j])));
+        }
+    }
+    None
+}
+
+/// The vertex of the parabola through samples `centre - 1`, `centre`,
+/// `centre + 1`, when the middle one is the lowest and the parabola goes
+/// to zero or below there.
+fn dip_below_zero(times: &[f64], values: &[f64], centre: usize) -> Option<f64> {
+    let (t0, t1, t2) = (times[centre - 1], times[centre], times[centre + 1]);
+    let (g0, g1, g2) = (values[centre - 1], values[centre], values[centre + 1]);
+    if !(g1 < g0 && g1 <= g2) {
+        return None;
+    }
+    // Divided differences: g(t) = g0 + d01 (t - t0) + d012 (t - t0)(t - t1).
+    let d01 = (g1 - g0) / (t1 - t0);
+    let d12 = (g2 - g1) / (t2 - t1);
+    let d012 = (d12 - d01) / (t2 - t0);
+    if d012 <= 0.0 {
+        return None;
+    }
+    let t_vertex = 0.5 * (t0 + t1) - d01 / (2.0 * d012);
+    let g_vertex = g0 + d01 * (t_vertex - t0) + d012 * (t_vertex - t0) * (t_vertex - t1);
+    (g_vertex <= 0.0).then_some(t_vertex)
+}
+
 /// Illinois (modified regula falsi) on a bracket `g(a) > 0 >= g(b)`.
 /// Converges superlinearly and never leaves the bracket; returns the
 /// first point at or past the crossing to within round-off.
 fn locate_root(
-    mut g: impl FnMut(f64) -> f64,
+    g: &mut dyn FnMut(f64) -> f64,
     mut a: f64,
     mut b: f64,
     mut ga: f64,
@@ -434,22 +510,27 @@ mod tests {
         }
     }
 
+    /// `cos t` from 0 for up to 10 s, every step kept, until `event`.
+    fn oscillator_until(method: Method, rtol: f64, event: EventFn<'_, 2>) -> Trajectory<2> {
+        let opts = AdaptiveOptions::new(method, rtol, rtol * 1e-2);
+        integrate(
+            &HarmonicOscillator,
+            0.0,
+            [1.0, 0.0],
+            10.0,
+            &opts,
+            Output::Steps,
+            Some(event),
+        )
+        .unwrap()
+    }
+
     #[test]
     fn event_is_located_to_round_off() {
         // cos t first reaches 0.5 at t = pi/3.
         let event = |_t: f64, y: &[f64; 2]| y[0] - 0.5;
         for method in METHODS {
-            let opts = AdaptiveOptions::new(method, 1e-11, 1e-13);
-            let traj = integrate(
-                &HarmonicOscillator,
-                0.0,
-                [1.0, 0.0],
-                10.0,
-                &opts,
-                Output::Steps,
-                Some(&event),
-            )
-            .unwrap();
+            let traj = oscillator_until(method, 1e-11, &event);
             assert_eq!(traj.stop, StopReason::Event);
             let t_hit = traj.final_time();
             assert!(
@@ -458,6 +539,47 @@ mod tests {
             );
             assert!(traj.times.windows(2).all(|w| w[1] > w[0]));
         }
+    }
+
+    #[test]
+    fn an_exit_and_return_inside_one_step_is_found() {
+        // cos t dips below -0.999 for 0.09 s about t = pi, far shorter
+        // than the steps either method takes on this system at rtol 1e-10;
+        // the state is outside first at pi - acos(0.999).
+        let depth: f64 = 0.999;
+        let event = move |_t: f64, y: &[f64; 2]| y[0] + depth;
+        let exit = std::f64::consts::PI - depth.acos();
+        for method in METHODS {
+            let traj = oscillator_until(method, 1e-10, &event);
+            assert_eq!(traj.stop, StopReason::Event, "{method:?}");
+            let step = traj.times[traj.times.len() - 1] - traj.times[traj.times.len() - 2];
+            assert!(
+                (traj.final_time() - exit).abs() < 1e-9,
+                "{method:?}: {} vs {exit} (last step {step} s)",
+                traj.final_time()
+            );
+        }
+    }
+
+    #[test]
+    fn a_dip_between_samples_is_bracketed_from_the_parabola() {
+        // (t - 0.53)^2 - 1e-4 is positive at every sample of [0, 1] and
+        // first zero at 0.52; the parabola through the samples about its
+        // bottom is the function itself.
+        let mut calls = 0;
+        let mut g = |t: f64| {
+            calls += 1;
+            (t - 0.53).powi(2) - 1e-4
+        };
+        let (start, end) = ((0.0, g(0.0)), (1.0, g(1.0)));
+        let ((a, ga), (b, gb)) = first_crossing(&mut g, start, end).expect("a crossing");
+        assert!(ga > 0.0 && gb <= 0.0 && a < b);
+        let t = locate_root(&mut g, a, b, ga, gb);
+        assert!((t - 0.52).abs() < 1e-12, "{t}");
+        // A function that stays positive has no crossing.
+        let mut positive = |t: f64| (t - 0.53).powi(2) + 1e-4;
+        let (start, end) = ((0.0, positive(0.0)), (1.0, positive(1.0)));
+        assert_eq!(first_crossing(&mut positive, start, end), None);
     }
 
     #[test]
