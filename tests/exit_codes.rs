@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use tether_rig::cli::exit::ExitStatus;
 use tether_rig::log::schema as pb;
-use tether_rig::log::{read_log, topics};
+use tether_rig::log::{LogContents, read_log, topics};
 
 mod common;
 use common::{exited, unique_rig};
@@ -139,6 +139,103 @@ fn a_saturated_channel_exits_with_the_sensor_fault_status() {
     assert!(fault.text.contains("SensorFault"), "{fault:?}");
     // Channel 2 saturates at 0.3 s, sample 3000.
     assert_eq!(fault.sample, 3000, "{fault:?}");
+}
+
+/// A drive fault on the simulated rig in process stops the session on a
+/// platform fault at the sample after it strikes, as over a link (it
+/// used to fly on into a sensor fault): the trial in flight ends there,
+/// in the log's fault event, and the `platform_fault` record has its code.
+#[test]
+fn a_drive_fault_in_process_exits_with_the_platform_fault_status() {
+    let dir = TempDir::new("drive-fault");
+    let fault = "kind = \"drive_fault\"\ncode = 0x2310\nat_sample = 2000";
+    let (out, log) = two_seconds_in_process(&dir, fault, &["--first-trial", "at-first-sample"]);
+    exited(&out, ExitStatus::PlatformFault);
+    let at = |kind| events_of(&log, kind);
+    assert_eq!(at(pb::event::Kind::TrialStart), [(0, "trial start".into())]);
+    assert_eq!(
+        at(pb::event::Kind::InjectedFault),
+        [(2000, "DriveFault { code: 8976 } until sample 2000".into())]
+    );
+    assert_eq!(at(pb::event::Kind::Fault), [(2001, "PlatformFault".into())]);
+    assert_eq!(log.meta("platform_fault", "code"), Some("0x2310"));
+    assert_eq!(log.meta("platform_fault", "sample"), Some("2001"));
+}
+
+/// A heartbeat lost in process for longer than the watchdog's 0.25 s
+/// stops the session there, 2500 samples (at 10 kHz) after the last beat.
+#[test]
+fn a_lost_heartbeat_in_process_exits_with_the_platform_fault_status() {
+    let dir = TempDir::new("heartbeat");
+    let fault = "kind = \"lost_heartbeat\"\nduration_s = 0.5\nat_sample = 4000";
+    let (out, log) = two_seconds_in_process(&dir, fault, &[]);
+    exited(&out, ExitStatus::PlatformFault);
+    // The last beat came with sample 3999; sample 6500 is the first more
+    // than 2500 samples past it, and the fault is applied at the next.
+    assert_eq!(
+        events_of(&log, pb::event::Kind::Fault),
+        [(3999 + 2500 + 2, "PlatformFault".into())]
+    );
+}
+
+/// Two seconds on rig-config/sim-ideal.toml in process with one
+/// `[[sim.faults]]` entry of these fields; its output and its log.
+fn two_seconds_in_process(dir: &TempDir, fault: &str, args: &[&str]) -> (Output, LogContents) {
+    let config = config(&dir.0, SIM_IDEAL, &format!("[[sim.faults]]\n{fault}\n"));
+    let config = config.to_str().unwrap();
+    let mut all = vec!["--config", config, "--duration", "2", "--name", "faulted"];
+    all.extend(args);
+    let out = run(&dir.0, &all);
+    let log = read_log(&dir.0.join("faulted.mcap")).unwrap();
+    (out, log)
+}
+
+/// The log's events of one kind: sample and text.
+fn events_of(log: &LogContents, kind: pb::event::Kind) -> Vec<(u64, String)> {
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    events
+        .into_iter()
+        .filter(|e| e.kind == kind as i32)
+        .map(|e| (e.sample, e.text))
+        .collect()
+}
+
+/// A fault that acts on the link is refused for a run in process (which
+/// has none) with the arguments' status, naming the config's key and the
+/// kind, and leaves no recording.
+#[test]
+fn a_link_fault_is_refused_in_process() {
+    let dir = TempDir::new("link-fault-in-process");
+    for (kind, fields) in [
+        ("drop_frames", "count = 3"),
+        ("corrupt_bytes", "probability = 0.01\nduration_s = 0.5"),
+        ("stall", "duration_s = 1.0"),
+        ("duplicate_frames", "count = 3"),
+        ("reorder_frames", "count = 3"),
+        ("disconnect", "duration_s = 0.5"),
+        ("late_setpoints", "samples = 12"),
+    ] {
+        // Behind a fault that acts in process, so the index is checked.
+        let faults = format!(
+            "[[sim.faults]]\nkind = \"bias_jump\"\nstep = [0.0, 0.0, 1e-4, 0.0, 0.0, 0.0]\nat_s = 0.5\n\n[[sim.faults]]\nkind = \"{kind}\"\n{fields}\nat_s = 0.3\n"
+        );
+        let config = config(&dir.0, SIM_IDEAL, &faults);
+        for transport in [None, Some("in-process")] {
+            let mut args = vec!["--config", config.to_str().unwrap(), "--name", kind];
+            if let Some(t) = transport {
+                args.extend(["--transport", t]);
+            }
+            let out = run(&dir.0, &args);
+            exited(&out, ExitStatus::BadArguments);
+            let err = stderr(&out);
+            assert!(
+                err.contains(&format!("sim.faults[1] (kind = \"{kind}\")"))
+                    && err.contains("--transport mock-serial"),
+                "{kind}: {err}"
+            );
+            assert_eq!(files_in(&dir.0), ["rig.toml"], "{kind}");
+        }
+    }
 }
 
 /// A disk that fills 1 MB in: the log is lost from there, motion stops,

@@ -187,26 +187,6 @@ fn every_readme_block_runs_as_written_in_order() {
     assert_eq!(ran, marked_blocks(&readme()).len());
 }
 
-/// The name a fault kind has in TOML. The match is exhaustive: a new kind
-/// does not compile here until it is named, and then must be documented.
-fn kind_name(fault: &Fault) -> &'static str {
-    match fault {
-        Fault::DropFrames { .. } => "drop_frames",
-        Fault::CorruptBytes { .. } => "corrupt_bytes",
-        Fault::Stall { .. } => "stall",
-        Fault::DuplicateFrames { .. } => "duplicate_frames",
-        Fault::ReorderFrames { .. } => "reorder_frames",
-        Fault::SaturateChannel { .. } => "saturate_channel",
-        Fault::AdcFault { .. } => "adc_fault",
-        Fault::BiasJump { .. } => "bias_jump",
-        Fault::Disconnect { .. } => "disconnect",
-        Fault::DriveFault { .. } => "drive_fault",
-        Fault::LostHeartbeat { .. } => "lost_heartbeat",
-        Fault::LateSetpoints { .. } => "late_setpoints",
-        Fault::FollowingError { .. } => "following_error",
-    }
-}
-
 /// Every fault kind the simulated rig knows is in docs/faults.md, with an
 /// example that parses (as the rig config and `--fault` parse it) to that
 /// kind.
@@ -225,7 +205,7 @@ fn every_fault_kind_is_documented_with_an_example_that_parses() {
         let fault = ScheduledFault::parse(example)
             .unwrap_or_else(|e| panic!("docs/faults.md: {e}"))
             .fault;
-        let name = kind_name(&fault);
+        let name = fault.kind_name();
         assert!(
             example.contains(&format!("kind = \"{name}\"")),
             "{example} parsed as {name}"
@@ -260,9 +240,9 @@ fn every_fault_kind_is_documented_with_an_example_that_parses() {
     ];
     for fault in &every_kind {
         assert!(
-            documented.contains(kind_name(fault)),
+            documented.contains(fault.kind_name()),
             "docs/faults.md has no example of {}",
-            kind_name(fault)
+            fault.kind_name()
         );
     }
     assert_eq!(documented.len(), every_kind.len());

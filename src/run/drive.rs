@@ -11,7 +11,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
 
-use super::link::{BatchStep, LinkCore, LinkKind, LinkReport, LinkStop, external, log_outcome};
+use firmware_proto::{DriveState, PlatformHeartbeat};
+
+use super::link::{
+    BatchStep, HEARTBEAT_WATCHDOG_S, LinkCore, LinkKind, LinkReport, LinkStop, external,
+    log_outcome,
+};
 use crate::balance::BalanceSource;
 use crate::control::{Experiment, OperatorCommand, RunSetup, SampleInput, SetpointLatch, TrialEnd};
 use crate::log::{EventDetail, EventKind, EventRecord, LogRecord, LogSink, TruthRecord};
@@ -101,6 +106,72 @@ impl Route<'_> {
     }
 }
 
+/// A fault in the rig config that acts on a link, which a run in process
+/// does not have: refused, rather than logged as injected while it
+/// changes nothing.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "sim.faults[{index}] (kind = \"{kind}\") acts on the link between the rig and the host, and a run in process has none; fly it over the mock's link (--transport mock-serial or mock-can), where it acts on the wire"
+)]
+pub struct FaultNeedsALink {
+    pub index: usize,
+    pub kind: &'static str,
+}
+
+/// Whether the simulated rig's faults all act in process.
+pub fn check_in_process(rig_config: &RigConfig) -> Result<(), FaultNeedsALink> {
+    match rig_config
+        .faults
+        .iter()
+        .position(|f| f.fault.needs_a_link())
+    {
+        Some(index) => Err(FaultNeedsALink {
+            index,
+            kind: rig_config.faults[index].fault.kind_name(),
+        }),
+        None => Ok(()),
+    }
+}
+
+/// The platform's heartbeat in process, watched as the link core watches
+/// a device's: a drive fault, or no heartbeat for the watchdog's window,
+/// stops the run.
+struct HeartbeatWatch {
+    last_beat_sample: u64,
+    window_samples: u64,
+}
+
+impl HeartbeatWatch {
+    fn new(sample_rate_hz: u32) -> Self {
+        Self {
+            last_beat_sample: 0,
+            window_samples: (HEARTBEAT_WATCHDOG_S * f64::from(sample_rate_hz)) as u64,
+        }
+    }
+
+    /// After sample `k`, what the platform's heartbeat says.
+    fn after_sample(&mut self, k: u64, heartbeat: Option<PlatformHeartbeat>) -> Option<LinkStop> {
+        match heartbeat {
+            Some(beat) if beat.state == DriveState::Fault => Some(LinkStop::PlatformFault {
+                samples: k + 1,
+                code: beat.fault_code,
+                text: None,
+            }),
+            Some(_) => {
+                self.last_beat_sample = k;
+                None
+            }
+            None if k - self.last_beat_sample > self.window_samples => {
+                Some(LinkStop::HeartbeatLost {
+                    samples: k + 1,
+                    window_samples: self.window_samples,
+                })
+            }
+            None => None,
+        }
+    }
+}
+
 /// The simulated rig in this process, on the sample clock.
 pub fn drive_in_process(
     experiment: &mut Experiment,
@@ -115,10 +186,12 @@ pub fn drive_in_process(
         .insect
         .as_ref()
         .map_or(&setup.model, |(model, _)| model);
+    check_in_process(rig_config)?;
     let mut rig = SimulatedRig::new(insect, rig_config.clone());
     let mut latch =
         SetpointLatch::for_platform(rig_config.setpoint_latency_samples, experiment.command());
     let mut drive = DriveOutcome::default();
+    let mut heartbeat = HeartbeatWatch::new(setup.sample_rate_hz);
     let mut injected_seen = 0;
     for k in 0..setup.sample_budget {
         if let Some(command) = operator.command().filter(|_| !drive.operator_stop) {
@@ -158,6 +231,28 @@ pub fn drive_in_process(
         latch.sent(k, outcome.command);
         drive.log_stopped |= log_outcome(sink, experiment, &outcome, drive.log_stopped);
         if outcome.done || drive.log_stopped {
+            break;
+        }
+        if let Some(stop) = heartbeat.after_sample(k, rig.platform_heartbeat()) {
+            if let LinkStop::PlatformFault { code, .. } = stop {
+                sink.add_metadata(
+                    "platform_fault",
+                    [
+                        ("sample".to_string(), (k + 1).to_string()),
+                        ("code".to_string(), format!("{code:#06x}")),
+                        ("text".to_string(), String::new()),
+                    ]
+                    .into(),
+                );
+            }
+            external(
+                sink,
+                experiment,
+                k + 1,
+                EventKind::Fault { external: true },
+                EventDetail::TrialEnd(TrialEnd::PlatformFault),
+            );
+            drive.stop = Some(stop);
             break;
         }
     }

@@ -10,7 +10,7 @@ pub mod link;
 pub mod trim_move;
 
 pub use drive::{
-    DeviceOpenFailed, DriveOutcome, MockLink, Operator, Route, RunNote, drive_devices,
-    drive_in_process, drive_mock,
+    DeviceOpenFailed, DriveOutcome, FaultNeedsALink, MockLink, Operator, Route, RunNote,
+    check_in_process, drive_devices, drive_in_process, drive_mock,
 };
 pub use link::{BatchStep, LinkCore, LinkKind, LinkReport, LinkStop};

@@ -69,6 +69,49 @@ pub enum Fault {
     },
 }
 
+impl Fault {
+    /// The kind's name in a rig config and on `--fault`.
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            Self::DropFrames { .. } => "drop_frames",
+            Self::CorruptBytes { .. } => "corrupt_bytes",
+            Self::Stall { .. } => "stall",
+            Self::DuplicateFrames { .. } => "duplicate_frames",
+            Self::ReorderFrames { .. } => "reorder_frames",
+            Self::SaturateChannel { .. } => "saturate_channel",
+            Self::AdcFault { .. } => "adc_fault",
+            Self::BiasJump { .. } => "bias_jump",
+            Self::Disconnect { .. } => "disconnect",
+            Self::DriveFault { .. } => "drive_fault",
+            Self::LostHeartbeat { .. } => "lost_heartbeat",
+            Self::LateSetpoints { .. } => "late_setpoints",
+            Self::FollowingError { .. } => "following_error",
+        }
+    }
+
+    /// Whether it acts on the link between the rig and the host (the
+    /// balance's byte stream, the transport, the setpoints' way to the
+    /// latch). A run in process has no link, so there such a fault would
+    /// change nothing.
+    pub fn needs_a_link(&self) -> bool {
+        match self {
+            Self::DropFrames { .. }
+            | Self::CorruptBytes { .. }
+            | Self::Stall { .. }
+            | Self::DuplicateFrames { .. }
+            | Self::ReorderFrames { .. }
+            | Self::Disconnect { .. }
+            | Self::LateSetpoints { .. } => true,
+            Self::SaturateChannel { .. }
+            | Self::AdcFault { .. }
+            | Self::BiasJump { .. }
+            | Self::DriveFault { .. }
+            | Self::LostHeartbeat { .. }
+            | Self::FollowingError { .. } => false,
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PlatformAxis {

@@ -20,8 +20,8 @@ use crate::log::{
 };
 use crate::rig::{ConfigTransport, Hardware};
 use crate::run::{
-    DriveOutcome, LinkReport, LinkStop, MockLink, Operator, Route, RunNote, drive_devices,
-    drive_in_process, drive_mock,
+    DriveOutcome, LinkReport, LinkStop, MockLink, Operator, Route, RunNote, check_in_process,
+    drive_devices, drive_in_process, drive_mock,
 };
 
 const EMBEDDED_SIM: &str = include_str!("../../../rig-config/sim.toml");
@@ -510,7 +510,11 @@ pub fn execute(inputs: &ExperimentInputs, execution: &Execution) -> Result<RunRe
 /// The config's hardware, reached as the command line says.
 fn route_of<'a>(hardware: &'a Hardware, execution: &Execution, config: &str) -> Result<Route<'a>> {
     Ok(match (hardware, execution.transport) {
-        (Hardware::Simulated(rig), None | Some(TransportArg::InProcess)) => Route::InProcess(rig),
+        (Hardware::Simulated(rig), None | Some(TransportArg::InProcess)) => {
+            check_in_process(rig)
+                .map_err(|e| BadArgument::new("--transport", format!("{config}: {e}")))?;
+            Route::InProcess(rig)
+        }
         (Hardware::Simulated(_), Some(TransportArg::MockSerial)) => Route::Mock(MockLink::Serial),
         (Hardware::Simulated(_), Some(TransportArg::MockCan)) => {
             Route::Mock(MockLink::Can(execution.can_interface.clone()))
