@@ -177,14 +177,24 @@ impl<'a, const N: usize> Recorder<'a, N> {
         self.event.is_some() && self.event_value <= 0.0
     }
 
+    /// Whether there is an event to look for (a driver builds a scan
+    /// interpolant only then).
+    pub(super) fn has_event(&self) -> bool {
+        self.event.is_some()
+    }
+
     /// Records the step `t_old → t_new`. `interpolate(t)` gives the state
-    /// at any `t` in the step. Returns `true` when an event stops the run.
+    /// at any `t` in the step; `scan`, if given, a cheaper approximation
+    /// of it that the step is searched for an event on, each bracket it
+    /// finds then checked on `interpolate`. Returns `true` when an event
+    /// stops the run.
     pub(super) fn on_step(
         &mut self,
         t_old: f64,
         t_new: f64,
         y_new: &[f64; N],
         interpolate: &mut dyn FnMut(f64) -> [f64; N],
+        scan: Option<&mut dyn FnMut(f64) -> [f64; N]>,
     ) -> bool {
         let mut t_stop = t_new;
         let mut y_stop = *y_new;
@@ -192,11 +202,19 @@ impl<'a, const N: usize> Recorder<'a, N> {
             let g_new = g(t_new, y_new);
             if self.event_value > 0.0 {
                 let mut on_interpolant = |t: f64| g(t, &interpolate(t));
-                let bracket = first_crossing(
-                    &mut on_interpolant,
-                    (t_old, self.event_value),
-                    (t_new, g_new),
-                );
+                let bracket = match scan {
+                    None => first_crossing(
+                        &mut on_interpolant,
+                        (t_old, self.event_value),
+                        (t_new, g_new),
+                    ),
+                    Some(scan) => checked_crossing(
+                        &mut |t| g(t, &scan(t)),
+                        &mut on_interpolant,
+                        (t_old, self.event_value),
+                        (t_new, g_new),
+                    ),
+                };
                 if let Some(((a, ga), (b, gb))) = bracket {
                     t_stop = locate_root(&mut on_interpolant, a, b, ga, gb);
                     y_stop = if t_stop == t_new {
@@ -302,6 +320,37 @@ fn first_crossing(
         if values[j] <= 0.0 {
             return Some(((times[j - 1], values[j - 1]), (times[j], values[j])));
         }
+    }
+    None
+}
+
+/// [`first_crossing`] on an approximation `scan` of the event function,
+/// each bracket it finds checked on the event function `exact`: one that
+/// does not hold there is stepped past, up to a few times.
+fn checked_crossing(
+    scan: &mut dyn FnMut(f64) -> f64,
+    exact: &mut dyn FnMut(f64) -> f64,
+    start: (f64, f64),
+    end: (f64, f64),
+) -> Option<((f64, f64), (f64, f64))> {
+    // `from` is always a point where the exact event function is positive.
+    let mut from = start;
+    for _ in 0..4 {
+        let ((a, _), (b, _)) = first_crossing(scan, from, end)?;
+        let g_b = if b == end.0 { end.1 } else { exact(b) };
+        if g_b > 0.0 {
+            if b == end.0 {
+                return None;
+            }
+            from = (b, g_b);
+            continue;
+        }
+        let g_a = if a == from.0 { from.1 } else { exact(a) };
+        return Some(if g_a > 0.0 {
+            ((a, g_a), (b, g_b))
+        } else {
+            (from, (b, g_b))
+        });
     }
     None
 }

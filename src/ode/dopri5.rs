@@ -171,9 +171,15 @@ pub(super) fn drive<const N: usize, S: OdeSystem<N>>(
             let t_new = if h == t_end - t { t_end } else { t + h };
             let dense = stages.dense;
             let t_old = t;
-            let stop = recorder.on_step(t_old, t_new, &stages.y_new, &mut |tq| {
-                interpolate(&dense, (tq - t_old) / h)
-            });
+            // The continuous extension costs no evaluations: the step is
+            // searched on it directly.
+            let stop = recorder.on_step(
+                t_old,
+                t_new,
+                &stages.y_new,
+                &mut |tq| interpolate(&dense, (tq - t_old) / h),
+                None,
+            );
             t = t_new;
             y = stages.y_new;
             k1 = stages.k_new;

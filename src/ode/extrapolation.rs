@@ -122,6 +122,64 @@ pub fn extrapolation_fixed_step<const N: usize, S: OdeSystem<N>>(
     tableau.diagonal(columns - 1)
 }
 
+/// The quintic through a step's start, middle and end, matching the
+/// state and its derivative at each (Hermite interpolation on the nodes
+/// 0, 0, 1/2, 1/2, 1, 1 of the step's fraction, in Newton form).
+struct QuinticHermite<const N: usize> {
+    t_old: f64,
+    h: f64,
+    coefficients: [[f64; N]; 6],
+}
+
+impl<const N: usize> QuinticHermite<N> {
+    const NODES: [f64; 6] = [0.0, 0.0, 0.5, 0.5, 1.0, 1.0];
+
+    /// From `(t_old, t_new)` and the state and derivative at the start,
+    /// the middle and the end.
+    fn new((t_old, t_new): (f64, f64), points: [([f64; N], [f64; N]); 3]) -> Self {
+        let h = t_new - t_old;
+        let z = Self::NODES;
+        let mut coefficients = [[0.0; N]; 6];
+        for i in 0..N {
+            // Divided differences; a repeated node takes the derivative,
+            // scaled to the step's fraction.
+            let mut table = [0.0; 6];
+            for (k, value) in table.iter_mut().enumerate() {
+                *value = points[k / 2].0[i];
+            }
+            let mut previous = table;
+            coefficients[0][i] = table[0];
+            for order in 1..6 {
+                for k in (order..6).rev() {
+                    table[k] = if order == 1 && z[k] == z[k - 1] {
+                        h * points[k / 2].1[i]
+                    } else {
+                        (previous[k] - previous[k - 1]) / (z[k] - z[k - order])
+                    };
+                }
+                previous = table;
+                coefficients[order][i] = table[order];
+            }
+        }
+        Self {
+            t_old,
+            h,
+            coefficients,
+        }
+    }
+
+    fn at(&self, t: f64) -> [f64; N] {
+        let theta = (t - self.t_old) / self.h;
+        let mut y = self.coefficients[5];
+        for order in (0..5).rev() {
+            for i in 0..N {
+                y[i] = y[i] * (theta - Self::NODES[order]) + self.coefficients[order][i];
+            }
+        }
+        y
+    }
+}
+
 /// Step factor from column `j`'s error, bounded as in ODEX.
 fn step_factor(err: f64, j: usize) -> f64 {
     let exponent = 1.0 / (2 * j + 1) as f64;
@@ -186,7 +244,7 @@ pub(super) fn drive<const N: usize, S: OdeSystem<N>>(
         let y_new = tableau.diagonal(used);
         let t_new = if h == t_end - t { t_end } else { t + h };
         let (t_old, y_old, f_old) = (t, y, f0);
-        let stop = recorder.on_step(t_old, t_new, &y_new, &mut |tq| {
+        let mut interpolate = |tq: f64| {
             let s = tq - t_old;
             if s <= 0.0 {
                 return y_old;
@@ -196,11 +254,36 @@ pub(super) fn drive<const N: usize, S: OdeSystem<N>>(
                 sub.fill_row(system, t_old, &y_old, &f_old, s, j);
             }
             sub.diagonal(used)
+        };
+        let mut f_new = [0.0; N];
+        system.derivative(t_new, &y_new, &mut f_new);
+        stats.evaluations += 1;
+        // The interpolant costs as much as the step; the step is searched
+        // for an event on a quintic through its ends and middle instead.
+        let scan = recorder.has_event().then(|| {
+            let t_mid = t_old + 0.5 * (t_new - t_old);
+            let y_mid = interpolate(t_mid);
+            let mut f_mid = [0.0; N];
+            system.derivative(t_mid, &y_mid, &mut f_mid);
+            stats.evaluations += work(used) as usize + 1;
+            QuinticHermite::new(
+                (t_old, t_new),
+                [(y_old, f_old), (y_mid, f_mid), (y_new, f_new)],
+            )
         });
+        let mut scan_at = scan.as_ref().map(|q| |tq: f64| q.at(tq));
+        let stop = recorder.on_step(
+            t_old,
+            t_new,
+            &y_new,
+            &mut interpolate,
+            scan_at
+                .as_mut()
+                .map(|at| at as &mut dyn FnMut(f64) -> [f64; N]),
+        );
         t = t_new;
         y = y_new;
-        system.derivative(t, &y, &mut f0);
-        stats.evaluations += 1;
+        f0 = f_new;
         if stop {
             break;
         }
@@ -255,6 +338,32 @@ mod tests {
                 "{columns} columns: observed order {order}, expected {expected}"
             );
         }
+    }
+
+    #[test]
+    fn the_quintic_scan_reproduces_a_quintic_and_approximates_exp_sin() {
+        // Exact on a polynomial of degree 5 (its derivative 5 t^4 + 1).
+        let y = |t: f64| [t.powi(5) + t];
+        let f = |t: f64| [5.0 * t.powi(4) + 1.0];
+        let (a, b) = (0.3, 0.8);
+        let m = 0.5 * (a + b);
+        let q = QuinticHermite::new((a, b), [(y(a), f(a)), (y(m), f(m)), (y(b), f(b))]);
+        for k in 0..=10 {
+            let t = a + (b - a) * k as f64 / 10.0;
+            assert!((q.at(t)[0] - y(t)[0]).abs() < 1e-14, "at {t}");
+        }
+        // Sixth order on exp(sin t): halving the step divides the error
+        // inside it by about 2^6.
+        let error = |h: f64| {
+            let y = |t: f64| [t.sin().exp()];
+            let f = |t: f64| [t.cos() * t.sin().exp()];
+            let (a, b) = (0.3, 0.3 + h);
+            let m = 0.5 * (a + b);
+            let q = QuinticHermite::new((a, b), [(y(a), f(a)), (y(m), f(m)), (y(b), f(b))]);
+            (q.at(a + 0.3 * h)[0] - y(a + 0.3 * h)[0]).abs()
+        };
+        let order = (error(0.4) / error(0.2)).log2();
+        assert!((order - 6.0).abs() < 0.5, "observed order {order}");
     }
 
     #[test]
