@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use crate::control::{SessionEnd, TrialEnd};
 use crate::files::FileError;
 use crate::model::ModelFileError;
+use crate::run::check::FailureKind;
 
 /// What a command that ran to its end did.
 #[derive(Debug)]
@@ -20,6 +21,10 @@ pub enum Outcome {
     Run(RunReport),
     /// `tether monitor`: how many states it received.
     Monitored { received: u64 },
+    /// `tether check`: the kind of the first check that failed, if any.
+    Checked {
+        first_failure: Option<crate::run::check::FailureKind>,
+    },
 }
 
 /// How a session ended, and where its log is.
@@ -136,6 +141,13 @@ impl ExitStatus {
                 }
             }
             Ok(Outcome::Run(report)) => Self::of_run(report),
+            Ok(Outcome::Checked { first_failure }) => match first_failure {
+                None => Self::Success,
+                Some(FailureKind::Identity) => Self::BadConfig,
+                Some(FailureKind::Stream) => Self::StreamFault,
+                Some(FailureKind::Sensor) => Self::SensorFault,
+                Some(FailureKind::Platform) => Self::PlatformFault,
+            },
             Err(error) => Self::of_error(error),
         }
     }

@@ -57,6 +57,10 @@ drive_fault, lost_heartbeat, late_setpoints, following_error."
     MockBalance(MockBalanceArgs),
     /// A simulated CANopen CiA 402 servo drive on a SocketCAN interface.
     MockCia402(MockCia402Args),
+    /// Bring-up of a new rig, no insect needed: the balance at rest (rate, noise, bias,
+    /// margin), then the platform (identity, heartbeat, pose, a slow small pitch move and
+    /// back against the model), left disabled. Exits non-zero if any check fails.
+    Check(CheckArgs),
     /// Closed-loop virtual free flight (the seed's third class, §6.2), in trials; or,
     /// with --protocol, class 1 force recordings; with --playback, a class 2 playback.
     Run(RunArgs),
@@ -233,6 +237,19 @@ pub struct InspectArgs {
     /// A run's MCAP log (the first part of a split log); a truncated one is read up to
     /// its damage.
     pub log: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct CheckArgs {
+    /// The rig config naming the real devices (e.g. rig-config/rig-serial.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The pitch move out and back, rad (nose up positive; at most 0.2).
+    #[arg(long, default_value_t = 0.05, allow_negative_numbers = true)]
+    pub move_rad: f64,
+    /// Print the report as JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -715,6 +732,7 @@ pub fn main() -> anyhow::Result<exit::Outcome> {
         Command::Sim(args) => done(commands::sim::run(args)),
         Command::MockBalance(args) => done(commands::mock_balance::run(args)),
         Command::MockCia402(args) => done(commands::mock_cia402::run(args)),
+        Command::Check(args) => commands::check::run(args),
         Command::Run(args) => commands::run::run(args).map(exit::Outcome::Run),
         Command::Inspect(args) => done(commands::inspect::run(args)),
         Command::Export(args) => done(commands::export::run(args)),

@@ -268,6 +268,21 @@ pub struct HostRig {
     pub setpoint_latency_samples: u32,
 }
 
+impl HostRig {
+    /// The stages' accelerations (pitch rad/s², surge and heave m/s²) at
+    /// which the payload's inertial load alone reaches the balance's full
+    /// scale: what a share of the range allows a move.
+    pub fn acceleration_at_full_scale(&self) -> [f64; 3] {
+        let pitch = self
+            .payload
+            .pitch_acceleration_at_full_scale(&self.balance_full_scale);
+        let linear = self
+            .payload
+            .linear_acceleration_at_full_scale(&self.balance_full_scale);
+        [pitch, linear, linear]
+    }
+}
+
 pub enum Hardware {
     /// The simulated rig: its truth, which the host side is given as if
     /// calibrated.

@@ -298,7 +298,7 @@ pub fn drive_mock(
 /// The balance and the platform a link names; a failure is a device
 /// that did not open. The platform's start-up notes come with it.
 #[allow(clippy::type_complexity)]
-fn open_devices(
+pub(super) fn open_devices(
     devices: &Devices,
     rate: u32,
 ) -> Result<(
@@ -317,7 +317,7 @@ fn open_devices(
     Ok((balance, platform, notes))
 }
 
-fn describe_balance(device: &BalanceDevice) -> String {
+pub(super) fn describe_balance(device: &BalanceDevice) -> String {
     match device {
         BalanceDevice::Serial { path, baud } => format!("{path} at {baud} Bd"),
         BalanceDevice::Can {
@@ -329,7 +329,7 @@ fn describe_balance(device: &BalanceDevice) -> String {
     }
 }
 
-fn describe_platform(device: &PlatformDevice) -> String {
+pub(super) fn describe_platform(device: &PlatformDevice) -> String {
     match device {
         PlatformDevice::Serial { path, baud } => format!("{path} at {baud} Bd"),
         PlatformDevice::Can { interface } => interface.clone(),

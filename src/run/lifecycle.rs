@@ -13,6 +13,7 @@ use firmware_proto::{
 use crate::balance::{BalanceError, BalanceSource};
 use crate::control::RunSetup;
 use crate::platform::{Platform, PlatformError};
+use crate::rig::HostRig;
 use crate::sim::PlatformPose;
 
 /// How long the devices get to answer RequestIdentity, and the platform
@@ -104,8 +105,13 @@ pub enum LifecycleError {
     Balance(#[from] BalanceError),
 }
 
-/// The balance's identity against the rig config.
-pub fn check_balance(identity: &BalanceIdentity, setup: &RunSetup) -> Result<(), IdentityMismatch> {
+/// The balance's identity against the rig config's sample rate and
+/// calibration.
+pub fn check_balance(
+    identity: &BalanceIdentity,
+    sample_rate_hz: u32,
+    host: &HostRig,
+) -> Result<(), IdentityMismatch> {
     if identity.protocol_version != PROTOCOL_VERSION {
         return Err(IdentityMismatch::Protocol {
             device: "balance",
@@ -113,13 +119,13 @@ pub fn check_balance(identity: &BalanceIdentity, setup: &RunSetup) -> Result<(),
             expected: PROTOCOL_VERSION,
         });
     }
-    if identity.sample_rate_hz != setup.sample_rate_hz {
+    if identity.sample_rate_hz != sample_rate_hz {
         return Err(IdentityMismatch::BalanceRate {
             found: identity.sample_rate_hz,
-            expected: setup.sample_rate_hz,
+            expected: sample_rate_hz,
         });
     }
-    let calibration = &setup.host.calibration;
+    let calibration = &host.calibration;
     for channel in 0..6 {
         let found = identity.counts_per_unit[channel];
         let expected = calibration.counts_per_unit[channel];
@@ -154,10 +160,12 @@ pub fn check_balance(identity: &BalanceIdentity, setup: &RunSetup) -> Result<(),
     Ok(())
 }
 
-/// The platform's identity against the rig config.
+/// The platform's identity against the rig config's sample rate and
+/// latch.
 pub fn check_platform(
     identity: &PlatformIdentity,
-    setup: &RunSetup,
+    sample_rate_hz: u32,
+    host: &HostRig,
 ) -> Result<(), IdentityMismatch> {
     if identity.protocol_version != PROTOCOL_VERSION {
         return Err(IdentityMismatch::Protocol {
@@ -166,16 +174,16 @@ pub fn check_platform(
             expected: PROTOCOL_VERSION,
         });
     }
-    if identity.latch_ticks != setup.host.setpoint_latency_samples {
+    if identity.latch_ticks != host.setpoint_latency_samples {
         return Err(IdentityMismatch::Latch {
             found: identity.latch_ticks,
-            expected: setup.host.setpoint_latency_samples,
+            expected: host.setpoint_latency_samples,
         });
     }
-    if identity.sample_rate_hz != setup.sample_rate_hz {
+    if identity.sample_rate_hz != sample_rate_hz {
         return Err(IdentityMismatch::PlatformRate {
             found: identity.sample_rate_hz,
-            expected: setup.sample_rate_hz,
+            expected: sample_rate_hz,
         });
     }
     Ok(())
@@ -200,16 +208,29 @@ pub struct BroughtUp {
     pub found: DriveState,
 }
 
-/// Identifies both devices and checks them against the config, finds the
-/// stage's pose and enables it, each step observed. The balance is not
-/// streaming yet; the platform reports its heartbeat and pose whatever it
-/// is doing. `now` reads the host's clock; `wait` lets the devices speak.
-pub fn bring_up(
+/// What the devices said of themselves before anything moved or
+/// streamed, not yet held against the config.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Identified {
+    /// `None` for a balance that speaks no identity (RDT).
+    pub balance: Option<BalanceIdentity>,
+    pub platform: PlatformIdentity,
+    /// Where the stage stood, by its own feedback.
+    pub start_pose: PlatformPose,
+    /// The state its heartbeat reported, and the fault code with it.
+    pub found: DriveState,
+    pub fault_code: u16,
+}
+
+/// Identifies both devices, each asked again until it answers, and reads
+/// the stage's heartbeat and pose. The balance is not streaming yet; the
+/// platform reports its heartbeat and pose whatever it is doing. `now`
+/// reads the host's clock.
+pub fn identify(
     balance: &mut dyn BalanceSource,
     platform: &mut dyn Platform,
-    setup: &RunSetup,
     now: &dyn Fn() -> u64,
-) -> Result<BroughtUp, LifecycleError> {
+) -> Result<Identified, LifecycleError> {
     let ask_balance =
         firmware_proto::Message::BalanceCommand(firmware_proto::BalanceCommand::RequestIdentity);
     let started = now();
@@ -225,25 +246,12 @@ pub fn bring_up(
             status.heartbeat,
             status.feedback,
         ) {
-            if let Some(b) = &balance_identity {
-                check_balance(b, setup)?;
-            }
-            check_platform(&p, setup)?;
-            if heartbeat.state == DriveState::Fault {
-                return Err(LifecycleError::FaultAtStart {
-                    code: heartbeat.fault_code,
-                });
-            }
-            let start_pose = PlatformPose::from_setpoint(feedback.position);
-            let found = heartbeat.state;
-            if found != DriveState::Enabled {
-                command_and_observe(platform, PlatformCommand::Enable, DriveState::Enabled, now)?;
-            }
-            return Ok(BroughtUp {
+            return Ok(Identified {
                 balance: balance_identity,
                 platform: p,
-                start_pose,
-                found,
+                start_pose: PlatformPose::from_setpoint(feedback.position),
+                found: heartbeat.state,
+                fault_code: heartbeat.fault_code,
             });
         }
         if elapsed > IDENTIFY_TIMEOUT {
@@ -270,6 +278,35 @@ pub fn bring_up(
         // The balance's port is read for its identity; nothing streams yet.
         balance.poll(Duration::from_millis(2), &mut |_, _| {})?;
     }
+}
+
+/// Identifies both devices and checks them against the config, finds the
+/// stage's pose and enables it, each step observed.
+pub fn bring_up(
+    balance: &mut dyn BalanceSource,
+    platform: &mut dyn Platform,
+    setup: &RunSetup,
+    now: &dyn Fn() -> u64,
+) -> Result<BroughtUp, LifecycleError> {
+    let seen = identify(balance, platform, now)?;
+    if let Some(b) = &seen.balance {
+        check_balance(b, setup.sample_rate_hz, &setup.host)?;
+    }
+    check_platform(&seen.platform, setup.sample_rate_hz, &setup.host)?;
+    if seen.found == DriveState::Fault {
+        return Err(LifecycleError::FaultAtStart {
+            code: seen.fault_code,
+        });
+    }
+    if seen.found != DriveState::Enabled {
+        command_and_observe(platform, PlatformCommand::Enable, DriveState::Enabled, now)?;
+    }
+    Ok(BroughtUp {
+        balance: seen.balance,
+        platform: seen.platform,
+        start_pose: seen.start_pose,
+        found: seen.found,
+    })
 }
 
 /// Sends `command` and waits until the platform's heartbeat reports

@@ -31,7 +31,7 @@ use crate::platform::{Platform, PlatformError, PlatformStatus};
 use crate::rig::StageKind;
 
 use super::csp::{CspCycles, CspTargets};
-use super::trim_move::{MOVE_BALANCE_SHARE, MOVE_SPEED, TrimMove};
+use super::trim_move::TrimMove;
 use crate::sim::PlatformPose;
 
 /// How long without a new platform heartbeat before motion stops, s,
@@ -262,39 +262,17 @@ impl LinkCore {
             pose: stands_at,
             ..trim
         });
-        let pitch_at_full_scale = host
-            .payload
-            .pitch_acceleration_at_full_scale(&host.balance_full_scale);
-        let linear_at_full_scale = host
-            .payload
-            .linear_acceleration_at_full_scale(&host.balance_full_scale);
         // What goes out after withheld ticks catches the plan from where
         // the latch left the stages, within a share of the balance's range.
         let bridge = SetpointBridge::new(
             &experiment.command(),
-            [
-                pitch_at_full_scale,
-                linear_at_full_scale,
-                linear_at_full_scale,
-            ]
-            .map(|a| CATCH_UP_ACCELERATION_SHARE * a),
+            host.acceleration_at_full_scale()
+                .map(|a| CATCH_UP_ACCELERATION_SHARE * a),
             1.0 / f64::from(rate),
             extrapolation_ticks,
         );
         let most_filled = (setup.stream.max_gap_s * f64::from(rate)) as usize + 1;
-        let moving = moving.map(|from| {
-            TrimMove::plan(
-                from,
-                trim.pose,
-                MOVE_SPEED,
-                [
-                    pitch_at_full_scale,
-                    linear_at_full_scale,
-                    linear_at_full_scale,
-                ]
-                .map(|a| MOVE_BALANCE_SHARE * a),
-            )
-        });
+        let moving = moving.map(|from| TrimMove::within_limits(from, trim.pose, host));
         // A closed loop over a free-running link is held, as an operator
         // would hold it, until the link keeps up: samples arrive soon
         // enough for their setpoints to make their ticks, for

@@ -3,6 +3,7 @@
 //! what it reports; the loop's decisions live in [`link::LinkCore`], a
 //! core with no I/O that a test drives with a fake clock and fake devices.
 
+pub mod check;
 pub mod csp;
 pub mod drive;
 pub mod lifecycle;

@@ -7,6 +7,7 @@
 //! share of the balance's range, so the insect feels no jerk and the
 //! balance never saturates on the way.
 
+use crate::rig::HostRig;
 use crate::sim::PlatformPose;
 
 /// Peak speed of the move on pitch, rad/s, and on surge and heave, m/s:
@@ -64,6 +65,16 @@ impl TrimMove {
             to,
             duration_s,
         }
+    }
+
+    /// The move from `from` to `to` within [`MOVE_SPEED`] and, as the
+    /// payload's inertial load, [`MOVE_BALANCE_SHARE`] of the balance's
+    /// range on each axis.
+    pub fn within_limits(from: PlatformPose, to: PlatformPose, host: &HostRig) -> Self {
+        let acceleration = host
+            .acceleration_at_full_scale()
+            .map(|a| MOVE_BALANCE_SHARE * a);
+        Self::plan(from, to, MOVE_SPEED, acceleration)
     }
 
     /// The pose `t_s` after the move began (held at its end after).

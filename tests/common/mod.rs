@@ -9,6 +9,46 @@ pub fn unique_rig() -> String {
     format!("test-{}-{n}", std::process::id())
 }
 
+/// A child process (a mock device) killed and reaped when the test is
+/// done with it, however the test ends.
+#[allow(dead_code)]
+pub struct KilledOnDrop(pub std::process::Child);
+
+impl Drop for KilledOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// What a mock announces on its first two lines after `first` and
+/// `second` (its ports, say); the rest of its output is drained, so that
+/// it never blocks on a full pipe.
+#[allow(dead_code)]
+pub fn announced(child: &mut std::process::Child, first: &str, second: &str) -> (String, String) {
+    use std::io::BufRead;
+    let stdout = child.stdout.take().expect("the mock's stdout is not piped");
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    let mut next = |prefix: &str| {
+        let line = lines.next().expect("mock announced nothing").unwrap();
+        line.strip_prefix(prefix)
+            .unwrap_or_else(|| panic!("unexpected announcement {line:?}"))
+            .to_string()
+    };
+    let pair = (next(first), next(second));
+    std::thread::spawn(move || for _ in lines {});
+    pair
+}
+
+/// An empty directory of this test's own under the system's temp dir.
+#[allow(dead_code)]
+pub fn fresh_dir(label: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("tether-{label}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 /// One lockstep pair (host and mock balance) at a time within a test
 /// binary: the mock is not real-time, and several pairs on two cores
 /// starve each other's mock past its timeouts.

@@ -1,4 +1,5 @@
 pub mod analyze;
+pub mod check;
 pub mod export;
 pub mod fit;
 pub mod inspect;
