@@ -82,6 +82,94 @@ impl SampleClock {
     }
 }
 
+/// The rate a free-running device really makes samples at, from its
+/// least-delayed arrivals: the one placed earliest (smallest host time
+/// less sequence × period) in a window early in the run, against the same
+/// in the latest whole window. A host stall or a burst delays arrivals
+/// for a moment, never every arrival of a window, so neither reads as a
+/// rate; a backlog at the start is left out with the first window.
+#[derive(Clone, Copy, Debug)]
+pub struct ArrivalRate {
+    period_ns: f64,
+    /// Host time of the first arrival.
+    started: Option<u64>,
+    /// The least-delayed arrival of the window after the first.
+    anchor: Option<Arrival>,
+    /// The least-delayed of the window under way, and its index.
+    current: Option<(u64, Arrival)>,
+    /// The least-delayed of the last whole window.
+    latest: Option<Arrival>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Arrival {
+    sequence: u64,
+    host_ns: u64,
+    /// Host time less sequence × period: smaller is less delayed.
+    placed: f64,
+}
+
+impl ArrivalRate {
+    /// The windows the least-delayed arrival is taken over.
+    pub const WINDOW_NS: u64 = 500_000_000;
+
+    pub fn new(rate_hz: u32) -> Self {
+        Self {
+            period_ns: 1e9 / f64::from(rate_hz.max(1)),
+            started: None,
+            anchor: None,
+            current: None,
+            latest: None,
+        }
+    }
+
+    /// Sample `sequence` reached the host at `host_ns`.
+    pub fn observe(&mut self, sequence: u64, host_ns: u64) {
+        let started = *self.started.get_or_insert(host_ns);
+        let window = host_ns.saturating_sub(started) / Self::WINDOW_NS;
+        if window == 0 {
+            return;
+        }
+        let arrival = Arrival {
+            sequence,
+            host_ns,
+            placed: host_ns as f64 - sequence as f64 * self.period_ns,
+        };
+        match self.current {
+            // An arrival stamped before the window's start (the clock read
+            // out of order) counts in the window under way.
+            Some((w, best)) if w >= window => {
+                if arrival.placed < best.placed {
+                    self.current = Some((w, arrival));
+                }
+            }
+            previous => {
+                if let Some((w, best)) = previous {
+                    if w == 1 {
+                        self.anchor = Some(best);
+                    } else {
+                        self.latest = Some(best);
+                    }
+                }
+                self.current = Some((window, arrival));
+            }
+        }
+    }
+
+    /// The device's rate, Hz, and the host time it spans, s; `None`
+    /// before two whole windows after the first.
+    pub fn rate_hz(&self) -> Option<(f64, f64)> {
+        let (from, to) = (self.anchor?, self.latest?);
+        let span_ns = to.host_ns.saturating_sub(from.host_ns);
+        (span_ns > 0).then(|| {
+            (
+                to.sequence.saturating_sub(from.sequence) as f64 * 1e9 / span_ns as f64,
+                span_ns as f64 * 1e-9,
+            )
+        })
+    }
+}
+
 /// The UTC calendar date and time of `unix_s` seconds since the epoch:
 /// (year, month, day, hour, minute, second), proleptic Gregorian. Days
 /// are counted in 400-year eras of 146 097 days, each year taken from
@@ -115,7 +203,44 @@ pub fn utc_date_time(unix_s: u64) -> (i64, u32, u32, u32, u32, u32) {
 
 #[cfg(test)]
 mod tests {
-    use super::SampleClock;
+    use super::{ArrivalRate, SampleClock};
+
+    /// A device at 10 kHz, or 0.9 % or 1 % slow, or 0.5 % fast, its
+    /// samples arriving 50 µs after their tick and a jittered 0–2 ms more,
+    /// in batches of 10, with a 140 ms host stall (the batches after it
+    /// arrive at once) and a 30 ms backlog at the start: the rate is
+    /// measured to 0.01 % of the device's own over 3 s.
+    #[test]
+    fn the_arrival_rate_is_the_devices_own_through_jitter_stalls_and_a_backlog() {
+        for share in [1.0, 0.991, 0.99, 1.005] {
+            let mut rate = ArrivalRate::new(10_000);
+            let device_period_ns = 1e5 / share;
+            let mut jitter = 987_654_321u64;
+            for first in (0..30_000u64).step_by(10) {
+                // The batch's newest sample sets when it is read.
+                let newest_tick_ns = 1e9 + (first + 9) as f64 * device_period_ns;
+                jitter = jitter
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let mut read_ns = newest_tick_ns + 50_000.0 + ((jitter >> 33) % 2_000_000) as f64;
+                // The backlog at the start, and the stall at 2 s.
+                read_ns = read_ns.max(1e9 + 30e6);
+                if (2.0e9..2.14e9).contains(&newest_tick_ns) {
+                    read_ns = read_ns.max(2.14e9);
+                }
+                for sequence in first..first + 10 {
+                    rate.observe(sequence, read_ns as u64);
+                }
+            }
+            let (hz, span_s) = rate.rate_hz().unwrap();
+            let want = 1e9 / device_period_ns;
+            assert!(span_s > 1.5, "{span_s}");
+            assert!(
+                (hz / want - 1.0).abs() < 1e-4,
+                "{share}: {hz} Hz against the device's {want}"
+            );
+        }
+    }
 
     /// A device 20 ppm fast or slow, samples arriving 50 µs after their
     /// tick give or take a jittered 0–400 µs: the clock places the device

@@ -5,10 +5,7 @@
 
 use std::path::Path;
 
-use tether_rig::control::{
-    ExperimentClass, ExperimentInputs, ExperimentPlan, FirstTrial, ForceHoldSetting,
-    build_experiment,
-};
+use tether_rig::control::{ExperimentInputs, ExperimentPlan, FirstTrial, build_experiment};
 use tether_rig::rig::RigSpec;
 
 const SIM: &str = include_str!("../rig-config/sim.toml");
@@ -716,17 +713,9 @@ fn a_missing_config_or_section_says_which() {
 
 fn closed_loop_plan(coupling_speed: f64, first_trial: Option<FirstTrial>) -> ExperimentPlan {
     ExperimentPlan {
-        class: ExperimentClass::ClosedLoop,
-        trials: 1,
-        trial_time_s: 1.0,
-        rest_s: 0.5,
-        force_hold: ForceHoldSetting::Linear,
-        coupling_alpha: 1.0,
         coupling_speed,
-        protocol_time_scale: 1.0,
-        duration_s: None,
         first_trial,
-        segments_wait_for_flight: false,
+        ..ExperimentPlan::closed_loop(1, 1.0, 0.5)
     }
 }
 

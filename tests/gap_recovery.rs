@@ -21,8 +21,8 @@ use std::time::Duration;
 use firmware_proto::latch::{SetpointLatch, StageSetpoint};
 use tether_rig::balance::ReceivedSample;
 use tether_rig::control::{
-    Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, FirstTrial, ForceHoldSetting,
-    Phase, PlatformCommand, TrialEnd, build_experiment, stage_setpoint,
+    Experiment, ExperimentInputs, ExperimentPlan, FirstTrial, Phase, PlatformCommand, TrialEnd,
+    build_experiment, stage_setpoint,
 };
 use tether_rig::log::{LogHeader, LogOptions, LogWriter};
 use tether_rig::platform::{Delivery, Platform, PlatformError, PlatformStatus};
@@ -142,17 +142,9 @@ fn fly(event: LinkEvent, into_trial: u64, seconds: f64) -> Flight {
     assert!(config_text.contains("rest_bouts_s = []") && config_text.contains("latency_samples"));
     let inputs = ExperimentInputs {
         plan: ExperimentPlan {
-            class: ExperimentClass::ClosedLoop,
-            trials: 100,
-            trial_time_s: 2.0,
-            rest_s: 0.2,
-            force_hold: ForceHoldSetting::Linear,
-            coupling_alpha: 1.0,
-            coupling_speed: 1.0,
-            protocol_time_scale: 1.0,
             duration_s: Some(seconds),
             first_trial: Some(FirstTrial::OnSteadyFlight),
-            segments_wait_for_flight: false,
+            ..ExperimentPlan::closed_loop(100, 2.0, 0.2)
         },
         config_text,
         config_name: "rig-config/sim.toml".into(),

@@ -11,8 +11,8 @@ use std::time::Duration;
 use firmware_proto::{BalanceSample, DriveState, PlatformHeartbeat};
 use tether_rig::balance::ReceivedSample;
 use tether_rig::control::{
-    Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, FirstTrial, ForceHoldSetting,
-    PlatformCommand, RunSetup, build_experiment,
+    Experiment, ExperimentInputs, ExperimentPlan, FirstTrial, PlatformCommand, RunSetup,
+    build_experiment,
 };
 use tether_rig::log::{LogHeader, LogOptions, LogSink, LogWriter};
 use tether_rig::platform::{Delivery, Platform, PlatformError, PlatformStatus};
@@ -88,6 +88,11 @@ struct Bench {
 
 impl Bench {
     fn closed_loop() -> Self {
+        Self::closed_loop_for(3.0)
+    }
+
+    /// The same, ending after `seconds` on the sample clock.
+    fn closed_loop_for(seconds: f64) -> Self {
         let config_text = std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/rig-config/sim-ideal.toml"
@@ -95,17 +100,9 @@ impl Bench {
         .expect("rig-config/sim-ideal.toml");
         let inputs = ExperimentInputs {
             plan: ExperimentPlan {
-                class: ExperimentClass::ClosedLoop,
-                trials: 3,
-                trial_time_s: 2.0,
-                rest_s: 0.2,
-                force_hold: ForceHoldSetting::Linear,
-                coupling_alpha: 1.0,
-                coupling_speed: 1.0,
-                protocol_time_scale: 1.0,
-                duration_s: Some(3.0),
+                duration_s: Some(seconds),
                 first_trial: Some(FirstTrial::AtFirstSample),
-                segments_wait_for_flight: false,
+                ..ExperimentPlan::closed_loop(3, 2.0, 0.2)
             },
             config_text,
             config_name: "rig-config/sim-ideal.toml".into(),
@@ -571,4 +568,69 @@ fn a_stage_found_away_from_trim_is_moved_there_slowly_before_the_experiment_star
     // The profile is monotonic: no overshoot past trim.
     assert!(moved.windows(2).all(|w| w[1] >= w[0]));
     bench.finish();
+}
+
+/// A balance 1 % slow against its configured 10 kHz, its samples read in
+/// batches of ten, 50 µs and a jittered 0–0.5 ms after the batch's newest
+/// tick, with a 140 ms host stall at 1.5 s: the run stops as BALANCE OFF
+/// ITS RATE once the rate is measured over 2 s, at the device's own rate.
+/// The same link at the configured rate runs its 5 s to the end.
+#[test]
+fn a_balance_off_its_rate_stops_the_run_once_measured_and_one_on_it_runs_on() {
+    for share in [0.99, 1.0] {
+        let mut bench = Bench::closed_loop_for(5.0);
+        let mut platform = RecordingPlatform::default();
+        let mut core = bench.core(free_running());
+        let device_period_ns = PERIOD_NS as f64 / share;
+        let mut jitter = 42u64;
+        let mut stop = None;
+        for first in (0..60_000u64).step_by(10) {
+            let newest_tick_ns = ORIGIN_NS as f64 + (first + 9) as f64 * device_period_ns;
+            jitter = jitter
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let mut read_ns = newest_tick_ns + 50_000.0 + ((jitter >> 33) % 500_000) as f64;
+            if (1.5e9..1.64e9).contains(&(newest_tick_ns - ORIGIN_NS as f64)) {
+                read_ns = read_ns.max(ORIGIN_NS as f64 + 1.64e9);
+            }
+            let mut batch = bench.samples(first..first + 10, 0);
+            for r in &mut batch {
+                r.host_receive_ns = read_ns as u64;
+            }
+            let step = bench.deliver(&mut core, &mut platform, &batch, read_ns as u64);
+            if step.stop.is_some() {
+                stop = step.stop;
+                break;
+            }
+            if core.budget_spent() {
+                break;
+            }
+        }
+        let want_hz = f64::from(RATE) * share;
+        if share == 1.0 {
+            assert!(core.budget_spent(), "{stop:?}");
+            assert_eq!(stop, None);
+            let measured = core.report().arrival_rate_hz.unwrap();
+            assert!((measured / want_hz - 1.0).abs() < 1e-4, "{measured}");
+            continue;
+        }
+        let Some(LinkStop::BalanceOffRate {
+            samples,
+            measured_hz,
+            configured_hz,
+            span_s,
+        }) = stop
+        else {
+            panic!("{stop:?}");
+        };
+        assert_eq!(configured_hz, RATE);
+        assert!((measured_hz / want_hz - 1.0).abs() < 1e-4, "{measured_hz}");
+        assert!(span_s >= tether_rig::run::link::RATE_CHECK_SPAN_S);
+        // Decided in the first batch of the window after 2 s of them
+        // (the first window, 0.5 s, left out): 3 s of the device's.
+        let decided_s = samples as f64 / want_hz;
+        assert!((3.0..3.01).contains(&decided_s), "{decided_s}");
+        let log = bench.finish();
+        assert_eq!(log.error, None);
+    }
 }

@@ -393,9 +393,7 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
         .output()
         .unwrap();
     drop(device);
-    // Exit 0 only: a stall the latch cannot ride out ends a trial as LINK
-    // GAP, never the session on a jerk (tests/gap_recovery.rs).
-    let stdout = common::succeeded(&out);
+    let stdout = common::ended_as_planned_or_on_a_held_stall(&out, &dir.join("run.mcap"));
     assert!(
         stdout.contains("closed loop released at sample"),
         "{stdout}"

@@ -3,7 +3,7 @@
 //! against tether's real drivers over real ptys: it must match every test
 //! vector, stream a balance the host decodes with no gap, and keep the
 //! platform's lifecycle and latch as the spec states them. The host's own
-//! lifecycle (issue 27) then flies it end to end.
+//! lifecycle then flies it end to end.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -400,16 +400,22 @@ fn the_python_platform_keeps_the_lifecycle_and_the_latch() {
 }
 
 /// The rig config of rig-config/rig-serial.toml pointed at the Python
-/// firmware's ptys, at its rate and latch, the identity calibration.
+/// firmware's ptys, at its rate and latch, the identity calibration, and
+/// its stage: ideal (left on the reference rig's "realistic" servo, the
+/// host's model of the stage lags the Python one by 90 mrad in a trial's
+/// first 20 ms, and the run stops as PLATFORM FAULT, as it must).
 fn rig_config(dir: &Path, firmware: &Firmware) -> PathBuf {
-    let text = include_str!("../rig-config/rig-serial.toml")
+    let shipped = include_str!("../rig-config/rig-serial.toml");
+    assert!(shipped.contains("\nstages = \"realistic\"\n"));
+    let text = shipped
         .replacen("/dev/ttyUSB0", &firmware.balance, 1)
         .replacen("/dev/ttyUSB1", &firmware.platform, 1)
         .replacen(
             "sample_rate_hz = 10000",
             &format!("sample_rate_hz = {RATE}"),
             1,
-        );
+        )
+        .replacen("\nstages = \"realistic\"\n", "\nstages = \"ideal\"\n", 1);
     // This balance stores no matrix: the identity calibration.
     let matrix_at = text.find("matrix = [").unwrap();
     let matrix_end = matrix_at + text[matrix_at..].find("\n]\n").unwrap() + 3;
@@ -419,17 +425,27 @@ fn rig_config(dir: &Path, firmware: &Firmware) -> PathBuf {
     path
 }
 
-/// End to end: `tether run` enables the Python platform, moves it to trim
-/// from pitch 0, flies a trial and disables it.
+/// End to end: `tether run` identifies the Python devices, enables the
+/// platform, moves it to trim from where it stood (pitch 0, by its own
+/// feedback), flies at least one trial and disables it; by the
+/// firmware's record of the commands it took, and the run's log.
 #[test]
-#[ignore = "needs the host lifecycle (issue 27)"]
 fn tether_run_enables_moves_to_trim_flies_and_disables_the_python_platform() {
     let dir = TempDir::new("run");
     let events = dir.0.join("events.jsonl");
     let firmware = serve(&["--duration", "60", "--events", events.to_str().unwrap()]);
     let config = rig_config(&dir.0, &firmware);
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--duration", "5", "--out-dir"])
+        .args([
+            "run",
+            "--rig",
+            "pyfw-run",
+            "--duration",
+            "5",
+            "--name",
+            "run",
+        ])
+        .arg("--out-dir")
         .arg(&dir.0)
         .arg("--config")
         .arg(&config)
@@ -437,27 +453,43 @@ fn tether_run_enables_moves_to_trim_flies_and_disables_the_python_platform() {
         .unwrap();
     assert!(
         out.status.success(),
-        "{}",
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
     let log = std::fs::read_to_string(&events).unwrap();
-    let commands: Vec<String> = log
+    let commands: Vec<(u64, String)> = log
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|e| e["command"].as_str().map(str::to_owned))
+        .filter_map(|e| Some((e["tick"].as_u64()?, e["command"].as_str()?.to_owned())))
         .collect();
-    assert_eq!(
-        commands.first().map(String::as_str),
-        Some("RequestIdentity")
-    );
-    assert!(commands.iter().any(|c| c == "Enable"));
-    assert_eq!(commands.last().map(String::as_str), Some("Disable"));
+    let names: Vec<&str> = commands.iter().map(|(_, c)| c.as_str()).collect();
+    assert_eq!(names, ["RequestIdentity", "Enable", "Disable"]);
+
+    let run = tether_rig::log::read_log(&dir.0.join("run.mcap")).unwrap();
+    let moved = &run.metadata["trim_move"];
+    let field = |key: &str| moved[key].parse::<f64>().unwrap();
+    // The stage stood at the firmware's --start-pitch, 0, and the move to
+    // trim took time: a slow move, not a step.
+    assert_eq!(field("from_pitch_rad"), 0.0, "{moved:?}");
+    assert!(field("duration_s") > 0.5, "{moved:?}");
+    let enabled_at = commands[1].0;
+    let flight_from = field("flight_from_sequence") as u64;
+    assert!(enabled_at <= field("first_sequence") as u64, "{moved:?}");
+    let starts: Vec<u64> = run
+        .decode_all::<tether_rig::log::schema::Event>(tether_rig::log::topics::EVENTS)
+        .unwrap()
+        .iter()
+        .filter(|e| e.kind == tether_rig::log::schema::event::Kind::TrialStart as i32)
+        .map(|e| e.sample)
+        .collect();
+    assert!(!starts.is_empty(), "no trial flew");
+    assert!(commands[2].0 > flight_from, "disabled before flight");
 }
 
 /// End to end: a platform Fault during the run: the host sends
 /// QuickStop and exits non-zero.
 #[test]
-#[ignore = "needs the host lifecycle (issue 27)"]
 fn tether_run_quick_stops_a_faulted_python_platform_and_exits_non_zero() {
     let dir = TempDir::new("fault");
     let events = dir.0.join("events.jsonl");
@@ -471,13 +503,27 @@ fn tether_run_quick_stops_a_faulted_python_platform_and_exits_non_zero() {
     ]);
     let config = rig_config(&dir.0, &firmware);
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--duration", "20", "--out-dir"])
+        .args([
+            "run",
+            "--rig",
+            "pyfw-fault",
+            "--duration",
+            "20",
+            "--out-dir",
+        ])
         .arg(&dir.0)
         .arg("--config")
         .arg(&config)
         .output()
         .unwrap();
-    assert!(!out.status.success());
+    // 12: the session stopped on a PLATFORM FAULT (docs/exit-codes.md).
+    assert_eq!(
+        out.status.code(),
+        Some(12),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     let log = std::fs::read_to_string(&events).unwrap();
     let after_fault: Vec<String> = log
         .lines()
@@ -485,8 +531,8 @@ fn tether_run_quick_stops_a_faulted_python_platform_and_exits_non_zero() {
         .skip_while(|e| e.get("fault").is_none())
         .filter_map(|e| e["command"].as_str().map(str::to_owned))
         .collect();
-    assert!(
-        after_fault.iter().any(|c| c == "QuickStop"),
-        "{after_fault:?}"
-    );
+    // The quick stop, and nothing after it: in Fault the spec's table
+    // ignores Disable, and clearing a fault (FaultReset) is the
+    // operator's decision, not the host's.
+    assert_eq!(after_fault, ["QuickStop"]);
 }

@@ -63,7 +63,8 @@ pub enum ExitStatus {
     /// fault flag or a non-finite measurement.
     SensorFault = 10,
     /// A session stopped on its balance stream: a stall, a gap past the
-    /// gap policy, or too many bad frames (a CRC storm).
+    /// gap policy, too many bad frames (a CRC storm), or a balance off
+    /// its rate.
     StreamFault = 11,
     /// A session stopped on the platform: a drive fault or a lost heartbeat.
     PlatformFault = 12,
@@ -84,7 +85,7 @@ Exit status:
   4   a device (port, CAN interface, mock process) failed to open
   5   no run on that rig (monitor received no state; ctl found no run)
   10  session stopped on a SENSOR FAULT (saturation, ADC fault flag)
-  11  session stopped on its STREAM (stall, gap, CRC storm)
+  11  session stopped on its STREAM (stall, gap, CRC storm, balance off its rate)
   12  session stopped on a PLATFORM FAULT (drive fault, heartbeat lost)
   13  LOG LOST: the log fell behind or could not be written (disk full)
   14  the payload calibration failed

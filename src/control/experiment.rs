@@ -117,6 +117,24 @@ pub struct RunSetup {
 }
 
 impl ExperimentPlan {
+    /// A class-3 closed loop, fully coupled, forces held linearly, its
+    /// first trial when the run starts, and no length but the trials'.
+    pub fn closed_loop(trials: u32, trial_time_s: f64, rest_s: f64) -> Self {
+        ExperimentPlan {
+            class: ExperimentClass::ClosedLoop,
+            trials,
+            trial_time_s,
+            rest_s,
+            force_hold: ForceHoldSetting::Linear,
+            coupling_alpha: 1.0,
+            coupling_speed: 1.0,
+            protocol_time_scale: 1.0,
+            duration_s: None,
+            first_trial: None,
+            segments_wait_for_flight: false,
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         for (name, v) in [
             ("trial_time_s", self.trial_time_s),

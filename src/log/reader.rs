@@ -144,8 +144,10 @@ impl std::fmt::Display for DamagedRecord {
 pub struct Salvage {
     pub damaged: Vec<DamagedChunk>,
     pub out_of_order: Vec<ChunkOutOfOrder>,
-    /// Chunks that stand out of time order in their file and were read in
-    /// time order (their headers' last message times): (part, offset).
+    /// Chunks of balance samples that stand out of time order in their
+    /// file and were read in time order (their headers' last message
+    /// times): (part, offset). Chunks of other topics may stand anywhere,
+    /// as MCAP allows and the writer does.
     pub reordered: Vec<(PathBuf, u64)>,
     /// Messages on channel ids that no intact record declares: skipped.
     pub undeclared_messages: u64,
@@ -635,6 +637,9 @@ impl LogContents {
             // The last sample read, and the damaged chunks since it.
             let mut last_sample: Option<u64> = None;
             let mut pending: Vec<usize> = Vec::new();
+            // Where each part's chunks of balance samples stand in its
+            // file, in the time order they are read in.
+            let mut sample_chunk_ends: Vec<u64> = vec![0; self.parts.len()];
             for (part, start, chunk) in full_rx {
                 if part != channels_of {
                     channels.clone_from(&self.parts[part].summary_channels);
@@ -688,6 +693,15 @@ impl LogContents {
                 // What the chunk's samples say is kept even when the visit
                 // stopped the walk in it.
                 if let Some((first, last)) = samples {
+                    // The writer interleaves chunks of other topics (a
+                    // window's loop statistics) in its own order; the
+                    // samples' chunks it writes in time order, so one
+                    // found earlier in the file than one read before it
+                    // was moved there.
+                    if start < sample_chunk_ends[part] {
+                        found.reordered.push((self.parts[part].path.clone(), start));
+                    }
+                    sample_chunk_ends[part] = sample_chunk_ends[part].max(start);
                     let after = last_sample.map_or(0, |l| l + 1);
                     for &i in &pending {
                         found.damaged[i].lost = Some((after, Some(first.saturating_sub(1))));
@@ -713,15 +727,6 @@ impl LogContents {
             }
             Ok(())
         });
-        for part in &self.parts {
-            let mut previous = 0;
-            for (n, &(start, _)) in part.chunks.iter().enumerate() {
-                if n > 0 && start < previous {
-                    found.reordered.push((part.path.clone(), start as u64));
-                }
-                previous = previous.max(start);
-            }
-        }
         if let Ok(mut salvage) = self.salvage.lock() {
             *salvage = found;
         }

@@ -30,7 +30,7 @@ use crate::control::{
     ModelAgainstFeedback, PlatformCommand, SetpointLatch, StageEstimate, stage_setpoint,
 };
 use crate::platform::Platform;
-use crate::rig::{Devices, HostRig, StageKind};
+use crate::rig::{Devices, HostRig};
 use crate::sim::PlatformPose;
 
 /// How long the balance streams at rest, in its own samples, s.
@@ -739,13 +739,7 @@ fn move_and_back(
         horizon_theta: 0.0,
     };
     let dt = 1.0 / f64::from(rate);
-    let mut stage = StageEstimate::new(
-        host.stages == StageKind::Ideal,
-        host.pitch_stage.as_ref(),
-        dt,
-        from,
-        0.0,
-    );
+    let mut stage = StageEstimate::new(&host.stages, host.pitch_stage.as_ref(), dt, from, 0.0);
     let mut latch = SetpointLatch::for_platform(latency, stage_setpoint(&command_at(from)));
     let mut against = ModelAgainstFeedback::default();
     let mut clock = SampleClock::new(rate);

@@ -722,7 +722,9 @@ pub fn stop_trial_end(stop: &LinkStop) -> Option<TrialEnd> {
         LinkStop::Operator => TrialEnd::Operator,
         LinkStop::StreamStall { .. } => TrialEnd::StreamStall,
         LinkStop::StreamGap { .. } => TrialEnd::StreamGap,
-        LinkStop::StreamDegraded { .. } => TrialEnd::StreamDegraded,
+        LinkStop::StreamDegraded { .. } | LinkStop::BalanceOffRate { .. } => {
+            TrialEnd::StreamDegraded
+        }
         LinkStop::LogLost { .. } => TrialEnd::LogLost,
         LinkStop::PlatformFault { .. }
         | LinkStop::HeartbeatLost { .. }

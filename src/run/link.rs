@@ -19,7 +19,7 @@ use firmware_proto::latch::StageSetpoint;
 use firmware_proto::{BalanceSample, DriveState};
 
 use crate::balance::{GapFiller, ReceivedSample, StreamVerdict, extend_sequence_32};
-use crate::clock::SampleClock;
+use crate::clock::{ArrivalRate, SampleClock};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
     DivergenceReport, Experiment, ModelAgainstFeedback, OperatorCommand, Phase, PlatformCommand,
@@ -53,6 +53,20 @@ pub const SETPOINT_TRANSIT_NS: u64 = 300_000;
 /// ends in flight, and short of the range with the insect's own load on
 /// top.
 pub const CATCH_UP_ACCELERATION_SHARE: f64 = 0.5;
+
+/// How far a free-running balance's rate, as its least-delayed samples
+/// arrive, may be off the configured one before a firmware-proto run
+/// stops: 25 times the drift the device clock follows
+/// ([`SampleClock::CREEP`]), and far above a crystal's error, so only a
+/// device that does not keep its rate is stopped. Off by more, the host
+/// places the platform's ticks, and so every setpoint, on a clock the
+/// device is not on, and the flight is integrated on k / rate for a rate
+/// that is not the samples'.
+pub const RATE_STOP_SHARE: f64 = 0.005;
+
+/// How much of the run the rate is measured over before it is held to
+/// [`RATE_STOP_SHARE`], s.
+pub const RATE_CHECK_SPAN_S: f64 = 2.0;
 
 /// How long a free-running link must keep up before a closed loop may fly
 /// on it, s.
@@ -120,6 +134,14 @@ pub enum LinkStop {
     StreamGap { after: u64, missing: u64 },
     /// Only `good` of `due` samples came good before sequence `until`.
     StreamDegraded { until: u64, good: u64, due: u64 },
+    /// The balance's samples came at `measured_hz` over `span_s` of the
+    /// run, off the configured rate by more than [`RATE_STOP_SHARE`].
+    BalanceOffRate {
+        samples: u64,
+        measured_hz: f64,
+        configured_hz: u32,
+        span_s: f64,
+    },
     /// The log refused a record and motion was stopped.
     LogLost { samples: u64 },
     /// The platform reported a fault (its code, and its text where the
@@ -195,6 +217,8 @@ pub struct LinkCore {
     latch: SetpointLatch<StageSetpoint>,
     drive_latch: CspTargets,
     device_clock: SampleClock,
+    /// The balance's rate as its least-delayed samples arrive.
+    arrival_rate: ArrivalRate,
     bridge: SetpointBridge,
     withheld: u64,
     link_gap_trials: u64,
@@ -305,6 +329,7 @@ impl LinkCore {
             latch: SetpointLatch::new(latency, extrapolation_ticks, initial),
             drive_latch: CspTargets::new(initial),
             device_clock: SampleClock::new(rate),
+            arrival_rate: ArrivalRate::new(rate),
             bridge,
             withheld: 0,
             link_gap_trials: 0,
@@ -430,6 +455,7 @@ impl LinkCore {
             let wide = extend_sequence_32(self.sequence, received.sample.sequence);
             self.sequence = Some(wide);
             self.device_clock.observe(wide, received.host_receive_ns);
+            self.arrival_rate.observe(wide, received.host_receive_ns);
             if let (Some(streak), Some(tick)) = (
                 &mut self.in_time_streak,
                 self.device_clock.tick_at(received.host_receive_ns),
@@ -570,6 +596,9 @@ impl LinkCore {
                 EventDetail::Operator(OperatorCommand::Resume),
             );
         }
+        if step.stop.is_none() {
+            step.stop = self.off_rate(experiment, sink);
+        }
         let sent = now();
         for i in 0..self.pending.len() {
             let mut outcome = self.pending[i];
@@ -583,6 +612,25 @@ impl LinkCore {
             step.stop = Some(LinkStop::Done);
         }
         Ok(step)
+    }
+
+    /// A firmware-proto platform's balance measured off its rate: the
+    /// stop, decided at the current sample.
+    fn off_rate(&mut self, experiment: &mut Experiment, sink: &mut LogSink) -> Option<LinkStop> {
+        if !self.kind.drops_late || self.kind.lockstep {
+            return None;
+        }
+        let (measured_hz, span_s) = self.arrival_rate.rate_hz()?;
+        let off = measured_hz / f64::from(self.rate) - 1.0;
+        (span_s >= RATE_CHECK_SPAN_S && off.abs() > RATE_STOP_SHARE).then(|| {
+            self.fault(experiment, sink, TrialEnd::StreamDegraded);
+            LinkStop::BalanceOffRate {
+                samples: self.k,
+                measured_hz,
+                configured_hz: self.rate,
+                span_s,
+            }
+        })
     }
 
     /// Whether, at host time `now_ns`, the platform's latch has run past
@@ -838,7 +886,12 @@ impl LinkCore {
             bridged: self.bridge.bridged(),
             link_gap_trials: self.link_gap_trials,
             arrival_rate_hz: (!self.kind.lockstep)
-                .then(|| self.device_clock.arrival_rate_hz())
+                .then(|| {
+                    self.arrival_rate
+                        .rate_hz()
+                        .map(|(hz, _)| hz)
+                        .or_else(|| self.device_clock.arrival_rate_hz())
+                })
                 .flatten(),
             csp_cycles: self.drive_latch.cycles,
             against_feedback: self.against_feedback.report(),

@@ -3,10 +3,7 @@
 
 use std::time::Instant;
 
-use tether_rig::control::{
-    ExperimentClass, ExperimentInputs, ExperimentPlan, ForceHoldSetting, SampleInput,
-    build_experiment,
-};
+use tether_rig::control::{ExperimentInputs, ExperimentPlan, SampleInput, build_experiment};
 use tether_rig::log::SampleRecord;
 use tether_rig::sim::SimulatedRig;
 
@@ -27,19 +24,7 @@ pub fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {
 /// turbulence, wander), as `tether run` makes them.
 pub fn sample_records(samples: u64) -> Vec<SampleRecord> {
     let inputs = ExperimentInputs {
-        plan: ExperimentPlan {
-            class: ExperimentClass::ClosedLoop,
-            trials: 1_000_000,
-            trial_time_s: 5.0,
-            rest_s: 0.5,
-            force_hold: ForceHoldSetting::Linear,
-            coupling_alpha: 1.0,
-            coupling_speed: 1.0,
-            protocol_time_scale: 1.0,
-            duration_s: None,
-            first_trial: None,
-            segments_wait_for_flight: false,
-        },
+        plan: ExperimentPlan::closed_loop(1_000_000, 5.0, 0.5),
         config_text: std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/rig-config/sim-ideal.toml"

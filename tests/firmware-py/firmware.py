@@ -313,6 +313,12 @@ class Balance:
                                   "counts": counts, "status": status}}
 
 
+# How long a hold of this process must be before its sample clock slips
+# rather than catching up, s: longer than the host's stream watchdog, so
+# the host has stopped on the stall by then.
+SLIP_AFTER_S = 1.0
+
+
 def serve(args):
     balance_port, platform_port = Port(), Port()
     balance, platform = Balance(args), Platform(args)
@@ -357,10 +363,14 @@ def serve(args):
             select.select([balance_port.master, platform_port.master], [], [], 0.002)
             continue
         out_balance, out_platform = bytearray(), bytearray()
-        if now - next_due > 0.005:
-            # This process was held off the CPU (a microcontroller is not):
-            # the clock slips instead of making the backlog in one burst,
-            # whose ticks would outrun every setpoint the host could send.
+        if now - next_due > SLIP_AFTER_S:
+            # This process was held off the CPU for longer than any host
+            # stall (a microcontroller is not held at all): the clock
+            # slips. A shorter hold is made up in one burst, the ticks
+            # kept on wall time, as a converter's are: a clock that slipped
+            # at every hold of this machine ran 0.9 % slow, and the host,
+            # placing ticks on the configured rate, rightly found every
+            # setpoint late.
             next_due = now
         while next_due <= now:
             # One firmware for both: tick q is the conversion of sample q.

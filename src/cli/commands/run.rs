@@ -580,6 +580,16 @@ fn say_link_stop(stop: &LinkStop) {
         LinkStop::StreamDegraded { until, good, due } => say!(
             "STREAM DEGRADED: {good} of {due} samples arrived good before sequence {until}: motion stopped"
         ),
+        LinkStop::BalanceOffRate {
+            samples,
+            measured_hz,
+            configured_hz,
+            span_s,
+        } => say!(
+            "BALANCE OFF ITS RATE: its samples came at {measured_hz:.1} Hz over {span_s:.1} s, {:+.2} % against the configured {configured_hz} Hz (at most {} % is followed), after {samples} samples: motion stopped; the host places the platform's ticks on the configured rate; check the balance's rate setting, or whether the device keeps it",
+            100.0 * (measured_hz / f64::from(*configured_hz) - 1.0),
+            100.0 * crate::run::link::RATE_STOP_SHARE
+        ),
         LinkStop::LogLost { samples } => say!("LOG LOST after {samples} samples: motion stopped"),
         LinkStop::PlatformFault {
             samples,
