@@ -13,6 +13,8 @@
 //! against is the simulated balance's own saturation flags and the
 //! stages' simulated motion.
 
+mod common;
+
 use std::cell::Cell;
 use std::collections::VecDeque;
 use std::rc::Rc;
@@ -172,7 +174,7 @@ fn fly(event: LinkEvent, into_trial: u64, seconds: f64) -> Flight {
         now: now.clone(),
         status: PlatformStatus::default(),
     };
-    let dir = tempfile::tempdir().expect("a temporary directory");
+    let dir = common::TempDir::new("gap-recovery");
     let header = LogHeader {
         sample_rate_hz: RATE,
         ..LogHeader::default()

@@ -5,6 +5,8 @@
 //! the platform's record of what it was sent, and the log. No sleeps, no
 //! wall-clock bounds: the clock only moves when the test moves it.
 
+mod common;
+
 use std::cell::Cell;
 use std::time::Duration;
 
@@ -76,7 +78,7 @@ impl Platform for RecordingPlatform {
 /// A closed loop on the ideal simulated rig, its first trial at the first
 /// sample, with its log in a directory removed when the test ends.
 struct Bench {
-    _dir: tempfile::TempDir,
+    _dir: common::TempDir,
     experiment: Experiment,
     setup: RunSetup,
     sink: Option<LogSink>,
@@ -122,7 +124,7 @@ impl Bench {
             }
             tether_rig::rig::Hardware::Devices(_) => panic!("sim-ideal.toml is simulated"),
         };
-        let dir = tempfile::tempdir().expect("a temporary directory");
+        let dir = common::TempDir::new("link-core");
         let header = LogHeader {
             sample_rate_hz: RATE,
             ..LogHeader::default()

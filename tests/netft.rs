@@ -413,7 +413,6 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
 }
 
 #[test]
-#[ignore = "fails on one of its cases, not yet diagnosed (h4-rdt report)"]
 fn the_shipped_netft_config_parses_and_bad_ones_name_their_key() {
     use tether_rig::rig::{BalanceDevice, Hardware, RigSpec};
     let dir = test_dir("config");
@@ -451,10 +450,11 @@ fn the_shipped_netft_config_parses_and_bad_ones_name_their_key() {
             "counts_per_torque = 2000000",
             "balance.calibration.ati_file",
         ),
+        // The box's F/T counts per unit do not belong to raw gauges.
         (
             "output = \"ft\"",
             "output = \"gauges\"",
-            "balance.netft.counts_per_gauge_unit",
+            "balance.netft.counts_per_force",
         ),
         (
             "torque_unit = \"N-mm\"",
@@ -487,5 +487,16 @@ fn the_shipped_netft_config_parses_and_bad_ones_name_their_key() {
         let e = RigSpec::parse(&text, &path).err().unwrap().to_string();
         assert!(e.contains(key) && e.contains("rig-netft.toml"), "{to}: {e}");
     }
+    // Raw gauges with the F/T keys gone need their own counts per unit.
+    let ft_keys = "counts_per_force = 1000000\nforce_unit = \"N\"\ncounts_per_torque = 1000000\ntorque_unit = \"N-mm\"\n";
+    assert!(shipped.contains(ft_keys));
+    let gauges = shipped
+        .replace(ft_keys, "")
+        .replace("output = \"ft\"", "output = \"gauges\"");
+    let e = RigSpec::parse(&gauges, &path).err().unwrap().to_string();
+    assert!(
+        e.contains("balance.netft.counts_per_gauge_unit") && e.contains("rig-netft.toml"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

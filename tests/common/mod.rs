@@ -40,6 +40,30 @@ pub fn announced(child: &mut std::process::Child, first: &str, second: &str) -> 
     pair
 }
 
+/// An empty directory of this test's own, removed with everything in it
+/// when dropped, however the test ends.
+#[allow(dead_code)]
+pub struct TempDir(std::path::PathBuf);
+
+#[allow(dead_code)]
+impl TempDir {
+    pub fn new(label: &str) -> Self {
+        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        Self(fresh_dir(&format!("{label}-{n}")))
+    }
+
+    pub fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 /// An empty directory of this test's own under the system's temp dir.
 #[allow(dead_code)]
 pub fn fresh_dir(label: &str) -> std::path::PathBuf {
