@@ -17,6 +17,7 @@ pub mod clock;
 pub mod compensation;
 pub mod control;
 pub mod cueing;
+pub mod faults;
 pub mod files;
 pub mod fit;
 pub mod live;

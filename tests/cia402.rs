@@ -16,10 +16,10 @@ use tether_rig::platform::cia402::cia301::{AbortCode, Address, CanFrame, NmtStat
 use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
 use tether_rig::platform::{Delivery, Platform};
-use tether_rig::sim::PlatformPose;
 use tether_rig::sim::cia402_drive::{
     DriveConfig, DriveCounts, ServeLimits, SimDrive, serve, vendor,
 };
+use tether_rig::stages::PlatformPose;
 
 use cia402_support::{DISABLE_WALK, closed_loop_pitch, replay_servo};
 

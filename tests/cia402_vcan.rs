@@ -17,8 +17,8 @@ use tether_rig::platform::cia402::bus::SocketCanBus;
 use tether_rig::platform::cia402::cia301::NodeId;
 use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Platform, StopReason};
-use tether_rig::sim::PlatformPose;
 use tether_rig::sim::cia402_drive::vendor;
+use tether_rig::stages::PlatformPose;
 
 use cia402_support::{DISABLE_WALK, closed_loop_pitch, replay_servo};
 

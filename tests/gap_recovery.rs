@@ -28,7 +28,8 @@ use tether_rig::log::{LogHeader, LogOptions, LogWriter};
 use tether_rig::platform::{Delivery, Platform, PlatformError, PlatformStatus};
 use tether_rig::rig::Hardware;
 use tether_rig::run::{LinkCore, LinkKind, LinkStop};
-use tether_rig::sim::{PlatformPose, SimulatedRig};
+use tether_rig::sim::SimulatedRig;
+use tether_rig::stages::PlatformPose;
 
 const RATE: u32 = 10_000;
 const LATCH: u32 = 20;

@@ -502,7 +502,7 @@ fn a_stage_found_away_from_trim_is_moved_there_slowly_before_the_experiment_star
     let trim = bench.setup.initial_pose;
     assert!(trim.pitch > 0.1, "trim pitch {}", trim.pitch);
     let mut platform = RecordingPlatform::default();
-    let start = tether_rig::sim::PlatformPose {
+    let start = tether_rig::stages::PlatformPose {
         pitch: 0.0,
         surge: 0.0,
         heave: 0.0,

@@ -22,7 +22,8 @@ use tether_rig::platform::cia402::cia301::{CanFrame, Emcy, NodeId, heartbeat_id}
 use tether_rig::platform::cia402::{Cia402Config, Cia402Platform};
 use tether_rig::platform::{Delivery, Platform};
 use tether_rig::sim::cia402_drive::{DriveConfig, SimDrive, vendor};
-use tether_rig::sim::{PlatformPose, RigConfig, SimulatedRig};
+use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::stages::PlatformPose;
 
 use counting_alloc::{allocations_in, unwatched};
 

@@ -12,7 +12,8 @@ use tether_rig::control::{
     SessionConfig,
 };
 use tether_rig::model::{forward_flight, load_builtin};
-use tether_rig::sim::{PlatformPose, RigConfig, SimulatedPlatform, SimulatedRig};
+use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::stages::{PlatformModel, PlatformPose};
 
 const RATE: u32 = 10_000;
 
@@ -34,7 +35,7 @@ fn holds_at_three_angles_find_the_bias_and_the_payload_and_a_flapped_hold_is_rep
     rig_config.locust.bouts = vec![(0.0, 2.8), (3.0, 10.0)];
     let mut rig = SimulatedRig::new(&model, rig_config.clone());
     let mut loop_config = LoopConfig {
-        cueing: SimulatedPlatform::cueing(false, RATE),
+        cueing: PlatformModel::cueing(false, RATE),
         ..LoopConfig::trimmed_free_flight(
             &model,
             &trim,

@@ -195,7 +195,7 @@ fn state(status: &PlatformStatus) -> Option<DriveState> {
 
 fn pitch_command(pitch: f64) -> Command_ {
     Command_ {
-        pose: tether_rig::sim::PlatformPose {
+        pose: tether_rig::stages::PlatformPose {
             pitch,
             surge: 0.0,
             heave: 0.0,

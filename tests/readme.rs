@@ -15,7 +15,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Mutex;
 
-use tether_rig::sim::{Fault, PlatformAxis, ScheduledFault};
+use tether_rig::faults::{Fault, ScheduledFault};
+use tether_rig::stages::PlatformAxis;
 
 /// Read when the test runs, so that the test of an edited README needs no
 /// rebuild.

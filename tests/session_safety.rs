@@ -5,8 +5,10 @@
 use tether_rig::control::{
     Coupling, FirstTrial, LoopConfig, LoopCore, Phase, Session, SessionConfig, TrialEnd,
 };
+use tether_rig::faults::{Fault, ScheduledFault};
 use tether_rig::model::{Envelope, forward_flight, load_builtin};
-use tether_rig::sim::{Fault, PlatformPose, RigConfig, ScheduledFault, SimulatedRig};
+use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::stages::PlatformPose;
 
 /// A session whose first trial starts at the first sample, so that faults
 /// and bouts scheduled by sample land inside it.

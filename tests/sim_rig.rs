@@ -5,11 +5,11 @@
 
 use firmware_proto::BalanceSample;
 use tether_rig::balance::{SampleOrder, SerialSampleDecoder};
+use tether_rig::faults::{Fault, ScheduledFault};
 use tether_rig::fit::fit_fourier;
 use tether_rig::model::{Series, load_builtin};
-use tether_rig::sim::{
-    Fault, LocustSimConfig, PlatformAxis, PlatformPose, RigConfig, ScheduledFault, SimulatedRig,
-};
+use tether_rig::sim::{LocustSimConfig, RigConfig, SimulatedRig};
+use tether_rig::stages::{PlatformAxis, PlatformPose};
 
 /// `(first, last, count)` of a list of sample indices, so a failure
 /// prints three numbers, not thousands.

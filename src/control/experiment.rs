@@ -20,7 +20,7 @@ use crate::files::FileError;
 use crate::log::{EventDetail, EventKind, EventRecord, SampleRecord, SegmentMark, StateRecord};
 use crate::model::{Equilibrium, LocustModel, forward_flight};
 use crate::rig::{Hardware, HostRig, RigSpec};
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// The share of the balance's range one pitch setpoint may spend on the
 /// payload's inertial answer to it. The flight's own loads take up to a
@@ -449,26 +449,6 @@ pub struct SampleInput<'a> {
     pub filled: bool,
 }
 
-impl<'a> SampleInput<'a> {
-    /// Sample `sample` of the simulated rig in process: it is never lost,
-    /// and its kinematics and flow are the rig's own truth.
-    pub fn from_simulated(
-        sample: u64,
-        raw: &'a BalanceSample,
-        truth: &crate::sim::RigTruth,
-    ) -> Self {
-        Self {
-            sample,
-            raw,
-            sequence: truth.sequence,
-            host_receive_ns: 0,
-            kinematics: truth.kinematics,
-            achieved: (truth.alpha, truth.speed),
-            filled: false,
-        }
-    }
-}
-
 /// Up to four events a sample can cause, without allocating.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Events {
@@ -871,7 +851,7 @@ impl OpenLoopMeasure {
                 velocity,
                 acceleration,
             } => {
-                let planned = crate::sim::PlatformPose { pitch, ..rest.pose };
+                let planned = PlatformPose { pitch, ..rest.pose };
                 let command = PlatformCommand {
                     pose: self.core.cueing().drive_stages(
                         &planned,

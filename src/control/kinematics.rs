@@ -8,8 +8,7 @@ use nalgebra::Vector3;
 
 use super::PlatformCommand;
 use crate::compensation::PlatformKinematics;
-use crate::sim::{PlatformPose, SimulatedPlatform};
-use crate::stages::{ServoConfig, Stages};
+use crate::stages::{PlatformModel, PlatformPose, ServoConfig, Stages};
 
 #[derive(Clone, Copy, Debug)]
 pub struct IdealStageEstimate {
@@ -54,7 +53,7 @@ impl IdealStageEstimate {
 pub enum StageEstimate {
     Ideal(IdealStageEstimate),
     Modelled {
-        platform: Box<SimulatedPlatform>,
+        platform: Box<PlatformModel>,
         dt: f64,
     },
 }
@@ -88,12 +87,7 @@ impl StageEstimate {
             };
         }
         Self::Modelled {
-            platform: Box::new(SimulatedPlatform::modelled(
-                &dynamics,
-                dt,
-                pose,
-                tunnel_speed,
-            )),
+            platform: Box::new(PlatformModel::modelled(&dynamics, dt, pose, tunnel_speed)),
             dt,
         }
     }
@@ -513,7 +507,6 @@ impl ModelAgainstFeedback {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::PlatformPose;
 
     fn pitch(p: f64) -> PlatformCommand {
         PlatformCommand {

@@ -45,7 +45,7 @@ use crate::model::{
     BodyState, Envelope, HeldForces, LongitudinalForces, RigidBody, flow_angle_and_speed,
 };
 use crate::ode::rk4_step;
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// How much of each simulated channel reaches the insect: 0 holds it at
 /// the reference, 1 is full virtual free flight (as a visual arena's

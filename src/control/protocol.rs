@@ -15,7 +15,7 @@ use serde::Deserialize;
 
 use super::{PlatformCommand, Ramp, step_toward};
 use crate::files::FileError;
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Segment {

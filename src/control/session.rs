@@ -15,7 +15,7 @@ use super::{
     Ramp, step_toward,
 };
 use crate::compensation::{PayloadFit, PayloadFitError, PlatformKinematics};
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SessionConfig {

@@ -16,7 +16,7 @@
 //!
 //! Sans-I/O and allocation-free: one call per sample on the loop thread.
 
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// Where the desired flow angle's acceleration is cut off, Hz.
 const ACCELERATION_CUTOFF_HZ: f64 = 200.0;
@@ -379,7 +379,7 @@ impl Cueing {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{ServoAxis, ServoConfig, TunnelFan};
+    use crate::stages::{ServoAxis, ServoConfig, TunnelFan};
 
     /// RMS error of the simulated pitch stage following a 20 Hz, 5°
     /// wing-beat-like alpha, commanded directly or through the cueing.

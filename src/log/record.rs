@@ -6,8 +6,8 @@ use firmware_proto::BalanceSample;
 
 use crate::compensation::{PayloadFit, PayloadFitError, PlatformKinematics};
 use crate::control::{FlightStatus, OperatorCommand, Phase, PlatformCommand, TrialEnd};
+use crate::faults::Fault;
 use crate::model::{BodyState, LongitudinalForces};
-use crate::sim::Fault;
 
 /// The virtual free-flight state after a sample of a running trial.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -31,7 +31,7 @@ use crate::control::{
 };
 use crate::platform::Platform;
 use crate::rig::{Devices, HostRig};
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// How long the balance streams at rest, in its own samples, s.
 pub const REST_S: f64 = 1.0;

@@ -18,7 +18,7 @@ use super::link::{
     log_outcome,
 };
 use crate::balance::BalanceSource;
-use crate::control::{Experiment, OperatorCommand, RunSetup, SampleInput, SetpointLatch, TrialEnd};
+use crate::control::{Experiment, OperatorCommand, RunSetup, SetpointLatch, TrialEnd};
 use crate::log::{EventDetail, EventKind, EventRecord, LogRecord, LogSink, TruthRecord};
 use crate::platform::Platform;
 use crate::rig::{BalanceDevice, Devices, PlatformDevice};
@@ -220,7 +220,7 @@ pub fn drive_in_process(
             }));
         }
         injected_seen = rig.faults().log.len();
-        let input = SampleInput::from_simulated(k, &sample, &truth);
+        let input = truth.sample_input(k, &sample);
         let mut outcome = experiment.on_sample_timed(&input);
         outcome.record.truth = Some(TruthRecord {
             wingbeat_phase: truth.locust.phase,

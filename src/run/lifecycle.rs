@@ -14,7 +14,7 @@ use crate::balance::{BalanceError, BalanceSource};
 use crate::control::RunSetup;
 use crate::platform::{Platform, PlatformError};
 use crate::rig::HostRig;
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// How long the devices get to answer RequestIdentity, and the platform
 /// to report its first heartbeat and pose.

@@ -31,7 +31,7 @@ use crate::platform::{Platform, PlatformError, PlatformStatus};
 
 use super::csp::{CspCycles, CspTargets};
 use super::trim_move::TrimMove;
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// How long without a new platform heartbeat before motion stops, s,
 /// counted in balance samples: 25 beats of a 100 Hz heartbeat, the

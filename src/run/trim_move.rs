@@ -8,7 +8,7 @@
 //! balance never saturates on the way.
 
 use crate::rig::HostRig;
-use crate::sim::PlatformPose;
+use crate::stages::PlatformPose;
 
 /// Peak speed of the move on pitch, rad/s, and on surge and heave, m/s:
 /// slow enough to watch.

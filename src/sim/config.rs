@@ -8,9 +8,9 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use super::faults::ScheduledFault;
 use super::locust::LocustSimConfig;
 use super::rig::RigConfig;
+use crate::faults::ScheduledFault;
 use crate::model::LocustModel;
 use crate::rig::{RawMount, RawPayload};
 use crate::stages::Stages;

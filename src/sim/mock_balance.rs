@@ -26,11 +26,11 @@ use serialport::{SerialPort, TTYPort};
 mod netft;
 pub use netft::{NetftOptions, NetftOutput, NetftReport, serve_netft};
 
-use super::platform::PlatformPose;
 use super::platform_lifecycle::{PlatformLifecycle, Transition};
 use super::rig::{RigConfig, SimulatedRig};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::model::LocustModel;
+use crate::stages::PlatformPose;
 
 #[derive(Clone, Debug)]
 pub struct MockBalanceOptions {
@@ -88,12 +88,12 @@ impl SharedDrive {
     /// The stage the drive's position loop makes: its bandwidth and
     /// damping, no delay beyond the SYNC's (which the drive's latch is),
     /// the reference pitch stage's travel and limits.
-    pub fn pitch_stage(&self) -> super::platform::ServoConfig {
-        super::platform::ServoConfig {
+    pub fn pitch_stage(&self) -> crate::stages::ServoConfig {
+        crate::stages::ServoConfig {
             bandwidth_hz: self.config.servo_hz,
             damping: self.config.damping,
             delay_s: 0.0,
-            ..super::platform::ServoConfig::pitch_stage()
+            ..crate::stages::ServoConfig::pitch_stage()
         }
     }
 }
@@ -454,7 +454,7 @@ impl PlatformInputs {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct MockOutcome {
     pub report: MockReport,
-    pub injected: Vec<super::faults::InjectedFault>,
+    pub injected: Vec<super::fault_injection::InjectedFault>,
     /// The shared CiA 402 drive's counts and its state at the end.
     pub drive: Option<(
         super::cia402_drive::DriveCounts,

@@ -3,32 +3,28 @@
 //!
 //! The parts: a simulated locust (eq 4.10 driven by the relative flow it
 //! actually receives), the sensor (payload loads by Newton–Euler, inverse
-//! calibration, 24-bit counts), the platform and tunnel (servos and a
-//! fan), and fault injection, assembled into [`SimulatedRig`] and served
+//! calibration, 24-bit counts), the platform and tunnel (the stages' own
+//! model, [`crate::stages::PlatformModel`]), and fault injection, assembled into [`SimulatedRig`] and served
 //! over ptys by [`serve_serial`].
 
 pub mod cia402_drive;
 mod config;
-mod faults;
+mod fault_injection;
 mod locust;
 mod mock_balance;
-mod platform;
 mod platform_lifecycle;
 mod rig;
 mod sensor;
 
 pub(crate) use config::simulated_rig;
 pub use config::{RawSim, RigConfigError};
-pub use faults::{
-    Fault, FaultState, InjectedFault, PlatformAxis, PlatformFaults, ScheduledFault, SensorFaults,
-};
+pub use fault_injection::{FaultState, InjectedFault, PlatformFaults, SensorFaults};
 pub use locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
 
 pub use mock_balance::{
     MockBalanceOptions, MockOutcome, MockReport, NetftOptions, NetftOutput, NetftReport,
     SharedDrive, TRUTH_RECORD_LEN, parse_truth, serve_can, serve_netft, serve_serial,
 };
-pub use platform::{PlatformPose, ServoAxis, ServoConfig, SimulatedPlatform, TunnelFan};
 pub use platform_lifecycle::{PlatformLifecycle, Transition};
 pub use rig::{RigConfig, RigTruth, SimulatedRig};
 pub use sensor::{

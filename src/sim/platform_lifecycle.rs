@@ -7,7 +7,7 @@
 
 use firmware_proto::{DriveState, PlatformCommand};
 
-use super::platform::PlatformPose;
+use crate::stages::PlatformPose;
 use crate::stages::StageDynamics;
 
 /// What a lifecycle command did, for the caller's latch.

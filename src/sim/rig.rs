@@ -7,14 +7,15 @@ use nalgebra::Vector3;
 
 use firmware_proto::{BalanceSample, DriveState, PlatformFeedback, PlatformHeartbeat};
 
-use super::faults::{FaultState, PlatformFaults, ScheduledFault};
+use super::fault_injection::{FaultState, PlatformFaults};
 use super::locust::{LocustSimConfig, LocustTruth, SimulatedLocust};
-use super::platform::{PlatformPose, SimulatedPlatform};
 use super::sensor::{SensorConfig, SimulatedSensor, body_to_sensor, payload_sensor_wrench};
 use crate::balance::{SensorMount, Wrench};
 use crate::compensation::{PayloadModel, PlatformKinematics};
+use crate::control::SampleInput;
+use crate::faults::ScheduledFault;
 use crate::model::LocustModel;
-use crate::stages::{StageDynamics, Stages};
+use crate::stages::{PlatformModel, PlatformPose, StageDynamics, Stages};
 
 #[derive(Clone, Debug)]
 pub struct RigConfig {
@@ -108,11 +109,28 @@ pub struct RigTruth {
     pub platform_faults: PlatformFaults,
 }
 
+impl RigTruth {
+    /// Sample `sample` of the simulated rig in process, as the loop takes
+    /// it in: it is never lost, and its kinematics and flow are the rig's
+    /// own truth.
+    pub fn sample_input<'a>(&self, sample: u64, raw: &'a BalanceSample) -> SampleInput<'a> {
+        SampleInput {
+            sample,
+            raw,
+            sequence: self.sequence,
+            host_receive_ns: 0,
+            kinematics: self.kinematics,
+            achieved: (self.alpha, self.speed),
+            filled: false,
+        }
+    }
+}
+
 pub struct SimulatedRig {
     config: RigConfig,
     locust: SimulatedLocust,
     sensor: SimulatedSensor,
-    platform: SimulatedPlatform,
+    platform: PlatformModel,
     faults: FaultState,
     dt: f64,
     sequence: u64,
@@ -127,7 +145,7 @@ impl SimulatedRig {
     pub fn new(model: &LocustModel, config: RigConfig) -> Self {
         let rate = f64::from(config.sample_rate_hz.max(1));
         let dt = 1.0 / (rate * (1.0 + config.clock_ppm * 1e-6));
-        let platform = SimulatedPlatform::new(
+        let platform = PlatformModel::new(
             &config.stages(),
             dt,
             config.initial_pose,

@@ -1,6 +1,16 @@
-//! The stages' dynamics as both sides know them: the servo model a
-//! controller cues through and the simulated rig moves by. Here, below
-//! both, so that the controller does not import the simulation for it.
+//! The rig's shared vocabulary for its stages, as both sides know them:
+//! the pose and the axes, the servo model a controller cues through and
+//! the simulated rig moves by, and the platform that model makes. Here,
+//! below both, so that the controller does not import the simulation for
+//! it.
+
+mod platform;
+mod pose;
+mod servo;
+
+pub use platform::{PlatformModel, TunnelFan};
+pub use pose::{PlatformAxis, PlatformPose};
+pub use servo::ServoAxis;
 
 use serde::Deserialize;
 

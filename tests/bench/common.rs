@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use tether_rig::control::{ExperimentInputs, ExperimentPlan, SampleInput, build_experiment};
+use tether_rig::control::{ExperimentInputs, ExperimentPlan, build_experiment};
 use tether_rig::log::SampleRecord;
 use tether_rig::sim::SimulatedRig;
 
@@ -45,7 +45,7 @@ pub fn sample_records(samples: u64) -> Vec<SampleRecord> {
     (0..samples)
         .map(|k| {
             let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
-            let outcome = experiment.on_sample(&SampleInput::from_simulated(k, &sample, &truth));
+            let outcome = experiment.on_sample(&truth.sample_input(k, &sample));
             command = outcome.command;
             outcome.record
         })

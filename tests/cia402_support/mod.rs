@@ -7,7 +7,8 @@ use tether_rig::control::{ForceHold, LoopConfig, LoopCore};
 use tether_rig::model::{forward_flight, load_builtin};
 use tether_rig::platform::cia402::drive::State;
 use tether_rig::sim::cia402_drive::ServoModel;
-use tether_rig::sim::{PlatformPose, RigConfig, SimulatedRig};
+use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::stages::PlatformPose;
 
 /// The states a disable walks an enabled drive through: disable
 /// operation (the drive's own ramp), shutdown, disable voltage.

@@ -6,12 +6,13 @@ use anyhow::{Context, Result, anyhow, bail};
 
 use crate::balance::CanLayout;
 use crate::cli::{CanLayoutArg, MockBalanceArgs, NetftOutputArg};
+use crate::faults::ScheduledFault;
 use crate::model::load_builtin;
 use crate::platform::cia402::cia301::NodeId;
 use crate::sim::cia402_drive::{DriveConfig, DriveFault, report_line};
 use crate::sim::{
-    MockBalanceOptions, NetftOptions, NetftOutput, RigConfig, ScheduledFault, SharedDrive,
-    serve_can, serve_netft, serve_serial,
+    MockBalanceOptions, NetftOptions, NetftOutput, RigConfig, SharedDrive, serve_can, serve_netft,
+    serve_serial,
 };
 
 /// A free-running mock's latch when nothing sets one: the reference
@@ -79,7 +80,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     }
     if args.trim_equilibrium {
         let trim = crate::model::forward_flight(&locust)?;
-        rig.initial_pose = crate::sim::PlatformPose {
+        rig.initial_pose = crate::stages::PlatformPose {
             pitch: trim.alpha,
             surge: 0.0,
             heave: 0.0,

@@ -39,7 +39,7 @@ use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statuswo
 use super::{Delivery, Platform, PlatformError, PlatformStatus};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::control::PlatformCommand;
-use crate::sim::PlatformAxis;
+use crate::stages::PlatformAxis;
 
 /// Cycles from a setpoint sent to the drive acting on it.
 pub const LATENCY_CYCLES: u32 = 1;

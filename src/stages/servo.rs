@@ -1,24 +1,17 @@
-//! The simulated motion platform and wind tunnel.
+//! One stage's servo as both sides run it: the simulated rig moves its
+//! stages by it and the host's stage estimate predicts them by it, so the
+//! two agree by construction. Here, below both, so that the controller
+//! does not import the simulation for it.
 //!
-//! Each stage is a second-order servo with bandwidth, damping, transport
-//! delay and position, rate and acceleration limits, reporting its
-//! following error; the tunnel is a fan, a first-order lag. A servo runs
-//! its own position loop faster than the balance samples, as drives do,
-//! and spreads each setpoint linearly over its updates: at a low sample
-//! rate a setpoint is a ramp, not a jerk. The "ideal"
-//! profile follows every command exactly and at once, so a closed loop
-//! through it is mathematically free flight.
-//!
-//! Axes: world x forward (upstream), z down. Pitch is nose-up about y;
-//! surge moves the sensor along world x, heave along world z.
+//! A second-order servo with bandwidth, damping, transport delay and
+//! position, rate and acceleration limits, reporting its following error.
+//! It runs its own position loop faster than the balance samples, as
+//! drives do, and spreads each setpoint linearly over its updates: at a
+//! low sample rate a setpoint is a ramp, not a jerk.
 
 use std::collections::VecDeque;
 
-use nalgebra::Vector3;
-
-use crate::compensation::PlatformKinematics;
-pub use crate::stages::ServoConfig;
-use crate::stages::{StageDynamics, Stages};
+use super::ServoConfig;
 
 /// One servo axis, stepped at the sample interval and updated within it
 /// at its position loop's rate.
@@ -134,161 +127,6 @@ impl ServoAxis {
         self.acceleration = (velocity - self.velocity) / dt;
         self.velocity = velocity;
         self.position = position;
-    }
-}
-
-/// A wind-tunnel fan: a first-order lag on the speed.
-#[derive(Clone, Copy, Debug)]
-pub struct TunnelFan {
-    pub time_constant: f64,
-    pub max_speed: f64,
-    speed: f64,
-    ideal: bool,
-}
-
-impl TunnelFan {
-    pub fn new(time_constant: f64, max_speed: f64, speed: f64) -> Self {
-        Self {
-            time_constant,
-            max_speed,
-            speed,
-            ideal: false,
-        }
-    }
-    pub fn ideal(speed: f64) -> Self {
-        Self {
-            time_constant: 0.0,
-            max_speed: f64::INFINITY,
-            speed,
-            ideal: true,
-        }
-    }
-    pub fn speed(&self) -> f64 {
-        self.speed
-    }
-    pub fn step(&mut self, dt: f64, command: f64) {
-        let command = command.clamp(0.0, self.max_speed);
-        if self.ideal {
-            self.speed = command;
-        } else {
-            self.speed += (command - self.speed) * (1.0 - (-dt / self.time_constant).exp());
-        }
-    }
-}
-
-/// Stage positions: pitch (rad), surge and heave (m).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct PlatformPose {
-    pub pitch: f64,
-    pub surge: f64,
-    pub heave: f64,
-}
-
-impl PlatformPose {
-    /// The pose a setpoint carries over the wire (pitch, surge, heave in
-    /// f32).
-    pub fn from_setpoint(position: [f32; 3]) -> Self {
-        Self {
-            pitch: f64::from(position[0]),
-            surge: f64::from(position[1]),
-            heave: f64::from(position[2]),
-        }
-    }
-}
-
-pub struct SimulatedPlatform {
-    pub pitch: ServoAxis,
-    pub surge: ServoAxis,
-    pub heave: ServoAxis,
-    pub tunnel: TunnelFan,
-}
-
-impl SimulatedPlatform {
-    /// The platform with these stages, ideal or modelled.
-    pub fn new(stages: &Stages, dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
-        match stages {
-            Stages::Ideal => Self::ideal(initial, tunnel_speed),
-            Stages::Modelled(dynamics) => Self::modelled(dynamics, dt, initial, tunnel_speed),
-        }
-    }
-
-    /// The reference rig's stages.
-    pub fn realistic(dt: f64, initial: PlatformPose, tunnel_speed: f64) -> Self {
-        Self::modelled(&StageDynamics::reference(), dt, initial, tunnel_speed)
-    }
-
-    /// Each stage's servo and the fan as `dynamics` gives them.
-    pub fn modelled(
-        dynamics: &StageDynamics,
-        dt: f64,
-        initial: PlatformPose,
-        tunnel_speed: f64,
-    ) -> Self {
-        Self {
-            pitch: ServoAxis::new(dynamics.pitch, dt, initial.pitch),
-            surge: ServoAxis::new(dynamics.surge, dt, initial.surge),
-            heave: ServoAxis::new(dynamics.heave, dt, initial.heave),
-            tunnel: TunnelFan::new(
-                dynamics.fan.time_constant_s,
-                dynamics.fan.max_speed,
-                tunnel_speed,
-            ),
-        }
-    }
-
-    /// The cueing for the reference platform's realistic stages, or
-    /// every axis ideal.
-    pub fn cueing(ideal: bool, sample_rate_hz: u32) -> crate::cueing::CueingConfig {
-        if ideal {
-            Stages::Ideal
-        } else {
-            Stages::realistic()
-        }
-        .cueing(sample_rate_hz)
-    }
-
-    pub fn ideal(initial: PlatformPose, tunnel_speed: f64) -> Self {
-        Self {
-            pitch: ServoAxis::ideal(initial.pitch),
-            surge: ServoAxis::ideal(initial.surge),
-            heave: ServoAxis::ideal(initial.heave),
-            tunnel: TunnelFan::ideal(tunnel_speed),
-        }
-    }
-
-    pub fn step(&mut self, dt: f64, command: PlatformPose, tunnel_speed: f64) {
-        self.pitch.step(dt, command.pitch);
-        self.surge.step(dt, command.surge);
-        self.heave.step(dt, command.heave);
-        self.tunnel.step(dt, tunnel_speed);
-    }
-
-    pub fn kinematics(&self) -> PlatformKinematics {
-        PlatformKinematics {
-            pitch: self.pitch.position(),
-            pitch_rate: self.pitch.velocity(),
-            pitch_acceleration: self.pitch.acceleration(),
-            linear_acceleration: Vector3::new(
-                self.surge.acceleration(),
-                0.0,
-                self.heave.acceleration(),
-            ),
-        }
-    }
-
-    /// The relative flow the insect actually gets: angle `alpha` (rad),
-    /// speed `U` (m/s) and pitch rate `q` (rad/s), from the tunnel speed,
-    /// the stage velocities and the pitch.
-    pub fn relative_flow(&self) -> (f64, f64, f64) {
-        // The body's velocity relative to the air, in world axes: the
-        // tunnel's flow comes at it from ahead, the stages add their own.
-        let vx = self.tunnel.speed() + self.surge.velocity();
-        let vz = self.heave.velocity();
-        let (s, c) = self.pitch.position().sin_cos();
-        // Into body axes: R(θ)ᵀ v.
-        let u = c * vx - s * vz;
-        let w = s * vx + c * vz;
-        (w.atan2(u), u.hypot(w), self.pitch.velocity())
     }
 }
 
@@ -412,45 +250,5 @@ mod tests {
             max_free_a = max_free_a.max(free.acceleration().abs());
         }
         assert!(max_free_a <= 50.0 + 1e-9, "{max_free_a}");
-    }
-
-    #[test]
-    fn the_tunnel_is_a_first_order_lag_and_ideal_is_exact() {
-        let mut fan = TunnelFan::new(0.7, 8.0, 3.5);
-        for _ in 0..7000 {
-            fan.step(1e-4, 4.5);
-        }
-        // After one time constant: 63.2% of the step.
-        assert!((fan.speed() - (3.5 + 0.632_120_6)).abs() < 1e-3);
-        let mut platform = SimulatedPlatform::ideal(PlatformPose::default(), 3.0);
-        platform.step(
-            1e-4,
-            PlatformPose {
-                pitch: 0.2,
-                surge: 0.0,
-                heave: 0.0,
-            },
-            3.2,
-        );
-        let (alpha, speed, _) = platform.relative_flow();
-        assert!((alpha - 0.2).abs() < 1e-15 && (speed - 3.2).abs() < 1e-15);
-    }
-
-    #[test]
-    fn heave_velocity_changes_the_flow_angle() {
-        let mut platform = SimulatedPlatform::ideal(PlatformPose::default(), 3.0);
-        // Heave moving down at 0.3 m/s: the body sees air from below.
-        platform.step(
-            1e-3,
-            PlatformPose {
-                pitch: 0.0,
-                surge: 0.0,
-                heave: 3e-4,
-            },
-            3.0,
-        );
-        let (alpha, speed, _) = platform.relative_flow();
-        assert!((alpha - (0.3f64).atan2(3.0)).abs() < 1e-12);
-        assert!((speed - 3.0f64.hypot(0.3)).abs() < 1e-12);
     }
 }
