@@ -92,8 +92,10 @@ impl Fault {
 
     /// Whether it acts on the link between the rig and the host (the
     /// balance's byte stream, the transport, the setpoints' way to the
-    /// latch). A run in process has no link, so there such a fault would
-    /// change nothing.
+    /// latch), or is seen only through it (a following error, in the
+    /// platform's feedback against the host's model of the stages). A run
+    /// in process has no link, so there such a fault would change
+    /// nothing.
     pub fn needs_a_link(&self) -> bool {
         match self {
             Self::DropFrames { .. }
@@ -102,13 +104,13 @@ impl Fault {
             | Self::DuplicateFrames { .. }
             | Self::ReorderFrames { .. }
             | Self::Disconnect { .. }
-            | Self::LateSetpoints { .. } => true,
+            | Self::LateSetpoints { .. }
+            | Self::FollowingError { .. } => true,
             Self::SaturateChannel { .. }
             | Self::AdcFault { .. }
             | Self::BiasJump { .. }
             | Self::DriveFault { .. }
-            | Self::LostHeartbeat { .. }
-            | Self::FollowingError { .. } => false,
+            | Self::LostHeartbeat { .. } => false,
         }
     }
 }

@@ -214,6 +214,10 @@ fn a_link_fault_is_refused_in_process() {
         ("reorder_frames", "count = 3"),
         ("disconnect", "duration_s = 0.5"),
         ("late_setpoints", "samples = 12"),
+        (
+            "following_error",
+            "axis = \"pitch\"\noffset = 0.1\nduration_s = 0.2",
+        ),
     ] {
         // Behind a fault that acts in process, so the index is checked.
         let faults = format!(

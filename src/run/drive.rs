@@ -111,7 +111,7 @@ impl Route<'_> {
 /// changes nothing.
 #[derive(Debug, thiserror::Error)]
 #[error(
-    "sim.faults[{index}] (kind = \"{kind}\") acts on the link between the rig and the host, and a run in process has none; fly it over the mock's link (--transport mock-serial or mock-can), where it acts on the wire"
+    "sim.faults[{index}] (kind = \"{kind}\") acts on, or is seen through, the link between the rig and the host, and a run in process has none; fly it over the mock's link (--transport mock-serial or mock-can), where it acts on the wire"
 )]
 pub struct FaultNeedsALink {
     pub index: usize,

@@ -315,13 +315,6 @@ pub fn run(args: RunArgs) -> Result<RunReport> {
         )
         .into());
     }
-    if let Some(Some(address)) = args.live
-        && !address.ip().is_loopback()
-    {
-        say!(
-            "WARNING: the live view on {address} is not loopback, and its server has no authentication: anyone who reaches that address sees the rig's state"
-        );
-    }
     let name = run_name(&args)?;
     let inputs = inputs_from_args(&args)?;
     // The config's [run] section, unless the command line overrides it.
@@ -349,6 +342,15 @@ pub fn run(args: RunArgs) -> Result<RunReport> {
             ..defaults
         }
     });
+    // The address from the command line or the config's [run.live].
+    if let Some(options) = &live
+        && !options.address.ip().is_loopback()
+    {
+        say!(
+            "WARNING: the live view on {} is not loopback, and its server has no authentication: anyone who reaches that address sees the rig's state",
+            options.address
+        );
+    }
     let execution = Execution {
         live,
         rig: Some(args.rig.clone()),
