@@ -165,7 +165,7 @@ fn cut_or_flipped_logs_give_errors_or_say_they_are_partial_and_never_panic() {
         }
     }
     println!(
-        "{} damaged logs: {errors} errors, {partial} partial reads that say so, {whole} flipped files that read whole (the flips fell in indexes, the summary or metadata text, which carry no CRC), inspect refused {inspect_failures}; {recoveries} of {} recoveries wrote a whole copy",
+        "{} damaged logs: {errors} errors, {partial} partial reads that say so, {whole} flipped files that read whole (the flips fell in indexes or the summary, which the reader rebuilds from the chunks, or in a metadata record, reported by its checksum), inspect refused {inspect_failures}; {recoveries} of {} recoveries wrote a whole copy",
         2 * CASES,
         2 * CASES / 10
     );
