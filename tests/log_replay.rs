@@ -28,8 +28,8 @@ fn text(out: &std::process::Output) -> String {
 }
 
 /// A minute on the simulated rig: sensor noise, turbulence, wing-beat
-/// wander, a rest bout at 20–22 s, a bias jump at 30 s, a pitch following
-/// error at 40 s and a saturated channel at 59 s (which ends the session).
+/// wander, a rest bout at 20–22 s, bias jumps at 30 s and 40 s (a following
+/// error needs the mock's link) and a saturated channel at 59 s (which ends the session).
 fn noisy_faulty_minute(dir: &Path) -> PathBuf {
     let ideal = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -45,10 +45,8 @@ step = [1e-3, 0.0, -1e-3, 0.0, 2e-5, 0.0]
 at_s = 30.0
 
 [[sim.faults]]
-kind = "following_error"
-axis = "pitch"
-offset = 0.01
-duration_s = 0.5
+kind = "bias_jump"
+step = [-5e-4, 0.0, 5e-4, 0.0, -1e-5, 0.0]
 at_s = 40.0
 
 [[sim.faults]]
