@@ -483,14 +483,8 @@ impl LinkCore {
             // plan a few ticks after the stages last followed it (stepped
             // on to the end of the backlog, it started from a flight the
             // insect never had, and ran to the end of the stroke).
-            if self.kind.drops_late
-                && !self.kind.lockstep
-                && self.latch_ran_out(now())
-                && let Experiment::ClosedLoop(closed) = &*experiment
-                && matches!(closed.session.phase(), Phase::Running { .. })
-            {
-                self.link_gap_trials += 1;
-                self.fault(experiment, sink, TrialEnd::LinkGap);
+            if self.kind.drops_late && !self.kind.lockstep && self.latch_ran_out(now()) {
+                self.end_trial_on_link_gap(experiment, sink);
             }
             // Lost samples first, filled under the gap policy: the loop
             // runs on the sample clock. Their commands are never sent
@@ -633,6 +627,17 @@ impl LinkCore {
         })
     }
 
+    /// The latch held the stages through a gap: a closed-loop trial under
+    /// way ends at the current sample as LINK GAP, counted.
+    fn end_trial_on_link_gap(&mut self, experiment: &mut Experiment, sink: &mut LogSink) {
+        if let Experiment::ClosedLoop(closed) = &*experiment
+            && matches!(closed.session.phase(), Phase::Running { .. })
+        {
+            self.link_gap_trials += 1;
+            self.fault(experiment, sink, TrialEnd::LinkGap);
+        }
+    }
+
     /// Whether, at host time `now_ns`, the platform's latch has run past
     /// the line it continues after the last setpoint sent: it holds the
     /// stages there.
@@ -750,13 +755,8 @@ impl LinkCore {
                 // A firmware-proto latch held the stages through that gap:
                 // a trial under way no longer moves the insect as it would
                 // fly, so it ends.
-                if self.kind.drops_late
-                    && self.bridge.gaps_beyond_extrapolation() > gaps_before
-                    && let Experiment::ClosedLoop(closed) = &*experiment
-                    && matches!(closed.session.phase(), Phase::Running { .. })
-                {
-                    self.link_gap_trials += 1;
-                    self.fault(experiment, sink, TrialEnd::LinkGap);
+                if self.kind.drops_late && self.bridge.gaps_beyond_extrapolation() > gaps_before {
+                    self.end_trial_on_link_gap(experiment, sink);
                 }
             } else {
                 self.bridge.withheld(&command);
