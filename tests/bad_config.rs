@@ -246,8 +246,34 @@ const CASES: &[(&str, &str, &str)] = &[
     ),
 ];
 
+/// What a refusal of `bad` (in place of `good`) must say is allowed,
+/// where the edit is one of issue 29's: an array of another length must
+/// say the length (`good`'s innermost array's), and an absurd magnitude
+/// (a hundred orders or more off) the plausible range.
+fn what_is_allowed(good: &str, bad: &str) -> Option<String> {
+    let (key, good) = good.split_once(" = ")?;
+    let (_, bad) = bad.split_once(" = ")?;
+    // The one list of numbers whose length is free (3 to 8 angles).
+    if key == "angles_deg" {
+        return None;
+    }
+    let innermost = |v: &str| {
+        let inner = v.trim_start_matches('[').split(']').next().unwrap_or("");
+        inner.split(',').count()
+    };
+    if good.starts_with('[') {
+        let wanted = innermost(good);
+        return (innermost(bad) != wanted)
+            .then(|| format!("expected an array of {wanted} numbers"));
+    }
+    let (good, bad): (f64, f64) = (good.parse().ok()?, bad.parse().ok()?);
+    let orders = (bad.abs() / good.abs()).log10().abs();
+    (good != 0.0 && bad != 0.0 && orders >= 100.0).then(|| "plausible range".to_string())
+}
+
 /// Each case's edit of its config must be refused with an error naming
-/// the config and the key; returns what was not.
+/// the config and the key, and saying what is allowed (an array's length,
+/// a number's plausible range); returns what was not.
 fn unrefused<'a>(
     cases: impl Iterator<Item = (&'a str, &'a str, &'a str, &'a str, &'a str)>,
 ) -> Vec<String> {
@@ -262,6 +288,13 @@ fn unrefused<'a>(
                 if !(message.contains(name) && message.contains(key)) {
                     failures.push(format!(
                         "{name}: {bad:?}: {message:?} does not name {key:?}"
+                    ));
+                }
+                if let Some(allowed) = what_is_allowed(good, bad)
+                    && !message.contains(&allowed)
+                {
+                    failures.push(format!(
+                        "{name}: {bad:?}: {message:?} does not say {allowed:?}"
                     ));
                 }
             }

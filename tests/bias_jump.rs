@@ -29,7 +29,14 @@ fn warnings(dir: &Path, rest_bouts: &str, extra: &str) -> (Vec<pb::Event>, Strin
     let config = dir.join("rig.toml");
     std::fs::write(&config, config_text).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--name", "run", "--rig", unique_rig().as_str()])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--name",
+            "run",
+            "--rig",
+            unique_rig().as_str(),
+        ])
         .args(["--trials", "1000", "--duration", "12"])
         .args(["--coupling-alpha", "0", "--coupling-speed", "0"])
         .arg("--config")
@@ -91,7 +98,12 @@ fn a_bias_jump_across_the_short_trials_of_a_coupled_loop_is_warned_of() {
         let config = dir.join(format!("{name}.toml"));
         std::fs::write(&config, config_text).unwrap();
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-            .args(["run", "--rig", unique_rig().as_str()])
+            .args([
+                "run",
+                "--as-fast-as-possible",
+                "--rig",
+                unique_rig().as_str(),
+            ])
             .args(["--trials", "1000", "--duration", "40", "--name", name])
             .arg("--config")
             .arg(&config)

@@ -24,6 +24,7 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
     let child = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--as-fast-as-possible",
             "--name",
             "run",
             "--config",
@@ -106,6 +107,7 @@ fn a_run_with_no_trial_says_what_it_was_waiting_for() {
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
             .args([
                 "run",
+                "--as-fast-as-possible",
                 "--name",
                 "run",
                 "--config",
@@ -147,4 +149,79 @@ fn a_run_with_no_trial_says_what_it_was_waiting_for() {
             && !calibrating.contains("ended by"),
         "{calibrating}"
     );
+}
+
+/// The simulated rig in process flies in real time unless told to fly as
+/// fast as it computes, and either way the log holds the same samples,
+/// states and commands, record for record: the pace changes when a
+/// sample is made, never what it is.
+#[test]
+fn a_run_in_real_time_logs_what_the_same_run_as_fast_as_possible_logs() {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::{read_log, topics};
+    let dir = common::TempDir::new("pace");
+    let fly = |name: &str, extra: &[&str]| {
+        let started = std::time::Instant::now();
+        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["run", "--name", name, "--rig", &common::unique_rig()])
+            .args([
+                "--config",
+                concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+            ])
+            .args(["--trials", "1", "--trial-time", "0.3", "--rest", "0.1"])
+            .args(extra)
+            .arg("--out-dir")
+            .arg(dir.path())
+            .output()
+            .unwrap();
+        let took = started.elapsed();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let log = read_log(&dir.path().join(format!("{name}.mcap"))).unwrap();
+        let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+        let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+        let commands: Vec<pb::PlatformCommand> = log.decode_all(topics::COMMAND).unwrap();
+        let scheduling = log.meta("scheduling", "loop").map(str::to_string);
+        (took, raw, states, commands, scheduling)
+    };
+    let (paced_took, raw, states, commands, paced) = fly("paced", &[]);
+    let (_, fast_raw, fast_states, fast_commands, fast) = fly("fast", &["--as-fast-as-possible"]);
+    assert!(raw.len() > 10_000, "{} samples", raw.len());
+    assert_eq!(raw, fast_raw);
+    assert_eq!(states, fast_states);
+    assert_eq!(commands, fast_commands);
+    assert_eq!(paced.as_deref(), Some("in process, in real time"));
+    assert_eq!(fast.as_deref(), Some("in process, as fast as it computes"));
+    // In real time, no sample is made before its time: the run lasts at
+    // least its samples' span (a lower bound, which a loaded machine only
+    // lengthens).
+    let flown = Duration::from_secs_f64(raw.len() as f64 / 10_000.0);
+    assert!(
+        paced_took >= flown,
+        "{paced_took:?} for {flown:?} of samples"
+    );
+}
+
+/// Only the simulated rig in process can fly faster than its balance: a
+/// mock process or a real rig is refused the flag, naming it.
+#[test]
+fn as_fast_as_possible_is_refused_where_the_rig_keeps_its_own_time() {
+    let dir = common::TempDir::new("pace-refused");
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--as-fast-as-possible", "--transport", "mock-serial"])
+        .args(["--rig", &common::unique_rig(), "--name", "refused"])
+        .args([
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
+        ])
+        .arg("--out-dir")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    common::exited(&out, tether_rig::cli::exit::ExitStatus::BadArguments);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--as-fast-as-possible"));
+    assert!(!dir.path().join("refused.mcap").exists());
 }

@@ -46,8 +46,15 @@ fn tether() -> Command {
     Command::new(env!("CARGO_BIN_EXE_tether"))
 }
 
-/// `tether run` on its own rig name, writing into `dir`.
+/// `tether run` of the simulated rig in process, as fast as it computes,
+/// on its own rig name, writing into `dir`.
 fn run(dir: &Path, args: &[&str]) -> Output {
+    run_rig(dir, &[&["--as-fast-as-possible"][..], args].concat())
+}
+
+/// `tether run` as given (a real rig keeps its own time), on its own rig
+/// name, writing into `dir`.
+fn run_rig(dir: &Path, args: &[&str]) -> Output {
     tether()
         .args(["run", "--rig", &unique_rig()])
         .args(args)
@@ -299,7 +306,7 @@ fn refused_arguments_exit_with_the_arguments_status_naming_the_option() {
         assert!(stderr(&out).contains(option), "{args:?}: {}", stderr(&out));
     }
     let out = tether()
-        .args(["run", "--rig", "", "--out-dir"])
+        .args(["run", "--as-fast-as-possible", "--rig", "", "--out-dir"])
         .arg(&dir.0)
         .output()
         .unwrap();
@@ -315,7 +322,7 @@ fn a_device_that_does_not_open_exits_with_the_device_status_and_leaves_no_log() 
     let dir = TempDir::new("no-device");
     let config = rig_without_its_device(&dir.0);
     let out_dir = dir.0.join("out");
-    let out = run(
+    let out = run_rig(
         &out_dir,
         &["--config", config.to_str().unwrap(), "--name", "fresh"],
     );
@@ -351,7 +358,7 @@ fn an_existing_recording_is_never_replaced() {
         stderr(&again)
     );
     let unplugged = rig_without_its_device(&dir.0);
-    let failed = run(
+    let failed = run_rig(
         &dir.0,
         &["--config", unplugged.to_str().unwrap(), "--name", "keep"],
     );
@@ -448,7 +455,14 @@ fn an_operator_stop_exits_0() {
     use nix::unistd::Pid;
     let dir = TempDir::new("operator");
     let mut child = tether()
-        .args(["run", "--rig", &unique_rig(), "--config", SIM_IDEAL])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--rig",
+            &unique_rig(),
+            "--config",
+            SIM_IDEAL,
+        ])
         .args([
             "--trials",
             "100000",
@@ -601,4 +615,77 @@ fn sim_and_replay_exit_quietly_when_stdout_is_closed() {
         assert_eq!(out.status.code(), Some(0), "{args:?}: {}", stderr(&out));
         assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
     }
+}
+
+/// The table `tether --help` and `tether run --help` end with, and the
+/// one in docs/exit-codes.md, list every status the binary can exit with,
+/// at its number, and no other.
+#[test]
+fn the_help_and_the_docs_list_every_exit_status_and_no_other() {
+    let docs = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/exit-codes.md"))
+        .unwrap();
+    let documented: Vec<u8> = docs
+        .lines()
+        .filter_map(|l| l.strip_prefix("| "))
+        .filter_map(|l| l.split(" |").next()?.trim().parse().ok())
+        .collect();
+    let mut statuses: Vec<u8> = ExitStatus::ALL.iter().map(|s| *s as u8).collect();
+    statuses.push(tether_rig::cli::exit::PANIC_STATUS);
+    assert_eq!(documented, statuses, "docs/exit-codes.md's table");
+    for command in [&["--help"][..], &["run", "--help"]] {
+        let out = tether().args(command).output().unwrap();
+        assert_eq!(out.status.code(), Some(0));
+        let help = String::from_utf8_lossy(&out.stdout);
+        let table: Vec<&str> = help
+            .lines()
+            .skip_while(|l| *l != "Exit status:")
+            .skip(1)
+            .take_while(|l| l.starts_with("  "))
+            .collect();
+        let numbers: Vec<u8> = table
+            .iter()
+            .map(|l| l.split_whitespace().next().unwrap().parse().unwrap())
+            .collect();
+        assert_eq!(numbers, statuses, "tether {command:?}: {help}");
+        for (line, status) in table.iter().zip(ExitStatus::ALL) {
+            assert!(line.ends_with(status.help()), "{line:?} for {status:?}");
+        }
+    }
+}
+
+/// A payload calibration that cannot fit (all three holds at one angle:
+/// the payload's weight cannot be told from the balance's bias) stops the
+/// session before any trial with the calibration status, and the log
+/// says why.
+#[test]
+fn a_failed_payload_calibration_exits_with_its_status() {
+    let dir = TempDir::new("calibration");
+    let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
+        .unwrap();
+    let one_angle = sim.replace(
+        "angles_deg = [-20.0, 5.0, 30.0]",
+        "angles_deg = [5.0, 5.0, 5.0]",
+    );
+    assert_ne!(one_angle, sim, "sim.toml's calibration angles changed");
+    let config = dir.0.join("one-angle.toml");
+    std::fs::write(&config, one_angle).unwrap();
+    let out = run(
+        &dir.0,
+        &["--config", config.to_str().unwrap(), "--name", "cal"],
+    );
+    let stdout = exited(&out, ExitStatus::CalibrationFailed);
+    assert!(stdout.contains("no trial began"), "{stdout}");
+    let log = read_log(&dir.0.join("cal.mcap")).unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.text.contains("distinct pitch angles, got 1")),
+        "{events:#?}"
+    );
+    assert!(
+        !events
+            .iter()
+            .any(|e| e.kind == pb::event::Kind::TrialStart as i32)
+    );
 }

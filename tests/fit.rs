@@ -33,7 +33,13 @@ const TIME_SCALE: &str = "0.2";
 /// Flies one protocol series with a rig config; the log's path.
 fn fly(series: &str, config: &Path, dir: &Path) -> PathBuf {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--rig", &unique_rig(), "--protocol"])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--rig",
+            &unique_rig(),
+            "--protocol",
+        ])
         .arg(format!(
             "{}/rig-config/protocols/{series}.toml",
             env!("CARGO_MANIFEST_DIR")

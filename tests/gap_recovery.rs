@@ -168,7 +168,7 @@ fn fly(event: LinkEvent, into_trial: u64, seconds: f64) -> Flight {
     let mut firmware = Firmware {
         latch: SetpointLatch::new(
             LATCH,
-            firmware_proto::latch::platform_extrapolation_ticks(LATCH),
+            firmware_proto::latch::LineRule::platform(LATCH, RATE),
             stage_setpoint(&trim),
         ),
         in_flight: VecDeque::new(),
@@ -390,5 +390,38 @@ fn without_a_link_event_no_sample_saturates_either() {
         flight.trials.len(),
         flight.peak_pitch_acceleration,
         100.0 * flight.peak_pitch_acceleration / flight.full_scale_pitch_acceleration
+    );
+}
+
+/// A stall that outlasts the latch's line, wherever in the wing beat and
+/// the trial it strikes: 4.5 ms (the platform is braking when the link
+/// comes back) and 13 ms (it is at rest), at 21 onsets 7.3 ms apart. Each
+/// flight must end its trial as LINK GAP and never saturate the balance.
+/// (Under the version-2 latch, which held the stages where the line
+/// ended, 3 of the 21 4.5 ms stalls saturated it, at up to 104 % of its
+/// range.)
+#[test]
+fn a_stall_past_the_line_never_saturates_wherever_it_strikes() {
+    let mut worst: f64 = 0.0;
+    for ticks in [45u64, 130] {
+        for into_trial in (20..1500).step_by(73) {
+            let flight = fly(LinkEvent::Stall { ticks }, into_trial, 3.0);
+            let event = format!("{ticks}-tick stall {into_trial} samples into the trial");
+            assert!(!flight.struck.is_empty(), "{event}: {flight:#?}");
+            assert_eq!(flight.saturated, Vec::<u64>::new(), "{event}: {flight:#?}");
+            assert_eq!(flight.fault, None, "{event}: {flight:#?}");
+            assert_eq!(flight.stop, None, "{event}: {flight:#?}");
+            assert_eq!(
+                flight.trials[0].end,
+                TrialEnd::LinkGap,
+                "{event}: {flight:#?}"
+            );
+            worst =
+                worst.max(flight.peak_pitch_acceleration / flight.full_scale_pitch_acceleration);
+        }
+    }
+    println!(
+        "42 stalls past the line: stage pitch acceleration peak {:.0} % of the balance's range",
+        100.0 * worst
     );
 }

@@ -197,3 +197,136 @@ fn two_rigs_on_one_host_do_not_cross_talk() {
     let _ = std::fs::remove_dir_all(&dir_a);
     let _ = std::fs::remove_dir_all(&dir_b);
 }
+
+/// The main job's payload calibration, watched as it runs (the simulated
+/// rig flies in real time): the monitor receives the session's mode as
+/// calibrating, not running, and `tether ctl stop` ends it cleanly.
+#[test]
+fn a_monitor_sees_a_payload_calibration_as_calibrating() {
+    use std::io::BufRead;
+    use tether_rig::live::{LiveMonitor, MODE_CALIBRATING, mode_name};
+    let rig = format!("calibrating-{}", std::process::id());
+    let dir = std::env::temp_dir().join(format!("tether-live-cal-{}", std::process::id()));
+    let mut run = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--name", "cal", "--rig", &rig, "--out-dir"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Its services exist once it says where it publishes.
+    let mut lines = std::io::BufReader::new(run.stdout.take().unwrap()).lines();
+    let announced = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .any(|l| l.starts_with("live: state on"));
+    assert!(announced, "the run never published");
+    let forward = std::thread::spawn(move || lines.map_while(Result::ok).collect::<Vec<_>>());
+    let monitor = LiveMonitor::open(&rig).unwrap();
+    let (mut states, mut events) = (Vec::new(), Vec::new());
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while states.len() < 10 && std::time::Instant::now() < deadline {
+        monitor.poll(&mut states, &mut events);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (ok, report) = tether(&["ctl", "--rig", &rig, "stop"]);
+    assert!(ok, "{report}");
+    let status = run.wait().unwrap();
+    let said = forward.join().unwrap();
+    assert!(status.success(), "{said:#?}");
+    assert!(states.len() >= 10, "{} states", states.len());
+    // sim.toml's insect rests for its first 8 s while the payload is
+    // calibrated: every state seen in the first second is calibrating.
+    let early: Vec<&str> = states
+        .iter()
+        .filter(|s| s.sample < 10_000)
+        .map(|s| mode_name(s.mode))
+        .collect();
+    assert!(!early.is_empty(), "no state in the first second");
+    assert!(
+        states
+            .iter()
+            .filter(|s| s.sample < 10_000)
+            .all(|s| s.mode == MODE_CALIBRATING),
+        "{early:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A live view on an address that is not loopback, from the command line
+/// or from the config's `[run.live]`, is served with a warning that its
+/// server has no authentication; on loopback it is served without one.
+#[test]
+fn a_live_view_off_loopback_is_warned_of() {
+    let dir = std::env::temp_dir().join(format!("tether-live-warn-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let base = std::fs::read_to_string(SIM_IDEAL).unwrap();
+    let in_config = dir.join("rig.toml");
+    std::fs::write(
+        &in_config,
+        format!("{base}\n[run.live]\naddress = \"0.0.0.0:0\"\n"),
+    )
+    .unwrap();
+    let ideal = std::path::PathBuf::from(SIM_IDEAL);
+    let cases: [(&str, &std::path::Path, &[&str], bool); 3] = [
+        ("flag", &ideal, &["--live", "0.0.0.0:0"], true),
+        ("config", &in_config, &[], true),
+        ("loopback", &ideal, &["--live", "127.0.0.1:0"], false),
+    ];
+    for (name, config, extra, warned) in cases {
+        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["run", "--as-fast-as-possible", "--name", name])
+            .args(["--rig", &format!("warn-{name}-{}", std::process::id())])
+            .args(["--trials", "1", "--trial-time", "0.2", "--config"])
+            .arg(config)
+            .args(extra)
+            .arg("--out-dir")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{name}: {stdout}");
+        assert_eq!(
+            stdout.contains("is not loopback, and its server has no authentication"),
+            warned,
+            "{name}: {stdout}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A user who cannot reach the live services' shared memory is told it is
+/// a permissions problem, naming the path, and the command exits non-zero
+/// (iceoryx2 itself says only "InternalError"). The shared memory is made
+/// by root first, as on a rig where the run is root's; then `tether
+/// monitor` runs as the user nobody.
+#[test]
+#[ignore = "needs root, to run tether monitor as the user nobody (setpriv); .ci/run runs it"]
+fn a_user_without_access_to_the_live_services_is_told_it_is_permissions() {
+    let uid = Command::new("id").arg("-u").output().unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&uid.stdout).trim(),
+        "0",
+        "run as root"
+    );
+    let rig = format!("perm-{}", std::process::id());
+    let (_, as_root) = tether(&["monitor", "--rig", &rig, "--seconds", "0.2"]);
+    assert!(as_root.contains("received 0 states"), "{as_root}");
+    let out = Command::new("setpriv")
+        .args([
+            "--reuid",
+            "nobody",
+            "--regid",
+            "nogroup",
+            "--clear-groups",
+            "--",
+        ])
+        .arg(env!("CARGO_BIN_EXE_tether"))
+        .args(["monitor", "--rig", &rig, "--seconds", "0.2"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("a permissions problem"), "{stderr}");
+    assert!(stderr.contains("cannot write /"), "{stderr}");
+}

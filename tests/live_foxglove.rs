@@ -71,6 +71,7 @@ impl Run {
         let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
             .args([
                 "run",
+                "--as-fast-as-possible",
                 "--name",
                 "run",
                 "--rig",

@@ -27,7 +27,7 @@ const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ide
 
 fn small_log(dir: &std::path::Path, config: &std::path::Path, experiment: &[&str]) -> Vec<u8> {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--name", "run"])
+        .args(["run", "--as-fast-as-possible", "--name", "run"])
         .arg("--config")
         .arg(config)
         .args(experiment)
@@ -193,6 +193,7 @@ fn short_series(dir: &std::path::Path, name: &str, segments: &[(String, f64, f64
     std::fs::write(&config_path, config).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .arg("run")
+        .arg("--as-fast-as-possible")
         .arg("--config")
         .arg(&config_path)
         .arg("--protocol")

@@ -234,6 +234,7 @@ fn a_failed_write_stops_the_experiment_and_a_full_disk_refuses_to_start() {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--as-fast-as-possible",
             "--rig",
             unique_rig().as_str(),
             "--config",

@@ -47,7 +47,14 @@ fn tether(args: &[&str], paths: &[&Path]) -> Output {
 /// A finished in-process log of a few chunks (0.5 s of samples each).
 fn small_log(dir: &Path) -> PathBuf {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--config", SIM_IDEAL, "--name", "run"])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--config",
+            SIM_IDEAL,
+            "--name",
+            "run",
+        ])
         .args(["--trials", "2", "--trial-time", "0.6", "--rest", "0.3"])
         .args(["--rig", &unique_rig(), "--out-dir"])
         .arg(dir)
@@ -84,6 +91,27 @@ fn chunks_by_the_mcap_crate(bytes: &[u8]) -> Vec<(mcap::records::ChunkIndex, Opt
 }
 
 /// Raw sample numbers our reader reads, salvaging.
+/// `inspect`, `export`, `replay` and `plot` of the damaged `path` each
+/// exit non-zero, saying `what`, and none panics; the export's and the
+/// plots' folders (in `dir`) are returned.
+fn every_tool_says(path: &Path, dir: &Path, what: &str) -> (PathBuf, PathBuf) {
+    let csv = dir.join("csv");
+    let plots = dir.join("plots");
+    for (name, args) in [
+        ("inspect", vec!["inspect"]),
+        ("export", vec!["export", "--csv", csv.to_str().unwrap()]),
+        ("replay", vec!["replay"]),
+        ("plot", vec!["plot", "--out-dir", plots.to_str().unwrap()]),
+    ] {
+        let out = tether(&args, &[path]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{name} exited 0: {stderr}");
+        assert!(stderr.contains(what), "{name}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{name}: {stderr}");
+    }
+    (csv, plots)
+}
+
 fn samples_read(path: &Path) -> (Vec<u64>, tether_rig::log::reader::Salvage) {
     let log = read_log(path).unwrap().salvaging();
     let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
@@ -305,21 +333,11 @@ fn a_flipped_bit_in_a_chunk_loses_that_chunk_alone_and_every_tool_says_which_sam
     assert_eq!(salvage.damaged[0].lost, Some((first_lost, Some(last_lost))));
 
     // Every tool reads past it, says what was lost, and exits non-zero.
-    let lost_text = format!("samples {first_lost}..={last_lost} lost");
-    let csv = dir.0.join("csv");
-    let plots = dir.0.join("plots");
-    for (name, args) in [
-        ("inspect", vec!["inspect"]),
-        ("export", vec!["export", "--csv", csv.to_str().unwrap()]),
-        ("replay", vec!["replay"]),
-        ("plot", vec!["plot", "--out-dir", plots.to_str().unwrap()]),
-    ] {
-        let out = tether(&args, &[&path]);
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{name} exited 0");
-        assert!(stderr.contains(&lost_text), "{name}: {stderr}");
-        assert!(!stderr.contains("panicked"), "{name}: {stderr}");
-    }
+    let (csv, plots) = every_tool_says(
+        &path,
+        &dir.0,
+        &format!("samples {first_lost}..={last_lost} lost"),
+    );
     // The export holds every intact row.
     let rows = std::fs::read_to_string(csv.join("balance_raw.csv"))
         .unwrap()
@@ -362,6 +380,13 @@ fn swapped_chunks_are_read_in_time_order_or_reported_out_of_order() {
     let out = tether(&["inspect"], &[&path]);
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("out of time order"));
+    // Read in time order, the log replays bit for bit.
+    let out = tether(&["replay"], &[&path]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     // With the headers' last times equal too, only the samples tell:
     // reported. (message_end_time follows the opcode, the length and
@@ -382,9 +407,9 @@ fn swapped_chunks_are_read_in_time_order_or_reported_out_of_order() {
         ),
         (first, last)
     );
-    let out = tether(&["inspect"], &[&path]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("CHUNK OUT OF ORDER"));
+    // Every tool says so and exits non-zero: none counts the swapped
+    // samples as lost.
+    every_tool_says(&path, &dir.0, "CHUNK OUT OF ORDER");
 }
 
 #[test]

@@ -26,6 +26,7 @@ fn run_exiting(dir: &Path, extra: &[&str], status: ExitStatus) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--as-fast-as-possible",
             "--name",
             "run",
             "--rig",

@@ -22,7 +22,15 @@ fn four_trials_at(rate_hz: u32) -> String {
     assert!(text.contains(&format!("sample_rate_hz = {rate_hz}\n")));
     std::fs::write(&config, text).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--name", "run", "--trials", "4", "--config"])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--name",
+            "run",
+            "--trials",
+            "4",
+            "--config",
+        ])
         .arg(&config)
         .args(["--rig", unique_rig().as_str(), "--out-dir"])
         .arg(&dir)

@@ -393,7 +393,7 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
         .output()
         .unwrap();
     drop(device);
-    let stdout = common::ended_as_planned_or_on_a_held_stall(&out, &dir.join("run.mcap"));
+    let stdout = common::ended_as_planned(&out);
     assert!(
         stdout.contains("closed loop released at sample"),
         "{stdout}"
@@ -498,5 +498,34 @@ fn the_shipped_netft_config_parses_and_bad_ones_name_their_key() {
         e.contains("balance.netft.counts_per_gauge_unit") && e.contains("rig-netft.toml"),
         "{e}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `tether check --json` on a Net F/T keeps stdout for its JSON: the
+/// receive buffer the kernel granted is in the report, not a line before
+/// it.
+#[test]
+fn check_json_on_a_netft_is_json_alone_with_the_receive_buffer_in_it() {
+    let _turn = one_mock_at_a_time();
+    let dir = test_dir("check");
+    let (device, address, platform) = start_netft(&dir, 30.0, &[]);
+    let config = rig_config(&dir, &address, &platform);
+    let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["check", "--json", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    drop(device);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let report: serde_json::Value = serde_json::from_str(&stdout)
+        .unwrap_or_else(|e| panic!("stdout is not JSON alone ({e}): {stdout}"));
+    let notes = report["balance_notes"].as_array().expect("balance_notes");
+    assert!(
+        notes.iter().any(|n| n
+            .as_str()
+            .is_some_and(|n| n.contains("UDP receive buffer") && n.contains("granted"))),
+        "{report:#}"
+    );
+    assert_eq!(out.status.code(), Some(0), "{report:#}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -188,7 +188,14 @@ fn protocols_and_playbacks_start_with_the_payload_calibration() {
         ("playback", vec!["--playback", playback.to_str().unwrap()]),
     ] {
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-            .args(["run", "--rig", &common::unique_rig(), "--name", name])
+            .args([
+                "run",
+                "--as-fast-as-possible",
+                "--rig",
+                &common::unique_rig(),
+                "--name",
+                name,
+            ])
             .args(&args)
             .arg("--out-dir")
             .arg(&dir)

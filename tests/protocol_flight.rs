@@ -62,7 +62,13 @@ fn fly(dir: &Path, max_repeats: u32) -> PathBuf {
     let protocol_path = dir.join("short.toml");
     std::fs::write(&protocol_path, protocol(max_repeats)).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["run", "--rig", &unique_rig(), "--config"])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--rig",
+            &unique_rig(),
+            "--config",
+        ])
         .arg(&config_path)
         .arg("--protocol")
         .arg(&protocol_path)

@@ -105,7 +105,7 @@ fn the_python_firmware_reproduces_every_test_vector() {
             r#"yields: [{"error":"TooShort"}]"#,
             r#"yields: [{"error":"Crc"}]"#,
         ),
-        ("frame: 08 02 05 02", "frame: 08 02 05 03"),
+        ("frame: 08 03 05 02", "frame: 08 03 05 03"),
     ];
     for (from, to) in edits {
         assert!(vectors.contains(from), "{from}");
@@ -158,7 +158,7 @@ fn the_python_balance_streams_to_tethers_driver_with_no_gap() {
     let identity = balance.identity().expect("the balance answered");
     assert_eq!(
         (identity.protocol_version, identity.sample_rate_hz),
-        (2, RATE)
+        (firmware_proto::PROTOCOL_VERSION, RATE)
     );
     assert_eq!(identity.counts_per_unit, [2e7, 2e7, 2e7, 1e9, 1e9, 1e9]);
     assert!(flying, "a 15 mN, 20 Hz wing beat in Z is flight");
@@ -246,7 +246,7 @@ fn the_python_platform_keeps_the_lifecycle_and_the_latch() {
             identity.sample_rate_hz,
             identity.latch_ticks
         ),
-        (2, RATE, LATCH)
+        (firmware_proto::PROTOCOL_VERSION, RATE, LATCH)
     );
     assert_eq!(state(&status), Some(DriveState::Disabled));
     assert_eq!(status.feedback.unwrap().position, [0.1, 0.0, 0.0]);
@@ -278,7 +278,7 @@ fn the_python_platform_keeps_the_lifecycle_and_the_latch() {
     let start = tether_rig::platform::as_sent(&pitch_command(0.1)).0;
     let mut model = SetpointLatch::new(
         LATCH,
-        firmware_proto::latch::platform_extrapolation_ticks(LATCH),
+        firmware_proto::latch::LineRule::platform(LATCH, RATE),
         firmware_proto::latch::StageSetpoint {
             position: start,
             tunnel_m_per_s: 0.0,

@@ -231,7 +231,7 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
         &[&["--trials", "3"][..], &STARVED_MOCK_WATCHDOG].concat(),
     );
     drop(device);
-    let stdout = common::ended_as_planned_or_on_a_held_stall(&out, &dir.join("run.mcap"));
+    let stdout = common::ended_as_planned(&out);
     assert!(
         stdout.contains("closed loop released at sample"),
         "{stdout}"
@@ -241,6 +241,34 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
         .filter(|l| l.contains("envelope exit") || l.contains("LINK GAP"))
         .count();
     assert!(flown >= 1, "{stdout}");
+    // The link's own hold and its release are logged as the link's, not
+    // as an operator's, at the samples the run said; replay re-applies
+    // them (a trial flew in the replay too, so the release was applied).
+    let released: u64 = stdout
+        .split("closed loop released at sample ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next()?.parse().ok())
+        .expect("the release's sample");
+    let events: Vec<pb::Event> = read_log(&dir.join("run.mcap"))
+        .unwrap()
+        .decode_all(topics::EVENTS)
+        .unwrap();
+    let of_kind = |kind: pb::event::Kind| -> Vec<(u64, i64, bool)> {
+        events
+            .iter()
+            .filter(|e| e.kind == kind as i32)
+            .map(|e| (e.sample, e.code, e.external))
+            .collect()
+    };
+    let (hold, resume) = (
+        i64::from(tether_rig::control::OperatorCommand::Hold.code()),
+        i64::from(tether_rig::control::OperatorCommand::Resume.code()),
+    );
+    assert_eq!(
+        of_kind(pb::event::Kind::LinkHold),
+        [(0, hold, true), (released, resume, true)]
+    );
+    assert_eq!(of_kind(pb::event::Kind::Operator), []);
     let report = common::replay_report(&dir.join("run.mcap"));
     assert!(!report.contains(" 0 external events"), "{report}");
     println!("{flown} trials flown; {report}");
@@ -296,7 +324,7 @@ fn a_third_party_pitch_stage_flies_on_its_own_dynamics_and_saturates_on_the_refe
     );
     drop(device);
     let log = dir.join("run.mcap");
-    let stdout = common::ended_as_planned_or_on_a_held_stall(&out, &log);
+    let stdout = common::ended_as_planned(&out);
     let (saturated, starts) = saturation_in_trials(&log);
     assert!(!starts.is_empty(), "no trial flew\n{stdout}");
     assert!(

@@ -44,7 +44,13 @@ fn fly(dir: &Path, name: &str, locust: &str, model: Option<&str>) -> PathBuf {
     std::fs::write(&protocol_path, PROTOCOL).unwrap();
     let mut command = Command::new(env!("CARGO_BIN_EXE_tether"));
     command
-        .args(["run", "--rig", &unique_rig(), "--config"])
+        .args([
+            "run",
+            "--as-fast-as-possible",
+            "--rig",
+            &unique_rig(),
+            "--config",
+        ])
         .arg(&config_path)
         .arg("--protocol")
         .arg(&protocol_path)

@@ -217,12 +217,12 @@ fn a_first_trial_at_the_first_sample_on_a_resting_locust_ends_as_stopped_flying(
 #[test]
 fn a_hold_before_the_first_sample_keeps_the_first_trial() {
     let (mut session, mut rig) = session_and_rig(|_| {});
-    session.hold(true);
+    session.hold_for_link(true);
     let mut command = session.command();
     let mut first_running = None;
     for k in 0..6000u64 {
         if k == 2000 {
-            session.hold(false);
+            session.hold_for_link(false);
         }
         let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
         let step = session.step(&sample.counts, sample.status, &truth.kinematics);
@@ -246,6 +246,33 @@ fn a_hold_before_the_first_sample_keeps_the_first_trial() {
         "{:?}",
         session.trials
     );
+}
+
+/// An operator's hold taken while the link's own hold lasts outlives the
+/// link's release: no trial flies until the operator resumes.
+#[test]
+fn an_operator_s_hold_outlives_the_link_s_release() {
+    let (mut session, mut rig) = session_and_rig(|_| {});
+    session.hold_for_link(true);
+    let mut command = session.command();
+    let mut first_running = None;
+    for k in 0..8000u64 {
+        match k {
+            1000 => session.hold(true),
+            2000 => session.hold_for_link(false),
+            4000 => session.hold(false),
+            _ => {}
+        }
+        let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+        let step = session.step(&sample.counts, sample.status, &truth.kinematics);
+        if let Phase::Running { trial, .. } = step.phase {
+            first_running.get_or_insert((k, trial));
+        }
+        command = step.command;
+    }
+    let (at, trial) = first_running.expect("never flew");
+    assert!(at >= 4000, "flew at {at}, while the operator held it");
+    assert_eq!(trial, 0);
 }
 
 /// A gap on the platform's link longer than its latch rides out, found

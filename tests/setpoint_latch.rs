@@ -35,6 +35,7 @@ fn a_latched_setpoint_moves_the_stage_latency_samples_later() {
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
+            "--as-fast-as-possible",
             "--name",
             "run",
             "--rig",

@@ -19,5 +19,7 @@ pub use messages::*;
 
 /// Version of the wire protocol: the first byte of every serial frame, and
 /// a field of the identity message. A frame of another version is
-/// rejected as such, not misread.
-pub const PROTOCOL_VERSION: u8 = 2;
+/// rejected as such, not misread. 3: the latch brakes the line to rest
+/// where 2 held it (`latch`), so a host refuses a version-2 platform,
+/// whose stages it would misjudge after every long gap.
+pub const PROTOCOL_VERSION: u8 = 3;

@@ -7,7 +7,7 @@
 //! intentional protocol change.
 
 use firmware_proto::can;
-use firmware_proto::latch::{Receipt, SetpointLatch, StageSetpoint};
+use firmware_proto::latch::{LineRule, Receipt, SetpointLatch, StageSetpoint};
 use firmware_proto::serial::{FrameDecoder, FrameError, MAX_FRAME_LEN, decode_frame, encode_frame};
 use firmware_proto::*;
 
@@ -209,8 +209,8 @@ fn stream_vectors() -> Vec<(&'static str, Vec<u8>)> {
     let mut bad_crc = good.clone();
     let at = bad_crc.len() - 2;
     bad_crc[at] ^= 0x01;
-    // Version 1's StartStream, CRC good: a peer on protocol 1.
-    let wrong_version = raw_frame(1, &[2, 0]);
+    // The previous version's StartStream, CRC good: a peer on protocol 2.
+    let wrong_version = raw_frame(PROTOCOL_VERSION - 1, &[2, 0]);
     let mut truncated = good[..good.len() - 3].to_vec();
     truncated.push(0);
     let feedback = frame_of(&Message::PlatformFeedback(PlatformFeedback {
@@ -304,6 +304,10 @@ enum Step {
 struct LatchScenario {
     name: &'static str,
     latency: u32,
+    /// The ticks the line is braked over once its L ticks are out (a
+    /// platform's is a hundredth of its sample rate, 100 at 10 kHz; the
+    /// scenarios take fewer to stay short).
+    braking_ticks: u32,
     initial: f32,
     steps: Vec<Step>,
 }
@@ -321,12 +325,14 @@ fn latch_scenarios() -> Vec<LatchScenario> {
         LatchScenario {
             name: "in time: each setpoint sent at its sample's tick takes effect L = 3 ticks later",
             latency: 3,
+            braking_ticks: 2,
             initial: 0.0,
             steps: in_time,
         },
         LatchScenario {
             name: "the boundary: a setpoint due at tick d is in time until tick d is observed, late after",
             latency: 2,
+            braking_ticks: 2,
             initial: 0.0,
             steps: vec![
                 Tick(0),
@@ -345,6 +351,7 @@ fn latch_scenarios() -> Vec<LatchScenario> {
         LatchScenario {
             name: "late: setpoints held up for 4 ticks on the link arrive after their ticks and are dropped",
             latency: 2,
+            braking_ticks: 2,
             initial: 0.0,
             steps: vec![
                 Tick(0),
@@ -367,8 +374,9 @@ fn latch_scenarios() -> Vec<LatchScenario> {
             ],
         },
         LatchScenario {
-            name: "missed ticks: continued along the line through the last two for L = 3 ticks, then held, then a fresh setpoint",
+            name: "missed ticks: continued along the line through the last two for L = 3 ticks, braked to rest over B = 4, held, then a fresh setpoint",
             latency: 3,
+            braking_ticks: 4,
             initial: 0.0,
             steps: vec![
                 Tick(0),
@@ -380,14 +388,32 @@ fn latch_scenarios() -> Vec<LatchScenario> {
                 Tick(6),
                 Tick(7),
                 Tick(8),
-                Receive(6, 3.0),
                 Tick(9),
                 Tick(10),
+                Tick(11),
+                Tick(12),
+                Receive(12, 3.0),
+                Tick(13),
+                Tick(14),
+                Tick(15),
+                Tick(16),
             ],
+        },
+        LatchScenario {
+            name: "braking in f32: a line whose step is no f32 fraction, braked over B = 7, every tick compared bit for bit",
+            latency: 2,
+            braking_ticks: 7,
+            initial: 0.1,
+            steps: {
+                let mut steps = vec![Tick(40), Receive(40, 0.1), Tick(41), Receive(41, 0.37)];
+                steps.extend((42..56).map(Tick));
+                steps
+            },
         },
         LatchScenario {
             name: "ticks observed out of reach (balance frames lost on the platform's receive line): the ticks between are evaluated in order",
             latency: 1,
+            braking_ticks: 2,
             initial: 0.25,
             steps: vec![
                 Tick(20),
@@ -401,6 +427,7 @@ fn latch_scenarios() -> Vec<LatchScenario> {
         LatchScenario {
             name: "the sequence wraps at 2^32 with the balance's",
             latency: 2,
+            braking_ticks: 2,
             initial: 0.0,
             steps: vec![
                 Tick(u32::MAX - 1),
@@ -417,6 +444,7 @@ fn latch_scenarios() -> Vec<LatchScenario> {
         LatchScenario {
             name: "too early: a setpoint due LATCH_CAPACITY (1024) or more ticks ahead is dropped",
             latency: 2,
+            braking_ticks: 2,
             initial: 0.0,
             steps: vec![Tick(10), Receive(1032, 1.0), Receive(1031, 2.0), Tick(1033)],
         },
@@ -436,11 +464,18 @@ fn render_latch(scenario: &LatchScenario) -> String {
         position: [pitch, 0.0, 0.0],
         tunnel_m_per_s: 0.0,
     };
-    let extrapolation = latch::platform_extrapolation_ticks(scenario.latency);
-    let mut latch = SetpointLatch::new(scenario.latency, extrapolation, at(scenario.initial));
+    let rule = LineRule {
+        extrapolation_ticks: scenario.latency,
+        braking_ticks: scenario.braking_ticks,
+    };
+    let mut latch = SetpointLatch::new(scenario.latency, rule, at(scenario.initial));
     let mut text = format!(
-        "\n# latch scenario: {}\nlatch: latency {} extrapolation_ticks {} initial {:?}\n",
-        scenario.name, scenario.latency, extrapolation, scenario.initial
+        "\n# latch scenario: {}\nlatch: latency {} extrapolation_ticks {} braking_ticks {} initial {:?}\n",
+        scenario.name,
+        scenario.latency,
+        rule.extrapolation_ticks,
+        rule.braking_ticks,
+        scenario.initial
     );
     for step in &scenario.steps {
         text.push_str(&match *step {
@@ -453,8 +488,8 @@ fn render_latch(scenario: &LatchScenario) -> String {
     }
     let c = latch.counts();
     text.push_str(&format!(
-        "counts: latched {} late {} too_early {} extrapolated {} held {}\n",
-        c.latched, c.late, c.too_early, c.extrapolated, c.held
+        "counts: latched {} late {} too_early {} extrapolated {} braked {} held {}\n",
+        c.latched, c.late, c.too_early, c.extrapolated, c.braked, c.held
     ));
     text
 }
@@ -612,7 +647,7 @@ fn stream_vectors_reject_what_they_name() {
             vec![err("Cobs"), none()],
         ]
     );
-    assert_eq!(yields[3][0]["found"], 1);
+    assert_eq!(yields[3][0]["found"], PROTOCOL_VERSION - 1);
     // The one-frame decoder agrees with the stream decoder on each
     // frame that fits it.
     for (description, bytes) in stream_vectors() {
@@ -642,16 +677,30 @@ fn latch_scenarios_show_their_rule() {
     // never sent, so it continues the line.
     assert_eq!(
         counts[0],
-        "latched 10 late 0 too_early 0 extrapolated 1 held 3"
+        "latched 10 late 0 too_early 0 extrapolated 1 braked 0 held 3"
     );
     assert!(counts[1].contains("late 1 "), "{}", counts[1]);
     // Samples 2, 3, 4 (due 4, 5, 6) came after tick 6: late; 5 and 6 in time.
     assert!(counts[2].contains("late 3 "), "{}", counts[2]);
-    // Ticks 5, 6, 7 continue the line (L = 3), 8 holds; 10 continues the
-    // new line from tick 4 to tick 9.
-    assert!(counts[3].contains("extrapolated 4 held 4"), "{}", counts[3]);
-    assert!(text.contains("tick 7 -> 2.0\ntick 8 -> 2.0\n"), "{text}");
-    assert!(counts[6].contains("too_early 1"), "{}", counts[6]);
+    // Ticks 5, 6, 7 continue the line (L = 3) at 0.5 a tick; 8 to 11 brake
+    // it (steps 0.4, 0.3, 0.2, 0.1) and 12 on rest where it ended; 16
+    // continues the new line from tick 4 to tick 15.
+    assert!(
+        counts[3].contains("extrapolated 4 braked 4 held 6"),
+        "{}",
+        counts[3]
+    );
+    assert!(
+        text.contains("tick 7 -> 2.0\ntick 8 -> 2.4\ntick 9 -> 2.7\ntick 10 -> 2.9\ntick 11 -> 3.0\ntick 12 -> 3.0\n"),
+        "{text}"
+    );
+    // Braked over B = 7 from 0.27 a tick: the line's two ticks, then half
+    // of B's worth of steps more, 0.37 + 0.27 * (2 + 3.5).
+    assert!(
+        text.contains("tick 52 -> 1.855\ntick 53 -> 1.855\n"),
+        "{text}"
+    );
+    assert!(counts[7].contains("too_early 1"), "{}", counts[7]);
     // The boundary: due at tick 3 and received before it is in time.
     assert!(text.contains("receive 1 2.0 -> latched due 3\n"), "{text}");
     assert!(

@@ -40,57 +40,78 @@ pub struct RunReport {
     pub log_failure: Option<String>,
 }
 
-/// `tether`'s exit statuses. Documented in `--help` ([`EXIT_STATUS_HELP`])
-/// and docs/exit-codes.md; a value once given is never reused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u8)]
-pub enum ExitStatus {
+/// Defines [`ExitStatus`] with each status's line in `--help`'s table, so
+/// that the table is the enum and cannot drift from it.
+macro_rules! exit_statuses {
+    ($($(#[$doc:meta])* $name:ident = $code:literal => $help:literal,)*) => {
+        /// `tether`'s exit statuses. Documented in `--help`
+        /// ([`exit_status_help`]) and docs/exit-codes.md; a value once
+        /// given is never reused.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+        #[repr(u8)]
+        pub enum ExitStatus {
+            $($(#[$doc])* $name = $code,)*
+        }
+
+        impl ExitStatus {
+            /// Every status, in the order of the table.
+            pub const ALL: &[ExitStatus] = &[$(ExitStatus::$name,)*];
+
+            /// Its line in `--help`'s table.
+            pub fn help(self) -> &'static str {
+                match self {
+                    $(ExitStatus::$name => $help,)*
+                }
+            }
+        }
+    };
+}
+
+exit_statuses! {
     /// The command did what it was asked; a session ended as planned (its
     /// trials, protocol, playback or duration done, or an operator's stop).
-    Success = 0,
+    Success = 0 => "done; a session ended as planned (an operator's stop included)",
     /// Any other error (a failed link mid-run, an unreadable log, ...).
-    Error = 1,
+    Error = 1 => "any other error",
     /// Arguments refused (clap's own usage errors exit 2 too).
-    BadArguments = 2,
+    BadArguments = 2 => "arguments refused (a recording of that --name exists, too)",
     /// A config, model, protocol or playback file refused (or unreadable).
-    BadConfig = 3,
+    BadConfig = 3 => "a config, model, protocol or playback file refused",
     /// A device (serial port, CAN interface, mock process) failed to open.
-    DeviceOpen = 4,
+    DeviceOpen = 4 => "a device (port, CAN interface, mock process) failed to open",
     /// `tether monitor` received no state, `tether ctl` found no run: no
     /// `tether run` on that rig name.
-    NoRun = 5,
+    NoRun = 5 => "no run on that rig (monitor received no state; ctl found no run)",
     /// A session stopped on a sensor fault: a saturated channel, the ADC
     /// fault flag or a non-finite measurement.
-    SensorFault = 10,
+    SensorFault = 10 => "session stopped on a SENSOR FAULT (saturation, ADC fault flag)",
     /// A session stopped on its balance stream: a stall, a gap past the
     /// gap policy, too many bad frames (a CRC storm), or a balance off
     /// its rate.
-    StreamFault = 11,
+    StreamFault = 11 => "session stopped on its STREAM (stall, gap, CRC storm, balance off its rate)",
     /// A session stopped on the platform: a drive fault or a lost heartbeat.
-    PlatformFault = 12,
+    PlatformFault = 12 => "session stopped on a PLATFORM FAULT (drive fault, heartbeat lost)",
     /// The log could not keep up or could not be written (a full disk):
     /// data was lost.
-    LogLost = 13,
+    LogLost = 13 => "LOG LOST: the log fell behind or could not be written (disk full)",
     /// The payload-calibration phase could not fit the payload.
-    CalibrationFailed = 14,
+    CalibrationFailed = 14 => "the payload calibration failed",
 }
 
-/// The table `--help` ends with.
-pub const EXIT_STATUS_HELP: &str = "\
-Exit status:
-  0   done; a session ended as planned (an operator's stop included)
-  1   any other error
-  2   arguments refused (a recording of that --name exists, too)
-  3   a config, model, protocol or playback file refused
-  4   a device (port, CAN interface, mock process) failed to open
-  5   no run on that rig (monitor received no state; ctl found no run)
-  10  session stopped on a SENSOR FAULT (saturation, ADC fault flag)
-  11  session stopped on its STREAM (stall, gap, CRC storm, balance off its rate)
-  12  session stopped on a PLATFORM FAULT (drive fault, heartbeat lost)
-  13  LOG LOST: the log fell behind or could not be written (disk full)
-  14  the payload calibration failed
-  101 a panic (a bug: please report it)
-See docs/exit-codes.md.";
+/// The status a panic exits with (Rust's own), which no result maps to.
+pub const PANIC_STATUS: u8 = 101;
+
+/// The table `--help` ends with: every [`ExitStatus`], then a panic's.
+pub fn exit_status_help() -> String {
+    let mut table = String::from("Exit status:\n");
+    for status in ExitStatus::ALL {
+        table.push_str(&format!("  {:<3} {}\n", *status as u8, status.help()));
+    }
+    table.push_str(&format!(
+        "  {PANIC_STATUS:<3} a panic (a bug: please report it)\nSee docs/exit-codes.md."
+    ));
+    table
+}
 
 /// Arguments refused, naming the option.
 #[derive(Debug, thiserror::Error)]

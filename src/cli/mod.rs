@@ -32,7 +32,7 @@ tool records the forces (class 1), plays a flow back (class 2), flies the closed
 rig-config/sim-ideal.toml` (closed-loop flight on the simulated rig). The words used here \
 (class 1/2/3, NLTP/NLTI/LTI, F1, lockstep, latch, trim, envelope) are explained in \
 docs/glossary.md.",
-    after_help = exit::EXIT_STATUS_HELP
+    after_help = exit::exit_status_help()
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -316,7 +316,7 @@ pub enum FirstTrialArg {
 }
 
 #[derive(Args, Debug)]
-#[command(after_help = exit::EXIT_STATUS_HELP)]
+#[command(after_help = exit::exit_status_help())]
 pub struct RunArgs {
     /// Rig config (default: the embedded rig-config/sim.toml, the simulated rig in process).
     #[arg(long, value_name = "FILE")]
@@ -362,6 +362,11 @@ pub struct RunArgs {
     /// Pin the loop thread to this CPU.
     #[arg(long, value_name = "CPU")]
     pub cpu: Option<usize>,
+    /// Fly the simulated rig in process as fast as it computes, not at its
+    /// balance's rate (batch work, tests). The log is the same, sample for
+    /// sample; only monitor, ctl and the live view have less to watch.
+    #[arg(long)]
+    pub as_fast_as_possible: bool,
     /// The model the loop flies (a `tether fit` model file), instead of the
     /// one the config names; on the simulated rig the insect stays the
     /// config's `[sim] locust`, so a fitted model is rehearsed against it.

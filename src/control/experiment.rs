@@ -525,6 +525,11 @@ impl Experiment {
                 OperatorCommand::Hold => self.hold(true),
                 OperatorCommand::Resume => self.hold(false),
             },
+            (EventKind::LinkHold, EventDetail::Operator(command)) => {
+                if let Self::ClosedLoop(c) = self {
+                    c.session.hold_for_link(command == OperatorCommand::Hold);
+                }
+            }
             // A gap on the platform's link ends the trial, not the session.
             (EventKind::Fault { external: true }, EventDetail::TrialEnd(TrialEnd::LinkGap)) => {
                 if let Self::ClosedLoop(c) = self {

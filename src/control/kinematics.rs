@@ -3,7 +3,7 @@
 //! the ideal stage exactly (same finite differences, same f32 commands),
 //! so with ideal actuators compensation is exact.
 
-use firmware_proto::latch::{Extrapolate, StageSetpoint, continue_line};
+use firmware_proto::latch::{Extrapolate, LineRule, StageSetpoint, continue_line};
 use nalgebra::Vector3;
 
 use super::PlatformCommand;
@@ -126,24 +126,22 @@ pub struct SetpointLatch<S: Extrapolate> {
 }
 
 impl<S: Extrapolate> SetpointLatch<S> {
-    /// `extrapolation_ticks`: how many ticks without a setpoint of their
-    /// own the platform continues along the line before it holds.
-    pub fn new(latency: u32, extrapolation_ticks: u32, initial: S) -> Self {
+    /// `rule`: how the platform continues a tick without a setpoint of its
+    /// own.
+    pub fn new(latency: u32, rule: LineRule, initial: S) -> Self {
         Self {
             latch: Box::new(firmware_proto::latch::SetpointLatch::new(
-                latency,
-                extrapolation_ticks,
-                initial,
+                latency, rule, initial,
             )),
         }
     }
 
-    /// The latch of a platform that speaks `firmware-proto`, whose rule
-    /// this is.
-    pub fn for_platform(latency: u32, initial: S) -> Self {
+    /// The latch of a platform that speaks `firmware-proto` on a
+    /// `sample_rate_hz` clock, whose rule this is.
+    pub fn for_platform(latency: u32, sample_rate_hz: u32, initial: S) -> Self {
         Self::new(
             latency,
-            firmware_proto::latch::platform_extrapolation_ticks(latency),
+            LineRule::platform(latency, sample_rate_hz),
             initial,
         )
     }
@@ -171,8 +169,8 @@ impl<S: Extrapolate> SetpointLatch<S> {
 /// setpoint does: the stages' pose is extrapolated; the tunnel and the
 /// horizon hold.
 impl Extrapolate for PlatformCommand {
-    fn extrapolate(previous: &Self, last: &Self, apart: u32, ahead: u32) -> Self {
-        let along = |p: f64, l: f64| f64::extrapolate(&p, &l, apart, ahead);
+    fn extrapolate(previous: &Self, last: &Self, numerator: u64, denominator: u64) -> Self {
+        let along = |p: f64, l: f64| f64::extrapolate(&p, &l, numerator, denominator);
         Self {
             pose: PlatformPose {
                 pitch: along(previous.pose.pitch, last.pose.pitch),
@@ -197,18 +195,18 @@ pub fn stage_setpoint(command: &PlatformCommand) -> StageSetpoint {
 /// Keeps what the platform latches continuous when the host could not
 /// send every setpoint. After ticks the host withheld (their setpoints
 /// would have come late), the platform stands where its latch's rule put
-/// it, continued along the line and then held, while the plan has moved
-/// on; sent whole, the next setpoint would jump the stages there, and the
+/// it, continued along the line and then braked to rest, while the plan
+/// has moved on; sent whole, the next setpoint would jump the stages there, and the
 /// inertial answer of the payload to that jump can clip the balance. From
 /// a gap longer than the latch's extrapolation until it has caught up,
 /// each setpoint is the plan reached at a bounded acceleration from where
-/// the latch left the stages; a plan the platform followed tick by tick,
+/// and how fast the latch left the stages; a plan the platform followed tick by tick,
 /// or along the line through a short gap, goes out unchanged. (Bridging
 /// every short gap filtered the cueing's lead out of the commands for
 /// whole trials, and the stages fell behind the flight.)
 #[derive(Clone, Debug)]
 pub struct SetpointBridge {
-    extrapolation_ticks: u64,
+    line_rule: LineRule,
     /// Per axis (pitch, surge, heave): the largest change of the
     /// setpoint's step from one tick to the next.
     step_change_limit: [f64; 3],
@@ -237,13 +235,12 @@ impl SetpointBridge {
     /// `acceleration_limits`: pitch (rad/s²), surge and heave (m/s²), the
     /// most a setpoint's own acceleration may be while it catches up;
     /// `dt` the tick; the platform's latch rests at `initial` before the
-    /// first setpoint and continues a missed tick along the line for
-    /// `extrapolation_ticks`.
+    /// first setpoint and continues a missed tick by `line_rule`.
     pub fn new(
         initial: &PlatformCommand,
         acceleration_limits: [f64; 3],
         dt: f64,
-        extrapolation_ticks: u32,
+        line_rule: LineRule,
     ) -> Self {
         let p = initial.pose;
         let axis = |x: f64| BridgedAxis {
@@ -254,7 +251,7 @@ impl SetpointBridge {
             bridging: false,
         };
         Self {
-            extrapolation_ticks: u64::from(extrapolation_ticks),
+            line_rule,
             step_change_limit: acceleration_limits.map(|a| a * dt * dt),
             axes: [axis(p.pitch), axis(p.surge), axis(p.heave)],
             last_tick: 0,
@@ -313,9 +310,8 @@ impl SetpointBridge {
             self.previous_tick
                 .map_or(1, |t| self.last_tick.saturating_sub(t)),
         );
-        let extrapolation = ticks(self.extrapolation_ticks);
-        let moving = missed <= self.extrapolation_ticks;
-        self.gaps_beyond_extrapolation += u64::from(!moving);
+        let beyond_line = missed > u64::from(self.line_rule.extrapolation_ticks);
+        self.gaps_beyond_extrapolation += u64::from(beyond_line);
         let mut out = [0.0; 3];
         let mut changed = false;
         for ((axis, wanted), (limit, sent)) in self
@@ -328,22 +324,18 @@ impl SetpointBridge {
                 (axis.sent, axis.step)
             } else {
                 let line = |since| {
-                    continue_line(&axis.sent_before, &axis.sent, apart, since, extrapolation)
+                    continue_line(&axis.sent_before, &axis.sent, apart, since, self.line_rule)
                 };
+                // Along the line or braking it, the stages step by the
+                // line's last step; at rest, by none.
                 let position = line(ticks(missed));
-                // Still on the line, the stages step along it each tick.
-                let step = if moving {
-                    position - line(ticks(missed) - 1)
-                } else {
-                    0.0
-                };
-                (position, step)
+                (position, position - line(ticks(missed) - 1))
             };
             // Within the latch's extrapolation the stages kept moving
             // along the line, and the plan's next setpoint steps off it by
-            // little more than the cueing's own steps; once the latch held
-            // them, the plan has left them behind.
-            axis.bridging |= missed > self.extrapolation_ticks;
+            // little more than the cueing's own steps; past the line, the
+            // plan has left the braked stages behind.
+            axis.bridging |= beyond_line;
             let value = if axis.bridging {
                 let reached = approach(position, step, wanted, wanted - axis.planned, *limit);
                 if reached == wanted {
@@ -522,7 +514,7 @@ mod tests {
 
     #[test]
     fn a_setpoint_takes_effect_latency_samples_after_its_sample() {
-        let mut latch = SetpointLatch::new(3, 0, pitch(0.0));
+        let mut latch = SetpointLatch::new(3, LineRule::hold_after(0), pitch(0.0));
         latch.sent(10, pitch(1.0));
         latch.sent(11, pitch(2.0));
         assert_eq!(latch.in_force_at(12).pose.pitch, 0.0);
@@ -537,7 +529,7 @@ mod tests {
 
     #[test]
     fn in_lockstep_the_command_from_the_last_sample_is_in_force() {
-        let mut latch = SetpointLatch::new(1, 0, pitch(0.0));
+        let mut latch = SetpointLatch::new(1, LineRule::hold_after(0), pitch(0.0));
         for k in 0..5 {
             assert_eq!(latch.in_force_at(k).pose.pitch, k as f64);
             latch.sent(k, pitch(k as f64 + 1.0));
@@ -549,7 +541,7 @@ mod tests {
     /// does, in the commands' own precision.
     #[test]
     fn commands_that_never_went_out_continue_the_line_then_hold() {
-        let mut latch = SetpointLatch::new(2, 2, pitch(0.0));
+        let mut latch = SetpointLatch::new(2, LineRule::hold_after(2), pitch(0.0));
         for k in 0..4 {
             latch.in_force_at(k);
             latch.sent(k, pitch(0.1 * k as f64));
@@ -561,14 +553,21 @@ mod tests {
         assert_eq!(latch.in_force_at(8).tunnel_speed, 3.0);
     }
 
+    const RATE: u32 = 10_000;
     const DT: f64 = 1e-4;
     const LIMITS: [f64; 3] = [4000.0, 100.0, 100.0];
+    /// A platform's rule with a latch of 10 ticks at 10 kHz: the line for
+    /// 10 ticks, braked over 100.
+    const PLATFORM: LineRule = LineRule {
+        extrapolation_ticks: 10,
+        braking_ticks: 100,
+    };
 
     /// A plan the platform followed tick by tick goes out as planned, bit
     /// for bit, whatever its steps (the cueing bounds those).
     #[test]
     fn a_plan_sent_tick_by_tick_goes_out_unchanged() {
-        let mut bridge = SetpointBridge::new(&pitch(0.0), LIMITS, DT, 10);
+        let mut bridge = SetpointBridge::new(&pitch(0.0), LIMITS, DT, PLATFORM);
         for k in 1..500u64 {
             let plan = pitch(if k % 37 == 0 {
                 0.005
@@ -585,7 +584,7 @@ mod tests {
     #[test]
     fn a_short_gap_on_a_straight_plan_needs_no_bridge() {
         let ramp = |k: u64| pitch(0.1 + 3.5e-5 * k as f64);
-        let mut bridge = SetpointBridge::new(&ramp(0), LIMITS, DT, 10);
+        let mut bridge = SetpointBridge::new(&ramp(0), LIMITS, DT, PLATFORM);
         for k in 1..100u64 {
             if (40..46).contains(&k) {
                 bridge.withheld(&ramp(k));
@@ -606,7 +605,7 @@ mod tests {
     #[test]
     fn a_short_gap_on_a_curved_plan_sends_the_plan() {
         let wave = |k: u64| pitch(0.2 + 0.1 * (k as f64 * 0.0126).sin());
-        let mut bridge = SetpointBridge::new(&wave(0), LIMITS, DT, 10);
+        let mut bridge = SetpointBridge::new(&wave(0), LIMITS, DT, PLATFORM);
         for k in 1..400u64 {
             if (100..110).contains(&k) {
                 bridge.withheld(&wave(k));
@@ -619,7 +618,60 @@ mod tests {
         assert_eq!(bridge.gaps_beyond_extrapolation(), 0);
     }
 
-    /// After a long gap the latch held the stages while the plan moved on
+    /// A gap that outlasts the line while the stages swing at the wing
+    /// beat (20 Hz, 0.1 rad: 12.6 rad/s, 1600 rad/s²), for a latch of 10
+    /// ticks, ending 50 ticks into the platform's braking or long after it.
+    /// What the platform has in force never changes its step by more than
+    /// the bridge's acceleration limit: the line brakes at
+    /// 12.6 rad/s / 10 ms, and the bridge takes the stages on from where
+    /// and how fast the braking left them. (Held where the line ended, the
+    /// stages would stop from 12.6 rad/s in a tick: 30 times the limit.)
+    #[test]
+    fn a_gap_past_the_line_at_full_swing_brakes_and_catches_at_bounded_acceleration() {
+        let latency = 10;
+        let wave =
+            |k: u64| pitch(0.2 + 0.1 * (k as f64 * 2.0 * std::f64::consts::PI * 20.0 * DT).sin());
+        for gap in [10 + 50, 10 + 300] {
+            let mut bridge =
+                SetpointBridge::new(&wave(0), LIMITS, DT, LineRule::platform(latency, RATE));
+            let mut latch = SetpointLatch::for_platform(latency, RATE, wave(0));
+            // The gap starts where the wave is at its fastest (a zero
+            // crossing, 100 ticks after the wave's start).
+            let (gap_start, gap_end) = (1000u64, 1000 + gap);
+            let mut in_force = Vec::new();
+            let mut caught = false;
+            for q in 0..3000u64 {
+                in_force.push(latch.in_force_at(q).pose.pitch);
+                let due = q + u64::from(latency);
+                let plan = wave(due);
+                if (gap_start..gap_end).contains(&q) {
+                    bridge.withheld(&plan);
+                    continue;
+                }
+                let sent = bridge.send(due, &plan);
+                latch.sent(q, sent);
+                caught |= q > gap_end && sent == plan;
+            }
+            assert!(caught, "gap {gap}: never caught the plan");
+            assert!(bridge.bridged() > 0, "gap {gap}");
+            assert_eq!(bridge.gaps_beyond_extrapolation(), 1);
+            let limit = LIMITS[0] * DT * DT;
+            // From the gap on (the wave's start is a step from rest).
+            let worst = in_force[gap_start as usize..]
+                .windows(3)
+                .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                worst <= limit * (1.0 + 1e-9),
+                "gap {gap}: {worst} against {limit}"
+            );
+            // The swing itself changes its step by 1.6e-5 a tick at most;
+            // the braking's is 1.26e-3 / 101; the hold's would be 1.26e-3.
+            assert!(worst > 1.0e-5, "gap {gap}: {worst}");
+        }
+    }
+
+    /// After a long gap the latch braked the stages to rest while the plan moved on
     /// (a class-1 ramp, 0.35 rad/s, for 0.2 s). What the platform then has
     /// in force, by its own latch, never changes its step by more than the
     /// acceleration limit allows, does not swing past the plan, and lands on
@@ -630,8 +682,9 @@ mod tests {
         let latency = 10;
         // At rest, then down at 0.35 rad/s.
         let ramp = |k: u64| pitch(0.2 - 3.5e-5 * k.saturating_sub(100) as f64);
-        let mut bridge = SetpointBridge::new(&ramp(0), LIMITS, DT, latency);
-        let mut latch = SetpointLatch::for_platform(latency, ramp(0));
+        let mut bridge =
+            SetpointBridge::new(&ramp(0), LIMITS, DT, LineRule::platform(latency, RATE));
+        let mut latch = SetpointLatch::for_platform(latency, RATE, ramp(0));
         let (gap_start, gap_end) = (300u64, 2300u64);
         let mut in_force = Vec::new();
         let mut landed = None;

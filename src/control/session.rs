@@ -183,6 +183,9 @@ pub struct Session {
     fault_cause: Option<TrialEnd>,
     /// An operator's hold: no trial starts while it lasts.
     held: bool,
+    /// The link's own hold, until it keeps up: no trial starts while it
+    /// lasts either, and an operator's hold outlives its release.
+    held_for_link: bool,
     /// Every trial's summary, up to [`MAX_TRIAL_SUMMARIES`]: reserved up
     /// front, so the loop never allocates for it.
     pub trials: Vec<TrialSummary>,
@@ -226,6 +229,7 @@ impl Session {
             payload_calibration: None,
             fault_cause: None,
             held: false,
+            held_for_link: false,
             detector,
             trials: Vec::with_capacity((config.trials as usize).min(MAX_TRIAL_SUMMARIES)),
             trials_not_kept: 0,
@@ -293,6 +297,15 @@ impl Session {
         }
     }
 
+    /// The link's hold until it keeps up (a closed loop over a
+    /// free-running link): no trial starts while it lasts.
+    pub fn hold_for_link(&mut self, held: bool) {
+        self.held_for_link = held;
+        if held {
+            self.end_trial(TrialEnd::LinkGap);
+        }
+    }
+
     /// Ends the trial under way for `reason`, found outside the samples:
     /// the stages return to trim and rest, and the next trial follows.
     pub fn end_trial(&mut self, reason: TrialEnd) {
@@ -316,7 +329,7 @@ impl Session {
     }
 
     pub fn is_held(&self) -> bool {
-        self.held
+        self.held || self.held_for_link
     }
 
     /// The command before any sample: the trim pose.
@@ -355,7 +368,7 @@ impl Session {
         // A trial may start: the insect flies steadily, no hold, and the
         // stages (the fan is slow) are at rest at trim.
         let ready_for_trial = steady_flight
-            && !self.held
+            && !self.is_held()
             && self
                 .core
                 .cueing()

@@ -307,7 +307,9 @@ impl RecordTap for LiveTap {
                     kind: kind as i32,
                     external: u32::from(matches!(
                         e.kind,
-                        EventKind::Operator | EventKind::Fault { external: true }
+                        EventKind::Operator
+                            | EventKind::LinkHold
+                            | EventKind::Fault { external: true }
                     )),
                     code,
                 });

@@ -148,6 +148,10 @@ pub enum EventKind {
     },
     /// An operator's command (Ctrl-C, `tether ctl`); replay re-applies it.
     Operator,
+    /// The link's own hold of a closed loop until it keeps up, and its
+    /// release (`Operator(Hold)`, `Operator(Resume)`); replay re-applies
+    /// them.
+    LinkHold,
     InjectedFault,
     LogOverflow,
     Flight,
@@ -171,7 +175,7 @@ impl EventRecord {
     pub fn applies_before_sample(&self) -> bool {
         matches!(
             self.kind,
-            EventKind::Operator | EventKind::Fault { external: true }
+            EventKind::Operator | EventKind::LinkHold | EventKind::Fault { external: true }
         )
     }
 }

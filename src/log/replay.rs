@@ -200,6 +200,11 @@ fn external_event(e: &pb::Event) -> Option<EventRecord> {
             kind: EventKind::Operator,
             detail: EventDetail::Operator(OperatorCommand::from_code(u32::try_from(e.code).ok()?)?),
         }),
+        pb::event::Kind::LinkHold => Some(EventRecord {
+            sample: e.sample,
+            kind: EventKind::LinkHold,
+            detail: EventDetail::Operator(OperatorCommand::from_code(u32::try_from(e.code).ok()?)?),
+        }),
         pb::event::Kind::Fault => Some(EventRecord {
             sample: e.sample,
             kind: EventKind::Fault { external: true },

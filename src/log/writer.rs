@@ -20,7 +20,7 @@ use super::reader::{LOG_NEXT_RECORD, LOG_PART_RECORD, METADATA_CRC_KEY, metadata
 use super::record::{EventDetail, EventKind, EventRecord, LogRecord, SampleRecord, SegmentMark};
 use super::schema as pb;
 use super::{FILE_DESCRIPTOR_SET, topics};
-use crate::control::{SegmentLoss, TrialEnd};
+use crate::control::{OperatorCommand, SegmentLoss, TrialEnd};
 use crate::model::{BodyState, Envelope, flow_angle_and_speed};
 
 /// What a full queue does to the experiment.
@@ -695,6 +695,7 @@ pub fn event_kind_and_code(e: &EventRecord) -> (pb::event::Kind, i64) {
         EventKind::Segment => Kind::Segment,
         EventKind::Fault { .. } => Kind::Fault,
         EventKind::Operator => Kind::Operator,
+        EventKind::LinkHold => Kind::LinkHold,
         EventKind::InjectedFault => Kind::InjectedFault,
         EventKind::LogOverflow => Kind::LogOverflow,
         EventKind::Flight => Kind::Flight,
@@ -754,6 +755,10 @@ fn describe(e: &EventRecord) -> String {
             if flying { "flying" } else { "stopped flying" }.to_string()
         }
         EventDetail::Dropped(n) => format!("{n} log records refused by a full queue so far"),
+        EventDetail::Operator(command) if e.kind == EventKind::LinkHold => match command {
+            OperatorCommand::Hold => "link: closed loop held until the link keeps up".to_string(),
+            _ => "link: keeps up, closed loop released".to_string(),
+        },
         EventDetail::Operator(command) => format!("operator: {command:?}"),
         EventDetail::PayloadCalibration(Ok(fit)) => format!(
             "payload calibrated: mass {:.4} g, centre of mass ({:.2}, {:.2}, {:.2}) mm, bias force ({:.3e}, {:.3e}, {:.3e}) N, moment ({:.3e}, {:.3e}, {:.3e}) N m; residual RMS {:.2e} N, {:.2e} N m",

@@ -10,8 +10,15 @@ use crate::platform::cia402::Cia402Platform;
 use crate::platform::cia402::bus::SocketCanBus;
 use crate::platform::{CanPlatform, Platform, SerialPlatform};
 
-pub fn open_balance(device: &BalanceDevice, rate: u32) -> Result<Box<dyn BalanceSource + Send>> {
-    Ok(match device {
+/// Opens the balance; what its driver found as it opened it (a Net F/T's
+/// receive buffer) is returned for the caller to show, never printed
+/// here, so that `tether check --json` keeps stdout for its JSON.
+pub fn open_balance(
+    device: &BalanceDevice,
+    rate: u32,
+) -> Result<(Box<dyn BalanceSource + Send>, Vec<String>)> {
+    let mut notes = Vec::new();
+    let balance: Box<dyn BalanceSource + Send> = match device {
         BalanceDevice::Serial { path, baud } => Box::new(SerialBalance::open(path, *baud)?),
         BalanceDevice::Can {
             interface,
@@ -40,18 +47,19 @@ pub fn open_balance(device: &BalanceDevice, rate: u32) -> Result<Box<dyn Balance
             )?;
             // What a stall may queue: the kernel's grant, not the ask.
             let granted = balance.granted_receive_buffer();
-            println!(
-                "balance: Net F/T at {address}: UDP receive buffer {granted} bytes granted by the kernel \
+            notes.push(format!(
+                "Net F/T at {address}: UDP receive buffer {granted} bytes granted by the kernel \
                  ({receive_buffer_bytes} asked{})",
                 if granted < *receive_buffer_bytes {
                     "; raise net.core.rmem_max, or run with CAP_NET_ADMIN, for more"
                 } else {
                     ""
                 }
-            );
+            ));
             Box::new(balance)
         }
-    })
+    };
+    Ok((balance, notes))
 }
 
 /// Opens the platform; a CiA 402 drive is brought up and enabled here,

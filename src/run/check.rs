@@ -15,7 +15,7 @@ use firmware_proto::{
 };
 use serde::Serialize;
 
-use super::drive::{describe_balance, describe_platform, open_devices};
+use super::drive::{OpenDevices, describe_balance, describe_platform, open_devices};
 use super::lifecycle::{
     Identified, IdentityMismatch, LifecycleError, check_balance, check_platform,
     command_and_observe, identify, wind_down,
@@ -178,6 +178,9 @@ pub struct CheckReport {
     pub platform: Option<PlatformCheck>,
     pub failures: Vec<CheckFailure>,
     pub skipped: Vec<String>,
+    /// What the balance's driver said as it opened it (a Net F/T's
+    /// receive buffer).
+    pub balance_notes: Vec<String>,
     /// What the platform's driver said as it opened it (a CiA 402
     /// drive's start-up).
     pub platform_notes: Vec<String>,
@@ -254,9 +257,15 @@ pub fn check_rig(
     stream: &StreamPolicy,
     plan: CheckPlan,
 ) -> Result<CheckReport> {
-    let (mut balance, mut platform, notes) = open_devices(devices, sample_rate_hz)?;
+    let OpenDevices {
+        mut balance,
+        mut platform,
+        balance_notes,
+        platform_notes,
+    } = open_devices(devices, sample_rate_hz)?;
     let mut report = CheckReport {
-        platform_notes: notes,
+        balance_notes,
+        platform_notes,
         ..CheckReport::default()
     };
     let now = monotonic_ns;
@@ -740,7 +749,7 @@ fn move_and_back(
     };
     let dt = 1.0 / f64::from(rate);
     let mut stage = StageEstimate::new(&host.stages, host.pitch_stage.as_ref(), dt, from, 0.0);
-    let mut latch = SetpointLatch::for_platform(latency, stage_setpoint(&command_at(from)));
+    let mut latch = SetpointLatch::for_platform(latency, rate, stage_setpoint(&command_at(from)));
     let mut against = ModelAgainstFeedback::default();
     let mut clock = SampleClock::new(rate);
     let mut moved = MoveCheck {

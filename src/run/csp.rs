@@ -191,7 +191,7 @@ impl CspTargets {
 mod tests {
     use super::*;
     use crate::sim::cia402_drive::SimDrive;
-    use firmware_proto::latch::StageSetpoint;
+    use firmware_proto::latch::{LineRule, StageSetpoint};
 
     /// The host's model of a CSP drive's interpolation against the
     /// simulated drive itself, two balance ticks to a cycle. The SYNCs
@@ -207,7 +207,7 @@ mod tests {
             position: [0.0; 3],
             tunnel_m_per_s: 0.0,
         };
-        let mut latch = SetpointLatch::new(1, 0, initial);
+        let mut latch = SetpointLatch::new(1, LineRule::hold_after(0), initial);
         let mut host = CspTargets::new(initial);
         // Ticks before each SYNC (0: on the same tick as the last).
         let pattern = [2u64, 2, 1, 2, 0, 3, 1, 1, 2, 5, 0, 0, 2, 1, 2, 2];

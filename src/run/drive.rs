@@ -34,6 +34,8 @@ pub enum RunNote {
     HeldForLink,
     /// ... and released at this sample.
     Released { sample: u64 },
+    /// A note of the balance's start-up (a Net F/T's receive buffer).
+    BalanceStart(String),
     /// A note of the platform's start-up.
     PlatformStart(String),
     /// The operator's command, taken at this sample.
@@ -77,9 +79,52 @@ pub struct DriveOutcome {
 
 /// Where a run's samples come from and its commands go.
 pub enum Route<'a> {
-    InProcess(&'a RigConfig),
+    InProcess(&'a RigConfig, Pace),
     Mock(MockLink),
     Devices(&'a Devices),
+}
+
+/// How the simulated rig in process keeps time. Either way the samples,
+/// and so the log, are the same: they are made on the sample clock.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pace {
+    /// No sample before its time on the wall clock, counted from the
+    /// run's start, as a balance makes them: `tether monitor`, `tether
+    /// ctl` and the live view see the run as they would a rig's. A stall
+    /// of this process costs latency: the samples behind are made at once.
+    WallClock,
+    /// As fast as the loop computes (batch work, tests).
+    AsFastAsPossible,
+}
+
+/// Holds the in-process loop to the wall clock, a millisecond of samples
+/// at a time (a sleep a sample would cost more than the sample).
+struct WallClockPacer {
+    start_ns: u64,
+    period_ns: f64,
+    samples_per_wait: u64,
+}
+
+impl WallClockPacer {
+    fn new(sample_rate_hz: u32) -> Self {
+        Self {
+            start_ns: crate::clock::monotonic_ns(),
+            period_ns: 1e9 / f64::from(sample_rate_hz.max(1)),
+            samples_per_wait: u64::from(sample_rate_hz / 1000).max(1),
+        }
+    }
+
+    /// Before sample `k` is made: waits until its time, if it has not come.
+    fn before_sample(&self, k: u64) {
+        if !k.is_multiple_of(self.samples_per_wait) {
+            return;
+        }
+        let due = self.start_ns + (k as f64 * self.period_ns) as u64;
+        let now = crate::clock::monotonic_ns();
+        if due > now {
+            std::thread::sleep(Duration::from_nanos(due - now));
+        }
+    }
 }
 
 /// Where the mock process serves the rig.
@@ -94,7 +139,10 @@ impl Route<'_> {
     /// For the log and the banner.
     pub fn describe(&self) -> String {
         match self {
-            Self::InProcess(_) => "in process".into(),
+            Self::InProcess(_, Pace::WallClock) => "in process, in real time".into(),
+            Self::InProcess(_, Pace::AsFastAsPossible) => {
+                "in process, as fast as it computes".into()
+            }
             Self::Mock(MockLink::Serial) => "mock process over ptys, lockstep".into(),
             Self::Mock(MockLink::Can(_)) => "mock process over CAN FD, lockstep".into(),
             Self::Devices(d) => format!(
@@ -176,7 +224,7 @@ impl HeartbeatWatch {
 pub fn drive_in_process(
     experiment: &mut Experiment,
     setup: &RunSetup,
-    rig_config: &RigConfig,
+    (rig_config, pace): (&RigConfig, Pace),
     sink: &mut LogSink,
     operator: &dyn Operator,
 ) -> Result<DriveOutcome> {
@@ -188,12 +236,19 @@ pub fn drive_in_process(
         .map_or(&setup.model, |(model, _)| model);
     check_in_process(rig_config)?;
     let mut rig = SimulatedRig::new(insect, rig_config.clone());
-    let mut latch =
-        SetpointLatch::for_platform(rig_config.setpoint_latency_samples, experiment.command());
+    let mut latch = SetpointLatch::for_platform(
+        rig_config.setpoint_latency_samples,
+        setup.sample_rate_hz,
+        experiment.command(),
+    );
     let mut drive = DriveOutcome::default();
     let mut heartbeat = HeartbeatWatch::new(setup.sample_rate_hz);
     let mut injected_seen = 0;
+    let pacer = (pace == Pace::WallClock).then(|| WallClockPacer::new(setup.sample_rate_hz));
     for k in 0..setup.sample_budget {
+        if let Some(pacer) = &pacer {
+            pacer.before_sample(k);
+        }
         if let Some(command) = operator.command().filter(|_| !drive.operator_stop) {
             // A stop lets the session wind down on the samples that follow.
             drive.operator_stop |= command == OperatorCommand::Stop;
@@ -370,7 +425,11 @@ pub fn drive_mock(
             }
         }
     };
-    let (mut balance, mut platform, _) = open_devices(&devices, rate)?;
+    let OpenDevices {
+        mut balance,
+        mut platform,
+        ..
+    } = open_devices(&devices, rate)?;
     let outcome = drive_link(
         experiment,
         setup,
@@ -390,26 +449,31 @@ pub fn drive_mock(
     outcome
 }
 
-/// The balance and the platform a link names; a failure is a device
-/// that did not open. The platform's start-up notes come with it.
-#[allow(clippy::type_complexity)]
-pub(super) fn open_devices(
-    devices: &Devices,
-    rate: u32,
-) -> Result<(
-    Box<dyn BalanceSource + Send>,
-    Box<dyn Platform + Send>,
-    Vec<String>,
-)> {
-    let balance =
+/// The balance and the platform a link names, opened, with what each
+/// driver noted as it opened it.
+pub(super) struct OpenDevices {
+    pub balance: Box<dyn BalanceSource + Send>,
+    pub platform: Box<dyn Platform + Send>,
+    pub balance_notes: Vec<String>,
+    pub platform_notes: Vec<String>,
+}
+
+/// Opens the devices; a failure is a device that did not open.
+pub(super) fn open_devices(devices: &Devices, rate: u32) -> Result<OpenDevices> {
+    let (balance, balance_notes) =
         crate::rig::open_balance(&devices.balance, rate).with_context(|| DeviceOpenFailed {
             device: format!("the balance on {}", describe_balance(&devices.balance)),
         })?;
-    let (platform, notes) =
+    let (platform, platform_notes) =
         crate::rig::open_platform(&devices.platform).with_context(|| DeviceOpenFailed {
             device: format!("the platform on {}", describe_platform(&devices.platform)),
         })?;
-    Ok((balance, platform, notes))
+    Ok(OpenDevices {
+        balance,
+        platform,
+        balance_notes,
+        platform_notes,
+    })
 }
 
 pub(super) fn describe_balance(device: &BalanceDevice) -> String {
@@ -447,7 +511,15 @@ pub fn drive_devices(
     sink: &mut LogSink,
     operator: &dyn Operator,
 ) -> Result<DriveOutcome> {
-    let (mut balance, mut platform, notes) = open_devices(devices, setup.sample_rate_hz)?;
+    let OpenDevices {
+        mut balance,
+        mut platform,
+        balance_notes,
+        platform_notes: notes,
+    } = open_devices(devices, setup.sample_rate_hz)?;
+    for note in balance_notes {
+        operator.note(RunNote::BalanceStart(note));
+    }
     for note in &notes {
         operator.note(RunNote::PlatformStart(note.clone()));
     }

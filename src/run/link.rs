@@ -15,7 +15,7 @@
 
 use std::time::Duration;
 
-use firmware_proto::latch::StageSetpoint;
+use firmware_proto::latch::{LineRule, StageSetpoint};
 use firmware_proto::{BalanceSample, DriveState};
 
 use crate::balance::{GapFiller, ReceivedSample, StreamVerdict, extend_sequence_32};
@@ -278,10 +278,10 @@ impl LinkCore {
         let rate = setup.sample_rate_hz;
         let host = &setup.host;
         let latency = host.setpoint_latency_samples;
-        let extrapolation_ticks = if kind.drops_late {
-            firmware_proto::latch::platform_extrapolation_ticks(latency)
+        let line_rule = if kind.drops_late {
+            LineRule::platform(latency, rate)
         } else {
-            0
+            LineRule::hold_after(0)
         };
         let trim = experiment.command();
         let moving = start_pose.filter(|pose| {
@@ -300,7 +300,7 @@ impl LinkCore {
             host.acceleration_at_full_scale()
                 .map(|a| CATCH_UP_ACCELERATION_SHARE * a),
             1.0 / f64::from(rate),
-            extrapolation_ticks,
+            line_rule,
         );
         let most_filled = (setup.stream.max_gap_s * f64::from(rate)) as usize + 1;
         let moving = moving.map(|from| TrimMove::within_limits(from, trim.pose, host));
@@ -318,7 +318,7 @@ impl LinkCore {
             limit: setup.sample_budget,
             kind,
             latency,
-            extrapolation_ticks: u64::from(extrapolation_ticks),
+            extrapolation_ticks: u64::from(line_rule.extrapolation_ticks),
             stage: StageEstimate::new(
                 &host.stages,
                 host.pitch_stage.as_ref(),
@@ -326,7 +326,7 @@ impl LinkCore {
                 stands_at,
                 setup.tunnel_speed,
             ),
-            latch: SetpointLatch::new(latency, extrapolation_ticks, initial),
+            latch: SetpointLatch::new(latency, line_rule, initial),
             drive_latch: CspTargets::new(initial),
             device_clock: SampleClock::new(rate),
             arrival_rate: ArrivalRate::new(rate),
@@ -365,7 +365,7 @@ impl LinkCore {
                 sink,
                 experiment,
                 0,
-                EventKind::Operator,
+                EventKind::LinkHold,
                 EventDetail::Operator(OperatorCommand::Hold),
             );
         }
@@ -586,7 +586,7 @@ impl LinkCore {
                 sink,
                 experiment,
                 self.k,
-                EventKind::Operator,
+                EventKind::LinkHold,
                 EventDetail::Operator(OperatorCommand::Resume),
             );
         }

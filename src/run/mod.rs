@@ -11,7 +11,7 @@ pub mod link;
 pub mod trim_move;
 
 pub use drive::{
-    DeviceOpenFailed, DriveOutcome, FaultNeedsALink, MockLink, Operator, Route, RunNote,
+    DeviceOpenFailed, DriveOutcome, FaultNeedsALink, MockLink, Operator, Pace, Route, RunNote,
     check_in_process, drive_devices, drive_in_process, drive_mock,
 };
 pub use link::{BatchStep, LinkCore, LinkKind, LinkReport, LinkStop};

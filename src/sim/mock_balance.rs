@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::Duration;
 
-use firmware_proto::latch::{Receipt, SetpointLatch, StageSetpoint};
+use firmware_proto::latch::{LineRule, Receipt, SetpointLatch, StageSetpoint};
 use firmware_proto::serial::{FrameDecoder, MAX_FRAME_LEN, encode_frame};
 use firmware_proto::{
     BalanceCommand, BalanceIdentity, BalanceSample, Message, PROTOCOL_VERSION, PlatformCommand,
@@ -298,7 +298,7 @@ impl PlatformInputs {
             latch: latency.map(|d| {
                 Box::new(SetpointLatch::new(
                     d,
-                    firmware_proto::latch::platform_extrapolation_ticks(d),
+                    LineRule::platform(d, rig.sample_rate_hz),
                     initial,
                 ))
             }),
@@ -346,11 +346,7 @@ impl PlatformInputs {
                             position: stage.position,
                             tunnel_m_per_s: self.tunnel as f32,
                         };
-                        **latch = SetpointLatch::new(
-                            latch.latency(),
-                            firmware_proto::latch::platform_extrapolation_ticks(latch.latency()),
-                            initial,
-                        );
+                        **latch = SetpointLatch::new(latch.latency(), latch.rule(), initial);
                     }
                 }
                 Transition::LeftEnabled => self.arrived.clear(),

@@ -104,38 +104,16 @@ pub fn succeeded(out: &std::process::Output) -> String {
 }
 
 /// A free-running closed loop's output, once it ended as planned (exit
-/// 0) or on the one end left open (issue 27, item 2): a SENSOR FAULT
-/// (exit 10) within 10 ms of samples after a trial ended as LINK GAP, by
-/// the log's events. A stall of this machine while the stages move fast
-/// outlasts the latch (2 ms at 10 kHz), and the platform's latch holds
-/// the stages where its line ended: the servo brakes them at once and the
-/// payload's inertia clips the balance, in samples taken before the host
-/// could send anything. What the host sends after a gap is held to the
-/// balance's range (tests/gap_recovery.rs); the hold itself needs a
-/// braking rule in the platform's latch, a change to the wire protocol.
-/// Anything else is a failure, with both outputs.
+/// 0). (Until the latch braked its line to rest, a SENSOR FAULT right
+/// after a LINK GAP was let pass here: the platform stopped the stages
+/// dead when a stall of this machine outlasted the line. Protocol v3's
+/// braking ended that, tests/gap_recovery.rs.) Anything else is a
+/// failure, with both outputs.
 #[allow(dead_code)]
-pub fn ended_as_planned_or_on_a_held_stall(
-    out: &std::process::Output,
-    log: &std::path::Path,
-) -> String {
-    use tether_rig::log::schema::event::Kind;
+pub fn ended_as_planned(out: &std::process::Output) -> String {
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    let held_stall = || {
-        let events = tether_rig::log::read_log(log)
-            .ok()?
-            .decode_all::<tether_rig::log::schema::Event>(tether_rig::log::topics::EVENTS)
-            .ok()?;
-        let fault = events
-            .iter()
-            .find(|e| e.kind == Kind::Fault as i32 && e.text == "SensorFault")?;
-        let gap = events
-            .iter()
-            .rfind(|e| e.kind == Kind::TrialEnd as i32 && e.sample <= fault.sample)?;
-        Some(gap.text == "LinkGap" && fault.sample - gap.sample <= 100)
-    };
     assert!(
-        out.status.success() || (out.status.code() == Some(10) && held_stall() == Some(true)),
+        out.status.success(),
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );

@@ -98,7 +98,9 @@ def check(path):
                 fail("stream yields %s, expected %s" % (json.dumps(got), rest))
         elif key == "latch":
             words = rest.split()
-            latch = wire.Latch(int(words[1]), int(words[3]), f32(float(words[5])))
+            given = dict(zip(words[::2], words[1::2]))
+            latch = wire.Latch(int(given["latency"]), int(given["extrapolation_ticks"]),
+                               int(given["braking_ticks"]), f32(float(given["initial"])))
         elif key == "tick":
             t, _, value = rest.partition(" -> ")
             got = latch.tick(int(t))
@@ -202,8 +204,9 @@ class Platform:
             self.events.write(json.dumps(dict(tick=self.q, **event)) + "\n")
 
     def new_latches(self):
-        e = self.args.latch  # the extrapolation limit is L
-        self.latches = [wire.Latch(self.args.latch, e, f32(p)) for p in self.position]
+        # The line for L ticks, then braked over a hundredth of the rate.
+        L, B = self.args.latch, wire.platform_braking_ticks(self.args.rate)
+        self.latches = [wire.Latch(L, L, B, f32(p)) for p in self.position]
 
     def take(self, message, reply):
         name = message if isinstance(message, str) else next(iter(message))

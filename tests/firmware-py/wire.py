@@ -6,7 +6,7 @@ only, so that nothing of the Rust side (nor a shared package) is in it.
 
 import struct
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_FRAME_LEN = 247
 LATCH_CAPACITY = 1024
 U32 = 1 << 32
@@ -379,16 +379,22 @@ def after(x, y):
     return 1 <= (x - y) % U32 < 1 << 31
 
 
+def platform_braking_ticks(rate_hz):
+    """B: a hundredth of the sample rate, to the nearest tick (10 ms)."""
+    return (rate_hz + 50) // 100
+
+
 class Latch:
-    def __init__(self, latency, extrapolation_ticks, initial):
+    def __init__(self, latency, extrapolation_ticks, braking_ticks, initial):
         self.latency = latency
         self.extrapolation = extrapolation_ticks
+        self.braking = braking_ticks
         self.slots = {}
         self.tick_seen = None
         self.in_force = initial
         self.last = None  # (tick, value)
         self.previous = None
-        self.counts = dict(latched=0, late=0, too_early=0, extrapolated=0, held=0)
+        self.counts = dict(latched=0, late=0, too_early=0, extrapolated=0, braked=0, held=0)
 
     def receive(self, q, value):
         due = (q + self.latency) % U32
@@ -430,7 +436,17 @@ class Latch:
             return
         (t1, a), (t2, b) = self.previous, self.last
         since = (tick - t2) % U32
-        self.counts["extrapolated" if since <= self.extrapolation else "held"] += 1
         apart = max((t2 - t1) % U32, 1)
-        fraction = f32(f32(min(since, self.extrapolation)) / f32(apart))
+        L, B = self.extrapolation, self.braking
+        if since <= L:
+            self.counts["extrapolated"] += 1
+            numerator, denominator = since, apart
+        else:
+            # Braked: after k of the B ticks the line has gone
+            # L + k - k(k+1)/(2(B+1)) ticks' worth; then it rests.
+            k = min(since - L, B)
+            self.counts["braked" if since - L <= B else "held"] += 1
+            numerator = 2 * (B + 1) * (L + k) - k * (k + 1)
+            denominator = 2 * (B + 1) * apart
+        fraction = f32(f32(numerator) / f32(denominator))
         self.in_force = f32(b + f32(f32(b - a) * fraction))

@@ -131,6 +131,9 @@ fn print_report(report: &CheckReport) {
             .as_deref()
             .unwrap_or("as found (not commanded)")
     );
+    for n in &report.balance_notes {
+        say!("balance start-up: {n}");
+    }
     for n in &report.platform_notes {
         say!("platform start-up: {n}");
     }

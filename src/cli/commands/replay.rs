@@ -19,6 +19,7 @@ use crate::control::{Experiment, ExperimentClass, build_experiment};
 use crate::log::replay::{inputs_from_log, replay_sample, verify, walk_samples};
 use crate::log::schema as pb;
 use crate::log::{EventRecord, LogContents, LogOptions, LogRecord, LogWriter, read_log, topics};
+use crate::run::Pace;
 
 /// A what-if run: the logged samples flown with another model or config,
 /// logged to `out`.
@@ -127,6 +128,7 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<RunRepor
             name: name.to_string(),
             log: LogOptions::default(),
             live: None,
+            pace: Pace::AsFastAsPossible,
         },
     )
 }
@@ -171,6 +173,12 @@ pub fn run(args: ReplayArgs) -> Result<Outcome> {
     let started = std::time::Instant::now();
     let verified = verify(&log, |samples| progress.set_position(samples));
     progress.finish_and_clear();
+    if verified.is_err() {
+        // The check stops at the first sample it cannot take: read the
+        // rest, so that damage or a chunk out of order past it is named as
+        // such, not reported as samples lost.
+        let _ = log.decode_all::<pb::RawSample>(topics::RAW);
+    }
     // Damage read past ends the check at the first lost sample: say what
     // was lost before the verdict.
     if !log.salvage().is_clean() || !log.damaged_records.is_empty() {
