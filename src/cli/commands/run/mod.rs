@@ -479,6 +479,7 @@ fn route_of<'a>(hardware: &'a Hardware, execution: &Execution, config: &str) -> 
     })
 }
 
+/// Drives the experiment on the rig, closes the log and reports.
 fn drive_and_report(
     inputs: &ExperimentInputs,
     execution: &Execution,

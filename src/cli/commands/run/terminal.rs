@@ -165,7 +165,22 @@ pub(super) fn say_link_report(report: &LinkReport, rate: u32) {
     }
 }
 
-/// Drives the experiment on the rig, closes the log and reports.
+/// What a session was doing in `phase`, as the summary says it (trials
+/// numbered from 1, as everywhere the operator reads them).
+fn phase_in_words(phase: Phase) -> String {
+    match phase {
+        Phase::Calibrating { hold } => format!("calibrating the payload (hold {})", hold + 1),
+        Phase::Armed => "waiting for steady flight".to_string(),
+        Phase::Running { trial, .. } => format!("flying trial {}", trial + 1),
+        Phase::Returning { trial } => format!("returning to trim after trial {}", trial + 1),
+        Phase::Resting { trial, .. } => format!("resting after trial {}", trial + 1),
+        Phase::Done => "done".to_string(),
+        Phase::Fault { sample } => format!("stopped on a fault at sample {sample}"),
+    }
+}
+
+/// The summary at a run's end: how the session ended, its trials or
+/// segments, the cueing error, the loop's timing and the log.
 pub(super) fn print_summary(
     experiment: &Experiment,
     report: &WriterReport,
@@ -187,9 +202,10 @@ pub(super) fn print_summary(
                         "STOPPED ON A FAULT at sample {sample} ({cause}): motion frozen, session ended"
                     )
                 }
-                other => {
-                    say!("the run ended with the session {other:?} (sample budget spent)")
-                }
+                other => say!(
+                    "the run's samples ran out (its budget spent) while {}",
+                    phase_in_words(other)
+                ),
             }
             // A trial waits for steady flight (or a payload calibration):
             // when the first began says how long that took.
