@@ -133,7 +133,7 @@ fn a_run_with_no_trial_says_what_it_was_waiting_for() {
         "0.3",
     );
     assert!(
-        armed.contains("session Armed")
+        armed.contains("ran out (its budget spent) while waiting for steady flight")
             && armed.contains("no trial began: the session was still waiting for steady flight"),
         "{armed}"
     );
@@ -143,7 +143,7 @@ fn a_run_with_no_trial_says_what_it_was_waiting_for() {
         "3",
     );
     assert!(
-        calibrating.contains("session Calibrating")
+        calibrating.contains("ran out (its budget spent) while calibrating the payload (hold ")
             && calibrating.contains("no trial began")
             && !calibrating.contains("waiting for steady flight")
             && !calibrating.contains("ended by"),
