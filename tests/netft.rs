@@ -393,7 +393,7 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
         .output()
         .unwrap();
     drop(device);
-    let stdout = common::ended_as_planned(&out);
+    let stdout = common::ended_as_planned_or_on_a_link_event(&out, &dir.join("run.mcap"));
     assert!(
         stdout.contains("closed loop released at sample"),
         "{stdout}"

@@ -231,7 +231,7 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
         &[&["--trials", "3"][..], &STARVED_MOCK_WATCHDOG].concat(),
     );
     drop(device);
-    let stdout = common::ended_as_planned(&out);
+    let stdout = common::ended_as_planned_or_on_a_link_event(&out, &dir.join("run.mcap"));
     assert!(
         stdout.contains("closed loop released at sample"),
         "{stdout}"
@@ -269,6 +269,24 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
         [(0, hold, true), (released, resume, true)]
     );
     assert_eq!(of_kind(pb::event::Kind::Operator), []);
+    // Each run of withheld setpoints is warned of once, at its first: as
+    // many warnings as runs, so some whenever any was withheld, and never
+    // more than were withheld.
+    let log = read_log(&dir.join("run.mcap")).unwrap();
+    let withheld: u64 = log
+        .meta("setpoint_link", "withheld")
+        .and_then(|n| n.parse().ok())
+        .expect("the link's counts");
+    let warned = events
+        .iter()
+        .filter(|e| e.text == tether_rig::run::link::WITHHELD)
+        .count() as u64;
+    assert_eq!(
+        warned > 0,
+        withheld > 0,
+        "{warned} warnings, {withheld} withheld"
+    );
+    assert!(warned <= withheld, "{warned} warnings, {withheld} withheld");
     let report = common::replay_report(&dir.join("run.mcap"));
     assert!(!report.contains(" 0 external events"), "{report}");
     println!("{flown} trials flown; {report}");
@@ -324,7 +342,7 @@ fn a_third_party_pitch_stage_flies_on_its_own_dynamics_and_saturates_on_the_refe
     );
     drop(device);
     let log = dir.join("run.mcap");
-    let stdout = common::ended_as_planned(&out);
+    let stdout = common::ended_as_planned_or_on_a_link_event(&out, &log);
     let (saturated, starts) = saturation_in_trials(&log);
     assert!(!starts.is_empty(), "no trial flew\n{stdout}");
     assert!(

@@ -22,9 +22,9 @@ use crate::balance::{GapFiller, ReceivedSample, StreamVerdict, extend_sequence_3
 use crate::clock::{ArrivalRate, SampleClock};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
-    DivergenceReport, Experiment, ModelAgainstFeedback, OperatorCommand, Phase, PlatformCommand,
-    RunSetup, SampleInput, SampleOutcome, SetpointBridge, SetpointLatch, StageEstimate, TrialEnd,
-    stage_setpoint,
+    DivergenceReport, Experiment, MODEL_DIVERGENCE_RAD, ModelAgainstFeedback, OperatorCommand,
+    Phase, PlatformCommand, RunSetup, SampleInput, SampleOutcome, SetpointBridge, SetpointLatch,
+    StageEstimate, TrialEnd, stage_setpoint,
 };
 use crate::log::{EventDetail, EventKind, EventRecord, LogRecord, LogSink};
 use crate::platform::{Platform, PlatformError, PlatformStatus};
@@ -221,6 +221,11 @@ pub struct LinkCore {
     arrival_rate: ArrivalRate,
     bridge: SetpointBridge,
     withheld: u64,
+    /// Whether the last setpoint due was withheld, and whether the last
+    /// feedback compared was off the model: each run of either is logged
+    /// once, as a warning at its first sample.
+    withholding: bool,
+    off_model: bool,
     link_gap_trials: u64,
     settle_samples: u64,
     transit_ticks: f64,
@@ -332,6 +337,8 @@ impl LinkCore {
             arrival_rate: ArrivalRate::new(rate),
             bridge,
             withheld: 0,
+            withholding: false,
+            off_model: false,
             link_gap_trials: 0,
             settle_samples: (LINK_SETTLE_S * f64::from(rate)) as u64,
             transit_ticks: SETPOINT_TRANSIT_NS as f64 * f64::from(rate) / 1e9,
@@ -758,10 +765,15 @@ impl LinkCore {
                 if self.kind.drops_late && self.bridge.gaps_beyond_extrapolation() > gaps_before {
                     self.end_trial_on_link_gap(experiment, sink);
                 }
+                self.withholding = false;
             } else {
                 self.bridge.withheld(&command);
                 self.withheld += 1;
                 self.in_time_streak = self.in_time_streak.map(|_| 0);
+                if !self.withholding {
+                    warn(sink, wide, WITHHELD);
+                }
+                self.withholding = true;
             }
         }
         self.unsent.clear();
@@ -798,6 +810,11 @@ impl LinkCore {
         {
             self.last_compared = Some(compared.sequence);
             let off = (compared.reported - compared.modelled).abs();
+            let beyond = off > MODEL_DIVERGENCE_RAD || off.is_nan();
+            if beyond && !self.off_model {
+                warn(sink, compared.sequence, OFF_MODEL);
+            }
+            self.off_model = beyond;
             // Held to the bound where the platform runs the wire protocol's
             // latch on the balance's ticks. A CiA 402 drive's report is
             // placed through its SYNCs, and a balance off its rate (the
@@ -956,6 +973,26 @@ pub fn log_outcome(
         }
         _ => false,
     }
+}
+
+/// The warning a run of withheld setpoints starts with, at the sample of
+/// the first.
+pub const WITHHELD: &str =
+    "setpoints withheld from here: they would have reached the platform after their tick";
+
+/// The warning a run of feedback off the model starts with, at the sample
+/// of the first: the platform dropped a setpoint the host sent in time
+/// (it came after its tick), and compensation was off by the difference.
+pub const OFF_MODEL: &str =
+    "the platform's stages left the host's model from here: a setpoint it dropped";
+
+/// A warning of the link's in the log: it stops nothing.
+fn warn(sink: &mut LogSink, sample: u64, text: &'static str) {
+    let _ = sink.push(LogRecord::event(EventRecord {
+        sample,
+        kind: EventKind::Warning,
+        detail: EventDetail::Text(text),
+    }));
 }
 
 /// An event from outside the samples, applied and logged.

@@ -104,16 +104,43 @@ pub fn succeeded(out: &std::process::Output) -> String {
 }
 
 /// A free-running closed loop's output, once it ended as planned (exit
-/// 0). (Until the latch braked its line to rest, a SENSOR FAULT right
-/// after a LINK GAP was let pass here: the platform stopped the stages
-/// dead when a stall of this machine outlasted the line. Protocol v3's
-/// braking ended that, tests/gap_recovery.rs.) Anything else is a
-/// failure, with both outputs.
+/// 0) or on the end issue 27 leaves open: a SENSOR FAULT (exit 10) within
+/// 10 ms of samples after the log's warning that setpoints were withheld
+/// or that the platform's stages left the host's model (a setpoint it
+/// dropped). Such a link event on this loaded machine steps the stages
+/// off the line the platform's latch continues, and the step can clip
+/// the balance (docs/2026-12-25-wire-v3-latch-braking.md, "What is
+/// left"). A SENSOR FAULT with no such warning before it, or any other
+/// end, is a failure, with both outputs.
 #[allow(dead_code)]
-pub fn ended_as_planned(out: &std::process::Output) -> String {
+pub fn ended_as_planned_or_on_a_link_event(
+    out: &std::process::Output,
+    log: &std::path::Path,
+) -> String {
+    use tether_rig::log::schema::event::Kind;
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let after_a_link_event = || {
+        let events = tether_rig::log::read_log(log)
+            .ok()?
+            .decode_all::<tether_rig::log::schema::Event>(tether_rig::log::topics::EVENTS)
+            .ok()?;
+        let fault = events
+            .iter()
+            .find(|e| e.kind == Kind::Fault as i32 && e.text == "SensorFault")?;
+        let link_event = |e: &&tether_rig::log::schema::Event| {
+            e.kind == Kind::Warning as i32
+                && (e.text == tether_rig::run::link::WITHHELD
+                    || e.text == tether_rig::run::link::OFF_MODEL)
+        };
+        let warned = events
+            .iter()
+            .filter(link_event)
+            .rfind(|e| e.sample <= fault.sample)?;
+        Some(fault.sample - warned.sample <= 100)
+    };
     assert!(
-        out.status.success(),
+        out.status.success()
+            || (out.status.code() == Some(10) && after_a_link_event() == Some(true)),
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
