@@ -68,16 +68,17 @@ impl Run {
         let dir =
             std::env::temp_dir().join(format!("tether-foxglove-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
+        // In process as fast as it computes, as these runs always flew; a
+        // mock process keeps its own time, and is refused the flag.
+        let pace: &[&str] = if extra.contains(&"--transport") {
+            &[]
+        } else {
+            &["--as-fast-as-possible"]
+        };
         let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
-            .args([
-                "run",
-                "--as-fast-as-possible",
-                "--name",
-                "run",
-                "--rig",
-                &common::unique_rig(),
-                "--config",
-            ])
+            .args(["run", "--name", "run", "--rig", &common::unique_rig()])
+            .args(pace)
+            .arg("--config")
             .arg(config)
             .args(extra)
             .arg("--out-dir")

@@ -126,6 +126,7 @@ fn main() {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
             .args([
                 "run",
+                "--as-fast-as-possible",
                 "--config",
                 concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
                 "--trials",
