@@ -771,7 +771,7 @@ impl LinkCore {
                 self.withheld += 1;
                 self.in_time_streak = self.in_time_streak.map(|_| 0);
                 if !self.withholding {
-                    warn(sink, wide, WITHHELD);
+                    warn(sink, self.k, WITHHELD);
                 }
                 self.withholding = true;
             }
@@ -812,7 +812,7 @@ impl LinkCore {
             let off = (compared.reported - compared.modelled).abs();
             let beyond = off > MODEL_DIVERGENCE_RAD || off.is_nan();
             if beyond && !self.off_model {
-                warn(sink, compared.sequence, OFF_MODEL);
+                warn(sink, self.k, OFF_MODEL);
             }
             self.off_model = beyond;
             // Held to the bound where the platform runs the wire protocol's
@@ -975,14 +975,17 @@ pub fn log_outcome(
     }
 }
 
-/// The warning a run of withheld setpoints starts with, at the sample of
-/// the first.
+/// The warning a run of withheld setpoints starts with, at the loop's
+/// sample when the first was withheld. (Stamped with the device's
+/// sequence instead, a warning put its log chunk out of time order: the
+/// sequence runs ahead of the loop's samples by the move to trim.)
 pub const WITHHELD: &str =
     "setpoints withheld from here: they would have reached the platform after their tick";
 
-/// The warning a run of feedback off the model starts with, at the sample
-/// of the first: the platform dropped a setpoint the host sent in time
-/// (it came after its tick), and compensation was off by the difference.
+/// The warning a run of feedback off the model starts with, at the loop's
+/// sample when the first came: the platform dropped a setpoint the host
+/// sent in time (it came after its tick), and compensation was off by
+/// the difference.
 pub const OFF_MODEL: &str =
     "the platform's stages left the host's model from here: a setpoint it dropped";
 
