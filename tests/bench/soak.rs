@@ -95,7 +95,7 @@ fn main() {
     assert!(status.success(), "{}", lines.join("\n"));
     // A soak ends on its time, not on a fault.
     assert!(
-        lines.iter().any(|l| l.contains("sample budget spent")),
+        lines.iter().any(|l| l.contains("(its budget spent)")),
         "{}",
         lines.join("\n")
     );
