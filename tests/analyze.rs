@@ -1,6 +1,8 @@
 //! `tether analyze`: the seed's fixed points (§5.3) from the model files,
 //! and the command as a user runs it.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -41,9 +43,7 @@ fn fixed_points_are_classified_as_the_seed_finds_them() {
 }
 
 fn temp_dir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("tether-analyze-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
+    common::fresh_dir(&format!("analyze-{name}"))
 }
 
 fn tether(args: &[&str], out_dir: &Path) -> std::process::Output {

@@ -59,7 +59,7 @@ fn warnings(dir: &Path, rest_bouts: &str, extra: &str) -> (Vec<pb::Event>, Strin
 
 #[test]
 fn a_bias_jump_is_warned_of_once_naming_its_channel() {
-    let dir = std::env::temp_dir().join(format!("tether-bias-jump-{}", std::process::id()));
+    let dir = common::fresh_dir("bias-jump");
     // +2 mN on the sensor's Fz (body Z, the mount being level) at 6 s.
     let (found, stdout) = warnings(
         &dir,
@@ -89,8 +89,7 @@ fn a_bias_jump_is_warned_of_once_naming_its_channel() {
 /// it; the same 40 s without it give no warning.
 #[test]
 fn a_bias_jump_across_the_short_trials_of_a_coupled_loop_is_warned_of() {
-    let dir = std::env::temp_dir().join(format!("tether-bias-coupled-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("bias-coupled");
     let sim = include_str!("../rig-config/sim.toml");
     let fault = "\n[[sim.faults]]\nkind = \"bias_jump\"\nstep = [0.0, 0.0, 2e-3, 0.0, 0.0, 0.0]\nat_s = 30.0\n";
     let mut found = Vec::new();
@@ -146,7 +145,7 @@ fn a_bias_jump_across_the_short_trials_of_a_coupled_loop_is_warned_of() {
 
 #[test]
 fn steady_flight_and_a_rest_bout_are_not_bias_jumps() {
-    let dir = std::env::temp_dir().join(format!("tether-bias-none-{}", std::process::id()));
+    let dir = common::fresh_dir("bias-none");
     let (found, stdout) = warnings(&dir, "rest_bouts_s = []", "");
     assert!(found.is_empty(), "{found:?}\n{stdout}");
     let (found, stdout) = warnings(&dir, "rest_bouts_s = [[5.0, 7.0]]", "");

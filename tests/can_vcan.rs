@@ -271,8 +271,7 @@ fn the_mock_balance_process_streams_the_simulated_rig_over_can_fd() {
 fn a_closed_loop_over_can_fd_equals_the_serial_one_bit_for_bit() {
     use tether_rig::log::schema as pb;
     use tether_rig::log::{read_log, topics};
-    let dir = std::env::temp_dir().join("tether-can-vs-serial");
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("can-vs-serial");
     // The ideal rig with all its noise: both runs draw the same stream.
     let config = dir.join("rig.toml");
     std::fs::write(&config, include_str!("../rig-config/sim-ideal.toml")).unwrap();

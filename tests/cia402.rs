@@ -9,11 +9,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use tether_rig::canopen::bus::{CanBus, MemoryBus, memory_bus_pair};
+use tether_rig::canopen::cia301::{AbortCode, Address, CanFrame, NmtState, NodeId};
+use tether_rig::canopen::cia402::State;
 use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
-use tether_rig::platform::cia402::bus::{CanBus, MemoryBus, memory_bus_pair};
-use tether_rig::platform::cia402::cia301::{AbortCode, Address, CanFrame, NmtState, NodeId};
-use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
 use tether_rig::platform::{Delivery, Platform};
 use tether_rig::sim::cia402_drive::{
@@ -373,7 +373,7 @@ fn no_drive_no_boot_up_and_an_oversubscribed_bus_is_refused_first() {
     );
     // Refused before a single frame went out.
     let mut other = other;
-    use tether_rig::platform::cia402::bus::CanBus;
+    use tether_rig::canopen::bus::CanBus;
     assert!(!matches!(other.recv(Duration::ZERO), Ok(Some(_))));
 }
 

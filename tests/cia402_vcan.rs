@@ -10,12 +10,12 @@ mod counting_alloc;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 
+use tether_rig::canopen::bus::SocketCanBus;
+use tether_rig::canopen::cia301::NodeId;
+use tether_rig::canopen::cia402::State;
 use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
 use tether_rig::platform::Platform;
-use tether_rig::platform::cia402::bus::SocketCanBus;
-use tether_rig::platform::cia402::cia301::NodeId;
-use tether_rig::platform::cia402::drive::State;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Platform, StopReason};
 use tether_rig::sim::cia402_drive::vendor;
 use tether_rig::stages::PlatformPose;
@@ -333,8 +333,7 @@ fn run_rig_can(
     std::path::PathBuf,
     Option<Vec<(String, String)>>,
 ) {
-    let dir = std::env::temp_dir().join(format!("tether-rig-can-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(&format!("rig-can-{name}"));
     let rate = format!("sample_rate_hz = {rate_hz}");
     let rate = rate.as_str();
     let config = include_str!("../rig-config/rig-can.toml")
@@ -585,8 +584,8 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
 #[test]
 #[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
 fn a_socket_that_overflows_counts_every_frame_it_dropped() {
-    use tether_rig::platform::cia402::bus::CanBus;
-    use tether_rig::platform::cia402::cia301::CanFrame;
+    use tether_rig::canopen::bus::CanBus;
+    use tether_rig::canopen::cia301::CanFrame;
     let mut reader = SocketCanBus::open(INTERFACE).expect("open vcan0");
     reader.set_receive_buffer(4096).unwrap();
     let mut writer = SocketCanBus::open(INTERFACE).expect("open vcan0");
@@ -628,8 +627,8 @@ fn a_socket_that_overflows_counts_every_frame_it_dropped() {
 #[ignore = "needs vcan0 in the VM: run through tests/vcan/run.sh"]
 fn the_master_socket_allocates_nothing_per_frame() {
     use counting_alloc::allocations_in;
-    use tether_rig::platform::cia402::bus::CanBus;
-    use tether_rig::platform::cia402::cia301::CanFrame;
+    use tether_rig::canopen::bus::CanBus;
+    use tether_rig::canopen::cia301::CanFrame;
     let mut reader = SocketCanBus::open(INTERFACE).expect("open vcan0");
     let mut writer = SocketCanBus::open(INTERFACE).expect("open vcan0");
     let ((), control) = allocations_in(|| {

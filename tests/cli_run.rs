@@ -20,7 +20,7 @@ fn sigterm_ends_the_run_with_its_summary_and_log() {
 }
 
 fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
-    let dir = std::env::temp_dir().join(format!("tether-run-{signal}-{}", std::process::id()));
+    let dir = common::fresh_dir(&format!("run-{signal}"));
     let child = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
@@ -103,7 +103,7 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
 fn a_run_with_no_trial_says_what_it_was_waiting_for() {
     let run = |config: &str, seconds: &str| {
         let rig = common::unique_rig();
-        let dir = std::env::temp_dir().join(format!("tether-no-trial-{rig}"));
+        let dir = common::fresh_dir(&format!("no-trial-{rig}"));
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
             .args([
                 "run",

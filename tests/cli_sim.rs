@@ -1,5 +1,7 @@
 //! `tether sim` as a user runs it: the real binary, real files.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -13,9 +15,7 @@ fn tether(args: &[&str], out_dir: &Path) -> std::process::Output {
 }
 
 fn temp_dir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("tether-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
+    common::fresh_dir(&format!("cli-{name}"))
 }
 
 #[test]

@@ -8,7 +8,7 @@ use tether_rig::control::{
 use tether_rig::cueing::CueingConfig;
 use tether_rig::model::{Envelope, forward_flight, load_builtin};
 use tether_rig::sim::{RigConfig, SimulatedRig};
-use tether_rig::stages::{PlatformModel, PlatformPose};
+use tether_rig::stages::{PlatformPose, Stages};
 
 const RATE: u32 = 10_000;
 
@@ -162,7 +162,7 @@ fn fly(realistic_stages: bool, cueing: CueingConfig) -> Flown {
 #[test]
 fn realistic_stages_through_the_cueing_fly_the_trials_the_ideal_rig_flies() {
     let ideal = fly(false, CueingConfig::ideal(RATE));
-    let cued = fly(true, PlatformModel::cueing(false, RATE));
+    let cued = fly(true, CueingConfig::for_stages(&Stages::realistic(), RATE));
     let direct = fly(true, CueingConfig::ideal(RATE));
     for (name, run) in [("ideal", &ideal), ("cued", &cued), ("direct", &direct)] {
         println!(

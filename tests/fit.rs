@@ -17,12 +17,13 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+use tether_rig::control::SegmentMark;
 use tether_rig::fit::fourier::wrap_angle;
 use tether_rig::fit::logs::recordings_from_logs;
 use tether_rig::fit::report::nominal_optimism;
 use tether_rig::fit::series::{FitOptions, Kind, Recording, SeriesFit, fit_series};
 use tether_rig::log::schema as pb;
-use tether_rig::log::{SegmentMark, read_log, topics};
+use tether_rig::log::{read_log, topics};
 use tether_rig::model::{LocustModel, SERIES_NAMES, forward_flight, load_builtin};
 
 mod common;
@@ -62,11 +63,7 @@ fn fly(series: &str, config: &Path, dir: &Path) -> PathBuf {
 /// Flies both series with `config` once per test binary; the logs' paths.
 fn logs(config: &str, cell: &'static OnceLock<[PathBuf; 2]>) -> [PathBuf; 2] {
     cell.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!(
-            "tether-fit-{}-{}",
-            std::process::id(),
-            config.trim_end_matches(".toml")
-        ));
+        let dir = common::fresh_dir(&format!("fit-{}", config.trim_end_matches(".toml")));
         let path = PathBuf::from(format!(
             "{}/tests/data/{config}",
             env!("CARGO_MANIFEST_DIR")
@@ -370,8 +367,7 @@ fn the_zeroth_coefficient_correction_removes_most_of_a_slow_drift() {
 
 #[test]
 fn a_log_that_is_not_a_protocol_run_is_an_error_naming_it() {
-    let dir = std::env::temp_dir().join(format!("tether-fit-bad-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("fit-bad");
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"not an mcap file at all").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
@@ -416,8 +412,7 @@ fn a_segment_in_which_the_insect_stopped_flying_is_recorded_again_and_fitted() {
     .unwrap()
     .replace("rest_bouts_s = []", "rest_bouts_s = [[4.0, 5.0]]");
     assert!(config.contains("[[4.0, 5.0]]"));
-    let dir = std::env::temp_dir().join(format!("tether-fit-stop-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("fit-stop");
     let config_path = dir.join("stop.toml");
     std::fs::write(&config_path, config).unwrap();
     let log = fly("speed-series", &config_path, &dir);

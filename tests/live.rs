@@ -3,6 +3,8 @@
 //! holds, resumes and stops it, and a run killed with `kill -9` leaves
 //! nothing that blocks the next.
 
+mod common;
+
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
@@ -72,7 +74,7 @@ fn applied_at(report: &str) -> u64 {
 #[test]
 fn a_monitor_sees_the_run_and_ctl_holds_resumes_and_stops_it_even_after_a_kill_9() {
     let rig = format!("test-{}", std::process::id());
-    let dir = std::env::temp_dir().join(format!("tether-live-{}", std::process::id()));
+    let dir = common::fresh_dir("live");
 
     // A run killed with kill -9 leaves its shared memory behind.
     let mut killed = start_run_named(&rig, &dir, "killed");
@@ -155,8 +157,8 @@ fn two_rigs_on_one_host_do_not_cross_talk() {
         format!("left-{}", std::process::id()),
         format!("right-{}", std::process::id()),
     );
-    let dir_a = std::env::temp_dir().join(format!("tether-live-{a}"));
-    let dir_b = std::env::temp_dir().join(format!("tether-live-{b}"));
+    let dir_a = common::fresh_dir(&format!("live-{a}"));
+    let dir_b = common::fresh_dir(&format!("live-{b}"));
     let run_a = start_run(&a, &dir_a);
     let run_b = start_run(&b, &dir_b);
     std::thread::sleep(Duration::from_secs(2));
@@ -206,7 +208,7 @@ fn a_monitor_sees_a_payload_calibration_as_calibrating() {
     use std::io::BufRead;
     use tether_rig::live::{LiveMonitor, MODE_CALIBRATING, mode_name};
     let rig = format!("calibrating-{}", std::process::id());
-    let dir = std::env::temp_dir().join(format!("tether-live-cal-{}", std::process::id()));
+    let dir = common::fresh_dir("live-cal");
     let mut run = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args(["run", "--name", "cal", "--rig", &rig, "--out-dir"])
         .arg(&dir)
@@ -258,8 +260,7 @@ fn a_monitor_sees_a_payload_calibration_as_calibrating() {
 /// server has no authentication; on loopback it is served without one.
 #[test]
 fn a_live_view_off_loopback_is_warned_of() {
-    let dir = std::env::temp_dir().join(format!("tether-live-warn-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("live-warn");
     let base = std::fs::read_to_string(SIM_IDEAL).unwrap();
     let in_config = dir.join("rig.toml");
     std::fs::write(

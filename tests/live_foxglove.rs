@@ -65,9 +65,7 @@ impl Run {
     }
 
     fn start_with(config: &Path, extra: &[&str], name: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("tether-foxglove-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = common::fresh_dir(&format!("foxglove-{name}"));
         // In process as fast as it computes, as these runs always flew; a
         // mock process keeps its own time, and is refused the flag.
         let pace: &[&str] = if extra.contains(&"--transport") {
@@ -771,8 +769,7 @@ fn the_layout_names_real_topics_and_fields() {
 fn the_config_key_starts_the_live_view_and_a_bad_address_is_named() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let base = std::fs::read_to_string(SIM_IDEAL).unwrap();
-    let dir = std::env::temp_dir().join(format!("tether-foxglove-configs-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("foxglove-configs");
     let good = dir.join("live.toml");
     std::fs::write(
         &good,

@@ -74,7 +74,7 @@ fn read_everything(path: &std::path::Path) -> Result<bool, String> {
         Ok::<(), LogReadError>(())
     })
     .map_err(|e| e.to_string())?;
-    tether_rig::log::replay::verify(&log, |_| {}).map_err(|e| e.to_string())?;
+    tether_rig::run::replay::verify(&log, |_| {}).map_err(|e| e.to_string())?;
     // Salvaging: past damaged chunks, every one reported.
     let salvaged = read_log(path).map_err(|e| e.to_string())?.salvaging();
     salvaged
@@ -85,8 +85,7 @@ fn read_everything(path: &std::path::Path) -> Result<bool, String> {
 
 #[test]
 fn cut_or_flipped_logs_give_errors_or_say_they_are_partial_and_never_panic() {
-    let dir = std::env::temp_dir().join(format!("tether-damage-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("damage");
     let original = small_log(
         &dir,
         SIM_IDEAL.as_ref(),
@@ -212,8 +211,7 @@ fn short_series(dir: &std::path::Path, name: &str, segments: &[(String, f64, f64
 /// naming the damaged file, or fitted, and a cut log says it was cut.
 #[test]
 fn damaged_protocol_logs_give_fit_an_error_or_a_result_that_says_it_is_partial() {
-    let dir = std::env::temp_dir().join(format!("tether-damage-fit-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("damage-fit");
     let angles: Vec<(String, f64, f64)> = [0.0, 14.0, 4.0, 10.0]
         .iter()
         .flat_map(|&a| {

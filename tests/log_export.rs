@@ -1,6 +1,8 @@
 //! `tether export LOG --csv DIR`: one CSV per channel, units in the
 //! headers, and every value reads back to the bits the log holds.
 
+mod common;
+
 use std::process::Command;
 
 use tether_rig::log::schema as pb;
@@ -8,7 +10,7 @@ use tether_rig::log::{read_log, topics};
 
 #[test]
 fn export_writes_a_csv_per_channel_whose_values_read_back_bit_for_bit() {
-    let dir = std::env::temp_dir().join(format!("tether-export-{}", std::process::id()));
+    let dir = common::fresh_dir("export");
     let tether = |args: &[&str]| {
         let out = Command::new(env!("CARGO_BIN_EXE_tether"))
             .args(args)

@@ -45,7 +45,7 @@ fn run_over_the_mock(dir: &std::path::Path, extra: &[&str]) -> Command {
 
 #[test]
 fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
-    let dir = std::env::temp_dir().join(format!("tether-kill9-{}", std::process::id()));
+    let dir = common::fresh_dir("kill9");
     let mut child = run_over_the_mock(&dir, &["--duration", "120"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -117,7 +117,7 @@ fn losses(log: &std::path::Path) -> (i64, u64, Vec<pb::Event>) {
 
 #[test]
 fn a_writer_that_cannot_keep_up_is_counted_logged_and_stops_the_experiment() {
-    let dir = std::env::temp_dir().join(format!("tether-overflow-{}", std::process::id()));
+    let dir = common::fresh_dir("overflow");
     // 300 us a record: about 3300 records/s against 10 kHz of samples.
     let slow = ["--log-throttle-us", "300", "--log-queue", "2048"];
 
@@ -187,7 +187,7 @@ fn a_writer_that_cannot_keep_up_is_counted_logged_and_stops_the_experiment() {
 
 #[test]
 fn a_failed_write_stops_the_experiment_and_a_full_disk_refuses_to_start() {
-    let dir = std::env::temp_dir().join(format!("tether-write-fail-{}", std::process::id()));
+    let dir = common::fresh_dir("write-fail");
     // The disk fills 3 MB in (about a second of samples).
     let out = run_over_the_mock(
         &dir,

@@ -132,7 +132,7 @@ fn with_one_count_changed(log: &Path, copy: &Path, sample: u64) {
 
 #[test]
 fn replay_reproduces_a_noisy_faulty_minute_bit_for_bit_and_catches_one_changed_count() {
-    let dir = std::env::temp_dir().join(format!("tether-replay-{}", std::process::id()));
+    let dir = common::fresh_dir("replay");
     let log = noisy_faulty_minute(&dir);
 
     // What the log holds: nearly a minute, the rest bout, the faults.

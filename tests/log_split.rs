@@ -61,8 +61,7 @@ fn samples_by_the_mcap_crate(path: &Path) -> (Vec<u64>, usize) {
 
 #[test]
 fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
-    let dir = std::env::temp_dir().join(format!("tether-log-split-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::fresh_dir("log-split");
     // 3 s at 10 kHz in parts of 0.5 s: six files.
     let stdout = run(
         &dir,
@@ -201,8 +200,7 @@ fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
 /// every part's bytes, and the run stops on it as with one file.
 #[test]
 fn a_full_disk_stops_a_split_log_at_its_budget_across_parts() {
-    let dir = std::env::temp_dir().join(format!("tether-log-split-full-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::fresh_dir("log-split-full");
     let budget = 3_000_000u64;
     let stdout = run_exiting(
         &dir,
@@ -248,8 +246,7 @@ fn a_full_disk_stops_a_split_log_at_its_budget_across_parts() {
 /// before is a whole log that replays.
 #[test]
 fn a_part_that_cannot_be_created_ends_the_log_whole_at_the_part_before() {
-    let dir = std::env::temp_dir().join(format!("tether-log-split-create-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::fresh_dir("log-split-create");
     // A directory where the second part's file should go.
     let blocked = tether_rig::log::writer::part_path(&dir.join("run.mcap"), 2);
     std::fs::create_dir_all(&blocked).unwrap();

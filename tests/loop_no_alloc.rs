@@ -14,11 +14,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
+use tether_rig::canopen::bus::CanBus;
+use tether_rig::canopen::cia301::{CanFrame, Emcy, NodeId, heartbeat_id};
 use tether_rig::clock::monotonic_ns;
 use tether_rig::control::{LoopConfig, LoopCore, PlatformCommand};
 use tether_rig::model::{forward_flight, load_builtin};
-use tether_rig::platform::cia402::bus::CanBus;
-use tether_rig::platform::cia402::cia301::{CanFrame, Emcy, NodeId, heartbeat_id};
 use tether_rig::platform::cia402::{Cia402Config, Cia402Platform};
 use tether_rig::platform::{Delivery, Platform};
 use tether_rig::sim::cia402_drive::{DriveConfig, SimDrive, vendor};

@@ -12,8 +12,7 @@ use common::{succeeded, unique_rig};
 /// on the sample clock (deterministic): the summary, once the run has
 /// passed without a fault, every trial ended by the envelope or its time.
 fn four_trials_at(rate_hz: u32) -> String {
-    let dir = std::env::temp_dir().join(format!("tether-run-{rate_hz}hz-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(&format!("run-{rate_hz}hz"));
     let config = dir.join("sim.toml");
     let text = include_str!("../rig-config/sim.toml").replace(
         "sample_rate_hz = 10000",

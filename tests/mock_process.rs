@@ -2,6 +2,8 @@
 //! transport faults (a stall, an unplug) as the host sees them, and the
 //! lockstep clock.
 
+mod common;
+
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -35,8 +37,7 @@ fn start(args: &[&str]) -> (Child, String, String) {
 
 #[test]
 fn a_stall_delays_samples_and_an_unplug_loses_them_countably() {
-    let dir = std::env::temp_dir().join(format!("tether-mock-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("mock");
     let link = dir.join("balance");
     let (mut child, path, _) = start(&[
         "--rate",

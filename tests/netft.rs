@@ -310,10 +310,7 @@ impl Drop for Mock {
 }
 
 fn test_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tether-netft-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::fresh_dir(&format!("netft-{name}"))
 }
 
 /// The simulated rig of rig-config/sim.toml as a free-running Net F/T at

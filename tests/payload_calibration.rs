@@ -11,9 +11,10 @@ use tether_rig::control::{
     FirstTrial, LoopConfig, LoopCore, PayloadCalibration, PayloadCalibrationPlan, Phase, Session,
     SessionConfig,
 };
+use tether_rig::cueing::CueingConfig;
 use tether_rig::model::{forward_flight, load_builtin};
 use tether_rig::sim::{RigConfig, SimulatedRig};
-use tether_rig::stages::{PlatformModel, PlatformPose};
+use tether_rig::stages::{PlatformPose, Stages};
 
 const RATE: u32 = 10_000;
 
@@ -35,7 +36,7 @@ fn holds_at_three_angles_find_the_bias_and_the_payload_and_a_flapped_hold_is_rep
     rig_config.locust.bouts = vec![(0.0, 2.8), (3.0, 10.0)];
     let mut rig = SimulatedRig::new(&model, rig_config.clone());
     let mut loop_config = LoopConfig {
-        cueing: PlatformModel::cueing(false, RATE),
+        cueing: CueingConfig::for_stages(&Stages::realistic(), RATE),
         ..LoopConfig::trimmed_free_flight(
             &model,
             &trim,
@@ -167,8 +168,7 @@ fn protocols_and_playbacks_start_with_the_payload_calibration() {
     use tether_rig::log::schema as pb;
     use tether_rig::log::{read_log, topics};
 
-    let dir = std::env::temp_dir().join(format!("tether-tare-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("tare");
     let playback = dir.join("flow.csv");
     let mut csv = String::from("t_s,alpha_rad,U_m_per_s\n");
     for i in 0..=100 {

@@ -8,9 +8,10 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use tether_rig::control::SegmentMark;
 use tether_rig::fit::logs::recordings_from_logs;
 use tether_rig::log::schema as pb;
-use tether_rig::log::{SegmentMark, read_log, topics};
+use tether_rig::log::{read_log, topics};
 
 mod common;
 use common::unique_rig;
@@ -31,8 +32,7 @@ impl Drop for TempDir {
 }
 
 fn temp_dir(name: &str) -> TempDir {
-    let dir = std::env::temp_dir().join(format!("tether-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir(name);
     TempDir(dir)
 }
 

@@ -11,6 +11,8 @@
 //! is run as the `tether` it builds, and `cargo test` (this suite) is not
 //! run from inside itself.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Mutex;
@@ -89,10 +91,7 @@ struct TempDir(PathBuf);
 
 impl TempDir {
     fn new(label: &str) -> Self {
-        let dir =
-            std::env::temp_dir().join(format!("tether-readme-{label}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = common::fresh_dir(&format!("readme-{label}"));
         Self(dir)
     }
 }

@@ -34,10 +34,7 @@ impl Drop for Mock {
 }
 
 fn test_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tether-devices-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::fresh_dir(&format!("devices-{name}"))
 }
 
 /// Starts the simulated rig of rig-config/sim.toml as a free-running

@@ -97,8 +97,7 @@ fn mean_true_force(log: &Path) -> (f64, f64) {
 
 #[test]
 fn a_model_given_is_flown_against_the_configs_insect() {
-    let dir =
-        TempDir(std::env::temp_dir().join(format!("tether-run-model-{}", std::process::id())));
+    let dir = TempDir(common::fresh_dir("run-model"));
     std::fs::create_dir_all(&dir.0).unwrap();
     let g = fly(&dir.0, "g", "G", None);
     let g_flown_as_r = fly(&dir.0, "g-flown-as-r", "G", Some("R"));

@@ -85,8 +85,7 @@ fn angle_series_over_the_mock(
 #[test]
 fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
     let _turn = one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-run-serial-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-serial");
     let ideal = sim_ideal();
     let mut quiet = ideal.clone();
     for (from, to) in [
@@ -200,8 +199,7 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
 #[test]
 fn a_stalled_stream_stops_motion() {
     let _turn = one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-run-stall-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-stall");
     let ideal = sim_ideal();
     let stalling =
         format!("{ideal}\n[[sim.faults]]\nkind = \"stall\"\nduration_s = 2.0\nat_s = 0.2\n");
@@ -232,8 +230,7 @@ fn a_stalled_stream_stops_motion() {
 #[test]
 fn an_angle_series_protocol_is_recorded_segment_by_segment() {
     let _turn = one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-run-protocol-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-protocol");
     let out = angle_series_over_the_mock(
         &dir,
         std::path::Path::new(concat!(
@@ -308,12 +305,7 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
             "PLATFORM FAULT (code 0x2310)",
         ),
     ] {
-        let dir = std::env::temp_dir().join(format!(
-            "tether-run-platform-{}-{}",
-            std::process::id(),
-            expected.len()
-        ));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = common::fresh_dir(&format!("run-platform-{}", expected.len()));
         let out = one_trial_over_the_mock(&dir, &format!("{ideal}\n[[sim.faults]]\n{fault}\n"));
         let stdout = common::exited(&out, ExitStatus::PlatformFault);
         assert!(
@@ -352,9 +344,7 @@ fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
     let _turn = one_mock_at_a_time();
     let ideal = sim_ideal();
     let dir = |name: &str| {
-        let dir = std::env::temp_dir().join(format!("tether-run-{name}-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        dir
+        common::fresh_dir(&format!("run-{name}"))
     };
     for (name, fault) in [
         (
@@ -405,9 +395,7 @@ fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
 #[test]
 fn a_protocol_stopped_by_a_saturated_channel_names_the_sample_and_channel() {
     let _turn = one_mock_at_a_time();
-    let dir =
-        std::env::temp_dir().join(format!("tether-run-protocol-fault-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-protocol-fault");
     let config = dir.join("rig.toml");
     std::fs::write(
         &config,
@@ -432,8 +420,7 @@ fn a_protocol_stopped_by_a_saturated_channel_names_the_sample_and_channel() {
 #[test]
 fn a_recorded_flow_is_played_back_sample_by_sample() {
     let _turn = one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-run-playback-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-playback");
     let tether = env!("CARGO_BIN_EXE_tether");
     let sim = Command::new(tether)
         .args([
@@ -516,7 +503,7 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
 fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
     let _turn = one_mock_at_a_time();
     use std::io::BufRead;
-    let dir = std::env::temp_dir().join(format!("tether-run-sim-serial-{}", std::process::id()));
+    let dir = common::fresh_dir("run-sim-serial");
     let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
@@ -557,8 +544,7 @@ fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
 #[test]
 fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     let _turn = one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-run-realistic-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-realistic");
     let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
         .unwrap();
     // The controller's model runs on the nominal sample clock.
@@ -632,8 +618,7 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
 #[test]
 fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
     let _turn = one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-run-unplug-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("run-unplug");
     let ideal = sim_ideal();
     let unplugging =
         format!("{ideal}\n[[sim.faults]]\nkind = \"disconnect\"\nduration_s = 1.0\nat_s = 0.3\n");

@@ -2,6 +2,8 @@
 //! side writes framed samples into the pty master, the driver opens the
 //! slave path as it would a USB-CDC device.
 
+mod common;
+
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -156,8 +158,7 @@ fn a_vanished_device_is_an_error_not_a_panic() {
 #[test]
 fn a_device_that_comes_back_is_reconnected_and_the_gap_counted() {
     let _serial = PTY_TESTS.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = std::env::temp_dir().join(format!("tether-reconnect-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("reconnect");
     let link = dir.join("balance");
     let plug = |first: u32, count: u32| {
         let (mut master, slave) = TTYPort::pair().unwrap();

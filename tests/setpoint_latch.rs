@@ -17,8 +17,7 @@ const LATENCY: usize = 7;
 
 #[test]
 fn a_latched_setpoint_moves_the_stage_latency_samples_later() {
-    let dir = std::env::temp_dir().join(format!("tether-latch-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("latch");
     let base = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/rig-config/sim-ideal.toml"
@@ -121,8 +120,7 @@ fn trials(stdout: &str) -> Vec<(String, String, [f64; 2])> {
 #[test]
 fn a_setpoint_applied_late_costs_cueing_error_not_the_session() {
     let _turn = common::one_mock_at_a_time();
-    let dir = std::env::temp_dir().join(format!("tether-late-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::fresh_dir("late");
     let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
         .unwrap();
     let flying = sim

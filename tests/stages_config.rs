@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use tether_rig::cueing::CueingConfig;
 use tether_rig::rig::{Hardware, RigSpec};
 use tether_rig::stages::{StageDynamics, Stages};
 
@@ -46,8 +47,8 @@ fn the_documented_table_is_the_realistic_preset_bit_for_bit() {
     assert_eq!(table.host.stages, preset.host.stages);
     assert_eq!(table.host.stages.label(), "realistic");
     assert_eq!(
-        table.host.stages.cueing(10_000),
-        preset.host.stages.cueing(10_000)
+        CueingConfig::for_stages(&table.host.stages, 10_000),
+        CueingConfig::for_stages(&preset.host.stages, 10_000)
     );
 
     let sim_preset = parsed(SIM, "sim.toml");
@@ -90,7 +91,9 @@ fn a_third_party_table_reaches_the_host_and_the_simulated_rig() {
     assert_eq!(simulated_stages(&sim), expected);
     assert_eq!(sim.host.stages, expected);
     // The cueing inverts the configured pitch servo.
-    let pitch = host.host.stages.cueing(10_000).pitch.unwrap();
+    let pitch = CueingConfig::for_stages(&host.host.stages, 10_000)
+        .pitch
+        .unwrap();
     assert_eq!((pitch.bandwidth_hz, pitch.damping), (60.0, 0.5));
 }
 

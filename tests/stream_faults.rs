@@ -30,9 +30,7 @@ struct Run {
 }
 
 fn test_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tether-stream-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::fresh_dir(&format!("stream-{name}"))
 }
 
 /// `seconds` of closed-loop trials over the serial mock with `extra`

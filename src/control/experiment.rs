@@ -9,6 +9,7 @@ use std::path::Path;
 use firmware_proto::BalanceSample;
 use serde::{Deserialize, Serialize};
 
+use super::record::{EventDetail, EventKind, EventRecord, SampleRecord, SegmentMark, StateRecord};
 use super::{
     BiasMonitor, CalibrationProgress, Coupling, FirstTrial, FlightDetector, FlightDetectorConfig,
     FlightStatus, FlowTrajectory, ForceHold, LoopConfig, LoopCore, PayloadCalibration,
@@ -16,8 +17,8 @@ use super::{
     Session, SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
+use crate::cueing::CueingConfig;
 use crate::files::FileError;
-use crate::log::{EventDetail, EventKind, EventRecord, SampleRecord, SegmentMark, StateRecord};
 use crate::model::{Equilibrium, LocustModel, forward_flight};
 use crate::rig::{Hardware, HostRig, RigSpec};
 use crate::stages::PlatformPose;
@@ -225,7 +226,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     if payload_calibration.is_some() {
         calibration.bias = nalgebra::Vector6::zeros();
     }
-    let mut cueing = host.stages.cueing(rate);
+    let mut cueing = CueingConfig::for_stages(&host.stages, rate);
     if let Some(pitch) = host.pitch_stage {
         cueing.pitch = Some(pitch);
     }

@@ -15,6 +15,7 @@ mod flight;
 mod kinematics;
 mod playback;
 mod protocol;
+pub mod record;
 mod session;
 
 pub use bias::{BiasJump, BiasMonitor};
@@ -32,6 +33,10 @@ pub use kinematics::{
 pub use playback::FlowTrajectory;
 pub use protocol::{
     FlightRule, Protocol, ProtocolRunner, Segment, SegmentChange, SegmentLoss, SegmentRecord,
+};
+pub use record::{
+    EventDetail, EventKind, EventRecord, LogRecord, SampleRecord, SegmentMark, StateRecord,
+    TruthRecord,
 };
 
 pub use session::{FirstTrial, Phase, Session, SessionConfig, SessionStep, TrialEnd, TrialSummary};

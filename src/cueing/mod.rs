@@ -16,7 +16,7 @@
 //!
 //! Sans-I/O and allocation-free: one call per sample on the loop thread.
 
-use crate::stages::PlatformPose;
+use crate::stages::{FanModel, PlatformPose, ServoConfig, Stages};
 
 /// Where the desired flow angle's acceleration is cut off, Hz.
 const ACCELERATION_CUTOFF_HZ: f64 = 200.0;
@@ -45,6 +45,26 @@ pub struct StageModel {
 }
 
 impl StageModel {
+    /// What the cueing knows of `servo` stepped at `sample_rate_hz`, as
+    /// an identification would find it: each update acts on its target
+    /// with the position of the update before, so the effective delay is
+    /// one update shorter than the delay line.
+    pub fn of_servo(servo: &ServoConfig, sample_rate_hz: u32) -> Self {
+        let dt = 1.0 / f64::from(sample_rate_hz.max(1));
+        let (_, update_s) = servo.updates(dt);
+        let delay_updates = (servo.delay_s / update_s).round();
+        Self {
+            bandwidth_hz: servo.bandwidth_hz,
+            damping: servo.damping,
+            delay_s: ((delay_updates - 1.0) * update_s).max(0.0),
+            position_min: servo.position_min,
+            position_max: servo.position_max,
+            acceleration_limit: servo.acceleration_limit,
+            acceleration_step_limit: f64::INFINITY,
+            update_period_s: update_s,
+        }
+    }
+
     /// The command that makes the servo's output follow a motion with
     /// this position, velocity and acceleration once its delay has passed:
     /// `y + 2ζ/ωn·ẏ + ÿ/ωn²`, all extrapolated over the delay.
@@ -66,27 +86,6 @@ impl StageModel {
         let updates = (dt / self.update_period_s).round().max(1.0);
         updates * self.acceleration_step_limit / (wn * wn)
     }
-}
-
-/// A position loop running at `update_rate_hz` within sample intervals of
-/// `dt`: its updates an interval (a whole number, one at least) and their
-/// period. A servo drive ramps to each setpoint over these updates.
-pub fn position_loop_updates(update_rate_hz: f64, dt: f64) -> (u32, f64) {
-    let wanted = (update_rate_hz * dt).round();
-    // A rate that is not a number gives one update.
-    let per_sample = if wanted >= 1.0 {
-        wanted.min(1000.0) as u32
-    } else {
-        1
-    };
-    (per_sample, dt / f64::from(per_sample))
-}
-
-/// The controller's model of the tunnel fan: a first-order lag.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct FanModel {
-    pub time_constant_s: f64,
-    pub max_speed: f64,
 }
 
 /// How the rig is cued. `None` for an axis means it follows its command
@@ -112,6 +111,21 @@ impl CueingConfig {
             fan: None,
             surge: None,
             split_hz: 5.0,
+        }
+    }
+
+    /// The cueing through `stages` at `sample_rate_hz`: the inverse of
+    /// the pitch and surge servos and the fan's lag, or every axis ideal.
+    pub fn for_stages(stages: &Stages, sample_rate_hz: u32) -> Self {
+        let ideal = Self::ideal(sample_rate_hz);
+        match stages {
+            Stages::Ideal => ideal,
+            Stages::Modelled(d) => Self {
+                pitch: Some(StageModel::of_servo(&d.pitch, sample_rate_hz)),
+                fan: Some(d.fan),
+                surge: Some(StageModel::of_servo(&d.surge, sample_rate_hz)),
+                ..ideal
+            },
         }
     }
 }
@@ -379,7 +393,7 @@ impl Cueing {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stages::{ServoAxis, ServoConfig, TunnelFan};
+    use crate::stages::{ServoAxis, TunnelFan};
 
     /// RMS error of the simulated pitch stage following a 20 Hz, 5°
     /// wing-beat-like alpha, commanded directly or through the cueing.
@@ -388,7 +402,7 @@ mod tests {
         let dt = 1.0 / f64::from(rate);
         let servo = ServoConfig::pitch_stage();
         let mut config = CueingConfig::ideal(rate);
-        config.pitch = compensated.then(|| servo.model(rate));
+        config.pitch = compensated.then(|| StageModel::of_servo(&servo, rate));
         let home = PlatformPose {
             pitch: 0.2,
             ..PlatformPose::default()
@@ -425,7 +439,7 @@ mod tests {
     #[test]
     fn a_rate_spike_moves_the_pitch_command_by_the_step_limit_at_most() {
         let rate = 10_000;
-        let mut stage = ServoConfig::pitch_stage().model(rate);
+        let mut stage = StageModel::of_servo(&ServoConfig::pitch_stage(), rate);
         let home = PlatformPose {
             pitch: 0.2,
             ..PlatformPose::default()
@@ -479,7 +493,7 @@ mod tests {
     /// same jerk; a stage whose loop is no faster than the samples may not.
     #[test]
     fn the_step_limit_spreads_over_the_position_loops_updates() {
-        let mut stage = ServoConfig::pitch_stage().model(1_000);
+        let mut stage = StageModel::of_servo(&ServoConfig::pitch_stage(), 1_000);
         stage.acceleration_step_limit = 2000.0;
         let wn = 2.0 * std::f64::consts::PI * stage.bandwidth_hz;
         let per_update = 2000.0 / (wn * wn);
@@ -494,16 +508,12 @@ mod tests {
         // The delay the cueing extrapolates over: the 0.5 ms line less one
         // update, at either rate.
         assert!((stage.delay_s - 4e-4).abs() < 1e-15, "{}", stage.delay_s);
-        let ten_khz = ServoConfig::pitch_stage().model(10_000);
+        let ten_khz = StageModel::of_servo(&ServoConfig::pitch_stage(), 10_000);
         assert!(
             (ten_khz.delay_s - 4e-4).abs() < 1e-15,
             "{}",
             ten_khz.delay_s
         );
-        // A rate that is not a number, or slower than the samples: one.
-        assert_eq!(position_loop_updates(f64::NAN, 1e-3), (1, 1e-3));
-        assert_eq!(position_loop_updates(200.0, 1e-3), (1, 1e-3));
-        assert_eq!(position_loop_updates(1e9, 1e-3).0, 1000);
     }
 
     #[test]
@@ -541,7 +551,7 @@ mod tests {
                 time_constant_s: 0.7,
                 max_speed: 8.0,
             }),
-            surge: Some(surge_servo.model(rate)),
+            surge: Some(StageModel::of_servo(&surge_servo, rate)),
             ..CueingConfig::ideal(rate)
         };
         let home = PlatformPose::default();

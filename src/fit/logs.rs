@@ -73,7 +73,7 @@ pub fn recordings_from_log(path: &Path) -> Result<LogRecordings, LogInputError> 
                     protocol.segments.len()
                 ))
             })?;
-        match crate::log::SegmentMark::word_of(&e.text) {
+        match crate::control::SegmentMark::word_of(&e.text) {
             Some("start") => open = Some((index, e.sample)),
             Some("end") => {
                 if let Some((i, start)) = open.take()

@@ -21,10 +21,10 @@ use foxglove::schemas::{FrameTransform, Log, Quaternion, Timestamp, Vector3, log
 use foxglove::{Channel, Context, PartialMetadata, RawChannel, Schema};
 use tokio::sync::mpsc;
 
+use crate::control::{EventKind, EventRecord, LogRecord, SampleRecord};
 use crate::log::schema as pb;
 use crate::log::{
-    EventKind, EventRecord, FILE_DESCRIPTOR_SET, LogRecord, MessageOut, RecordTap, SampleRecord,
-    event_message, sample_messages, topics,
+    FILE_DESCRIPTOR_SET, MessageOut, RecordTap, event_message, sample_messages, topics,
 };
 
 /// Where the server listens unless configured otherwise: loopback only,

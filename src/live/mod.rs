@@ -20,8 +20,8 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use crate::control::{OperatorCommand, Phase};
-use crate::log::{EventDetail, EventKind, LogRecord, RecordTap};
+use crate::control::{EventDetail, EventKind, LogRecord, OperatorCommand, Phase};
+use crate::log::RecordTap;
 
 /// The state a monitor shows, one a sample.
 #[repr(C)]

@@ -9,16 +9,10 @@
 //! a crash and says how much is missing.
 
 pub mod reader;
-pub mod record;
 pub mod recover;
-pub mod replay;
 pub mod writer;
 
 pub use reader::{LogContents, LogReadError, read_log};
-pub use record::{
-    EventDetail, EventKind, EventRecord, LogRecord, SampleRecord, SegmentMark, StateRecord,
-    TruthRecord,
-};
 pub use writer::{
     LogHeader, LogOptions, LogSink, LogTrouble, LogWriter, MessageOut, OverflowPolicy, RecordTap,
     StateTrajectory, TapFactory, WriterReport, event_message, sample_messages, write_state_log,

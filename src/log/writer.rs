@@ -17,10 +17,12 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::reader::{LOG_NEXT_RECORD, LOG_PART_RECORD, METADATA_CRC_KEY, metadata_crc};
-use super::record::{EventDetail, EventKind, EventRecord, LogRecord, SampleRecord, SegmentMark};
 use super::schema as pb;
 use super::{FILE_DESCRIPTOR_SET, topics};
-use crate::control::{OperatorCommand, SegmentLoss, TrialEnd};
+use crate::control::{
+    EventDetail, EventKind, EventRecord, LogRecord, OperatorCommand, SampleRecord, SegmentLoss,
+    SegmentMark, TrialEnd,
+};
 use crate::model::{BodyState, Envelope, flow_angle_and_speed};
 
 /// What a full queue does to the experiment.

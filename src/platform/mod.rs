@@ -1,6 +1,6 @@
 //! Platform drivers: where the loop's commands go. One trait, so the
-//! serial and CAN drivers of the wire protocol, the CiA 402 driver (later)
-//! and the in-process simulation plug in unchanged.
+//! serial and CAN drivers of the wire protocol, the CiA 402 master
+//! ([`cia402`]) and the in-process simulated rig plug in unchanged.
 
 mod can;
 pub mod cia402;

@@ -6,8 +6,8 @@ use anyhow::{Context, Result};
 
 use super::{BalanceDevice, PlatformDevice};
 use crate::balance::{BalanceSource, CanBalance, RdtBalance, RdtSocketOptions, SerialBalance};
+use crate::canopen::bus::SocketCanBus;
 use crate::platform::cia402::Cia402Platform;
-use crate::platform::cia402::bus::SocketCanBus;
 use crate::platform::{CanPlatform, Platform, SerialPlatform};
 
 /// Opens the balance; what its driver found as it opened it (a Net F/T's

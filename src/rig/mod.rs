@@ -20,12 +20,12 @@ use nalgebra::{Matrix6, Vector3, Vector6};
 use serde::Deserialize;
 
 use crate::balance::{Calibration, CanLayout, SensorMount, StreamPolicy};
+use crate::canopen::cia301::SYNC_COUNTER_OVERFLOWS;
 use crate::compensation::{BalanceFullScale, PayloadModel};
 use crate::control::PayloadCalibrationPlan;
 use crate::files::FileError;
 use crate::model::{LocustModel, builtin_model_text, load_builtin};
 use crate::platform::cia402::Cia402Config;
-use crate::platform::cia402::cia301::SYNC_COUNTER_OVERFLOWS;
 use crate::sim::{RawSim, RigConfig, SimulatedRig};
 use crate::stages::Stages;
 
@@ -849,7 +849,7 @@ fn platform_device(
         )),
         (None, None, Some(c)) => {
             let key = |k: &str| format!("platform.cia402.{k}");
-            let node = crate::platform::cia402::cia301::NodeId::new(c.node).ok_or_else(|| {
+            let node = crate::canopen::cia301::NodeId::new(c.node).ok_or_else(|| {
                 invalid(
                     &key("node"),
                     format!("must be a CANopen node ID 1..=127, found {}", c.node),

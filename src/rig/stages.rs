@@ -9,8 +9,8 @@ use std::fmt;
 use serde::Deserialize;
 use serde::de::{self, Deserializer, MapAccess, Visitor};
 
-use crate::cueing::FanModel;
 use crate::files::FileError;
+use crate::stages::FanModel;
 use crate::stages::{ServoConfig, StageDynamics, Stages};
 
 /// A preset's name or the stages' table, as written.

@@ -18,8 +18,11 @@ use super::link::{
     log_outcome,
 };
 use crate::balance::BalanceSource;
-use crate::control::{Experiment, OperatorCommand, RunSetup, SetpointLatch, TrialEnd};
-use crate::log::{EventDetail, EventKind, EventRecord, LogRecord, LogSink, TruthRecord};
+use crate::control::{
+    EventDetail, EventKind, EventRecord, Experiment, LogRecord, OperatorCommand, RunSetup,
+    SetpointLatch, TrialEnd, TruthRecord,
+};
+use crate::log::LogSink;
 use crate::platform::Platform;
 use crate::rig::{BalanceDevice, Devices, PlatformDevice};
 use crate::sim::{RigConfig, SimulatedRig};

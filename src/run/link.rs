@@ -22,11 +22,12 @@ use crate::balance::{GapFiller, ReceivedSample, StreamVerdict, extend_sequence_3
 use crate::clock::{ArrivalRate, SampleClock};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
-    DivergenceReport, Experiment, MODEL_DIVERGENCE_RAD, ModelAgainstFeedback, OperatorCommand,
-    Phase, PlatformCommand, RunSetup, SampleInput, SampleOutcome, SetpointBridge, SetpointLatch,
-    StageEstimate, TrialEnd, stage_setpoint,
+    DivergenceReport, EventDetail, EventKind, EventRecord, Experiment, LogRecord,
+    MODEL_DIVERGENCE_RAD, ModelAgainstFeedback, OperatorCommand, Phase, PlatformCommand, RunSetup,
+    SampleInput, SampleOutcome, SetpointBridge, SetpointLatch, StageEstimate, TrialEnd,
+    stage_setpoint,
 };
-use crate::log::{EventDetail, EventKind, EventRecord, LogRecord, LogSink};
+use crate::log::LogSink;
 use crate::platform::{Platform, PlatformError, PlatformStatus};
 
 use super::csp::{CspCycles, CspTargets};

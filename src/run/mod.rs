@@ -8,6 +8,7 @@ pub mod csp;
 pub mod drive;
 pub mod lifecycle;
 pub mod link;
+pub mod replay;
 pub mod trim_move;
 
 pub use drive::{

@@ -11,16 +11,16 @@
 
 use std::time::Duration;
 
-use crate::clock::monotonic_ns;
-use crate::platform::cia402::bus::CanBus;
-use crate::platform::cia402::cia301::{
+use crate::canopen::bus::CanBus;
+use crate::canopen::cia301::{
     AbortCode, Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId,
     ObjectDictionary, PDO_INVALID, SYNC_COUNTER_OVERFLOWS, SdoServer, cob, decode_nmt, decode_sync,
     heartbeat_frame, rpdo_id, tpdo_id, unpack_pdo,
 };
-use crate::platform::cia402::drive::{
+use crate::canopen::cia402::{
     Command, MODE_CSP, State, decode_controlword, statusword_state_bits, sw, transition,
 };
+use crate::clock::monotonic_ns;
 
 /// A second-order position servo with velocity feed-forward `v`:
 /// x'' = wn^2 (r - x) + 2 zeta wn (v - x').
@@ -1078,7 +1078,7 @@ pub fn serve(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::platform::cia402::cia301::SdoClient;
+    use crate::canopen::cia301::SdoClient;
 
     /// An external stage's reference ramps linearly from where it stood
     /// at a SYNC to that SYNC's target over one cycle of position-loop
@@ -1166,7 +1166,7 @@ mod tests {
     /// panic, and the drive still works afterwards.
     #[test]
     fn no_frame_panics_the_drive() {
-        use crate::platform::cia402::cia301::{Address, SdoClient, SdoEvent, nmt_frame};
+        use crate::canopen::cia301::{Address, SdoClient, SdoEvent, nmt_frame};
         let node = NodeId::new(3).unwrap();
         let mut drive = SimDrive::new(DriveConfig::new(node));
         drive.tick(0);
@@ -1215,7 +1215,7 @@ mod tests {
         index: u16,
         value: &[u8],
     ) -> Option<AbortCode> {
-        use crate::platform::cia402::cia301::{SdoError, SdoEvent, sdo_response_id};
+        use crate::canopen::cia301::{SdoError, SdoEvent, sdo_response_id};
         let request = client.download(Address::new(index, 0), value, 0).unwrap();
         let answers = drive.on_frame(&request, 0);
         let answer = answers
@@ -1234,7 +1234,7 @@ mod tests {
     /// EMCY 0x8240, not a SYNC.
     #[test]
     fn the_sync_counter_overflow_sets_the_sync_length_the_drive_takes() {
-        use crate::platform::cia402::cia301::{Emcy, NmtCommand, emcy_id, nmt_frame, sync_frame};
+        use crate::canopen::cia301::{Emcy, NmtCommand, emcy_id, nmt_frame, sync_frame};
         let (mut drive, mut client) = booted_drive();
         let node = drive.node();
         let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {
@@ -1276,7 +1276,7 @@ mod tests {
 
     #[test]
     fn a_reset_of_communication_keeps_the_application_objects() {
-        use crate::platform::cia402::cia301::{NmtCommand, nmt_frame};
+        use crate::canopen::cia301::{NmtCommand, nmt_frame};
         let node = NodeId::new(3).unwrap();
         let mut drive = SimDrive::new(DriveConfig::new(node));
         let _ = drive.tick(0);
@@ -1303,7 +1303,7 @@ mod tests {
     /// communication error does what 0x1029's value says.
     #[test]
     fn an_sdo_controlword_acts_at_once_and_a_communication_error_leaves_operational() {
-        use crate::platform::cia402::cia301::{NmtCommand, nmt_frame, sync_frame};
+        use crate::canopen::cia301::{NmtCommand, nmt_frame, sync_frame};
         let (mut drive, mut client) = booted_drive();
         let node = drive.node();
         let mut write = |drive: &mut SimDrive, index: u16, value: &[u8]| {

@@ -107,10 +107,10 @@ impl SharedDrive {
 /// the stage jumped (its inertial load saturated the balance's My).
 struct DriveOnStage {
     drive: super::cia402_drive::SimDrive,
-    bus: crate::platform::cia402::bus::SocketCanBus,
+    bus: crate::canopen::bus::SocketCanBus,
     /// A frame read that came after the sample being made: it waits for
     /// the sample it came before.
-    early: Option<(crate::platform::cia402::cia301::CanFrame, u64)>,
+    early: Option<(crate::canopen::cia301::CanFrame, u64)>,
     counts_per_rad: f64,
 }
 
@@ -121,7 +121,7 @@ impl DriveOnStage {
         config.external_stage = true;
         let initial = (rig.initial_pose.pitch * shared.counts_per_rad).round();
         config.initial_counts = initial.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
-        let bus = crate::platform::cia402::bus::SocketCanBus::open(&shared.interface)?;
+        let bus = crate::canopen::bus::SocketCanBus::open(&shared.interface)?;
         bus.enable_receive_times()?;
         Ok(Self {
             drive: SimDrive::new(config),
@@ -135,7 +135,7 @@ impl DriveOnStage {
     /// (a sample's due time, or now between streams), and sends what the
     /// drive answers.
     fn take_frames_until(&mut self, until_ns: u64) -> std::io::Result<()> {
-        use crate::platform::cia402::bus::CanBus;
+        use crate::canopen::bus::CanBus;
         let mut out = self.drive.tick(until_ns);
         loop {
             let next = match self.early.take() {
@@ -176,7 +176,7 @@ impl DriveOnStage {
         &self,
     ) -> (
         super::cia402_drive::DriveCounts,
-        crate::platform::cia402::drive::State,
+        crate::canopen::cia402::State,
     ) {
         (self.drive.counts(), self.drive.state())
     }
@@ -454,7 +454,7 @@ pub struct MockOutcome {
     /// The shared CiA 402 drive's counts and its state at the end.
     pub drive: Option<(
         super::cia402_drive::DriveCounts,
-        crate::platform::cia402::drive::State,
+        crate::canopen::cia402::State,
     )>,
 }
 

@@ -14,8 +14,6 @@ pub use servo::ServoAxis;
 
 use serde::Deserialize;
 
-use crate::cueing::{CueingConfig, FanModel};
-
 #[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServoConfig {
@@ -50,28 +48,10 @@ impl ServoConfig {
             update_rate_hz: SERVO_UPDATE_RATE_HZ,
         }
     }
-    pub(crate) fn updates(&self, dt: f64) -> (u32, f64) {
-        crate::cueing::position_loop_updates(self.update_rate_hz, dt)
-    }
-
-    /// What the controller's cueing knows of this stage stepped at
-    /// `sample_rate_hz`, as an identification would find it: each update
-    /// acts on its target with the position of the update before, so the
-    /// effective delay is one update shorter than the delay line.
-    pub fn model(&self, sample_rate_hz: u32) -> crate::cueing::StageModel {
-        let dt = 1.0 / f64::from(sample_rate_hz.max(1));
-        let (_, update_s) = self.updates(dt);
-        let delay_updates = (self.delay_s / update_s).round();
-        crate::cueing::StageModel {
-            bandwidth_hz: self.bandwidth_hz,
-            damping: self.damping,
-            delay_s: ((delay_updates - 1.0) * update_s).max(0.0),
-            position_min: self.position_min,
-            position_max: self.position_max,
-            acceleration_limit: self.acceleration_limit,
-            acceleration_step_limit: f64::INFINITY,
-            update_period_s: update_s,
-        }
+    /// This stage's position-loop updates within a sample interval `dt`,
+    /// and their period.
+    pub fn updates(&self, dt: f64) -> (u32, f64) {
+        position_loop_updates(self.update_rate_hz, dt)
     }
 
     /// A small fast linear stage: 40 Hz, ±20 mm, 1 m/s, 50 m/s².
@@ -87,6 +67,27 @@ impl ServoConfig {
             update_rate_hz: SERVO_UPDATE_RATE_HZ,
         }
     }
+}
+
+/// A position loop running at `update_rate_hz` within sample intervals of
+/// `dt`: its updates an interval (a whole number, one at least) and their
+/// period. A servo drive ramps to each setpoint over these updates.
+pub fn position_loop_updates(update_rate_hz: f64, dt: f64) -> (u32, f64) {
+    let wanted = (update_rate_hz * dt).round();
+    // A rate that is not a number gives one update.
+    let per_sample = if wanted >= 1.0 {
+        wanted.min(1000.0) as u32
+    } else {
+        1
+    };
+    (per_sample, dt / f64::from(per_sample))
+}
+
+/// The controller's model of the tunnel fan: a first-order lag.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FanModel {
+    pub time_constant_s: f64,
+    pub max_speed: f64,
 }
 
 /// The reference rig's tunnel fan: 0.7 s lag, 8 m/s at most.
@@ -151,19 +152,19 @@ impl Stages {
             Self::Modelled(d) => Some(d),
         }
     }
+}
 
-    /// The cueing through these stages at `sample_rate_hz`: the inverse of
-    /// the pitch and surge servos and the fan's lag, or every axis ideal.
-    pub fn cueing(&self, sample_rate_hz: u32) -> CueingConfig {
-        let ideal = CueingConfig::ideal(sample_rate_hz);
-        match self {
-            Self::Ideal => ideal,
-            Self::Modelled(d) => CueingConfig {
-                pitch: Some(d.pitch.model(sample_rate_hz)),
-                fan: Some(d.fan),
-                surge: Some(d.surge.model(sample_rate_hz)),
-                ..ideal
-            },
-        }
+#[cfg(test)]
+mod tests {
+    use super::position_loop_updates;
+
+    #[test]
+    fn a_position_loop_runs_whole_updates_within_each_sample() {
+        assert_eq!(position_loop_updates(10_000.0, 1e-3), (10, 1e-4));
+        // A rate that is not a number, or slower than the samples: one.
+        assert_eq!(position_loop_updates(f64::NAN, 1e-3), (1, 1e-3));
+        assert_eq!(position_loop_updates(200.0, 1e-3), (1, 1e-3));
+        // At most a thousand an interval.
+        assert_eq!(position_loop_updates(1e9, 1e-3).0, 1000);
     }
 }

@@ -97,17 +97,6 @@ impl PlatformModel {
         }
     }
 
-    /// The cueing for the reference platform's realistic stages, or
-    /// every axis ideal.
-    pub fn cueing(ideal: bool, sample_rate_hz: u32) -> crate::cueing::CueingConfig {
-        if ideal {
-            Stages::Ideal
-        } else {
-            Stages::realistic()
-        }
-        .cueing(sample_rate_hz)
-    }
-
     pub fn ideal(initial: PlatformPose, tunnel_speed: f64) -> Self {
         Self {
             pitch: ServoAxis::ideal(initial.pitch),

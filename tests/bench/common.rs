@@ -3,8 +3,7 @@
 
 use std::time::Instant;
 
-use tether_rig::control::{ExperimentInputs, ExperimentPlan, build_experiment};
-use tether_rig::log::SampleRecord;
+use tether_rig::control::{ExperimentInputs, ExperimentPlan, SampleRecord, build_experiment};
 use tether_rig::sim::SimulatedRig;
 
 /// The median wall time of `repeats` calls of `f`, s.

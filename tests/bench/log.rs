@@ -12,7 +12,8 @@
 
 use std::time::Instant;
 
-use tether_rig::log::{LogHeader, LogOptions, LogRecord, LogWriter, read_log};
+use tether_rig::control::LogRecord;
+use tether_rig::log::{LogHeader, LogOptions, LogWriter, read_log};
 
 #[path = "common.rs"]
 mod common;
@@ -149,7 +150,7 @@ fn main() {
     let mut samples = 0;
     for _ in 0..3 {
         let start = Instant::now();
-        let report = tether_rig::log::replay::verify(&contents, |_| {}).unwrap();
+        let report = tether_rig::run::replay::verify(&contents, |_| {}).unwrap();
         times.push(start.elapsed().as_secs_f64());
         samples = report.samples;
     }

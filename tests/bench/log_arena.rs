@@ -15,7 +15,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use tether_rig::log::{LogHeader, LogOptions, LogRecord, LogWriter};
+use tether_rig::control::LogRecord;
+use tether_rig::log::{LogHeader, LogOptions, LogWriter};
 use tether_rig::rt::{HeapUsage, heap_usage};
 
 #[path = "common.rs"]

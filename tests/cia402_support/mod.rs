@@ -3,9 +3,9 @@
 
 #![allow(dead_code)]
 
+use tether_rig::canopen::cia402::State;
 use tether_rig::control::{ForceHold, LoopConfig, LoopCore};
 use tether_rig::model::{forward_flight, load_builtin};
-use tether_rig::platform::cia402::drive::State;
 use tether_rig::sim::cia402_drive::ServoModel;
 use tether_rig::sim::{RigConfig, SimulatedRig};
 use tether_rig::stages::PlatformPose;

@@ -5,10 +5,10 @@ use std::io::Write;
 use anyhow::{Context, Result, anyhow, bail};
 
 use crate::balance::CanLayout;
+use crate::canopen::cia301::NodeId;
 use crate::cli::{CanLayoutArg, MockBalanceArgs, NetftOutputArg};
 use crate::faults::ScheduledFault;
 use crate::model::load_builtin;
-use crate::platform::cia402::cia301::NodeId;
 use crate::sim::cia402_drive::{DriveConfig, DriveFault, report_line};
 use crate::sim::{
     MockBalanceOptions, NetftOptions, NetftOutput, RigConfig, SharedDrive, serve_can, serve_netft,

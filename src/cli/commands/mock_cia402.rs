@@ -6,9 +6,9 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
 
+use crate::canopen::bus::SocketCanBus;
+use crate::canopen::cia301::{AbortCode, Address, NodeId};
 use crate::cli::MockCia402Args;
-use crate::platform::cia402::bus::SocketCanBus;
-use crate::platform::cia402::cia301::{AbortCode, Address, NodeId};
 use crate::sim::cia402_drive::{
     DriveConfig, DriveFault, ServeLimits, SimDrive, parse_u32, report_line, serve,
 };

@@ -15,11 +15,11 @@ use anyhow::{Result, anyhow, bail};
 use crate::cli::commands::run::{Execution, execute, log_header};
 use crate::cli::exit::{Outcome, RunReport};
 use crate::cli::{ReplayArgs, TransportArg};
-use crate::control::{Experiment, ExperimentClass, build_experiment};
-use crate::log::replay::{inputs_from_log, replay_sample, verify, walk_samples};
+use crate::control::{EventRecord, Experiment, ExperimentClass, LogRecord, build_experiment};
 use crate::log::schema as pb;
-use crate::log::{EventRecord, LogContents, LogOptions, LogRecord, LogWriter, read_log, topics};
+use crate::log::{LogContents, LogOptions, LogWriter, read_log, topics};
 use crate::run::Pace;
+use crate::run::replay::{inputs_from_log, replay_sample, verify, walk_samples};
 
 /// A what-if run: the logged samples flown with another model or config,
 /// logged to `out`.
@@ -55,7 +55,7 @@ fn what_if(log: &LogContents, args: &ReplayArgs, out: &Path) -> Result<()> {
             }
             let raw = logged.raw.as_ref().expect("walk_samples checks it");
             let Some(feedback) = logged.feedback.as_ref() else {
-                return Err(crate::log::replay::ReplayError::BadSample {
+                return Err(crate::run::replay::ReplayError::BadSample {
                     sample: logged.sample,
                     problem: "no platform feedback logged".into(),
                 });

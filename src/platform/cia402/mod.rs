@@ -19,9 +19,7 @@
 //! sends quick stop.
 
 pub mod budget;
-pub mod bus;
-pub mod cia301;
-pub mod drive;
+pub mod enabler;
 
 use std::fmt;
 use std::time::Duration;
@@ -29,14 +27,15 @@ use std::time::Duration;
 use firmware_proto::{DriveState, PlatformFeedback, PlatformHeartbeat};
 
 use self::budget::{BudgetError, BusLoad, BusPlan};
-use self::bus::CanBus;
-use self::cia301::{
+use self::enabler::{Enabler, Goal, Step};
+use super::{Delivery, Platform, PlatformError, PlatformStatus};
+use crate::canopen::bus::CanBus;
+use crate::canopen::cia301::{
     Address, CanFrame, Emcy, MappingEntry, NmtCommand, NmtState, NodeId, PDO_INVALID,
     SYNC_COUNTER_OVERFLOWS, SdoClient, SdoError, SdoEvent, decode_heartbeat, emcy_id, heartbeat_id,
     mapping_bytes, nmt_frame, pack_pdo, rpdo_id, sdo_response_id, sync_frame, tpdo_id, unpack_pdo,
 };
-use self::drive::{Command, Enabler, Goal, MODE_CSP, State, Step, decode_statusword};
-use super::{Delivery, Platform, PlatformError, PlatformStatus};
+use crate::canopen::cia402::{Command, MODE_CSP, State, decode_statusword};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::control::PlatformCommand;
 use crate::stages::PlatformAxis;
@@ -148,7 +147,7 @@ impl Cia402Config {
         update_rate_hz: f64,
     ) -> crate::cueing::StageModel {
         let sample_s = self.cycle_s / f64::from(self.commands_per_cycle.max(1));
-        let (_, update_s) = crate::cueing::position_loop_updates(update_rate_hz, sample_s);
+        let (_, update_s) = crate::stages::position_loop_updates(update_rate_hz, sample_s);
         crate::cueing::StageModel {
             bandwidth_hz,
             damping,
@@ -267,8 +266,8 @@ pub enum Cia402Error {
     NotA402 { node: u8, device_type: u32 },
     #[error(
         "mode of operation: 0x6060 was set to {requested} ({}), but 0x6061 shows {reported} ({})",
-        drive::mode_name(*requested),
-        drive::mode_name(*reported)
+        crate::canopen::cia402::mode_name(*requested),
+        crate::canopen::cia402::mode_name(*reported)
     )]
     Mode { requested: i8, reported: i8 },
     #[error("NMT: the drive did not report {expected:?} within {ms} ms (last {last:?})")]
@@ -693,9 +692,10 @@ impl<B: CanBus> Cia402Platform<B> {
             Address::new(0x1006, 0),
             &cycle_us.to_le_bytes(),
         )?;
-        let (value, index) = drive::interpolation_period(c.cycle_s).ok_or_else(|| {
-            Cia402Error::Config(format!("a cycle of {} s has no 0x60C2 code", c.cycle_s))
-        })?;
+        let (value, index) =
+            crate::canopen::cia402::interpolation_period(c.cycle_s).ok_or_else(|| {
+                Cia402Error::Config(format!("a cycle of {} s has no 0x60C2 code", c.cycle_s))
+            })?;
         self.write(
             "setting the interpolation time period 0x60C2:01",
             Address::new(0x60c2, 1),
@@ -1254,9 +1254,9 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
 
 #[cfg(test)]
 mod tests {
-    use super::bus::{CanBus, memory_bus_pair};
-    use super::cia301::{CanFrame, Emcy, NodeId, emcy_id, tpdo_id};
     use super::{Cia402Config, Cia402Error, Cia402Platform, StopReason, cycle_due};
+    use crate::canopen::bus::{CanBus, memory_bus_pair};
+    use crate::canopen::cia301::{CanFrame, Emcy, NodeId, emcy_id, tpdo_id};
 
     /// A walk that times out names what the drive said during it: here
     /// an EMCY, and no TPDO at all.

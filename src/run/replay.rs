@@ -11,14 +11,14 @@ use std::path::PathBuf;
 
 use firmware_proto::{BalanceSample, SampleStatus};
 
-use super::schema as pb;
-use super::writer::trial_end_from_code;
-use super::{EventDetail, EventKind, EventRecord, LogContents, LogReadError, StateRecord, topics};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
-    Experiment, ExperimentInputs, ExperimentPlan, OperatorCommand, PlatformCommand, SampleInput,
-    build_experiment,
+    EventDetail, EventKind, EventRecord, Experiment, ExperimentInputs, ExperimentPlan,
+    OperatorCommand, PlatformCommand, SampleInput, StateRecord, build_experiment,
 };
+use crate::log::schema as pb;
+use crate::log::writer::trial_end_from_code;
+use crate::log::{LogContents, LogReadError, topics};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {

@@ -4,8 +4,8 @@
 
 use firmware_proto::BalanceSample;
 
+use super::{FlightStatus, OperatorCommand, Phase, PlatformCommand, TrialEnd};
 use crate::compensation::{PayloadFit, PayloadFitError, PlatformKinematics};
-use crate::control::{FlightStatus, OperatorCommand, Phase, PlatformCommand, TrialEnd};
 use crate::faults::Fault;
 use crate::model::{BodyState, LongitudinalForces};
 
