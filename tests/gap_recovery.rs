@@ -97,6 +97,8 @@ enum LinkEvent {
     /// Nothing reaches the host for `ticks`; then everything made
     /// meanwhile comes at once.
     Stall { ticks: u64 },
+    /// `count` such stalls, their onsets `every` ticks apart.
+    Stalls { ticks: u64, every: u64, count: u64 },
     /// Each frame for `ticks` is corrupt, and rejected, with probability
     /// `probability` (a fixed pseudo-random sequence).
     CorruptFrames { ticks: u64, probability: f64 },
@@ -283,6 +285,19 @@ fn fly(event: LinkEvent, into_trial: u64, seconds: f64) -> Flight {
             Some((from, LinkEvent::Stall { ticks })) if tick < from + ticks => {
                 arrival = ORIGIN_NS + (from + ticks) * PERIOD_NS + SAMPLE_TRANSIT_NS;
             }
+            Some((
+                from,
+                LinkEvent::Stalls {
+                    ticks,
+                    every,
+                    count,
+                },
+            )) if tick < from + every * count => {
+                let onset = from + (tick - from) / every * every;
+                if tick < onset + ticks {
+                    arrival = ORIGIN_NS + (onset + ticks) * PERIOD_NS + SAMPLE_TRANSIT_NS;
+                }
+            }
             Some((from, LinkEvent::CorruptFrames { ticks, probability }))
                 if tick < from + ticks =>
             {
@@ -422,6 +437,51 @@ fn a_stall_past_the_line_never_saturates_wherever_it_strikes() {
     }
     println!(
         "42 stalls past the line: stage pitch acceleration peak {:.0} % of the balance's range",
+        100.0 * worst
+    );
+}
+
+/// Stalls the latch rides out along its line, twenty in a row 9.7 ms
+/// apart (a loaded machine's pattern), wherever in the trial they begin:
+/// 2.6 ms and 3.4 ms of silence, which leave the platform 6 and 14 ticks
+/// on its line. After each, the setpoints go on from the line and fade
+/// onto the plan, so the balance never saturates and the stages' pitch
+/// acceleration stays within 80 % of what fills its range. (Sent whole,
+/// the plan's next setpoint stepped the stages back onto it at once: the
+/// 3.4 ms stalls reached 94 % of full scale.)
+#[test]
+fn repeated_stalls_inside_the_line_fade_back_onto_the_plan_without_a_jerk() {
+    let mut worst: f64 = 0.0;
+    for ticks in [26u64, 34] {
+        for into_trial in (20..1500).step_by(61) {
+            let flight = fly(
+                LinkEvent::Stalls {
+                    ticks,
+                    every: 97,
+                    count: 20,
+                },
+                into_trial,
+                3.0,
+            );
+            let event = format!("20 {ticks}-tick stalls from {into_trial} samples into the trial");
+            assert!(!flight.struck.is_empty(), "{event}: {flight:#?}");
+            assert_eq!(flight.saturated, Vec::<u64>::new(), "{event}: {flight:#?}");
+            assert_eq!(flight.fault, None, "{event}: {flight:#?}");
+            assert!(
+                flight.trials.iter().all(|t| t.end != TrialEnd::LinkGap),
+                "{event}: the latch rode every stall out: {flight:#?}"
+            );
+            let peak = flight.peak_pitch_acceleration / flight.full_scale_pitch_acceleration;
+            assert!(
+                peak < 0.8,
+                "{event}: peak {:.0} % of full scale",
+                100.0 * peak
+            );
+            worst = worst.max(peak);
+        }
+    }
+    println!(
+        "50 runs of 20 stalls inside the line: stage pitch acceleration peak {:.0} % of the balance's range",
         100.0 * worst
     );
 }

@@ -343,9 +343,7 @@ fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
     use tether_rig::log::schema::event::Kind;
     let _turn = one_mock_at_a_time();
     let ideal = sim_ideal();
-    let dir = |name: &str| {
-        common::fresh_dir(&format!("run-{name}"))
-    };
+    let dir = |name: &str| common::fresh_dir(&format!("run-{name}"));
     for (name, fault) in [
         (
             "saturated",

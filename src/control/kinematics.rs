@@ -196,14 +196,23 @@ pub fn stage_setpoint(command: &PlatformCommand) -> StageSetpoint {
 /// send every setpoint. After ticks the host withheld (their setpoints
 /// would have come late), the platform stands where its latch's rule put
 /// it, continued along the line and then braked to rest, while the plan
-/// has moved on; sent whole, the next setpoint would jump the stages there, and the
-/// inertial answer of the payload to that jump can clip the balance. From
-/// a gap longer than the latch's extrapolation until it has caught up,
-/// each setpoint is the plan reached at a bounded acceleration from where
-/// and how fast the latch left the stages; a plan the platform followed tick by tick,
-/// or along the line through a short gap, goes out unchanged. (Bridging
-/// every short gap filtered the cueing's lead out of the commands for
-/// whole trials, and the stages fell behind the flight.)
+/// has moved on; sent whole, the next setpoint would jump the stages
+/// there, and the inertial answer of the payload to that jump can clip
+/// the balance.
+/// - After a gap the latch rode out along its line, the setpoints go on
+///   from the line and fade onto the plan over [`FADE_S`]: the offset
+///   from the plan shrinks from all of it to none with zero slope at both
+///   ends (the plan's own steps pass through unchanged).
+/// - After a gap longer than the line, until it has caught up, each
+///   setpoint is the plan reached at a bounded acceleration from where
+///   and how fast the latch left the stages.
+///
+/// A plan the platform followed tick by tick goes out unchanged. (Bridging
+/// every short gap at the bounded acceleration filtered the cueing's lead
+/// out of the commands for whole trials, and the stages fell behind the
+/// flight; a fade that also carried the line's speed over took it from a
+/// single tick's step, which the commands' sample-to-sample noise
+/// dominates, and made things worse.)
 #[derive(Clone, Debug)]
 pub struct SetpointBridge {
     line_rule: LineRule,
@@ -214,6 +223,12 @@ pub struct SetpointBridge {
     /// The tick of the last setpoint sent, and of the one before it.
     last_tick: u64,
     previous_tick: Option<u64>,
+    /// Whether any setpoint went out yet: before one, nothing was missed.
+    sent_any: bool,
+    /// The first tick of a fade back onto the plan under way, and the
+    /// fade's length in ticks.
+    fade_from: Option<u64>,
+    fade_ticks: u64,
     bridged: u64,
     gaps_beyond_extrapolation: u64,
 }
@@ -229,6 +244,24 @@ struct BridgedAxis {
     planned: f64,
     /// Whether the sent setpoints have left the plan.
     bridging: bool,
+    /// After a short gap: how far the setpoint at the fade's first tick
+    /// stood from the plan.
+    fade_offset: f64,
+}
+
+/// How long the setpoints take to rejoin the plan after a gap the latch
+/// rode out along its line, s: an order longer than the stages' own
+/// response (1.6 ms for the reference pitch stage), so that what the plan
+/// curved away meanwhile is taken up at a fraction of the acceleration a
+/// step back onto it would ask of them.
+pub const FADE_S: f64 = 0.02;
+
+/// The share of a fade's offset left after `x` of its length: 1 at its
+/// start and 0 at its end, with zero slope at both, so the setpoints
+/// leave the line without a step and join the plan without a kink.
+fn fade_weight(x: f64) -> f64 {
+    let x = x.clamp(0.0, 1.0);
+    1.0 - x * x * (3.0 - 2.0 * x)
 }
 
 impl SetpointBridge {
@@ -249,8 +282,12 @@ impl SetpointBridge {
             step: 0.0,
             planned: x,
             bridging: false,
+            fade_offset: 0.0,
         };
         Self {
+            sent_any: false,
+            fade_from: None,
+            fade_ticks: (FADE_S / dt).round().max(1.0) as u64,
             line_rule,
             step_change_limit: acceleration_limits.map(|a| a * dt * dt),
             axes: [axis(p.pitch), axis(p.surge), axis(p.heave)],
@@ -297,12 +334,18 @@ impl SetpointBridge {
         }
         self.previous_tick = Some(self.last_tick);
         self.last_tick = due;
+        self.sent_any = true;
     }
 
     /// What to send for tick `due` (later than any sent before), planned
     /// as `planned`.
     pub fn send(&mut self, due: u64, planned: &PlatformCommand) -> PlatformCommand {
-        let missed = due.saturating_sub(self.last_tick + 1);
+        let missed = if self.sent_any {
+            due.saturating_sub(self.last_tick + 1)
+        } else {
+            0
+        };
+        self.sent_any = true;
         // The latch's line through the last two setpoints sent, `apart`
         // ticks apart (the platform's own rule).
         let ticks = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
@@ -312,6 +355,21 @@ impl SetpointBridge {
         );
         let beyond_line = missed > u64::from(self.line_rule.extrapolation_ticks);
         self.gaps_beyond_extrapolation += u64::from(beyond_line);
+        // A gap the latch rode out along its line starts a fade back onto
+        // the plan; one past the line ends any fade, for the bridge.
+        let fade_starts = missed > 0 && !beyond_line;
+        if fade_starts {
+            self.fade_from = Some(due);
+        } else if beyond_line {
+            self.fade_from = None;
+        }
+        let fade_share = self.fade_from.map(|from| {
+            let j = due.saturating_sub(from);
+            fade_weight(j as f64 / self.fade_ticks as f64)
+        });
+        if fade_share.is_some_and(|weight| weight == 0.0) {
+            self.fade_from = None;
+        }
         let mut out = [0.0; 3];
         let mut changed = false;
         for ((axis, wanted), (limit, sent)) in self
@@ -331,11 +389,14 @@ impl SetpointBridge {
                 let position = line(ticks(missed));
                 (position, position - line(ticks(missed) - 1))
             };
-            // Within the latch's extrapolation the stages kept moving
-            // along the line, and the plan's next setpoint steps off it by
-            // little more than the cueing's own steps; past the line, the
-            // plan has left the braked stages behind.
+            // Past the line, the plan has left the braked stages behind:
+            // the bridge catches it at a bounded acceleration. Within the
+            // line, the plan curved away from it meanwhile: the setpoints
+            // go on from the line, at its speed, and fade onto the plan.
             axis.bridging |= beyond_line;
+            if fade_starts && !axis.bridging {
+                axis.fade_offset = position + step - wanted;
+            }
             let value = if axis.bridging {
                 let reached = approach(position, step, wanted, wanted - axis.planned, *limit);
                 if reached == wanted {
@@ -344,6 +405,10 @@ impl SetpointBridge {
                     changed = true;
                 }
                 reached
+            } else if let Some(weight) = fade_share {
+                let value = wanted + axis.fade_offset * weight;
+                changed |= !on_plan(value, wanted);
+                value
             } else {
                 wanted
             };
@@ -385,11 +450,16 @@ fn approach(position: f64, step: f64, wanted: f64, planned_step: f64, limit: f64
     let closing = lag.signum() * lag.abs().min(brakeable);
     let next_step = step + (planned_step + closing - step).clamp(-limit, limit);
     let reached = position + next_step;
-    if (reached - wanted).abs() <= 1e-12 * wanted.abs().max(1.0) {
+    if on_plan(reached, wanted) {
         wanted
     } else {
         reached
     }
+}
+
+/// Whether a setpoint is the plan but for rounding.
+fn on_plan(value: f64, wanted: f64) -> bool {
+    (value - wanted).abs() <= 1e-12 * wanted.abs().max(1.0)
 }
 
 /// The host's model of the stages against what the platform reports of
@@ -599,23 +669,57 @@ mod tests {
         assert_eq!(bridge.bridged(), 0);
     }
 
-    /// A gap within the latch's extrapolation on a curved plan: the next
-    /// setpoint steps off the line by what the plan curved meanwhile, as
-    /// the cueing's own steps do, and goes out as planned.
+    /// A gap within the latch's extrapolation on a curved plan (20 Hz,
+    /// 0.1 rad), at the wave's fastest curving: the platform rode it out
+    /// along the line while the plan curved away by ½·a·t². Sent whole,
+    /// the next setpoint would step the stages back onto the plan in one
+    /// tick. The bridge instead goes on from the line and fades onto the
+    /// plan over [`FADE_S`]: what the platform has in force never changes
+    /// its step by more than a fifth of that step, and from the fade's
+    /// end on it is the plan again, bit for bit.
     #[test]
-    fn a_short_gap_on_a_curved_plan_sends_the_plan() {
-        let wave = |k: u64| pitch(0.2 + 0.1 * (k as f64 * 0.0126).sin());
+    fn a_short_gap_on_a_curved_plan_leaves_the_line_without_a_step_and_fades_onto_the_plan() {
+        let latency = 10;
+        let wave =
+            |k: u64| pitch(0.2 + 0.1 * (k as f64 * 2.0 * std::f64::consts::PI * 20.0 * DT).sin());
         let mut bridge = SetpointBridge::new(&wave(0), LIMITS, DT, PLATFORM);
-        for k in 1..400u64 {
-            if (100..110).contains(&k) {
-                bridge.withheld(&wave(k));
-            } else {
-                assert_eq!(bridge.send(k, &wave(k)), wave(k), "tick {k}");
+        let mut latch = SetpointLatch::new(latency, PLATFORM, wave(0));
+        // The wave curves hardest at its peak, 125 ticks into its period.
+        let (gap_start, gap_end) = (1125u64, 1125 + 10);
+        let fade_ticks = (FADE_S / DT).round() as u64;
+        let mut in_force = Vec::new();
+        for q in 0..3000u64 {
+            in_force.push(latch.in_force_at(q).pose.pitch);
+            let due = q + u64::from(latency);
+            let plan = wave(due);
+            if (gap_start..gap_end).contains(&q) {
+                bridge.withheld(&plan);
+                continue;
+            }
+            let sent = bridge.send(due, &plan);
+            latch.sent(q, sent);
+            if q >= gap_end + fade_ticks {
+                assert_eq!(sent, plan, "tick {due}: the fade is over");
+            } else if q >= gap_end {
+                assert_ne!(sent, plan, "tick {due}: fading");
             }
         }
-        assert_eq!(bridge.bridged(), 0);
-        // The latch rode the gap out: no trial need end for it.
         assert_eq!(bridge.gaps_beyond_extrapolation(), 0);
+        assert_eq!(bridge.bridged(), fade_ticks);
+        // What the plan curved away from the line over the gap: the step
+        // a whole setpoint would have made.
+        let resume = (gap_end + u64::from(latency)) as usize;
+        let line_at_resume = in_force[resume - 1] + (in_force[resume - 1] - in_force[resume - 2]);
+        let step_back = (wave(resume as u64).pose.pitch - line_at_resume).abs();
+        assert!(step_back > 1e-4, "{step_back}");
+        let worst = in_force[gap_start as usize..]
+            .windows(3)
+            .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 0.2 * step_back,
+            "{worst} against a step of {step_back}"
+        );
     }
 
     /// A gap that outlasts the line while the stages swing at the wing
