@@ -319,3 +319,34 @@ fn a_move_out_of_range_is_refused_before_any_port_opens() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
 }
+
+/// A channel that reads at its converter's limit while the insect rests
+/// fails the balance's sensor: exit 10, the sample's status named.
+#[test]
+fn a_saturated_channel_at_rest_fails_the_sensor() {
+    let (status, report) = check_with(
+        "saturated",
+        &[r#"{ kind = "saturate_channel", channel = 2, duration_s = 30.0, at_s = 0.5 }"#],
+        ("", ""),
+    );
+    assert_eq!(status, Some(10), "{report:#}");
+    assert_eq!(
+        first_failure(&report),
+        ("balance".to_string(), "BalanceSample.status".to_string())
+    );
+    let message = report["failures"][0]["message"].as_str().unwrap_or_default();
+    assert!(message.contains("Fz"), "{report:#}");
+}
+
+/// A balance that falls silent while the check listens fails its stream:
+/// exit 11.
+#[test]
+fn a_stream_that_stalls_fails_the_stream() {
+    let (status, report) = check_with(
+        "stalled",
+        &[r#"{ kind = "stall", duration_s = 30.0, at_s = 0.5 }"#],
+        ("", ""),
+    );
+    assert_eq!(status, Some(11), "{report:#}");
+    assert_eq!(first_failure(&report).0, "balance", "{report:#}");
+}

@@ -304,6 +304,11 @@ impl SetpointBridge {
         self.gaps_beyond_extrapolation
     }
 
+    /// How the platform's latch continues a tick without a setpoint.
+    pub fn line_rule(&self) -> LineRule {
+        self.line_rule
+    }
+
     /// The tick the last setpoint sent was due at (0 before any).
     pub fn last_due(&self) -> u64 {
         self.last_tick
@@ -487,6 +492,21 @@ pub struct Compared {
     pub reported: f64,
 }
 
+impl Compared {
+    /// |reported − modelled|, rad (not a number if either is not).
+    pub fn difference(&self) -> f64 {
+        (self.reported - self.modelled).abs()
+    }
+
+    /// Whether the platform stood off the model by more than
+    /// [`MODEL_DIVERGENCE_RAD`], or a position was not a number: a
+    /// setpoint the model counted in force did not take effect.
+    pub fn off_model(&self) -> bool {
+        let difference = self.difference();
+        difference > MODEL_DIVERGENCE_RAD || difference.is_nan()
+    }
+}
+
 /// Samples the model's pitch is kept for: the feedback for a sample comes
 /// within a few milliseconds of it.
 const MODELLED_KEPT: usize = 4096;
@@ -538,18 +558,19 @@ impl ModelAgainstFeedback {
     }
 
     fn compare(&mut self, sequence: u64, modelled: f64, reported: f64) {
-        let difference = (reported - modelled).abs();
-        self.latest = Some(Compared {
+        let compared = Compared {
             sequence,
             modelled,
             reported,
-        });
+        };
+        self.latest = Some(compared);
+        let difference = compared.difference();
         let r = &mut self.report;
         r.compared += 1;
         if difference > r.worst.0 || difference.is_nan() {
             r.worst = (difference, sequence);
         }
-        if difference > MODEL_DIVERGENCE_RAD || difference.is_nan() {
+        if compared.off_model() {
             r.over += 1;
             r.first_over.get_or_insert(sequence);
         }
@@ -580,6 +601,49 @@ mod tests {
             tunnel_speed: 3.0,
             horizon_theta: 0.0,
         }
+    }
+
+    /// A 20 Hz, 0.1 rad swing about 0.2 rad at tick `k`: 12.6 rad/s at its
+    /// fastest (ticks 0, 250, …), 1600 rad/s² at its peaks (125, 375, …).
+    fn wing_beat(k: u64) -> PlatformCommand {
+        pitch(0.2 + 0.1 * (k as f64 * 2.0 * std::f64::consts::PI * 20.0 * DT).sin())
+    }
+
+    /// The largest change of step from one tick to the next.
+    fn largest_change_of_step(positions: &[f64]) -> f64 {
+        positions
+            .windows(3)
+            .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
+            .fold(0.0, f64::max)
+    }
+
+    /// `ticks` samples through `bridge` into the platform's `latch`, each
+    /// setpoint for `latency` ticks after its sample, the plan `plan`, and
+    /// none sent for the samples in `gap`. `on_sent(sample, due, sent,
+    /// planned)` sees each that went out. Returns the pitch the latch had
+    /// in force at each tick.
+    fn fly_through_gap(
+        bridge: &mut SetpointBridge,
+        latch: &mut SetpointLatch<PlatformCommand>,
+        latency: u32,
+        plan: impl Fn(u64) -> PlatformCommand,
+        (gap, ticks): (std::ops::Range<u64>, u64),
+        mut on_sent: impl FnMut(u64, u64, PlatformCommand, PlatformCommand),
+    ) -> Vec<f64> {
+        let mut in_force = Vec::new();
+        for q in 0..ticks {
+            in_force.push(latch.in_force_at(q).pose.pitch);
+            let due = q + u64::from(latency);
+            let planned = plan(due);
+            if gap.contains(&q) {
+                bridge.withheld(&planned);
+                continue;
+            }
+            let sent = bridge.send(due, &planned);
+            latch.sent(q, sent);
+            on_sent(q, due, sent, planned);
+        }
+        in_force
     }
 
     #[test]
@@ -680,42 +744,34 @@ mod tests {
     #[test]
     fn a_short_gap_on_a_curved_plan_leaves_the_line_without_a_step_and_fades_onto_the_plan() {
         let latency = 10;
-        let wave =
-            |k: u64| pitch(0.2 + 0.1 * (k as f64 * 2.0 * std::f64::consts::PI * 20.0 * DT).sin());
-        let mut bridge = SetpointBridge::new(&wave(0), LIMITS, DT, PLATFORM);
-        let mut latch = SetpointLatch::new(latency, PLATFORM, wave(0));
-        // The wave curves hardest at its peak, 125 ticks into its period.
+        let mut bridge = SetpointBridge::new(&wing_beat(0), LIMITS, DT, PLATFORM);
+        let mut latch = SetpointLatch::new(latency, PLATFORM, wing_beat(0));
+        // At the wave's peak, where it curves hardest.
         let (gap_start, gap_end) = (1125u64, 1125 + 10);
         let fade_ticks = (FADE_S / DT).round() as u64;
-        let mut in_force = Vec::new();
-        for q in 0..3000u64 {
-            in_force.push(latch.in_force_at(q).pose.pitch);
-            let due = q + u64::from(latency);
-            let plan = wave(due);
-            if (gap_start..gap_end).contains(&q) {
-                bridge.withheld(&plan);
-                continue;
-            }
-            let sent = bridge.send(due, &plan);
-            latch.sent(q, sent);
-            if q >= gap_end + fade_ticks {
-                assert_eq!(sent, plan, "tick {due}: the fade is over");
-            } else if q >= gap_end {
-                assert_ne!(sent, plan, "tick {due}: fading");
-            }
-        }
+        let in_force = fly_through_gap(
+            &mut bridge,
+            &mut latch,
+            latency,
+            wing_beat,
+            (gap_start..gap_end, 3000),
+            |q, due, sent, plan| {
+                if q >= gap_end + fade_ticks {
+                    assert_eq!(sent, plan, "tick {due}: the fade is over");
+                } else if q >= gap_end {
+                    assert_ne!(sent, plan, "tick {due}: fading");
+                }
+            },
+        );
         assert_eq!(bridge.gaps_beyond_extrapolation(), 0);
         assert_eq!(bridge.bridged(), fade_ticks);
         // What the plan curved away from the line over the gap: the step
         // a whole setpoint would have made.
         let resume = (gap_end + u64::from(latency)) as usize;
         let line_at_resume = in_force[resume - 1] + (in_force[resume - 1] - in_force[resume - 2]);
-        let step_back = (wave(resume as u64).pose.pitch - line_at_resume).abs();
+        let step_back = (wing_beat(resume as u64).pose.pitch - line_at_resume).abs();
         assert!(step_back > 1e-4, "{step_back}");
-        let worst = in_force[gap_start as usize..]
-            .windows(3)
-            .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
-            .fold(0.0, f64::max);
+        let worst = largest_change_of_step(&in_force[gap_start as usize..]);
         assert!(
             worst < 0.2 * step_back,
             "{worst} against a step of {step_back}"
@@ -733,38 +789,27 @@ mod tests {
     #[test]
     fn a_gap_past_the_line_at_full_swing_brakes_and_catches_at_bounded_acceleration() {
         let latency = 10;
-        let wave =
-            |k: u64| pitch(0.2 + 0.1 * (k as f64 * 2.0 * std::f64::consts::PI * 20.0 * DT).sin());
         for gap in [10 + 50, 10 + 300] {
             let mut bridge =
-                SetpointBridge::new(&wave(0), LIMITS, DT, LineRule::platform(latency, RATE));
-            let mut latch = SetpointLatch::for_platform(latency, RATE, wave(0));
-            // The gap starts where the wave is at its fastest (a zero
-            // crossing, 100 ticks after the wave's start).
+                SetpointBridge::new(&wing_beat(0), LIMITS, DT, LineRule::platform(latency, RATE));
+            let mut latch = SetpointLatch::for_platform(latency, RATE, wing_beat(0));
+            // The gap starts where the wave is at its fastest.
             let (gap_start, gap_end) = (1000u64, 1000 + gap);
-            let mut in_force = Vec::new();
             let mut caught = false;
-            for q in 0..3000u64 {
-                in_force.push(latch.in_force_at(q).pose.pitch);
-                let due = q + u64::from(latency);
-                let plan = wave(due);
-                if (gap_start..gap_end).contains(&q) {
-                    bridge.withheld(&plan);
-                    continue;
-                }
-                let sent = bridge.send(due, &plan);
-                latch.sent(q, sent);
-                caught |= q > gap_end && sent == plan;
-            }
+            let in_force = fly_through_gap(
+                &mut bridge,
+                &mut latch,
+                latency,
+                wing_beat,
+                (gap_start..gap_end, 3000),
+                |q, _, sent, plan| caught |= q > gap_end && sent == plan,
+            );
             assert!(caught, "gap {gap}: never caught the plan");
             assert!(bridge.bridged() > 0, "gap {gap}");
             assert_eq!(bridge.gaps_beyond_extrapolation(), 1);
             let limit = LIMITS[0] * DT * DT;
             // From the gap on (the wave's start is a step from rest).
-            let worst = in_force[gap_start as usize..]
-                .windows(3)
-                .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
-                .fold(0.0, f64::max);
+            let worst = largest_change_of_step(&in_force[gap_start as usize..]);
             assert!(
                 worst <= limit * (1.0 + 1e-9),
                 "gap {gap}: {worst} against {limit}"
@@ -790,32 +835,29 @@ mod tests {
             SetpointBridge::new(&ramp(0), LIMITS, DT, LineRule::platform(latency, RATE));
         let mut latch = SetpointLatch::for_platform(latency, RATE, ramp(0));
         let (gap_start, gap_end) = (300u64, 2300u64);
-        let mut in_force = Vec::new();
         let mut landed = None;
-        for q in 0..4000u64 {
-            in_force.push(latch.in_force_at(q).pose.pitch);
-            let due = q + u64::from(latency);
-            let plan = ramp(due);
-            if (gap_start..gap_end).contains(&q) {
-                bridge.withheld(&plan);
-                continue;
-            }
-            let sent = bridge.send(due, &plan);
-            latch.sent(q, sent);
-            if q > gap_end && sent == plan && landed.is_none() {
-                landed = Some(q);
-            }
-            if q > gap_end {
-                // Past the plan by less than one tick's change of step
-                // (the braking's discreteness): the ramp runs down, so
-                // the stages stay above it.
-                let under = plan.pose.pitch - sent.pose.pitch;
-                assert!(under < LIMITS[0] * DT * DT, "tick {due}: {under}");
-            }
-            if landed.is_some() {
-                assert_eq!(sent, plan, "left the plan again at tick {due}");
-            }
-        }
+        let in_force = fly_through_gap(
+            &mut bridge,
+            &mut latch,
+            latency,
+            ramp,
+            (gap_start..gap_end, 4000),
+            |q, due, sent, plan| {
+                if q > gap_end && sent == plan && landed.is_none() {
+                    landed = Some(q);
+                }
+                if q > gap_end {
+                    // Past the plan by less than one tick's change of step
+                    // (the braking's discreteness): the ramp runs down, so
+                    // the stages stay above it.
+                    let under = plan.pose.pitch - sent.pose.pitch;
+                    assert!(under < LIMITS[0] * DT * DT, "tick {due}: {under}");
+                }
+                if landed.is_some() {
+                    assert_eq!(sent, plan, "left the plan again at tick {due}");
+                }
+            },
+        );
         let limit = LIMITS[0] * DT * DT;
         for (k, w) in in_force.windows(3).enumerate() {
             let change = w[2] - 2.0 * w[1] + w[0];

@@ -23,9 +23,8 @@ use crate::clock::{ArrivalRate, SampleClock};
 use crate::compensation::PlatformKinematics;
 use crate::control::{
     DivergenceReport, EventDetail, EventKind, EventRecord, Experiment, LogRecord,
-    MODEL_DIVERGENCE_RAD, ModelAgainstFeedback, OperatorCommand, Phase, PlatformCommand, RunSetup,
-    SampleInput, SampleOutcome, SetpointBridge, SetpointLatch, StageEstimate, TrialEnd,
-    stage_setpoint,
+    ModelAgainstFeedback, OperatorCommand, Phase, PlatformCommand, RunSetup, SampleInput,
+    SampleOutcome, SetpointBridge, SetpointLatch, StageEstimate, TrialEnd, stage_setpoint,
 };
 use crate::log::LogSink;
 use crate::platform::{Platform, PlatformError, PlatformStatus};
@@ -212,8 +211,6 @@ pub struct LinkCore {
     limit: u64,
     kind: LinkKind,
     latency: u32,
-    /// Ticks the platform's latch continues the line after a missed one.
-    extrapolation_ticks: u64,
     stage: StageEstimate,
     latch: SetpointLatch<StageSetpoint>,
     drive_latch: CspTargets,
@@ -324,7 +321,6 @@ impl LinkCore {
             limit: setup.sample_budget,
             kind,
             latency,
-            extrapolation_ticks: u64::from(line_rule.extrapolation_ticks),
             stage: StageEstimate::new(
                 &host.stages,
                 host.pitch_stage.as_ref(),
@@ -652,7 +648,10 @@ impl LinkCore {
     fn latch_ran_out(&self, now_ns: u64) -> bool {
         self.device_clock
             .tick_at(now_ns + SETPOINT_TRANSIT_NS)
-            .is_some_and(|tick| tick > (self.bridge.last_due() + self.extrapolation_ticks) as f64)
+            .is_some_and(|tick| {
+                let line = self.bridge.line_rule().extrapolation_ticks;
+                tick > (self.bridge.last_due() + u64::from(line)) as f64
+            })
     }
 
     /// One sample of the slow move to trim: the experiment takes no
@@ -810,8 +809,8 @@ impl LinkCore {
             && self.last_compared != Some(compared.sequence)
         {
             self.last_compared = Some(compared.sequence);
-            let off = (compared.reported - compared.modelled).abs();
-            let beyond = off > MODEL_DIVERGENCE_RAD || off.is_nan();
+            let off = compared.difference();
+            let beyond = compared.off_model();
             if beyond && !self.off_model {
                 warn(sink, self.k, OFF_MODEL);
             }
