@@ -12,7 +12,7 @@ if ! "$venv/bin/python" -c 'import numpy' 2>/dev/null; then
 fi
 dump=target/fit-bench.bin
 rust=$(cargo bench --quiet --bench fit -- --json --dump "$dump" 2>/dev/null | tail -n 1)
-numpy=$("$venv/bin/python" tests/bench/numpy_fit.py "$dump" "${REPEATS:-3}")
+numpy=$("$venv/bin/python" benches/numpy_fit.py "$dump" "${REPEATS:-3}")
 rm -f "$dump"
 RUST="$rust" NUMPY="$numpy" "$venv/bin/python" - <<'PY'
 import json, os

@@ -11,7 +11,7 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 rust=$(cargo bench --quiet --bench physics -- --json 2>/dev/null | tail -n 1)
 y0=$(echo "$rust" | "$venv/bin/python" -c 'import json,sys; print(json.dumps(json.load(sys.stdin)["y0"]))')
-scipy=$("$venv/bin/python" tests/bench/scipy_nltp.py rig-config/models/locust-G.toml "$y0" "${REPEATS:-7}")
+scipy=$("$venv/bin/python" benches/scipy_nltp.py rig-config/models/locust-G.toml "$y0" "${REPEATS:-7}")
 RUST="$rust" SCIPY="$scipy" "$venv/bin/python" - <<'PY'
 import json, os
 r, s = json.loads(os.environ["RUST"]), json.loads(os.environ["SCIPY"])
