@@ -150,6 +150,13 @@ const CASES: &[(&str, &str, &str)] = &[
         "angles_deg = [-20.0, 5.0, 60.0]",
         "payload_calibration.angles_deg",
     ),
+    // Three holds, two angles: the payload's fit could not separate its
+    // unknowns, and the run would fail after the holds (exit 14).
+    (
+        "angles_deg = [-20.0, 5.0, 30.0]",
+        "angles_deg = [5.0, 5.0, 30.0]",
+        "payload_calibration.angles_deg",
+    ),
     (
         "settle_s = 0.2",
         "settle_s = -0.2",

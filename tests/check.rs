@@ -334,7 +334,9 @@ fn a_saturated_channel_at_rest_fails_the_sensor() {
         first_failure(&report),
         ("balance".to_string(), "BalanceSample.status".to_string())
     );
-    let message = report["failures"][0]["message"].as_str().unwrap_or_default();
+    let message = report["failures"][0]["message"]
+        .as_str()
+        .unwrap_or_default();
     assert!(message.contains("Fz"), "{report:#}");
 }
 

@@ -157,6 +157,25 @@ pub enum PayloadFitError {
 
 /// Least-squares mass, centre of mass and bias from static holds.
 ///
+/// Pitches closer than this, rad, are one angle to the payload's fit.
+pub const DISTINCT_PITCH_RAD: f64 = 1e-3;
+
+/// How many of `pitches` (rad) differ from every one before them by
+/// [`DISTINCT_PITCH_RAD`] or more. Allocates nothing: quadratic in a
+/// calibration's few holds.
+pub fn distinct_pitches(pitches: impl Iterator<Item = f64> + Clone) -> usize {
+    pitches
+        .clone()
+        .enumerate()
+        .filter(|&(i, pitch)| {
+            pitches
+                .clone()
+                .take(i)
+                .all(|before| (before - pitch).abs() >= DISTINCT_PITCH_RAD)
+        })
+        .count()
+}
+
 /// With `p = m c` the model is linear: `F_i = m g_s(θ_i) + b_F` and
 /// `M_i = p × g_s(θ_i) + b_M`, ten unknowns, six equations a hold.
 /// Gravity stays in the sensor's x–z plane, which still separates every
@@ -164,15 +183,7 @@ pub enum PayloadFitError {
 /// normal equations, so it allocates nothing and can run on the loop
 /// thread at the end of the payload-calibration phase.
 pub fn identify_payload(holds: &[StaticHold], gravity: f64) -> Result<PayloadFit, PayloadFitError> {
-    let mut distinct = 0;
-    for (i, hold) in holds.iter().enumerate() {
-        if holds[..i]
-            .iter()
-            .all(|h| (h.pitch - hold.pitch).abs() >= 1e-3)
-        {
-            distinct += 1;
-        }
-    }
+    let distinct = distinct_pitches(holds.iter().map(|h| h.pitch));
     if distinct < 3 {
         return Err(PayloadFitError::TooFewAngles(distinct));
     }

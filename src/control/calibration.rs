@@ -67,6 +67,18 @@ impl PayloadCalibrationPlan {
         {
             return Some(("angles_deg", format!("must be within ±40°, found {a}")));
         }
+        let distinct =
+            crate::compensation::distinct_pitches(self.angles_deg.iter().map(|a| a.to_radians()));
+        if distinct < 3 {
+            return Some((
+                "angles_deg",
+                format!(
+                    "needs 3 distinct angles (at least {:.2}° apart) to identify the payload, found {distinct} in {:?}",
+                    crate::compensation::DISTINCT_PITCH_RAD.to_degrees(),
+                    self.angles_deg
+                ),
+            ));
+        }
         for (key, value) in [
             ("settle_s", self.settle_s),
             ("hold_s", self.hold_s),
