@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use tether_rig::control::{ExperimentInputs, ExperimentPlan, SampleRecord, build_experiment};
-use tether_rig::sim::SimulatedRig;
+use tether_rig::simulated_rig::SimulatedRig;
 
 /// The median wall time of `repeats` calls of `f`, s.
 pub fn median_seconds(repeats: usize, mut f: impl FnMut()) -> f64 {

@@ -19,7 +19,7 @@ use std::time::Instant;
 use tether_rig::fit::series::{FitOptions, Kind, Recording, fit_series};
 use tether_rig::fit::{fit_fourier_multi, phase_vector};
 use tether_rig::model::load_builtin;
-use tether_rig::sim::{LocustSimConfig, SimulatedLocust};
+use tether_rig::simulated_rig::{LocustSimConfig, SimulatedLocust};
 
 const RATE: f64 = 10_000.0;
 const SAMPLES: usize = 150_000;

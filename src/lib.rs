@@ -9,7 +9,7 @@
 //! [`cueing`] turns the state into stage commands, [`platform`] sends
 //! them, and [`log`] stores everything as MCAP. Below them, [`stages`]
 //! and [`canopen`] are vocabulary both the controller and the simulated
-//! rig ([`sim`]) speak. `docs/architecture.md` walks the sample's path.
+//! rig ([`simulated_rig`]) speak. `docs/architecture.md` walks the sample's path.
 
 // Index loops over small fixed arrays read like the equations they code.
 #![allow(clippy::needless_range_loop)]
@@ -35,5 +35,5 @@ pub mod plot;
 pub mod rig;
 pub mod rt;
 pub mod run;
-pub mod sim;
+pub mod simulated_rig;
 pub mod stages;

@@ -13,7 +13,7 @@ use std::process::{Command, Output, Stdio};
 use serde_json::Value;
 use tether_rig::rig::RigSpec;
 use tether_rig::run::check::MIN_REST_MARGIN;
-use tether_rig::sim::SimulatedRig;
+use tether_rig::simulated_rig::SimulatedRig;
 
 mod common;
 use common::{KilledOnDrop as Mock, announced, fresh_dir, one_mock_at_a_time};

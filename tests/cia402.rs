@@ -16,7 +16,7 @@ use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Error, Cia402Platform, StopReason};
 use tether_rig::platform::{Delivery, Platform};
-use tether_rig::sim::cia402_drive::{
+use tether_rig::simulated_rig::cia402_drive::{
     DriveConfig, DriveCounts, ServeLimits, SimDrive, serve, vendor,
 };
 use tether_rig::stages::PlatformPose;

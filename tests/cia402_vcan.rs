@@ -17,7 +17,7 @@ use tether_rig::clock::{monotonic_ns, sleep_until_ns};
 use tether_rig::control::PlatformCommand;
 use tether_rig::platform::Platform;
 use tether_rig::platform::cia402::{Cia402Config, Cia402Platform, StopReason};
-use tether_rig::sim::cia402_drive::vendor;
+use tether_rig::simulated_rig::cia402_drive::vendor;
 use tether_rig::stages::PlatformPose;
 
 use cia402_support::{DISABLE_WALK, closed_loop_pitch, replay_servo};

@@ -8,7 +8,7 @@ use tether_rig::control::{ForceHold, LoopConfig, LoopCore};
 use tether_rig::model::{BodyState, Dynamics, Envelope, forward_flight, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, most_persistent_t0, simulate};
-use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::simulated_rig::{RigConfig, SimulatedRig};
 use tether_rig::stages::PlatformPose;
 
 struct Flight {

@@ -5,7 +5,7 @@
 
 use tether_rig::control::{FlightDetector, FlightDetectorConfig};
 use tether_rig::model::load_builtin;
-use tether_rig::sim::{LocustSimConfig, SimulatedLocust};
+use tether_rig::simulated_rig::{LocustSimConfig, SimulatedLocust};
 
 #[test]
 fn a_rest_bout_is_detected_and_the_return_to_flight_too() {

@@ -30,7 +30,7 @@ use tether_rig::log::{LogHeader, LogOptions, LogWriter};
 use tether_rig::platform::{Delivery, Platform, PlatformError, PlatformStatus};
 use tether_rig::rig::Hardware;
 use tether_rig::run::{LinkCore, LinkKind, LinkStop};
-use tether_rig::sim::SimulatedRig;
+use tether_rig::simulated_rig::SimulatedRig;
 use tether_rig::stages::PlatformPose;
 
 const RATE: u32 = 10_000;

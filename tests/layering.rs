@@ -110,7 +110,7 @@ fn the_reader_sees_every_import_the_graph_is_built_from() {
     // The parser against a hand-written text: names in `use` lists, in
     // paths, and none from comments.
     let text = "use crate::{control, log::LogSink};\n\
-                let x = crate::cueing::CueingConfig::ideal(1); // crate::sim\n\
+                let x = crate::cueing::CueingConfig::ideal(1); // crate::simulated_rig\n\
                 /// crate::plot in a doc\n";
     let found = imported_modules(text);
     assert_eq!(
@@ -136,7 +136,7 @@ fn the_controller_never_imports_the_simulated_rig() {
         "canopen",
         "model",
     ] {
-        let files = importers(&graph, stage, "sim");
+        let files = importers(&graph, stage, "simulated_rig");
         assert!(files.is_empty(), "{stage} imports sim in {files:?}");
     }
 }
@@ -162,10 +162,10 @@ fn the_shared_vocabulary_imports_neither_side() {
     for (below, above) in [
         ("stages", "cueing"),
         ("stages", "control"),
-        ("stages", "sim"),
+        ("stages", "simulated_rig"),
         ("stages", "platform"),
         ("canopen", "platform"),
-        ("canopen", "sim"),
+        ("canopen", "simulated_rig"),
         ("canopen", "run"),
     ] {
         let files = importers(&graph, below, above);

@@ -19,7 +19,7 @@ use tether_rig::control::{
 use tether_rig::log::{LogHeader, LogOptions, LogSink, LogWriter};
 use tether_rig::platform::{Delivery, Platform, PlatformError, PlatformStatus};
 use tether_rig::run::{LinkCore, LinkKind, LinkStop};
-use tether_rig::sim::SimulatedRig;
+use tether_rig::simulated_rig::SimulatedRig;
 
 const RATE: u32 = 10_000;
 const LATCH: u32 = 20;

@@ -21,8 +21,8 @@ use tether_rig::control::{LoopConfig, LoopCore, PlatformCommand};
 use tether_rig::model::{forward_flight, load_builtin};
 use tether_rig::platform::cia402::{Cia402Config, Cia402Platform};
 use tether_rig::platform::{Delivery, Platform};
-use tether_rig::sim::cia402_drive::{DriveConfig, SimDrive, vendor};
-use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::simulated_rig::cia402_drive::{DriveConfig, SimDrive, vendor};
+use tether_rig::simulated_rig::{RigConfig, SimulatedRig};
 use tether_rig::stages::PlatformPose;
 
 use counting_alloc::{allocations_in, unwatched};

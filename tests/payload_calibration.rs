@@ -13,7 +13,7 @@ use tether_rig::control::{
 };
 use tether_rig::cueing::CueingConfig;
 use tether_rig::model::{forward_flight, load_builtin};
-use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::simulated_rig::{RigConfig, SimulatedRig};
 use tether_rig::stages::{PlatformPose, Stages};
 
 const RATE: u32 = 10_000;

@@ -11,7 +11,7 @@ use tether_rig::compensation::{
     PayloadFit, PayloadModel, PlatformKinematics, StaticHold, identify_payload,
     identify_pitch_inertia,
 };
-use tether_rig::sim::payload_sensor_wrench;
+use tether_rig::simulated_rig::payload_sensor_wrench;
 
 const G: f64 = 9.8066;
 

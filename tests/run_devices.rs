@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
-use tether_rig::sim::parse_truth;
+use tether_rig::simulated_rig::parse_truth;
 
 mod common;
 use common::{STARVED_MOCK_WATCHDOG, one_mock_at_a_time, unique_rig};

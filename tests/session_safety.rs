@@ -7,7 +7,7 @@ use tether_rig::control::{
 };
 use tether_rig::faults::{Fault, ScheduledFault};
 use tether_rig::model::{Envelope, forward_flight, load_builtin};
-use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::simulated_rig::{RigConfig, SimulatedRig};
 use tether_rig::stages::PlatformPose;
 
 /// A session whose first trial starts at the first sample, so that faults

@@ -8,7 +8,7 @@ use tether_rig::balance::{SampleOrder, SerialSampleDecoder};
 use tether_rig::faults::{Fault, ScheduledFault};
 use tether_rig::fit::fit_fourier;
 use tether_rig::model::{Series, load_builtin};
-use tether_rig::sim::{LocustSimConfig, RigConfig, SimulatedRig};
+use tether_rig::simulated_rig::{LocustSimConfig, RigConfig, SimulatedRig};
 use tether_rig::stages::{PlatformAxis, PlatformPose};
 
 /// `(first, last, count)` of a list of sample indices, so a failure

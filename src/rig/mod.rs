@@ -26,7 +26,7 @@ use crate::control::PayloadCalibrationPlan;
 use crate::files::FileError;
 use crate::model::{LocustModel, builtin_model_text, load_builtin};
 use crate::platform::cia402::Cia402Config;
-use crate::sim::{RawSim, RigConfig, SimulatedRig};
+use crate::simulated_rig::{RawSim, RigConfig, SimulatedRig};
 use crate::stages::Stages;
 
 #[derive(Deserialize)]
@@ -386,7 +386,8 @@ impl RigSpec {
                         ));
                     }
                 }
-                let (locust, model_text, rig) = crate::sim::simulated_rig(sim, rate, path, model)?;
+                let (locust, model_text, rig) =
+                    crate::simulated_rig::simulated_rig(sim, rate, path, model)?;
                 let host = HostRig {
                     balance_full_scale: rig.sensor.full_scale(),
                     calibration: SimulatedRig::new(&locust, rig.clone())

@@ -190,7 +190,7 @@ impl CspTargets {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::cia402_drive::SimDrive;
+    use crate::simulated_rig::cia402_drive::SimDrive;
     use firmware_proto::latch::{LineRule, StageSetpoint};
 
     /// The host's model of a CSP drive's interpolation against the

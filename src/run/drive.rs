@@ -25,7 +25,7 @@ use crate::control::{
 use crate::log::LogSink;
 use crate::platform::Platform;
 use crate::rig::{BalanceDevice, Devices, PlatformDevice};
-use crate::sim::{RigConfig, SimulatedRig};
+use crate::simulated_rig::{RigConfig, SimulatedRig};
 
 /// What a run tells its operator as it goes, for the CLI to print. The
 /// loop thread says nothing else until the loop has ended.

@@ -6,8 +6,8 @@
 use tether_rig::canopen::cia402::State;
 use tether_rig::control::{ForceHold, LoopConfig, LoopCore};
 use tether_rig::model::{forward_flight, load_builtin};
-use tether_rig::sim::cia402_drive::ServoModel;
-use tether_rig::sim::{RigConfig, SimulatedRig};
+use tether_rig::simulated_rig::cia402_drive::ServoModel;
+use tether_rig::simulated_rig::{RigConfig, SimulatedRig};
 use tether_rig::stages::PlatformPose;
 
 /// The states a disable walks an enabled drive through: disable

@@ -9,8 +9,8 @@ use crate::canopen::cia301::NodeId;
 use crate::cli::{CanLayoutArg, MockBalanceArgs, NetftOutputArg};
 use crate::faults::ScheduledFault;
 use crate::model::load_builtin;
-use crate::sim::cia402_drive::{DriveConfig, DriveFault, report_line};
-use crate::sim::{
+use crate::simulated_rig::cia402_drive::{DriveConfig, DriveFault, report_line};
+use crate::simulated_rig::{
     MockBalanceOptions, NetftOptions, NetftOutput, RigConfig, SharedDrive, serve_can, serve_netft,
     serve_serial,
 };
@@ -230,7 +230,7 @@ fn serve_netft_box(
     Ok(())
 }
 
-fn report_outcome(outcome: &crate::sim::MockOutcome, out: &mut std::io::Stdout) {
+fn report_outcome(outcome: &crate::simulated_rig::MockOutcome, out: &mut std::io::Stdout) {
     for fault in &outcome.injected {
         let _ = writeln!(
             out,

@@ -9,7 +9,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::canopen::bus::SocketCanBus;
 use crate::canopen::cia301::{AbortCode, Address, NodeId};
 use crate::cli::MockCia402Args;
-use crate::sim::cia402_drive::{
+use crate::simulated_rig::cia402_drive::{
     DriveConfig, DriveFault, ServeLimits, SimDrive, parse_u32, report_line, serve,
 };
 

@@ -27,7 +27,7 @@ use super::{
 };
 use crate::balance::{RDT_RECORD_LEN, RdtCommand, RdtRecord, RdtRequest, rdt_status_word};
 use crate::clock::{monotonic_ns, sleep_until_ns};
-use crate::sim::rig::SimulatedRig;
+use crate::simulated_rig::rig::SimulatedRig;
 
 /// What the simulated box sends as its six values.
 #[derive(Clone, Copy, Debug, PartialEq)]
