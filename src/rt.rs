@@ -8,18 +8,40 @@
 //! and a parent-death signal (`prctl`, which nix wraps only behind a
 //! feature this crate does not build).
 
+use nix::errno::Errno;
 use nix::sched::{CpuSet, sched_setaffinity};
 use nix::sys::mman::{MlockAllFlags, mlockall};
 use nix::unistd::Pid;
+
+/// Why the kernel or the C library refused a call here.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum RtError {
+    #[error("{call}: {errno}")]
+    Refused { call: &'static str, errno: Errno },
+    #[error("mallopt(M_MMAP_THRESHOLD) refused")]
+    MalloptRefused,
+    #[error("the parent process {0} has already exited")]
+    ParentGone(u32),
+}
+
+impl RtError {
+    /// `call` failed, with the errno it left.
+    fn last(call: &'static str) -> Self {
+        Self::Refused {
+            call,
+            errno: Errno::last(),
+        }
+    }
+}
 
 /// What the calling thread actually got.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RealtimeReport {
     /// `Ok(priority)` under SCHED_FIFO, or why not.
-    pub fifo: Result<i32, String>,
-    pub memory_locked: Result<(), String>,
+    pub fifo: Result<i32, RtError>,
+    pub memory_locked: Result<(), RtError>,
     /// `Some(Ok(cpu))` when pinned, `None` when not asked.
-    pub pinned: Option<Result<usize, String>>,
+    pub pinned: Option<Result<usize, RtError>>,
 }
 
 impl std::fmt::Display for RealtimeReport {
@@ -59,16 +81,17 @@ pub fn enter_realtime(priority: i32, cpu: Option<usize>) -> RealtimeReport {
     let fifo = if status == 0 {
         Ok(priority)
     } else {
-        Err(std::io::Error::last_os_error().to_string())
+        Err(RtError::last("sched_setscheduler"))
     };
-    let memory_locked =
-        mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE).map_err(|e| e.to_string());
+    let refused = |call| move |errno| RtError::Refused { call, errno };
+    let memory_locked = mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE)
+        .map_err(refused("mlockall"));
     let pinned = cpu.map(|cpu| {
         let mut set = CpuSet::new();
-        set.set(cpu).map_err(|e| e.to_string())?;
+        set.set(cpu).map_err(refused("CPU_SET"))?;
         sched_setaffinity(Pid::from_raw(0), &set)
             .map(|()| cpu)
-            .map_err(|e| e.to_string())
+            .map_err(refused("sched_setaffinity"))
     });
     RealtimeReport {
         fifo,
@@ -79,14 +102,14 @@ pub fn enter_realtime(priority: i32, cpu: Option<usize>) -> RealtimeReport {
 
 /// Lowers the calling thread's priority to `nice` (0..=19): for threads
 /// that are best effort beside the loop, such as the live view's.
-pub fn lower_thread_priority(nice: i32) -> Result<(), String> {
+pub fn lower_thread_priority(nice: i32) -> Result<(), RtError> {
     // SAFETY: `setpriority` takes plain integers; on Linux, who 0 with
     // PRIO_PROCESS is the calling thread. It has no memory effects.
     let status = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice.clamp(0, 19)) };
     if status == 0 {
         Ok(())
     } else {
-        Err(std::io::Error::last_os_error().to_string())
+        Err(RtError::last("setpriority"))
     }
 }
 
@@ -155,14 +178,14 @@ pub const MMAP_THRESHOLD_BYTES: i32 = 128 * 1024;
 /// largest block freed so far, after which blocks such as a log part's
 /// write buffer and compressor come from an arena, whose freed memory it
 /// keeps: resident for good under `mlockall`. Call before threads start.
-pub fn hold_mmap_threshold(bytes: i32) -> Result<(), String> {
+pub fn hold_mmap_threshold(bytes: i32) -> Result<(), RtError> {
     // SAFETY: `mallopt` takes two integers and changes allocator settings;
     // called before other threads exist, nothing allocates concurrently.
     let status = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, bytes) };
     if status == 1 {
         Ok(())
     } else {
-        Err("mallopt(M_MMAP_THRESHOLD) refused".to_string())
+        Err(RtError::MalloptRefused)
     }
 }
 
@@ -180,7 +203,7 @@ pub fn restore_default_sigpipe() {
 /// dies (strictly: when the parent's thread that started it ends), so a
 /// mock balance never outlives the `tether run` that started it, even one
 /// killed with `kill -9`. `Err` if the parent is already gone.
-pub fn exit_with_parent(parent: u32) -> Result<(), String> {
+pub fn exit_with_parent(parent: u32) -> Result<(), RtError> {
     // SAFETY: prctl(PR_SET_PDEATHSIG) takes integer arguments and sets
     // only this process's death signal; no memory is passed.
     let status = unsafe {
@@ -193,15 +216,12 @@ pub fn exit_with_parent(parent: u32) -> Result<(), String> {
         )
     };
     if status != 0 {
-        return Err(format!(
-            "prctl(PR_SET_PDEATHSIG): {}",
-            std::io::Error::last_os_error()
-        ));
+        return Err(RtError::last("prctl(PR_SET_PDEATHSIG)"));
     }
     // A parent that died before the call left no one to signal the death.
     let now = nix::unistd::getppid().as_raw();
     if u32::try_from(now).ok() != Some(parent) {
-        return Err(format!("the parent process {parent} has already exited"));
+        return Err(RtError::ParentGone(parent));
     }
     Ok(())
 }

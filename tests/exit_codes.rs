@@ -651,22 +651,23 @@ fn the_help_and_the_docs_list_every_exit_status_and_no_other() {
     }
 }
 
-/// A payload calibration that cannot fit (all three holds at one angle:
-/// the payload's weight cannot be told from the balance's bias) stops the
-/// session before any trial with the calibration status, and the log
-/// says why.
+/// A payload calibration whose holds do not fit one payload (the bias
+/// jumped between them) stops the session before any trial with the
+/// calibration status, and the log says why.
 #[test]
 fn a_failed_payload_calibration_exits_with_its_status() {
     let dir = TempDir::new("calibration");
     let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
         .unwrap();
-    let one_angle = sim.replace(
-        "angles_deg = [-20.0, 5.0, 30.0]",
-        "angles_deg = [5.0, 5.0, 5.0]",
+    // The balance's bias jumps by 50 mN on Fx between the holds (the
+    // config refuses holds that could not separate the unknowns at all):
+    // the holds no longer fit one payload, and the fit finds a negative
+    // mass.
+    let disturbed = format!(
+        "{sim}\n[[sim.faults]]\nkind = \"bias_jump\"\nstep = [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]\nat_s = 1.5\n"
     );
-    assert_ne!(one_angle, sim, "sim.toml's calibration angles changed");
-    let config = dir.0.join("one-angle.toml");
-    std::fs::write(&config, one_angle).unwrap();
+    let config = dir.0.join("disturbed.toml");
+    std::fs::write(&config, disturbed).unwrap();
     let out = run(
         &dir.0,
         &["--config", config.to_str().unwrap(), "--name", "cal"],
@@ -676,9 +677,7 @@ fn a_failed_payload_calibration_exits_with_its_status() {
     let log = read_log(&dir.0.join("cal.mcap")).unwrap();
     let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
     assert!(
-        events
-            .iter()
-            .any(|e| e.text.contains("distinct pitch angles, got 1")),
+        events.iter().any(|e| e.text.contains("non-positive mass")),
         "{events:#?}"
     );
     assert!(

@@ -155,8 +155,6 @@ pub enum PayloadFitError {
     NonPositiveMass(f64),
 }
 
-/// Least-squares mass, centre of mass and bias from static holds.
-///
 /// Pitches closer than this, rad, are one angle to the payload's fit.
 pub const DISTINCT_PITCH_RAD: f64 = 1e-3;
 
@@ -176,6 +174,8 @@ pub fn distinct_pitches(pitches: impl Iterator<Item = f64> + Clone) -> usize {
         .count()
 }
 
+/// Least-squares mass, centre of mass and bias from static holds.
+///
 /// With `p = m c` the model is linear: `F_i = m g_s(θ_i) + b_F` and
 /// `M_i = p × g_s(θ_i) + b_M`, ten unknowns, six equations a hold.
 /// Gravity stays in the sensor's x–z plane, which still separates every

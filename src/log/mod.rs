@@ -14,8 +14,9 @@ pub mod writer;
 
 pub use reader::{LogContents, LogReadError, read_log};
 pub use writer::{
-    LogHeader, LogOptions, LogSink, LogTrouble, LogWriter, MessageOut, OverflowPolicy, RecordTap,
-    StateTrajectory, TapFactory, WriterReport, event_message, sample_messages, write_state_log,
+    LogHeader, LogOptions, LogSink, LogTrouble, LogWriteError, LogWriter, MessageOut,
+    OverflowPolicy, RecordTap, StateTrajectory, TapFactory, WriterReport, event_message,
+    sample_messages, write_state_log,
 };
 
 /// The generated message types of `tether.proto`.

@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::reader::{DamagedChunk, LogReadError, read_log};
-use super::writer::{close, create_new_mcap};
+use super::writer::{LogWriteError, close, create_new_mcap};
 use super::{LogHeader, LogOptions, topics};
 
 #[derive(Debug, thiserror::Error)]
@@ -22,8 +22,8 @@ pub enum RecoverError {
     Read(#[from] LogReadError),
     #[error("{path} exists: recovery never writes over a file (name another with --out)")]
     Exists { path: PathBuf },
-    #[error("{problem}")]
-    Write { problem: String },
+    #[error(transparent)]
+    Write(#[from] LogWriteError),
     #[error(
         "{path}: its schemas are not this build's tether.proto (a log of another version): recover it with that version"
     )]
@@ -86,14 +86,14 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecoverErro
             .map(|a| (a.name.clone(), a.media_type.clone(), a.data.clone()))
             .collect(),
     };
-    let write_error = |problem: String| RecoverError::Write { problem };
+    let write_error = |e: mcap::McapError| RecoverError::from(LogWriteError::write(output, &e));
     let mut out = create_new_mcap(output, &header, &LogOptions::default()).map_err(|e| {
         if output.exists() {
             RecoverError::Exists {
                 path: output.to_owned(),
             }
         } else {
-            write_error(e)
+            RecoverError::Write(e)
         }
     })?;
     let mut report = RecoverReport {
@@ -105,7 +105,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecoverErro
     let raw_topic = topics::ALL.iter().position(|t| *t == topics::RAW);
     let written = log.for_each_message(|m| -> Result<(), RecoverError> {
         out.put_raw(m.topic, m.sequence, m.log_time, m.publish_time, m.data)
-            .map_err(|e| write_error(format!("cannot write {}: {e}", output.display())))?;
+            .map_err(write_error)?;
         report.messages += 1;
         if Some(m.topic) == raw_topic
             && let Ok(raw) = <super::schema::RawSample as prost::Message>::decode(m.data)
@@ -147,9 +147,9 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecoverErro
             ]
             .into(),
         )
-        .map_err(|e| write_error(format!("cannot write {}: {e}", output.display())))
+        .map_err(write_error)
     });
-    let closed = close(out.into_part(), output).map_err(write_error);
+    let closed = close(out.into_part(), output).map_err(RecoverError::Write);
     if let Err(e) = finish.and(closed) {
         // A partial copy is no recovery: it goes, the input stays.
         let _ = std::fs::remove_file(output);

@@ -792,6 +792,43 @@ fn describe(e: &EventRecord) -> String {
     }
 }
 
+/// Why a log could not be written: the file, and what failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LogWriteError {
+    #[error("cannot create {}: {source}", path.display())]
+    Create {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot write {}: {cause}", path.display())]
+    Write { path: PathBuf, cause: String },
+    #[error("cannot start the log writer thread: {0}")]
+    Thread(std::io::Error),
+    /// The first failure is the one to report; a second after it (the
+    /// same full disk, say) is added, not swapped in.
+    #[error("{first}; then {then}")]
+    Then {
+        first: Box<LogWriteError>,
+        then: Box<LogWriteError>,
+    },
+}
+
+impl LogWriteError {
+    pub(super) fn write(path: &Path, error: &dyn std::error::Error) -> Self {
+        Self::Write {
+            path: path.to_owned(),
+            cause: with_cause(error),
+        }
+    }
+
+    fn create(path: &Path, source: std::io::Error) -> Self {
+        Self::Create {
+            path: path.to_owned(),
+            source,
+        }
+    }
+}
+
 /// An error and its causes, as one line: mcap's own messages are generic.
 fn with_cause(error: &dyn std::error::Error) -> String {
     let mut text = error.to_string();
@@ -803,14 +840,13 @@ fn with_cause(error: &dyn std::error::Error) -> String {
     text
 }
 
-fn create_file(path: &Path, replace_existing: bool) -> Result<File, String> {
+fn create_file(path: &Path, replace_existing: bool) -> Result<File, LogWriteError> {
     let mut open = std::fs::OpenOptions::new();
     match replace_existing {
         true => open.write(true).create(true).truncate(true),
         false => open.write(true).create_new(true),
     };
-    open.open(path)
-        .map_err(|e| format!("cannot create {}: {e}", path.display()))
+    open.open(path).map_err(|e| LogWriteError::create(path, e))
 }
 
 fn create_mcap(
@@ -818,7 +854,7 @@ fn create_mcap(
     header: &LogHeader,
     options: &LogOptions,
     budget: Option<Arc<AtomicU64>>,
-) -> Result<(PartWriter, Channels), String> {
+) -> Result<(PartWriter, Channels), LogWriteError> {
     start_mcap(
         path,
         create_file(path, options.replace_existing)?,
@@ -835,9 +871,9 @@ fn start_mcap(
     header: &LogHeader,
     options: &LogOptions,
     budget: Option<Arc<AtomicU64>>,
-) -> Result<(PartWriter, Channels), String> {
+) -> Result<(PartWriter, Channels), LogWriteError> {
     let file = LogFile { file, budget };
-    let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
+    let fail = |e: mcap::McapError| LogWriteError::write(path, &e);
     let mut mcap = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_level(options.compression_level)
@@ -888,9 +924,8 @@ pub(super) fn create_new_mcap(
     path: &Path,
     header: &LogHeader,
     options: &LogOptions,
-) -> Result<RawOut, String> {
-    let file =
-        File::create_new(path).map_err(|e| format!("cannot create {}: {e}", path.display()))?;
+) -> Result<RawOut, LogWriteError> {
+    let file = File::create_new(path).map_err(|e| LogWriteError::create(path, e))?;
     let (mcap, channels) = start_mcap(path, file, header, options, None)?;
     Ok(RawOut { mcap, channels })
 }
@@ -952,7 +987,7 @@ pub fn write_state_log(
     path: &Path,
     header: &LogHeader,
     trajectories: &[StateTrajectory<'_>],
-) -> Result<u64, String> {
+) -> Result<u64, LogWriteError> {
     let options = LogOptions {
         replace_existing: true,
         ..LogOptions::default()
@@ -967,7 +1002,7 @@ pub fn write_state_log(
         period_ns: 0.0,
         messages: 0,
     };
-    let fail = |e: mcap::McapError| format!("cannot write {}: {}", path.display(), with_cause(&e));
+    let fail = |e: mcap::McapError| LogWriteError::write(path, &e);
     let (free, fitted) = (Envelope::free_flight(), Envelope::fitted());
     let mut sample = 0u64;
     for (trial, run) in trajectories.iter().enumerate() {
@@ -1022,7 +1057,7 @@ impl LogWriter {
         header: LogHeader,
         options: LogOptions,
         tap: Option<TapFactory>,
-    ) -> Result<(Self, LogSink), String> {
+    ) -> Result<(Self, LogSink), LogWriteError> {
         let budget = options
             .fail_after_bytes
             .map(|bytes| Arc::new(AtomicU64::new(bytes)));
@@ -1069,7 +1104,7 @@ impl LogWriter {
                     tap,
                 )
             })
-            .map_err(|e| format!("cannot start the log writer thread: {e}"))?;
+            .map_err(LogWriteError::Thread)?;
         Ok((
             Self { thread },
             LogSink {
@@ -1119,12 +1154,11 @@ fn file_name(path: &Path) -> String {
 
 /// Finishes a part's file: the summary, then the buffer to the file, so a
 /// failed last write is an error here, not lost in a drop.
-pub(super) fn close(mut mcap: PartWriter, path: &Path) -> Result<(), String> {
-    mcap.finish()
-        .map_err(|e| format!("cannot write {}: {}", path.display(), with_cause(&e)))?;
+pub(super) fn close(mut mcap: PartWriter, path: &Path) -> Result<(), LogWriteError> {
+    mcap.finish().map_err(|e| LogWriteError::write(path, &e))?;
     mcap.into_inner()
         .into_inner()
-        .map_err(|e| format!("cannot write {}: {}", path.display(), e.error()))?;
+        .map_err(|e| LogWriteError::write(path, e.error()))?;
     Ok(())
 }
 
@@ -1136,14 +1170,13 @@ impl Parts {
         encoder: &mut Encoder,
         sample: u64,
         options: &LogOptions,
-    ) -> Result<(), String> {
+    ) -> Result<(), LogWriteError> {
         let every = self.split_every.unwrap_or(u64::MAX).max(1);
         self.next_split = Some((sample / every).saturating_add(1).saturating_mul(every));
         let current = self.current().to_owned();
         let number = self.written.len() + 1;
         let next = part_path(&self.first, number);
-        let written =
-            |e: mcap::McapError| format!("cannot write {}: {}", current.display(), with_cause(&e));
+        let written = |e: mcap::McapError| LogWriteError::write(&current, &e);
         // The next file first: a part names its successor only once it
         // exists. If it cannot be made, this part ends the log.
         let file = match create_file(&next, options.replace_existing) {
@@ -1152,7 +1185,10 @@ impl Parts {
                 // The first cause is the one to report; a failed close
                 // after it (the same full disk, say) is added, not swapped in.
                 return match encoder.mcap.take().map(|part| close(part, &current)) {
-                    Some(Err(cannot_close)) => Err(format!("{cannot_create}; then {cannot_close}")),
+                    Some(Err(cannot_close)) => Err(LogWriteError::Then {
+                        first: Box::new(cannot_create),
+                        then: Box::new(cannot_close),
+                    }),
                     _ => Err(cannot_create),
                 };
             }
@@ -1259,17 +1295,13 @@ fn drain(
     let mut next_sample = 0u64;
     let mut last_sequence: Option<u64> = None;
     let mut last_arrival: Option<u64> = None;
-    let mut failure: Option<String> = None;
+    let mut failure: Option<LogWriteError> = None;
     // (samples, messages) in chunks whose write has completed: a chunk
     // is on the file once a flush or a part's close returns.
     let mut committed = (0u64, 0u64);
-    let fail = |error: mcap::McapError, failure: &mut Option<String>, part: &Path| {
+    let fail = |error: mcap::McapError, failure: &mut Option<LogWriteError>, part: &Path| {
         if failure.is_none() {
-            *failure = Some(format!(
-                "cannot write {}: {}",
-                part.display(),
-                with_cause(&error)
-            ));
+            *failure = Some(LogWriteError::write(part, &error));
             shared.failed.store(true, Ordering::Relaxed);
         }
     };
@@ -1444,7 +1476,7 @@ fn drain(
         .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
         .sum();
     report.parts = parts.written;
-    report.error = failure;
+    report.error = failure.map(|e| e.to_string());
     report
 }
 
