@@ -311,6 +311,20 @@ fn refused_arguments_exit_with_the_arguments_status_naming_the_option() {
     exited(&out, ExitStatus::BadArguments);
     assert!(stderr(&out).contains("--rig"), "{}", stderr(&out));
     assert!(files_in(&dir.0).is_empty(), "{:?}", files_in(&dir.0));
+    // The mock balance's own, refused before it opens a port.
+    for (value, option) in [
+        (["--rate", "0"], "--rate"),
+        (["--duration", "0"], "--duration"),
+        (["--idle-exit-s", "0"], "--idle-exit-s"),
+    ] {
+        let out = tether()
+            .args(["mock-balance", "--serial"])
+            .args(value)
+            .output()
+            .unwrap();
+        exited(&out, ExitStatus::BadArguments);
+        assert!(stderr(&out).contains(option), "{value:?}: {}", stderr(&out));
+    }
 }
 
 /// A real rig's config whose balance is not plugged in: the device status,

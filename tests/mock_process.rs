@@ -188,3 +188,41 @@ fn the_balance_answers_set_rate_and_identity() {
             .all(|w| w[1].device_time_us - w[0].device_time_us == 200)
     );
 }
+
+/// A mock started for a host that never comes, and one whose host
+/// streamed and then stopped, end by themselves after --idle-exit-s and
+/// exit 0, having served what was asked in between.
+#[test]
+fn an_idle_mock_exits_after_its_idle_limit() {
+    let wait = |child: &mut Child| {
+        // A bound for a hang only: the limit itself is 0.3 s.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                return status;
+            }
+            assert!(Instant::now() < deadline, "the idle mock never exited");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    let (mut never, _, _) = start(&["--idle-exit-s", "0.3"]);
+    assert!(wait(&mut never).success());
+
+    let (mut served, path, _) = start(&["--idle-exit-s", "0.3"]);
+    let mut balance = SerialBalance::open(&path, 3_000_000).unwrap();
+    balance
+        .send(&Message::BalanceCommand(BalanceCommand::StartStream))
+        .unwrap();
+    // Half a second of samples: longer than the limit.
+    let mut received = 0u32;
+    while received < 5_000 {
+        balance
+            .poll(Duration::from_millis(100), &mut |_, _| received += 1)
+            .expect("the streaming mock");
+    }
+    // Streaming held it past its limit; stopped, it ends.
+    balance
+        .send(&Message::BalanceCommand(BalanceCommand::StopStream))
+        .unwrap();
+    assert!(wait(&mut served).success());
+}

@@ -549,6 +549,11 @@ pub struct MockBalanceArgs {
     /// are counted once a host has started the stream (or with --autostart).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Exit after this many seconds with no host streaming: before the
+    /// first start, or since the last stop (default: wait for a host for
+    /// good). For scripts whose host may never come.
+    #[arg(long, value_name = "SECONDS")]
+    pub idle_exit_s: Option<f64>,
     /// Built-in locust whose forces the balance reads (default G).
     #[arg(long)]
     pub locust: Option<String>,

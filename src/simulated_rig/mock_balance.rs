@@ -57,6 +57,39 @@ pub struct MockBalanceOptions {
     /// The platform starts Enabled, as before the host sent Enable; when
     /// false it starts Disabled and obeys the lifecycle of the wire spec.
     pub platform_enabled_at_start: bool,
+    /// End after this long with no host streaming, ns (before the first
+    /// start, or since the last stop); `None` waits for a host for good.
+    pub idle_exit_ns: Option<u64>,
+}
+
+/// How long the device has been without a host streaming, against its
+/// limit: a script that started the mock for a host that never came must
+/// not leave it running.
+#[derive(Clone, Copy, Debug)]
+struct IdleLimit {
+    limit_ns: Option<u64>,
+    since_ns: Option<u64>,
+}
+
+impl IdleLimit {
+    fn new(limit_ns: Option<u64>) -> Self {
+        Self {
+            limit_ns,
+            since_ns: None,
+        }
+    }
+
+    /// Idle at `now_ns`: whether the limit has passed.
+    fn expired(&mut self, now_ns: u64) -> bool {
+        let since = *self.since_ns.get_or_insert(now_ns);
+        self.limit_ns
+            .is_some_and(|limit| now_ns.saturating_sub(since) >= limit)
+    }
+
+    /// A host is streaming.
+    fn reset(&mut self) {
+        self.since_ns = None;
+    }
 }
 
 impl MockBalanceOptions {
@@ -630,6 +663,7 @@ pub fn serve_serial(
     let mut written_intact: Option<u64> = None;
     let mut unplugged = false;
     let mut idle_report_ns = 0;
+    let mut idle = IdleLimit::new(options.idle_exit_ns);
     let mut k: u64 = 0;
     loop {
         while let Ok(m) = platform_rx.try_recv() {
@@ -667,12 +701,16 @@ pub fn serve_serial(
             break;
         }
         if !streaming {
+            if idle.expired(monotonic_ns()) {
+                break;
+            }
             idle_platform(&mut inputs, &mut rig, &mut idle_report_ns, &mut |m| {
                 send_or_drop(&mut platform, m)
             })?;
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
+        idle.reset();
         if options.lockstep
             && let Some(awaited) = written_intact
         {
@@ -881,6 +919,7 @@ pub fn serve_can(
         options.platform_enabled_at_start,
     );
     let mut idle_report_ns = 0;
+    let mut idle = IdleLimit::new(options.idle_exit_ns);
     let mut k: u64 = 0;
     while options.samples.is_none_or(|limit| k < limit) {
         while let Ok(frame) = socket.read_frame() {
@@ -911,6 +950,9 @@ pub fn serve_can(
             }
         }
         if !streaming {
+            if idle.expired(monotonic_ns()) {
+                break;
+            }
             if let Some(drive) = &mut drive {
                 drive.take_frames_until(monotonic_ns())?;
             } else {
@@ -919,6 +961,7 @@ pub fn serve_can(
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
+        idle.reset();
         if options.lockstep && k > 0 {
             // Wait for the setpoint computed from sample k - 1.
             let deadline = monotonic_ns() + 5_000_000_000;

@@ -155,6 +155,7 @@ pub fn serve_netft(
     let mut datagram = Vec::new();
     let per_datagram = netft.records_per_datagram.max(1) as usize;
     let mut request = [0u8; 64];
+    let mut idle = super::IdleLimit::new(options.idle_exit_ns);
     let mut k: u64 = 0;
     loop {
         while let Ok(m) = platform_rx.try_recv() {
@@ -194,12 +195,16 @@ pub fn serve_netft(
             break;
         }
         let Some(to) = client.filter(|_| streaming) else {
+            if idle.expired(monotonic_ns()) {
+                break;
+            }
             idle_platform(&mut inputs, &mut rig, &mut idle_report_ns, &mut |m| {
                 send_or_drop(&mut platform, m)
             })?;
             std::thread::sleep(Duration::from_millis(1));
             continue;
         };
+        idle.reset();
         if monotonic_ns() > next_due_ns + 1_000_000 {
             report.sent_late += 1;
         }

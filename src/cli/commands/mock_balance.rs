@@ -6,6 +6,7 @@ use anyhow::{Context, Result, anyhow, bail};
 
 use crate::balance::CanLayout;
 use crate::canopen::cia301::NodeId;
+use crate::cli::exit::BadArgument;
 use crate::cli::{CanLayoutArg, MockBalanceArgs, NetftOutputArg};
 use crate::faults::ScheduledFault;
 use crate::model::load_builtin;
@@ -46,12 +47,28 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
     };
     if let Some(rate) = args.rate {
         if rate == 0 || rate > 100_000 {
-            bail!("--rate must be 1..=100000 Hz, got {rate}");
+            return Err(
+                BadArgument::new("--rate", format!("must be 1..=100000 Hz, got {rate}")).into(),
+            );
         }
         rig.sample_rate_hz = rate;
     }
     if let Some(d) = args.duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
-        bail!("--duration must be positive and finite, got {d}");
+        return Err(BadArgument::new(
+            "--duration",
+            format!("must be positive and finite, got {d}"),
+        )
+        .into());
+    }
+    if let Some(s) = args
+        .idle_exit_s
+        .filter(|s| !(s.is_finite() && *s > 0.0 && *s <= 1e6))
+    {
+        return Err(BadArgument::new(
+            "--idle-exit-s",
+            format!("must be positive and at most 1e6 s, got {s}"),
+        )
+        .into());
     }
     if let Some(noise) = args.noise_counts {
         if !(noise.is_finite() && noise >= 0.0) {
@@ -140,6 +157,7 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         truth: args.truth.clone(),
         drive,
         platform_enabled_at_start: args.platform_enabled_at_start,
+        idle_exit_ns: args.idle_exit_s.map(|s| (s * 1e9) as u64),
     };
     // The announcements are how a host finds the ports; a host that stops
     // listening afterwards must not bring the device down (no println!,
