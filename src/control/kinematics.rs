@@ -223,8 +223,6 @@ pub struct SetpointBridge {
     /// The tick of the last setpoint sent, and of the one before it.
     last_tick: u64,
     previous_tick: Option<u64>,
-    /// Whether any setpoint went out yet: before one, nothing was missed.
-    sent_any: bool,
     /// The first tick of a fade back onto the plan under way, and the
     /// fade's length in ticks.
     fade_from: Option<u64>,
@@ -285,7 +283,6 @@ impl SetpointBridge {
             fade_offset: 0.0,
         };
         Self {
-            sent_any: false,
             fade_from: None,
             fade_ticks: (FADE_S / dt).round().max(1.0) as u64,
             line_rule,
@@ -339,18 +336,17 @@ impl SetpointBridge {
         }
         self.previous_tick = Some(self.last_tick);
         self.last_tick = due;
-        self.sent_any = true;
     }
 
     /// What to send for tick `due` (later than any sent before), planned
     /// as `planned`.
     pub fn send(&mut self, due: u64, planned: &PlatformCommand) -> PlatformCommand {
-        let missed = if self.sent_any {
+        // Before the first setpoint nothing was missed.
+        let missed = if self.previous_tick.is_some() {
             due.saturating_sub(self.last_tick + 1)
         } else {
             0
         };
-        self.sent_any = true;
         // The latch's line through the last two setpoints sent, `apart`
         // ticks apart (the platform's own rule).
         let ticks = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
@@ -397,7 +393,8 @@ impl SetpointBridge {
             // Past the line, the plan has left the braked stages behind:
             // the bridge catches it at a bounded acceleration. Within the
             // line, the plan curved away from it meanwhile: the setpoints
-            // go on from the line, at its speed, and fade onto the plan.
+            // go on from where the line would put them and fade onto the
+            // plan.
             axis.bridging |= beyond_line;
             if fade_starts && !axis.bridging {
                 axis.fade_offset = position + step - wanted;

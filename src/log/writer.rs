@@ -925,8 +925,7 @@ pub(super) fn create_new_mcap(
     header: &LogHeader,
     options: &LogOptions,
 ) -> Result<RawOut, LogWriteError> {
-    let file = File::create_new(path).map_err(|e| LogWriteError::create(path, e))?;
-    let (mcap, channels) = start_mcap(path, file, header, options, None)?;
+    let (mcap, channels) = start_mcap(path, create_file(path, false)?, header, options, None)?;
     Ok(RawOut { mcap, channels })
 }
 
