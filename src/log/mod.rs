@@ -8,15 +8,17 @@
 //! counted and logged; reading ([`reader`]) tolerates a file cut short by
 //! a crash and says how much is missing.
 
+mod fast_decode;
+mod lz4_frame;
 pub mod reader;
 pub mod recover;
 pub mod writer;
 
 pub use reader::{LogContents, LogReadError, read_log};
 pub use writer::{
-    LogHeader, LogOptions, LogSink, LogTrouble, LogWriteError, LogWriter, MessageOut,
-    OverflowPolicy, RecordTap, StateTrajectory, TapFactory, WriterReport, event_message,
-    sample_messages, write_state_log,
+    LogCompression, LogHeader, LogOptions, LogSink, LogTrouble, LogWriteError, LogWriter,
+    MessageOut, OverflowPolicy, RecordTap, StateTrajectory, TapFactory, WriterReport,
+    event_message, sample_messages, write_state_log,
 };
 
 /// The generated message types of `tether.proto`.

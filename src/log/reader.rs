@@ -599,138 +599,138 @@ impl LogContents {
     /// an error.
     ///
     /// Chunks are decompressed on a second thread, one chunk ahead of the
-    /// walk: on two cores, replay's decoding and re-running overlap with
-    /// zstd instead of waiting for it.
+    /// walk, so that a visit's work overlaps with decompression.
     pub fn for_each_message<E: From<LogReadError>>(
         &self,
         mut visit: impl FnMut(RawMessage<'_>) -> Result<(), E>,
     ) -> Result<(), E> {
-        type Decompressed = (usize, u64, Result<Vec<u8>, LogReadError>);
+        let (found, walked) = std::thread::scope(|scope| {
+            let (chunks, empties) = self.decompress_ahead(scope);
+            let mut walk = ChunkWalk::new(self);
+            for (part, start, chunk) in chunks {
+                match walk.chunk(part, start, chunk, &mut visit) {
+                    // The buffer goes back for the next chunk; if the walk
+                    // stopped, dropping the receiver stops the decompressor.
+                    Ok(buffer) => {
+                        if let Some(buffer) = buffer {
+                            let _ = empties.send(buffer);
+                        }
+                    }
+                    Err(e) => return (walk.finish(), Err(e)),
+                }
+            }
+            (walk.finish(), Ok(()))
+        });
+        self.keep_salvage(found);
+        walked
+    }
+
+    /// Calls `visit` with what `decode` makes of each message on our
+    /// topics (`None`: nothing), in the order of
+    /// [`for_each_message`](Self::for_each_message); `decode` gets the
+    /// message and its number on its topic.
+    ///
+    /// A pipeline over three threads: one decompresses chunks, one walks
+    /// them and decodes their messages a chunk ahead, and the caller's
+    /// thread only visits. Replay re-runs the loop on that thread, so on
+    /// two cores the loop is what bounds it.
+    pub fn for_each_decoded<T: Send, E: From<LogReadError>>(
+        &self,
+        mut decode: impl FnMut(&RawMessage<'_>, u64) -> Result<Option<T>, LogReadError> + Send,
+        mut visit: impl FnMut(T) -> Result<(), E>,
+    ) -> Result<(), E> {
+        type Batch<T> = Result<Vec<T>, LogReadError>;
+        let (found, walked) = std::thread::scope(|scope| {
+            let (chunks, empties) = self.decompress_ahead(scope);
+            let (batch_tx, batch_rx) = std::sync::mpsc::sync_channel::<Batch<T>>(2);
+            let (spent_tx, spent_rx) = std::sync::mpsc::channel::<Vec<T>>();
+            let walker = scope.spawn(move || {
+                let mut walk = ChunkWalk::new(self);
+                let mut counts = [0u64; topics::ALL.len()];
+                for (part, start, chunk) in chunks {
+                    let mut batch = spent_rx.try_recv().unwrap_or_default();
+                    let walked = walk.chunk(part, start, chunk, &mut |m: RawMessage<'_>| {
+                        let n = counts[m.topic];
+                        counts[m.topic] += 1;
+                        if let Some(item) = decode(&m, n)? {
+                            batch.push(item);
+                        }
+                        Ok::<(), LogReadError>(())
+                    });
+                    let (failed, sent) = match walked {
+                        Ok(buffer) => {
+                            if let Some(buffer) = buffer {
+                                let _ = empties.send(buffer);
+                            }
+                            (false, batch_tx.send(Ok(batch)))
+                        }
+                        Err(e) => (true, batch_tx.send(Err(e))),
+                    };
+                    if failed || sent.is_err() {
+                        break;
+                    }
+                }
+                walk.finish()
+            });
+            let visited = (|| {
+                for batch in &batch_rx {
+                    let mut batch = batch.map_err(E::from)?;
+                    for item in batch.drain(..) {
+                        visit(item)?;
+                    }
+                    let _ = spent_tx.send(batch);
+                }
+                Ok(())
+            })();
+            // Stops the walker if the visit did.
+            drop(batch_rx);
+            let found = walker
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            (found, visited)
+        });
+        self.keep_salvage(found);
+        walked
+    }
+
+    /// Starts the thread that decompresses chunks one ahead of their walk:
+    /// the decompressed chunks, and where to hand back their buffers.
+    fn decompress_ahead<'scope>(
+        &'scope self,
+        scope: &'scope std::thread::Scope<'scope, '_>,
+    ) -> (
+        std::sync::mpsc::Receiver<Decompressed>,
+        std::sync::mpsc::Sender<Vec<u8>>,
+    ) {
         let (full_tx, full_rx) = std::sync::mpsc::sync_channel::<Decompressed>(2);
         let (empty_tx, empty_rx) = std::sync::mpsc::channel::<Vec<u8>>();
         let salvaging = self.salvaging;
-        let mut found = Salvage::default();
-        let raw_topic = topics::ALL.iter().position(|t| *t == topics::RAW);
-        let walked = std::thread::scope(|scope| {
-            scope.spawn(move || {
-                let mut decompressor = zstd::bulk::Decompressor::new().ok();
-                for (index, part) in self.parts.iter().enumerate() {
-                    for &(start, end) in &part.chunks {
-                        let mut buffer = empty_rx.try_recv().unwrap_or_default();
-                        let chunk =
-                            part.decompress_chunk(start, end, &mut buffer, decompressor.as_mut());
-                        let failed = chunk.is_err();
-                        if full_tx
-                            .send((index, start as u64, chunk.map(|()| buffer)))
-                            .is_err()
-                            || (failed && !salvaging)
-                        {
-                            return;
-                        }
-                    }
-                }
-            });
-            // Channel id → topic index, per part; channels are declared
-            // inside chunks (and in a finished file's summary).
-            let mut channels: Vec<Option<usize>> = Vec::new();
-            let mut channels_of = usize::MAX;
-            // The last sample read, and the damaged chunks since it.
-            let mut last_sample: Option<u64> = None;
-            let mut pending: Vec<usize> = Vec::new();
-            // Where each part's chunks of balance samples stand in its
-            // file, in the time order they are read in.
-            let mut sample_chunk_ends: Vec<u64> = vec![0; self.parts.len()];
-            for (part, start, chunk) in full_rx {
-                if part != channels_of {
-                    channels.clone_from(&self.parts[part].summary_channels);
-                    channels_of = part;
-                }
-                let damaged = |problem: String| DamagedChunk {
-                    path: self.parts[part].path.clone(),
-                    offset: start,
-                    problem,
-                    lost: None,
-                };
-                let records = match chunk.and_then(|records| {
-                    self.parts[part]
-                        .check_chunk(start, &records)
-                        .map(|()| records)
-                }) {
-                    Ok(records) => records,
-                    Err(e) if salvaging => {
-                        let problem = match e {
-                            LogReadError::Corrupt { problem, .. } => problem,
-                            other => other.to_string(),
-                        };
-                        pending.push(found.damaged.len());
-                        found.damaged.push(damaged(problem));
-                        continue;
-                    }
-                    Err(e) => return Err(E::from(e)),
-                };
-                let mut samples: Option<(u64, u64)> = None;
-                let walked = self.parts[part].walk_chunk(
-                    (part, start),
-                    &records,
-                    &mut channels,
-                    (&mut found.undeclared_messages, &mut found.foreign_schemas),
-                    &mut |m: RawMessage<'_>| {
-                        if Some(m.topic) == raw_topic
-                            && let Ok(raw) =
-                                <super::schema::RawSample as prost::Message>::decode(m.data)
-                        {
-                            samples =
-                                Some(samples.map_or((raw.sample, raw.sample), |(first, _)| {
-                                    (first, raw.sample)
-                                }));
-                        }
-                        visit(m)
-                    },
-                );
-                // The buffer goes back for the next chunk; if the walk
-                // stopped, dropping the receiver stops the decompressor.
-                let _ = empty_tx.send(records);
-                // What the chunk's samples say is kept even when the visit
-                // stopped the walk in it.
-                if let Some((first, last)) = samples {
-                    // The writer interleaves chunks of other topics (a
-                    // window's loop statistics) in its own order; the
-                    // samples' chunks it writes in time order, so one
-                    // found earlier in the file than one read before it
-                    // was moved there.
-                    if start < sample_chunk_ends[part] {
-                        found.reordered.push((self.parts[part].path.clone(), start));
-                    }
-                    sample_chunk_ends[part] = sample_chunk_ends[part].max(start);
-                    let after = last_sample.map_or(0, |l| l + 1);
-                    for &i in &pending {
-                        found.damaged[i].lost = Some((after, Some(first.saturating_sub(1))));
-                    }
-                    pending.clear();
-                    if let Some(previous) = last_sample
-                        && first <= previous
+        scope.spawn(move || {
+            let mut decompressor = zstd::bulk::Decompressor::new().ok();
+            for (index, part) in self.parts.iter().enumerate() {
+                for &(start, end) in &part.chunks {
+                    let mut buffer = empty_rx.try_recv().unwrap_or_default();
+                    let chunk =
+                        part.decompress_chunk(start, end, &mut buffer, decompressor.as_mut());
+                    let failed = chunk.is_err();
+                    if full_tx
+                        .send((index, start as u64, chunk.map(|()| buffer)))
+                        .is_err()
+                        || (failed && !salvaging)
                     {
-                        found.out_of_order.push(ChunkOutOfOrder {
-                            path: self.parts[part].path.clone(),
-                            offset: start,
-                            first_sample: first,
-                            last_sample: last,
-                            after: previous,
-                        });
+                        return;
                     }
-                    last_sample = Some(last_sample.map_or(last, |l| l.max(last)));
                 }
-                walked?;
             }
-            for &i in &pending {
-                found.damaged[i].lost = last_sample.map(|l| (l + 1, None));
-            }
-            Ok(())
         });
+        (full_rx, empty_tx)
+    }
+
+    /// Keeps what a walk found for [`salvage`](Self::salvage).
+    fn keep_salvage(&self, found: Salvage) {
         if let Ok(mut salvage) = self.salvage.lock() {
             *salvage = found;
         }
-        walked
     }
 
     /// Every problem found so far, one line each: damaged records (found
@@ -809,7 +809,26 @@ impl LogContents {
         message: &RawMessage<'_>,
         index: u64,
     ) -> Result<M, LogReadError> {
-        M::decode(message.data).map_err(|e| LogReadError::Decode {
+        M::decode(message.data).map_err(|e| self.decode_error(message, index, &e))
+    }
+
+    /// [`decode`](Self::decode) for the messages replay reads each sample,
+    /// in one pass over their fields (with prost's results and errors).
+    pub fn decode_flat<M: super::fast_decode::FlatMessage>(
+        &self,
+        message: &RawMessage<'_>,
+        index: u64,
+    ) -> Result<M, LogReadError> {
+        super::fast_decode::decode(message.data).map_err(|e| self.decode_error(message, index, &e))
+    }
+
+    fn decode_error(
+        &self,
+        message: &RawMessage<'_>,
+        index: u64,
+        e: &prost::DecodeError,
+    ) -> LogReadError {
+        LogReadError::Decode {
             path: self
                 .parts
                 .get(message.part)
@@ -818,7 +837,154 @@ impl LogContents {
             index,
             offset: message.chunk_offset,
             problem: e.to_string(),
-        })
+        }
+    }
+}
+
+/// A chunk as the decompressing thread hands it on: its part, its offset
+/// in that part, and its records.
+type Decompressed = (usize, u64, Result<Vec<u8>, LogReadError>);
+
+/// The walk over a log's decompressed chunks, in the order they are read:
+/// hands out their messages and keeps what a salvage reports.
+struct ChunkWalk<'a> {
+    log: &'a LogContents,
+    raw_topic: Option<usize>,
+    // Channel id → topic index, per part; channels are declared inside
+    // chunks (and in a finished file's summary).
+    channels: Vec<Option<usize>>,
+    channels_of: usize,
+    // The last sample read, and the damaged chunks since it.
+    last_sample: Option<u64>,
+    pending: Vec<usize>,
+    // Where each part's chunks of balance samples stand in its file, in
+    // the time order they are read in.
+    sample_chunk_ends: Vec<u64>,
+    found: Salvage,
+}
+
+/// The sample number of a raw sample's bytes: field 1 read directly when
+/// it comes first, as prost writes it, or the whole message decoded.
+fn sample_number(data: &[u8]) -> Option<u64> {
+    match data.split_first() {
+        Some((0x08, mut rest)) => prost::encoding::decode_varint(&mut rest).ok(),
+        _ => <super::schema::RawSample as prost::Message>::decode(data)
+            .ok()
+            .map(|raw| raw.sample),
+    }
+}
+
+impl<'a> ChunkWalk<'a> {
+    fn new(log: &'a LogContents) -> Self {
+        Self {
+            log,
+            raw_topic: topics::ALL.iter().position(|t| *t == topics::RAW),
+            channels: Vec::new(),
+            channels_of: usize::MAX,
+            last_sample: None,
+            pending: Vec::new(),
+            sample_chunk_ends: vec![0; log.parts.len()],
+            found: Salvage::default(),
+        }
+    }
+
+    /// Visits one chunk's messages; gives its buffer back when it had one.
+    fn chunk<E: From<LogReadError>>(
+        &mut self,
+        part: usize,
+        start: u64,
+        chunk: Result<Vec<u8>, LogReadError>,
+        visit: &mut impl FnMut(RawMessage<'_>) -> Result<(), E>,
+    ) -> Result<Option<Vec<u8>>, E> {
+        let log = self.log;
+        if part != self.channels_of {
+            self.channels.clone_from(&log.parts[part].summary_channels);
+            self.channels_of = part;
+        }
+        let records = match chunk.and_then(|records| {
+            log.parts[part]
+                .check_chunk(start, &records)
+                .map(|()| records)
+        }) {
+            Ok(records) => records,
+            Err(e) if log.salvaging => {
+                let problem = match e {
+                    LogReadError::Corrupt { problem, .. } => problem,
+                    other => other.to_string(),
+                };
+                self.pending.push(self.found.damaged.len());
+                self.found.damaged.push(DamagedChunk {
+                    path: log.parts[part].path.clone(),
+                    offset: start,
+                    problem,
+                    lost: None,
+                });
+                return Ok(None);
+            }
+            Err(e) => return Err(E::from(e)),
+        };
+        let mut samples: Option<(u64, u64)> = None;
+        let raw_topic = self.raw_topic;
+        let walked = log.parts[part].walk_chunk(
+            (part, start),
+            &records,
+            &mut self.channels,
+            (
+                &mut self.found.undeclared_messages,
+                &mut self.found.foreign_schemas,
+            ),
+            &mut |m: RawMessage<'_>| {
+                if Some(m.topic) == raw_topic
+                    && let Some(sample) = sample_number(m.data)
+                {
+                    samples = Some(samples.map_or((sample, sample), |(first, _)| (first, sample)));
+                }
+                visit(m)
+            },
+        );
+        // What the chunk's samples say is kept even when the visit stopped
+        // the walk in it.
+        if let Some((first, last)) = samples {
+            self.samples_seen(part, start, first, last);
+        }
+        walked.map(|()| Some(records))
+    }
+
+    fn samples_seen(&mut self, part: usize, start: u64, first: u64, last: u64) {
+        let path = &self.log.parts[part].path;
+        // The writer interleaves chunks of other topics (a window's loop
+        // statistics) in its own order; the samples' chunks it writes in
+        // time order, so one found earlier in the file than one read
+        // before it was moved there.
+        if start < self.sample_chunk_ends[part] {
+            self.found.reordered.push((path.clone(), start));
+        }
+        self.sample_chunk_ends[part] = self.sample_chunk_ends[part].max(start);
+        let after = self.last_sample.map_or(0, |l| l + 1);
+        for &i in &self.pending {
+            self.found.damaged[i].lost = Some((after, Some(first.saturating_sub(1))));
+        }
+        self.pending.clear();
+        if let Some(previous) = self.last_sample
+            && first <= previous
+        {
+            self.found.out_of_order.push(ChunkOutOfOrder {
+                path: path.clone(),
+                offset: start,
+                first_sample: first,
+                last_sample: last,
+                after: previous,
+            });
+        }
+        self.last_sample = Some(self.last_sample.map_or(last, |l| l.max(last)));
+    }
+
+    /// What the walk found, once every chunk was read.
+    fn finish(mut self) -> Salvage {
+        for &i in &self.pending {
+            self.found.damaged[i].lost = self.last_sample.map(|l| (l + 1, None));
+        }
+        self.found
     }
 }
 
@@ -871,6 +1037,32 @@ impl LogPart {
                 if written != size {
                     return Err(corrupt(format!(
                         "zstd gave {written} bytes, the chunk header says {size}"
+                    )));
+                }
+            }
+            "lz4" => {
+                buffer.reserve(size);
+                // The chunk's CRC-32, checked below, covers what the
+                // frame's own checksum would; without one, liblz4 checks it.
+                let written = if header.uncompressed_crc != 0 {
+                    super::lz4_frame::decode_unchecked(&compressed, buffer, size)
+                        .map(|()| buffer.len())
+                        .map_err(|e| corrupt(e.to_string()))?
+                } else {
+                    lz4::Decoder::new(&compressed[..])
+                        .and_then(|decoder| {
+                            // One byte past the header's size, to find a
+                            // chunk that holds more than it claims.
+                            std::io::Read::read_to_end(
+                                &mut std::io::Read::take(decoder, size as u64 + 1),
+                                buffer,
+                            )
+                        })
+                        .map_err(|e| corrupt(format!("lz4: {e}")))?
+                };
+                if written != size {
+                    return Err(corrupt(format!(
+                        "lz4 gave {written} bytes, the chunk header says {size}"
                     )));
                 }
             }

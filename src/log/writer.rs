@@ -1,5 +1,5 @@
 //! The log writer: a thread of its own that drains the loop's queue into
-//! a chunked, zstd-compressed MCAP file.
+//! a chunked, LZ4-compressed MCAP file.
 //!
 //! It finishes a chunk at least every `flush_interval` (a chunk is the
 //! unit a reader can recover from a file cut short), counts every record
@@ -34,14 +34,28 @@ pub enum OverflowPolicy {
     Continue,
 }
 
+/// How a log's chunks are compressed.
+///
+/// LZ4 is the default: on this project's logs it decompresses about 3.5
+/// times faster than zstd and compresses 4 times faster (less of the
+/// writer's core taken from the loop's), for files 14 % larger
+/// (docs/2026-12-25-replay-speed.md). Every MCAP reader reads both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogCompression {
+    Lz4,
+    /// zstd at this level (0: the library's default).
+    Zstd {
+        level: u32,
+    },
+}
+
 #[derive(Clone, Debug)]
 pub struct LogOptions {
     /// Records the queue holds: 65 536 is 6.5 s of samples at 10 kHz.
     pub queue_capacity: usize,
     pub flush_interval: Duration,
     pub overflow: OverflowPolicy,
-    /// zstd level (0: the library's default).
-    pub compression_level: u32,
+    pub compression: LogCompression,
     /// Sleeps this long per record: a deliberately slow writer, for tests
     /// of the overflow path.
     pub throttle: Option<Duration>,
@@ -65,7 +79,7 @@ impl Default for LogOptions {
             queue_capacity: 1 << 16,
             flush_interval: Duration::from_millis(500),
             overflow: OverflowPolicy::Stop,
-            compression_level: 0,
+            compression: LogCompression::Lz4,
             throttle: None,
             fail_after_bytes: None,
             split_every_s: None,
@@ -874,9 +888,13 @@ fn start_mcap(
 ) -> Result<(PartWriter, Channels), LogWriteError> {
     let file = LogFile { file, budget };
     let fail = |e: mcap::McapError| LogWriteError::write(path, &e);
+    let (compression, level) = match options.compression {
+        LogCompression::Lz4 => (mcap::Compression::Lz4, 0),
+        LogCompression::Zstd { level } => (mcap::Compression::Zstd, level),
+    };
     let mut mcap = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .compression_level(options.compression_level)
+        .compression(Some(compression))
+        .compression_level(level)
         // One core is the loop's: compression stays on this thread.
         .compression_threads(0)
         .chunk_size(Some(4 << 20))

@@ -16,6 +16,7 @@ use crate::control::{
     EventDetail, EventKind, EventRecord, Experiment, ExperimentInputs, ExperimentPlan,
     OperatorCommand, PlatformCommand, SampleInput, StateRecord, build_experiment,
 };
+use crate::log::reader::RawMessage;
 use crate::log::schema as pb;
 use crate::log::writer::trial_end_from_code;
 use crate::log::{LogContents, LogReadError, topics};
@@ -73,12 +74,15 @@ pub fn inputs_from_log(log: &LogContents) -> Result<ExperimentInputs, ReplayErro
 
 /// One logged sample as the loop received it, and what the live loop made
 /// of it.
-#[derive(Default)]
 pub struct LoggedSample {
     pub sample: u64,
-    pub raw: Option<pb::RawSample>,
-    pub feedback: Option<pb::PlatformFeedback>,
+    pub raw: pb::RawSample,
+    pub feedback: pb::PlatformFeedback,
     pub state: Option<pb::State>,
+    pub command: pb::PlatformCommand,
+    /// The external events (operator commands, injected faults) that
+    /// struck just before it.
+    pub external: Vec<EventRecord>,
 }
 
 /// What replay found.
@@ -214,13 +218,60 @@ fn external_event(e: &pb::Event) -> Option<EventRecord> {
     }
 }
 
-/// Walks a log's samples in order: each raw sample with its feedback, the
-/// logged state and command, and the external events due at it (`on_event`,
-/// just before `step` gets the sample, the logged state and command).
+/// A log's messages gathered into samples, on the walker's thread.
+#[derive(Default)]
+struct Gather {
+    raw: Option<pb::RawSample>,
+    feedback: Option<pb::PlatformFeedback>,
+    state: Option<pb::State>,
+    // External events wait for their sample: a free-running loop logs an
+    // event raised after a batch before that batch's samples.
+    waiting: Vec<EventRecord>,
+}
+
+impl Gather {
+    /// The sample a command completes, with the events due at it.
+    fn command(&mut self, command: pb::PlatformCommand) -> Result<LoggedSample, ReplayError> {
+        let bad = |problem: &str| ReplayError::BadSample {
+            sample: command.sample,
+            problem: problem.to_string(),
+        };
+        let raw = match self.raw.take() {
+            Some(raw) if raw.sample == command.sample => raw,
+            _ => return Err(bad("its command has no raw sample before it")),
+        };
+        let feedback = self
+            .feedback
+            .take()
+            .ok_or_else(|| bad("no platform feedback logged"))?;
+        let mut external = Vec::new();
+        self.waiting.retain(|e| {
+            let due = e.sample <= raw.sample;
+            if due {
+                external.push(*e);
+            }
+            !due
+        });
+        Ok(LoggedSample {
+            sample: raw.sample,
+            raw,
+            feedback,
+            state: self.state.take(),
+            command,
+            external,
+        })
+    }
+}
+
+/// Walks a log's samples in order, calling `step` with each: the raw
+/// sample, the platform feedback the loop used with it, the logged state
+/// and command, and the external events due just before it.
+///
+/// The messages are decoded and gathered into samples on another thread,
+/// ahead of `step` ([`LogContents::for_each_decoded`]).
 pub fn walk_samples(
     log: &LogContents,
-    mut on_event: impl FnMut(EventRecord),
-    mut step: impl FnMut(&LoggedSample, &pb::PlatformCommand) -> Result<(), ReplayError>,
+    mut step: impl FnMut(&LoggedSample) -> Result<(), ReplayError>,
 ) -> Result<(), ReplayError> {
     let index_of = |t: (&str, &str)| topics::ALL.iter().position(|x| *x == t);
     let (raw_i, feedback_i, state_i, command_i, events_i) = (
@@ -230,51 +281,29 @@ pub fn walk_samples(
         index_of(topics::COMMAND),
         index_of(topics::EVENTS),
     );
-    let mut current = LoggedSample::default();
-    let mut counts = [0u64; topics::ALL.len()];
-    // External events wait for their sample: a free-running loop logs an
-    // event raised after a batch before that batch's samples.
-    let mut waiting: Vec<EventRecord> = Vec::new();
-    log.for_each_message(|m| -> Result<(), ReplayError> {
-        let n = counts[m.topic];
-        counts[m.topic] += 1;
+    let mut gather = Gather::default();
+    let decode = move |m: &RawMessage<'_>,
+                       n: u64|
+          -> Result<Option<Result<LoggedSample, ReplayError>>, LogReadError> {
         let topic = Some(m.topic);
         if topic == raw_i {
-            let raw: pb::RawSample = log.decode(&m, n)?;
-            current = LoggedSample {
-                sample: raw.sample,
-                raw: Some(raw),
-                feedback: None,
-                state: None,
-            };
+            gather.raw = Some(log.decode_flat(m, n)?);
+            gather.feedback = None;
+            gather.state = None;
         } else if topic == feedback_i {
-            current.feedback = Some(log.decode(&m, n)?);
+            gather.feedback = Some(log.decode_flat(m, n)?);
         } else if topic == state_i {
-            current.state = Some(log.decode(&m, n)?);
+            gather.state = Some(log.decode_flat(m, n)?);
         } else if topic == command_i {
-            let command: pb::PlatformCommand = log.decode(&m, n)?;
-            if command.sample != current.sample || current.raw.is_none() {
-                return Err(ReplayError::BadSample {
-                    sample: command.sample,
-                    problem: "its command has no raw sample before it".into(),
-                });
-            }
-            waiting.retain(|e| {
-                let due = e.sample <= current.sample;
-                if due {
-                    on_event(*e);
-                }
-                !due
-            });
-            step(&current, &command)?;
-        } else if topic == events_i {
-            let event: pb::Event = log.decode(&m, n)?;
-            if let Some(e) = external_event(&event) {
-                waiting.push(e);
-            }
+            return Ok(Some(gather.command(log.decode_flat(m, n)?)));
+        } else if topic == events_i
+            && let Some(e) = external_event(&log.decode(m, n)?)
+        {
+            gather.waiting.push(e);
         }
-        Ok(())
-    })
+        Ok(None)
+    };
+    log.for_each_decoded(decode, |logged| step(&logged?))
 }
 
 /// Re-runs the loop on the log's samples and compares bit for bit; the
@@ -289,58 +318,49 @@ pub fn verify(
         problem: e.to_string(),
     })?;
     let mut report = ReplayReport::default();
-    let externals = std::cell::RefCell::new(Vec::<EventRecord>::new());
     let mut next_sample = 0u64;
-    walk_samples(
-        log,
-        |e| externals.borrow_mut().push(e),
-        |logged, command| {
-            let raw = logged.raw.as_ref().expect("walk_samples checks it");
-            let feedback = logged.feedback.as_ref().ok_or(ReplayError::BadSample {
-                sample: logged.sample,
-                problem: "no platform feedback logged".into(),
-            })?;
-            if raw.sample != next_sample {
-                return Err(ReplayError::Missing {
-                    sample: next_sample,
-                    next: raw.sample,
-                });
-            }
-            for event in externals.borrow_mut().drain(..) {
-                experiment.apply_external(&event);
-                report.external_events += 1;
-            }
-            let outcome = replay_sample(&mut experiment, raw, feedback)?;
-            let mismatch = |what: String| ReplayError::Mismatch {
-                sample: raw.sample,
-                what,
-            };
-            match (&outcome.record.state, &logged.state) {
-                (Some(replayed), Some(state)) => {
-                    if let Some(problem) = state_mismatch(replayed, state) {
-                        return Err(mismatch(format!("state {problem}")));
-                    }
-                    report.states += 1;
+    walk_samples(log, |logged| {
+        if logged.sample != next_sample {
+            return Err(ReplayError::Missing {
+                sample: next_sample,
+                next: logged.sample,
+            });
+        }
+        for event in &logged.external {
+            experiment.apply_external(event);
+            report.external_events += 1;
+        }
+        let outcome = replay_sample(&mut experiment, &logged.raw, &logged.feedback)?;
+        let raw = &logged.raw;
+        let mismatch = |what: String| ReplayError::Mismatch {
+            sample: raw.sample,
+            what,
+        };
+        match (&outcome.record.state, &logged.state) {
+            (Some(replayed), Some(state)) => {
+                if let Some(problem) = state_mismatch(replayed, state) {
+                    return Err(mismatch(format!("state {problem}")));
                 }
-                (None, None) => {}
-                (Some(_), None) => {
-                    return Err(mismatch("replay flew a trial, the log has no state".into()));
-                }
-                (None, Some(_)) => {
-                    return Err(mismatch("the log has a state, replay flew no trial".into()));
-                }
+                report.states += 1;
             }
-            if let Some(problem) = command_mismatch(&outcome.command, command) {
-                return Err(mismatch(problem));
+            (None, None) => {}
+            (Some(_), None) => {
+                return Err(mismatch("replay flew a trial, the log has no state".into()));
             }
-            report.commands += 1;
-            report.samples += 1;
-            next_sample += 1;
-            if report.samples.is_multiple_of(65_536) {
-                progress(report.samples);
+            (None, Some(_)) => {
+                return Err(mismatch("the log has a state, replay flew no trial".into()));
             }
-            Ok(())
-        },
-    )?;
+        }
+        if let Some(problem) = command_mismatch(&outcome.command, &logged.command) {
+            return Err(mismatch(problem));
+        }
+        report.commands += 1;
+        report.samples += 1;
+        next_sample += 1;
+        if report.samples.is_multiple_of(65_536) {
+            progress(report.samples);
+        }
+        Ok(())
+    })?;
     Ok(report)
 }

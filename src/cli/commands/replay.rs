@@ -15,7 +15,7 @@ use anyhow::{Result, anyhow, bail};
 use crate::cli::commands::run::{Execution, execute, log_header};
 use crate::cli::exit::{Outcome, RunReport};
 use crate::cli::{ReplayArgs, TransportArg};
-use crate::control::{EventRecord, Experiment, ExperimentClass, LogRecord, build_experiment};
+use crate::control::{Experiment, ExperimentClass, LogRecord, build_experiment};
 use crate::log::schema as pb;
 use crate::log::{LogContents, LogOptions, LogWriter, read_log, topics};
 use crate::run::Pace;
@@ -44,35 +44,23 @@ fn what_if(log: &LogContents, args: &ReplayArgs, out: &Path) -> Result<()> {
     let (writer, mut sink) =
         LogWriter::start(out, header, LogOptions::default(), None).map_err(|e| anyhow!(e))?;
     sink.wait_when_full(true);
-    let externals = std::cell::RefCell::new(Vec::<EventRecord>::new());
     let mut done = false;
-    let walked = walk_samples(
-        log,
-        |e| externals.borrow_mut().push(e),
-        |logged, _| {
-            if done {
-                return Ok(());
-            }
-            let raw = logged.raw.as_ref().expect("walk_samples checks it");
-            let Some(feedback) = logged.feedback.as_ref() else {
-                return Err(crate::run::replay::ReplayError::BadSample {
-                    sample: logged.sample,
-                    problem: "no platform feedback logged".into(),
-                });
-            };
-            for event in externals.borrow_mut().drain(..) {
-                experiment.apply_external(&event);
-                let _ = sink.push(LogRecord::event(event));
-            }
-            let outcome = replay_sample(&mut experiment, raw, feedback)?;
-            let _ = sink.push(LogRecord::Sample(outcome.record));
-            for e in outcome.events.iter() {
-                let _ = sink.push(LogRecord::event(*e));
-            }
-            done = outcome.done;
-            Ok(())
-        },
-    );
+    let walked = walk_samples(log, |logged| {
+        if done {
+            return Ok(());
+        }
+        for event in &logged.external {
+            experiment.apply_external(event);
+            let _ = sink.push(LogRecord::event(*event));
+        }
+        let outcome = replay_sample(&mut experiment, &logged.raw, &logged.feedback)?;
+        let _ = sink.push(LogRecord::Sample(outcome.record));
+        for e in outcome.events.iter() {
+            let _ = sink.push(LogRecord::event(*e));
+        }
+        done = outcome.done;
+        Ok(())
+    });
     let report = writer.finish(sink);
     walked?;
     if let Some(e) = report.error {

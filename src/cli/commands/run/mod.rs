@@ -17,13 +17,16 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow, bail};
 
 use crate::cli::exit::{BadArgument, RecordingExists, RunReport};
-use crate::cli::{FirstTrialArg, HoldArg, LogOverflowArg, RunArgs, TransportArg};
+use crate::cli::{
+    FirstTrialArg, HoldArg, LogCompressionArg, LogOverflowArg, RunArgs, TransportArg,
+};
 use crate::control::{
     Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan, FirstTrial, ForceHoldSetting,
     RunSetup, build_experiment,
 };
 use crate::log::{
-    LogHeader, LogOptions, LogSink, LogWriter, OverflowPolicy, RecordTap, TapFactory,
+    LogCompression, LogHeader, LogOptions, LogSink, LogWriter, OverflowPolicy, RecordTap,
+    TapFactory,
 };
 use crate::rig::{ConfigTransport, Hardware};
 use crate::run::{
@@ -316,6 +319,10 @@ pub fn run(args: RunArgs) -> Result<RunReport> {
                 .then(|| Duration::from_micros(args.log_throttle_us)),
             fail_after_bytes: args.log_fail_after_bytes,
             split_every_s: (args.log_split_s > 0.0).then_some(args.log_split_s),
+            compression: match args.log_compression {
+                LogCompressionArg::Lz4 => LogCompression::Lz4,
+                LogCompressionArg::Zstd => LogCompression::Zstd { level: 0 },
+            },
             ..LogOptions::default()
         },
     };
