@@ -129,24 +129,27 @@ pub struct ScheduledFault {
 impl ScheduledFault {
     /// Parses one fault written as a TOML inline table, e.g.
     /// `{ kind = "stall", duration_s = 0.2, at_s = 1.0 }`.
-    pub fn parse(text: &str) -> Result<Self, String> {
+    pub fn parse(text: &str) -> Result<Self, FaultError> {
         #[derive(Deserialize)]
         struct Wrapper {
             fault: ScheduledFault,
         }
-        let wrapper: Wrapper = toml::from_str(&format!("fault = {text}"))
-            .map_err(|e| format!("fault {text:?}: {e}"))?;
-        wrapper
-            .fault
-            .validated()
-            .map_err(|e| format!("fault {text:?}: {e}"))
+        let wrapper: Wrapper =
+            toml::from_str(&format!("fault = {text}")).map_err(|e| FaultError::Syntax {
+                text: text.to_string(),
+                problem: e.message().to_string(),
+            })?;
+        wrapper.fault.validated().map_err(|e| FaultError::In {
+            text: text.to_string(),
+            problem: Box::new(e),
+        })
     }
 
-    pub fn validated(self) -> Result<Self, String> {
+    pub fn validated(self) -> Result<Self, FaultError> {
         match (self.at_sample, self.at_s) {
             (Some(_), None) => {}
             (None, Some(t)) if t.is_finite() && t >= 0.0 => {}
-            _ => return Err("give exactly one of at_sample or at_s (s, not negative)".into()),
+            _ => return Err(FaultError::When),
         }
         let durations = match &self.fault {
             Fault::CorruptBytes {
@@ -154,7 +157,7 @@ impl ScheduledFault {
                 duration_s,
             } => {
                 if !(0.0..=1.0).contains(probability) {
-                    return Err(format!("probability must be in [0, 1], got {probability}"));
+                    return Err(FaultError::Probability(*probability));
                 }
                 vec![*duration_s]
             }
@@ -167,15 +170,15 @@ impl ScheduledFault {
             _ => vec![],
         };
         if let Some(d) = durations.iter().find(|d| !(d.is_finite() && **d > 0.0)) {
-            return Err(format!("duration_s must be positive, got {d}"));
+            return Err(FaultError::Duration(*d));
         }
         if let Fault::LateSetpoints { samples: 0 } = self.fault {
-            return Err("samples must be at least 1".into());
+            return Err(FaultError::NoSamples);
         }
         if let Fault::SaturateChannel { channel, .. } = self.fault
             && channel > 5
         {
-            return Err(format!("channel must be 0..=5, got {channel}"));
+            return Err(FaultError::Channel(channel.into()));
         }
         Ok(self)
     }
@@ -185,6 +188,28 @@ impl ScheduledFault {
         self.at_sample
             .unwrap_or_else(|| (self.at_s.unwrap_or(0.0) * rate_hz).round() as u64)
     }
+}
+
+/// A fault that cannot be injected as written.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum FaultError {
+    #[error("fault {text:?}: {problem}")]
+    Syntax { text: String, problem: String },
+    #[error("fault {text:?}: {problem}")]
+    In {
+        text: String,
+        problem: Box<FaultError>,
+    },
+    #[error("give exactly one of at_sample or at_s (s, not negative)")]
+    When,
+    #[error("probability must be in [0, 1], got {0}")]
+    Probability(f64),
+    #[error("duration_s must be positive, got {0}")]
+    Duration(f64),
+    #[error("samples must be at least 1")]
+    NoSamples,
+    #[error("channel must be 0..=5, got {0}")]
+    Channel(u64),
 }
 
 #[cfg(test)]
@@ -202,28 +227,53 @@ mod tests {
             (f.fault, f.at_sample),
             (Fault::DropFrames { count: 5 }, Some(100))
         );
-        for (bad, why) in [
-            (r#"{ kind = "stall", duration_s = 0.2 }"#, "exactly one of"),
+        let invalid = |problem| FaultError::In {
+            text: String::new(),
+            problem: Box::new(problem),
+        };
+        for (bad, expected) in [
+            (
+                r#"{ kind = "stall", duration_s = 0.2 }"#,
+                invalid(FaultError::When),
+            ),
             (
                 r#"{ kind = "stall", duration_s = -1.0, at_s = 1.0 }"#,
-                "positive",
+                invalid(FaultError::Duration(-1.0)),
             ),
+            (
+                r#"{ kind = "saturate_channel", channel = 9, duration_s = 1.0, at_s = 0.0 }"#,
+                invalid(FaultError::Channel(9)),
+            ),
+            (
+                r#"{ kind = "corrupt_bytes", probability = 2.0, duration_s = 1.0, at_s = 0.0 }"#,
+                invalid(FaultError::Probability(2.0)),
+            ),
+            (
+                r#"{ kind = "late_setpoints", samples = 0, at_s = 0.0 }"#,
+                invalid(FaultError::NoSamples),
+            ),
+        ] {
+            match (ScheduledFault::parse(bad), expected) {
+                (Err(FaultError::In { text, problem }), FaultError::In { problem: p, .. }) => {
+                    assert_eq!((text.as_str(), problem), (bad, p))
+                }
+                (other, _) => panic!("{bad}: {other:?}"),
+            }
+        }
+        // What TOML refuses names the word it refused.
+        for (bad, word) in [
             (r#"{ kind = "melt", at_s = 1.0 }"#, "melt"),
             (
                 r#"{ kind = "stall", duration_s = 0.2, at_s = 1.0, colour = 3 }"#,
                 "colour",
             ),
-            (
-                r#"{ kind = "saturate_channel", channel = 9, duration_s = 1.0, at_s = 0.0 }"#,
-                "channel",
-            ),
-            (
-                r#"{ kind = "corrupt_bytes", probability = 2.0, duration_s = 1.0, at_s = 0.0 }"#,
-                "probability",
-            ),
         ] {
-            let e = ScheduledFault::parse(bad).unwrap_err();
-            assert!(e.contains(why), "{bad}: {e}");
+            match ScheduledFault::parse(bad) {
+                Err(FaultError::Syntax { text, problem }) => {
+                    assert!(text == bad && problem.contains(word), "{problem}")
+                }
+                other => panic!("{bad}: {other:?}"),
+            }
         }
     }
 }

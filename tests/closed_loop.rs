@@ -198,3 +198,63 @@ fn halving_the_sample_interval_shows_each_holds_order() {
         assert!(ratios.iter().all(|r| *r >= needed), "{hold:?}: {errors:?}");
     }
 }
+
+/// A trial's model time starts at its release: after a reset the next
+/// step is at t0 + dt, not where the trial before left the clock. A loop
+/// configured as the logs before it were (`clock_per_trial` false, which
+/// a logged plan without the key gives) runs the clock on, so their
+/// replay still matches.
+#[test]
+fn each_trial_restarts_the_model_clock_unless_the_plan_predates_it() {
+    let model = load_builtin("G").unwrap();
+    let eq = forward_flight(&model).unwrap();
+    let rig_config = RigConfig::reference(&model);
+    let rate = rig_config.sample_rate_hz;
+    let dt = 1.0 / f64::from(rate);
+    let plan_without_key: tether_rig::control::ExperimentPlan = toml::from_str(
+        r#"class = "closed_loop"
+trials = 2
+trial_time_s = 1.0
+rest_s = 1.0
+force_hold = "linear"
+coupling_alpha = 1.0
+coupling_speed = 1.0
+protocol_time_scale = 1.0
+"#,
+    )
+    .unwrap();
+    assert!(!plan_without_key.clock_per_trial);
+    for clock_per_trial in [true, false] {
+        let mut rig = SimulatedRig::new(&model, rig_config.clone());
+        let mut core = LoopCore::new(LoopConfig {
+            start_time: 0.5,
+            clock_per_trial,
+            ..LoopConfig::trimmed_free_flight(
+                &model,
+                &eq,
+                rate,
+                rig.sensor().calibration().clone(),
+                rig_config.payload,
+                rig_config.mount,
+            )
+        });
+        let command = core.initial_command();
+        let mut step = |core: &mut LoopCore| {
+            let (sample, truth) = rig.step(command.pose, command.tunnel_speed);
+            core.step(&sample.counts, &truth.kinematics).time
+        };
+        let first = step(&mut core);
+        for _ in 0..99 {
+            step(&mut core);
+        }
+        core.reset();
+        let after_reset = step(&mut core);
+        assert_eq!(first, 0.5 + dt);
+        let expected = if clock_per_trial {
+            first
+        } else {
+            0.5 + 100.0 * dt + dt
+        };
+        assert_eq!(after_reset, expected, "clock_per_trial {clock_per_trial}");
+    }
+}

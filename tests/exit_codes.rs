@@ -298,6 +298,9 @@ fn refused_arguments_exit_with_the_arguments_status_naming_the_option() {
         (&["--trials", "0"][..], "--trials"),
         (&["--log-split-s", "0.001"][..], "--log-split-s"),
         (&["--name", "a/b"][..], "--name"),
+        // The plan's values, named by the option that set them.
+        (&["--trial-time=-1"][..], "--trial-time"),
+        (&["--coupling-alpha", "2"][..], "--coupling-alpha"),
     ] {
         let out = run(&dir.0, &[&["--config", SIM_IDEAL][..], args].concat());
         exited(&out, ExitStatus::BadArguments);
@@ -313,9 +316,23 @@ fn refused_arguments_exit_with_the_arguments_status_naming_the_option() {
     assert!(files_in(&dir.0).is_empty(), "{:?}", files_in(&dir.0));
     // The mock balance's own, refused before it opens a port.
     for (value, option) in [
-        (["--rate", "0"], "--rate"),
-        (["--duration", "0"], "--duration"),
-        (["--idle-exit-s", "0"], "--idle-exit-s"),
+        (&["--rate", "0"][..], "--rate"),
+        (&["--duration", "0"], "--duration"),
+        (&["--idle-exit-s", "0"], "--idle-exit-s"),
+        (&["--fault", "{ kind = \"stall\" }"], "--fault"),
+        (
+            &["--setpoint-latency-samples", "0"],
+            "--setpoint-latency-samples",
+        ),
+        (&["--cia402-node", "0"], "--cia402-node"),
+        (
+            &["--cia402-node", "5", "--cia402-fault", "3000"],
+            "--cia402-fault",
+        ),
+        (
+            &["--cia402-node", "5", "--cia402-damping=-1"],
+            "--cia402-damping",
+        ),
     ] {
         let out = tether()
             .args(["mock-balance", "--serial"])

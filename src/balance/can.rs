@@ -29,9 +29,22 @@ pub enum CanLayout {
     Classic,
 }
 
-/// Refuses a rate the configured bus cannot carry, showing the arithmetic.
-pub fn check_can_rate(timing: BusTiming, rate_hz: u32, max_load: f64) -> Result<f64, String> {
-    check_sample_rate(timing, rate_hz, max_load).map_err(|e| describe_refusal(timing, &e))
+/// A balance rate the configured bus cannot carry; it shows the arithmetic.
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+#[error("{}", describe_refusal(*timing, refusal))]
+pub struct CanRateRefused {
+    pub timing: BusTiming,
+    pub refusal: RateTooHigh,
+}
+
+/// Refuses a rate the configured bus cannot carry; the bus load it takes.
+pub fn check_can_rate(
+    timing: BusTiming,
+    rate_hz: u32,
+    max_load: f64,
+) -> Result<f64, CanRateRefused> {
+    check_sample_rate(timing, rate_hz, max_load)
+        .map_err(|refusal| CanRateRefused { timing, refusal })
 }
 
 fn describe_refusal(timing: BusTiming, e: &RateTooHigh) -> String {

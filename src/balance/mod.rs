@@ -12,7 +12,7 @@ mod stream;
 
 pub use ati_cal::{AtiCalError, AtiCalibration, force_unit_newtons, torque_unit_newton_metres};
 pub use calibration::{Calibration, SensorMount, Wrench, pitch_rotation};
-pub use can::{CanBalance, CanLayout, CanSampleWriter, check_can_rate};
+pub use can::{CanBalance, CanLayout, CanRateRefused, CanSampleWriter, check_can_rate};
 pub use gaps::{GapFill, GapFiller, StreamPolicy, StreamVerdict};
 pub use rdt::{
     RDT_PORT, RDT_RECORD_LEN, RdtBalance, RdtCommand, RdtDecoder, RdtRecord, RdtRequest,

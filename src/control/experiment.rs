@@ -57,6 +57,11 @@ pub struct ExperimentPlan {
     /// they did, which recorded each segment on arrival.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub segments_wait_for_flight: bool,
+    /// Each trial's model time starts at 0, its release. Absent (false) in
+    /// logs written before it did, whose trials continued the clock of
+    /// the trial before; their replay keeps that.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clock_per_trial: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -133,34 +138,41 @@ impl ExperimentPlan {
             duration_s: None,
             first_trial: None,
             segments_wait_for_flight: false,
+            clock_per_trial: true,
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        for (name, v) in [
+    pub fn validate(&self) -> Result<(), PlanError> {
+        let refuse = |key, value, rule| Err(PlanError { key, value, rule });
+        for (key, v) in [
             ("trial_time_s", self.trial_time_s),
             ("rest_s", self.rest_s),
             ("protocol_time_scale", self.protocol_time_scale),
+            ("duration_s", self.duration_s.unwrap_or(1.0)),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{name} must be positive and finite, got {v}"));
+                return refuse(key, v, "positive and finite");
             }
         }
-        if let Some(d) = self.duration_s
-            && !(d.is_finite() && d > 0.0)
-        {
-            return Err(format!("duration_s must be positive and finite, got {d}"));
-        }
-        for (name, v) in [
+        for (key, v) in [
             ("coupling_alpha", self.coupling_alpha),
             ("coupling_speed", self.coupling_speed),
         ] {
             if !(0.0..=1.0).contains(&v) {
-                return Err(format!("{name} must be in [0, 1], got {v}"));
+                return refuse(key, v, "in [0, 1]");
             }
         }
         Ok(())
     }
+}
+
+/// A plan's value out of its range.
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+#[error("{key} must be {rule}, got {value}")]
+pub struct PlanError {
+    pub key: &'static str,
+    pub value: f64,
+    pub rule: &'static str,
 }
 
 /// Builds the experiment a plan describes, on the rig its config
@@ -169,7 +181,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
     let plan = &inputs.plan;
     let config_path = Path::new(&inputs.config_name);
     plan.validate()
-        .map_err(|problem| FileError::invalid(config_path, "plan", problem))?;
+        .map_err(|problem| FileError::invalid(config_path, "plan", problem.to_string()))?;
     let model_path = Path::new("model.toml (from the log)");
     let spec = RigSpec::parse_with_model(
         &inputs.config_text,
@@ -254,6 +266,7 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
             speed: plan.coupling_speed,
         },
         cueing,
+        clock_per_trial: plan.clock_per_trial,
         ..LoopConfig::trimmed_free_flight(
             &model,
             &trim,

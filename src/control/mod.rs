@@ -94,6 +94,9 @@ pub struct LoopConfig {
     pub initial_state: BodyState,
     /// Model time of sample 0, s (the simulation's t0).
     pub start_time: f64,
+    /// A trial's reset restarts model time at `start_time`; otherwise it
+    /// runs on from the trial before (as logs before it did).
+    pub clock_per_trial: bool,
     /// The rig's stages as the cueing drives them.
     pub cueing: CueingConfig,
 }
@@ -123,6 +126,7 @@ impl LoopConfig {
             envelope: Envelope::free_flight(),
             initial_state: trim.state(),
             start_time: 0.0,
+            clock_per_trial: true,
             cueing: CueingConfig::ideal(sample_rate_hz),
         }
     }
@@ -258,6 +262,9 @@ impl LoopCore {
         self.state = self.config.initial_state;
         self.position = [0.0; 2];
         self.previous_forces = None;
+        if self.config.clock_per_trial {
+            self.sequence = 0;
+        }
     }
 
     /// The command for the state the loop starts from (before sample 0):

@@ -809,7 +809,7 @@ fn balance_device(
                 data_bps: can.data_bps,
             };
             crate::balance::check_can_rate(timing, rate, can.max_bus_load)
-                .map_err(|e| invalid("balance.can", e))?;
+                .map_err(|e| invalid("balance.can", e.to_string()))?;
             Ok(BalanceDevice::Can {
                 interface: non_empty(invalid, "balance.can.interface", &can.interface)?,
                 layout,

@@ -75,23 +75,46 @@ pub struct DriveFault {
 
 impl DriveFault {
     /// `SYNC:CODE`, e.g. `3000:0x4310`.
-    pub fn parse(text: &str) -> Result<Self, String> {
-        let (at, code) = text
-            .split_once(':')
-            .ok_or_else(|| format!("{text:?}: expected SYNC:CODE, e.g. 3000:0x4310"))?;
-        let at_sync = at.trim().parse().map_err(|e| format!("{at:?}: {e}"))?;
-        let code = parse_u32(code).and_then(|c| u16::try_from(c).map_err(|e| e.to_string()))?;
+    pub fn parse(text: &str) -> Result<Self, ArgumentError> {
+        let (at, code) = text.split_once(':').ok_or_else(|| ArgumentError::Form {
+            text: text.to_string(),
+            form: "SYNC:CODE, e.g. 3000:0x4310",
+        })?;
+        let at_sync = at.trim().parse().map_err(|e| ArgumentError::Number {
+            text: at.to_string(),
+            problem: e,
+        })?;
+        let code = parse_u32(code)?;
+        let code = u16::try_from(code).map_err(|_| ArgumentError::Beyond16Bits(code))?;
         Ok(Self { at_sync, code })
     }
 }
 
-pub fn parse_u32(text: &str) -> Result<u32, String> {
+/// A drive option that does not read.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum ArgumentError {
+    #[error("{text:?}: expected {form}")]
+    Form { text: String, form: &'static str },
+    #[error("{text:?}: {problem}")]
+    Number {
+        text: String,
+        problem: std::num::ParseIntError,
+    },
+    #[error("{0:#x} does not fit 16 bits")]
+    Beyond16Bits(u32),
+}
+
+/// A decimal or `0x` hexadecimal number.
+pub fn parse_u32(text: &str) -> Result<u32, ArgumentError> {
     let t = text.trim();
     match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
         Some(hex) => u32::from_str_radix(hex, 16),
         None => t.parse(),
     }
-    .map_err(|e| format!("{t:?}: {e}"))
+    .map_err(|problem| ArgumentError::Number {
+        text: t.to_string(),
+        problem,
+    })
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -1366,8 +1389,17 @@ mod tests {
                 code: 0x4310
             })
         );
-        assert!(DriveFault::parse("3000").is_err());
-        assert!(DriveFault::parse("x:1").is_err());
-        assert!(DriveFault::parse("1:0x12345").is_err());
+        assert!(matches!(
+            DriveFault::parse("3000"),
+            Err(ArgumentError::Form { text, .. }) if text == "3000"
+        ));
+        assert!(matches!(
+            DriveFault::parse("x:1"),
+            Err(ArgumentError::Number { text, .. }) if text == "x"
+        ));
+        assert_eq!(
+            DriveFault::parse("1:0x12345"),
+            Err(ArgumentError::Beyond16Bits(0x12345))
+        );
     }
 }

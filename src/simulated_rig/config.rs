@@ -271,7 +271,7 @@ pub(crate) fn simulated_rig(
             .enumerate()
             .map(|(i, f)| {
                 f.validated()
-                    .map_err(|e| invalid(&format!("sim.faults[{i}]"), e))
+                    .map_err(|e| invalid(&format!("sim.faults[{i}]"), e.to_string()))
             })
             .collect::<Result<_, _>>()?;
         Ok((locust, model_text, rig))

@@ -2,7 +2,7 @@
 
 use std::io::Write;
 
-use anyhow::{Context, Result, anyhow, bail};
+use anyhow::{Context, Result, bail};
 
 use crate::balance::CanLayout;
 use crate::canopen::cia301::NodeId;
@@ -92,8 +92,9 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         rig.ideal_actuators = true;
     }
     for text in &args.fault {
-        rig.faults
-            .push(ScheduledFault::parse(text).map_err(|e| anyhow!("--fault: {e}"))?);
+        rig.faults.push(
+            ScheduledFault::parse(text).map_err(|e| BadArgument::new("--fault", e.to_string()))?,
+        );
     }
     if args.trim_equilibrium {
         let trim = crate::model::forward_flight(&locust)?;
@@ -105,9 +106,11 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         rig.tunnel_speed = trim.speed;
     }
     if args.setpoint_latency_samples == Some(0) {
-        bail!(
-            "--setpoint-latency-samples must be at least 1: sample q is made before its setpoint exists"
-        );
+        return Err(BadArgument::new(
+            "--setpoint-latency-samples",
+            "must be at least 1: sample q is made before its setpoint exists",
+        )
+        .into());
     }
     // The command line's latch, else the config's when it is one, else a
     // free-running device's the reference firmware's.
@@ -117,21 +120,26 @@ pub fn run(args: MockBalanceArgs) -> Result<()> {
         .or((!args.lockstep).then_some(FREE_RUNNING_LATCH));
     let drive = match args.cia402_node {
         Some(node) => {
-            let node = NodeId::new(node).ok_or_else(|| anyhow!("--cia402-node must be 1..=127"))?;
+            let node = NodeId::new(node)
+                .ok_or_else(|| BadArgument::new("--cia402-node", "must be 1..=127"))?;
             let positive = |v: f64, what: &str| {
                 if v.is_finite() && v > 0.0 {
                     Ok(v)
                 } else {
-                    Err(anyhow!("{what} must be positive and finite, got {v}"))
+                    Err(BadArgument::new(
+                        what,
+                        format!("must be positive and finite, got {v}"),
+                    ))
                 }
             };
             let mut config = DriveConfig::new(node);
             config.servo_hz = positive(args.cia402_servo_hz, "--cia402-servo-hz")?;
             config.damping = positive(args.cia402_damping, "--cia402-damping")?;
             for f in &args.cia402_fault {
-                config
-                    .faults
-                    .push(DriveFault::parse(f).map_err(|e| anyhow!("--cia402-fault: {e}"))?);
+                config.faults.push(
+                    DriveFault::parse(f)
+                        .map_err(|e| BadArgument::new("--cia402-fault", e.to_string()))?,
+                );
             }
             Some(SharedDrive {
                 config,
@@ -206,7 +214,10 @@ fn serve_netft_box(
         if v.is_finite() && v > 0.0 {
             Ok(v)
         } else {
-            Err(anyhow!("{what} must be positive and finite, got {v}"))
+            Err(BadArgument::new(
+                what,
+                format!("must be positive and finite, got {v}"),
+            ))
         }
     };
     let mut netft = NetftOptions::on(address);

@@ -75,9 +75,20 @@ fn inputs_from_args(args: &RunArgs) -> Result<ExperimentInputs> {
             FirstTrialArg::AtFirstSample => FirstTrial::AtFirstSample,
         }),
         segments_wait_for_flight: true,
+        clock_per_trial: true,
     };
-    plan.validate()
-        .map_err(|e| BadArgument::new("the plan's arguments", e))?;
+    plan.validate().map_err(|e| {
+        let option = match e.key {
+            "trial_time_s" => "--trial-time",
+            "rest_s" => "--rest",
+            "protocol_time_scale" => "--time-scale",
+            "duration_s" => "--duration",
+            "coupling_alpha" => "--coupling-alpha",
+            "coupling_speed" => "--coupling-speed",
+            other => other,
+        };
+        BadArgument::new(option, format!("must be {}, got {}", e.rule, e.value))
+    })?;
     let protocol_text = read(&args.protocol)?;
     let playback_text = read(&args.playback)?;
     // Checked here, so an error names the file given; the log carries
