@@ -317,3 +317,31 @@ fn every_method_finds_the_same_first_exit_from_the_envelope() {
     }
     assert!((reference - 0.400).abs() < 5e-4, "{reference}");
 }
+
+/// The run summary's comparison: released at 0 and at half a wing beat,
+/// G's flights leave the envelope after the times single runs give, by
+/// the other integrator (extrapolation; the sweep uses DOPRI5).
+#[test]
+fn persistence_over_a_beat_spans_the_single_releases_exits() {
+    let model = load_builtin("G").unwrap();
+    let exit_at = |t0: f64| {
+        simulate(&Scenario {
+            t0,
+            integrator: AdaptiveOptions::new(Method::Extrapolation, 1e-12, 1e-14),
+            output: Output::EndOnly,
+            ..scenario("G", Dynamics::Nltp, 0.0, Some(Envelope::free_flight()), 5.0)
+        })
+        .unwrap()
+        .exit_after
+        .expect("G leaves the free-flight envelope")
+    };
+    let (at_zero, at_half) = (exit_at(0.0), exit_at(0.5 * model.wingbeat_period()));
+    let (shortest, longest, exits) =
+        tether_rig::offline::persistence_over_a_beat(&model, 2).unwrap();
+    assert_eq!(exits, 2);
+    assert!(
+        (shortest - at_zero.min(at_half)).abs() < 1e-6
+            && (longest - at_zero.max(at_half)).abs() < 1e-6,
+        "{shortest} {longest} against {at_zero} {at_half}"
+    );
+}

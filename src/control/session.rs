@@ -194,6 +194,10 @@ pub struct Session {
 }
 
 impl Session {
+    pub fn config(&self) -> &SessionConfig {
+        &self.config
+    }
+
     pub fn new(core: LoopCore, config: SessionConfig) -> Self {
         let trim = core.initial_command();
         let dt = core.sample_interval();

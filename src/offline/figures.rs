@@ -1,6 +1,6 @@
 //! The seed's simulation figures (§5.2) as ready-made scenario sets.
 
-use super::{Scenario, SimError, most_persistent, sweep_t0};
+use super::{Scenario, SimError, SweepPoint, most_persistent, sweep_t0};
 use crate::model::{Dynamics, Envelope, LocustModel, load_builtin};
 use crate::ode::{AdaptiveOptions, Method, Output};
 
@@ -53,9 +53,9 @@ fn seed_locusts() -> Result<Vec<LocustModel>, SimError> {
         .collect()
 }
 
-/// The most persistent release time of locust G's NLTP model within one
-/// wing beat, from equilibrium, in the free-flight envelope.
-pub fn most_persistent_t0(model: &LocustModel) -> Result<f64, SimError> {
+/// `model`'s NLTP flight from trim in the free-flight envelope, released
+/// at `points` phases across one wing beat.
+fn release_sweep(model: &LocustModel, points: usize) -> Result<Vec<SweepPoint>, SimError> {
     let base = scenario(
         model,
         Dynamics::Nltp,
@@ -64,7 +64,29 @@ pub fn most_persistent_t0(model: &LocustModel) -> Result<f64, SimError> {
         Envelope::free_flight(),
         "sweep".into(),
     );
-    let sweep = sweep_t0(&base, T0_SWEEP_POINTS)?;
+    sweep_t0(&base, points)
+}
+
+/// How long `model`'s NLTP flight from trim stays in the free-flight
+/// envelope, released at `points` phases across one wing beat: the
+/// shortest and longest times inside, and how many of the flights left.
+pub fn persistence_over_a_beat(
+    model: &LocustModel,
+    points: usize,
+) -> Result<(f64, f64, usize), SimError> {
+    let sweep = release_sweep(model, points)?;
+    let inside = || sweep.iter().map(|p| p.time_inside);
+    Ok((
+        inside().fold(f64::INFINITY, f64::min),
+        inside().fold(0.0, f64::max),
+        sweep.iter().filter(|p| p.left_envelope).count(),
+    ))
+}
+
+/// The most persistent release time of locust G's NLTP model within one
+/// wing beat, from equilibrium, in the free-flight envelope.
+pub fn most_persistent_t0(model: &LocustModel) -> Result<f64, SimError> {
+    let sweep = release_sweep(model, T0_SWEEP_POINTS)?;
     Ok(most_persistent(&sweep).map_or(0.0, |p| p.t0))
 }
 

@@ -3,7 +3,9 @@
 
 mod figures;
 
-pub use figures::{FigureSpec, default_integrator, most_persistent_t0, seed_figure};
+pub use figures::{
+    FigureSpec, default_integrator, most_persistent_t0, persistence_over_a_beat, seed_figure,
+};
 
 use std::io::Write;
 use std::path::Path;

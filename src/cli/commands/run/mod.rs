@@ -604,6 +604,10 @@ fn drive_and_report(
         if crate::cli::commands::plot_log::state_figure(log_path, &png)? {
             say!("wrote {}", png.display());
         }
+        if let Experiment::ClosedLoop(closed) = &*experiment {
+            let simulated = matches!(setup.hardware, Hardware::Simulated(_));
+            terminal::say_outcome(&closed.session, &setup.model, simulated, log_path);
+        }
     }
     Ok(RunReport {
         log: log_path.to_owned(),

@@ -165,6 +165,59 @@ pub(super) fn say_link_report(report: &LinkReport, rate: u32) {
     }
 }
 
+/// Phases across a wing beat at which the summary's comparison releases
+/// the model from trim.
+const COMPARISON_PHASES: usize = 32;
+
+/// The closed loop's outcome in words: how its trials ended against what
+/// `tether sim` makes of the model flown, and where to look next.
+pub(super) fn say_outcome(
+    session: &crate::control::Session,
+    model: &crate::model::LocustModel,
+    simulated: bool,
+    log: &std::path::Path,
+) {
+    let trials = &session.trials;
+    let left: Vec<f64> = trials
+        .iter()
+        .filter(|t| t.end == TrialEnd::LeftEnvelope)
+        .map(|t| t.duration)
+        .collect();
+    if !left.is_empty() {
+        let (first, last) = left
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(a, b), &d| (a.min(d), b.max(d)));
+        say!(
+            "outcome: {} of {} trials left the flight envelope, after {first:.2} to {last:.2} s.",
+            left.len(),
+            trials.len()
+        );
+        match crate::offline::persistence_over_a_beat(model, COMPARISON_PHASES) {
+            Ok((shortest, longest, exits)) => {
+                say!(
+                    "  `tether sim` of model {} from trim, released at {COMPARISON_PHASES} phases across a wing beat, left it {exits} times, after {shortest:.2} to {longest:.2} s: the seed's models are unstable in pitch (§5.3, `tether analyze`), so an envelope exit is the expected end of a free flight.",
+                    model.name
+                );
+                if first < shortest - 0.01 || last > longest + 0.01 {
+                    say!(
+                        "  Some trials fall outside that range: {}; on a model this unstable that moves the exit.",
+                        if simulated {
+                            "the simulated insect's forces are the model's with a wandering wing-beat frequency, turbulence and drift ([sim.locust_behaviour] in the config)"
+                        } else {
+                            "a real insect's forces are not the model's, and the stages' cueing error adds its own"
+                        }
+                    );
+                }
+            }
+            Err(e) => say!("  (the comparison with `tether sim` failed: {e})"),
+        }
+    }
+    let log = log.display();
+    say!(
+        "next: `tether inspect {log}` lists its trials and events; `tether replay {log}` checks the log re-runs bit for bit; `tether export --csv DIR {log}` writes it as CSV."
+    );
+}
+
 /// What a session was doing in `phase`, as the summary says it (trials
 /// numbered from 1, as everywhere the operator reads them).
 fn phase_in_words(phase: Phase) -> String {
@@ -209,11 +262,21 @@ pub(super) fn print_summary(
             }
             // A trial waits for steady flight (or a payload calibration):
             // when the first began says how long that took.
+            let calibration = session.payload_calibration();
+            say_payload_fit(calibration.as_ref());
             match session.trials.first() {
                 Some(first) => say!(
-                    "trial 1 began at sample {} ({:.4} s)",
+                    "trial 1 began at sample {} ({:.4} s){}",
                     first.first_sample,
-                    first.first_sample as f64 / f64::from(rate)
+                    first.first_sample as f64 / f64::from(rate),
+                    match (&calibration, session.config().first_trial) {
+                        (Some(_), _) =>
+                            ", after the payload calibration, once the insect flew steadily; each later trial after its rest, on steady flight",
+                        (None, crate::control::FirstTrial::OnSteadyFlight) =>
+                            ", once the insect flew steadily; each later trial after its rest, on steady flight",
+                        (None, crate::control::FirstTrial::AtFirstSample) =>
+                            ", at the first sample (--first-trial at-first-sample)",
+                    }
                 ),
                 // Only a session still armed was waiting for flight; a
                 // fault, a failed calibration or a stop ends it sooner.
@@ -390,7 +453,15 @@ fn say_segments(runner: &crate::control::ProtocolRunner, rate: u32) {
 
 /// An open-loop run's payload calibration, when it had one.
 fn say_payload_calibration(measure: &crate::control::OpenLoopMeasure) {
-    match &measure.payload_calibration {
+    say_payload_fit(measure.payload_calibration.as_ref());
+}
+
+fn say_payload_fit(
+    calibration: Option<
+        &Result<crate::compensation::PayloadFit, crate::compensation::PayloadFitError>,
+    >,
+) {
+    match calibration {
         Some(Ok(fit)) => say!(
             "payload calibration: mass {:.4} g, centre of mass ({:.2}, {:.2}, {:.2}) mm; bias and payload applied before the first sample recorded",
             fit.mass * 1e3,
