@@ -112,7 +112,10 @@ fn a_bias_jump_across_the_short_trials_of_a_coupled_loop_is_warned_of() {
             .unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
         assert!(out.status.success(), "{stdout}");
-        let trials = stdout.matches("envelope exit").count();
+        let trials = common::trial_ends(&dir.join(format!("{name}.mcap")))
+            .into_iter()
+            .filter(|end| *end == tether_rig::control::TrialEnd::LeftEnvelope)
+            .count();
         assert!(trials >= 5, "a coupled loop of short trials: {stdout}");
         let log = read_log(&dir.join(format!("{name}.mcap"))).unwrap();
         let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();

@@ -7,6 +7,7 @@ mod common;
 use std::process::Command;
 
 use common::{succeeded, unique_rig};
+use tether_rig::control::TrialEnd;
 
 /// Four trials on the realistic rig of sim.toml at `rate_hz`, in process
 /// on the sample clock (deterministic): the summary, once the run has
@@ -38,9 +39,9 @@ fn four_trials_at(rate_hz: u32) -> String {
     let stdout = succeeded(&out);
     println!("{stdout}");
     assert!(!stdout.contains("FAULT"), "{stdout}");
-    let trials = stdout
-        .lines()
-        .filter(|l| l.contains("envelope exit") || l.contains("time limit"))
+    let trials = common::trial_ends(&dir.join("run.mcap"))
+        .into_iter()
+        .filter(|end| matches!(end, TrialEnd::LeftEnvelope | TrialEnd::TimeLimit))
         .count();
     assert_eq!(trials, 4, "{stdout}");
     assert!(stdout.contains("saturated samples in trials 0"), "{stdout}");

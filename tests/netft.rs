@@ -399,9 +399,15 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
         stdout.contains("Net F/T at 127.0.0.1") && stdout.contains("bytes granted by the kernel"),
         "{stdout}"
     );
-    let flown = stdout
-        .lines()
-        .filter(|l| l.contains("envelope exit") || l.contains("LINK GAP"))
+    let flown = common::trial_ends(&dir.join("run.mcap"))
+        .into_iter()
+        .filter(|end| {
+            matches!(
+                end,
+                tether_rig::control::TrialEnd::LeftEnvelope
+                    | tether_rig::control::TrialEnd::LinkGap
+            )
+        })
         .count();
     assert!(flown >= 1, "{stdout}");
     let report = common::replay_report(&dir.join("run.mcap"));

@@ -51,11 +51,8 @@ fn a_latched_setpoint_moves_the_stage_latency_samples_later() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     assert_eq!(
-        stdout
-            .lines()
-            .filter(|l| l.contains("envelope exit"))
-            .count(),
-        2,
+        common::trial_ends(&dir.join("run.mcap")),
+        [tether_rig::control::TrialEnd::LeftEnvelope; 2],
         "{stdout}"
     );
     let log = read_log(&dir.join("run.mcap")).unwrap();

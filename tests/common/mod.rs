@@ -293,3 +293,19 @@ pub fn third_party_stages_table(section: &str) -> String {
     }
     table
 }
+
+/// How each trial of a run's log ended, in order, from its TRIAL_END
+/// events: what the summary's table prints, read from the log.
+#[allow(dead_code)]
+pub fn trial_ends(log: &std::path::Path) -> Vec<tether_rig::control::TrialEnd> {
+    use tether_rig::log::schema as pb;
+    let contents = tether_rig::log::read_log(log).unwrap();
+    let events: Vec<pb::Event> = contents
+        .decode_all(tether_rig::log::topics::EVENTS)
+        .unwrap();
+    events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::TrialEnd as i32)
+        .filter_map(|e| tether_rig::log::writer::trial_end_from_code(e.code))
+        .collect()
+}

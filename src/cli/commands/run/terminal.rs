@@ -195,7 +195,7 @@ pub(super) fn say_outcome(
         match crate::offline::persistence_over_a_beat(model, COMPARISON_PHASES) {
             Ok((shortest, longest, exits)) => {
                 say!(
-                    "  `tether sim` of model {} from trim, released at {COMPARISON_PHASES} phases across a wing beat, left it {exits} times, after {shortest:.2} to {longest:.2} s: the seed's models are unstable in pitch (§5.3, `tether analyze`), so an envelope exit is the expected end of a free flight.",
+                    "  `tether sim` of model {} from trim, released at {COMPARISON_PHASES} phases across a wing beat, left it {exits} times, after {shortest:.2} to {longest:.2} s: the seed's models are unstable in pitch (§5.3, `tether analyze`), so leaving the envelope is the expected end of a free flight.",
                     model.name
                 );
                 if first < shortest - 0.01 || last > longest + 0.01 {
