@@ -532,3 +532,60 @@ fn check_json_on_a_netft_is_json_alone_with_the_receive_buffer_in_it() {
     assert_eq!(out.status.code(), Some(0), "{report:#}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Waits for a mock to exit by itself; the bound only catches a hang.
+fn exit_status_of(mock: &mut Mock) -> std::process::ExitStatus {
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Some(status) = mock.0.try_wait().unwrap() {
+            return status;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the idle mock never exited"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The simulated Net F/T, like the serial mock, ends by itself after
+/// --idle-exit-s and exits 0: when no host ever asks it to stream, and
+/// when its host streamed past the limit and then stopped.
+#[test]
+fn an_idle_netft_mock_exits_after_its_idle_limit() {
+    let _turn = one_mock_at_a_time();
+    let dir = test_dir("idle");
+    let idle = ["--idle-exit-s", "0.3"];
+    let (mut never, _, _) = start_netft(&dir, 3600.0, &idle);
+    assert!(exit_status_of(&mut never).success());
+
+    let (mut served, address, _) = start_netft(&dir, 3600.0, &idle);
+    let mut balance = RdtBalance::open(
+        address.parse().unwrap(),
+        7000,
+        1,
+        RdtSocketOptions::default(),
+    )
+    .unwrap();
+    let command = |c| firmware_proto::Message::BalanceCommand(c);
+    balance
+        .send(&command(firmware_proto::BalanceCommand::StartStream))
+        .unwrap();
+    // Half a second of samples at 7 kHz: longer than the limit.
+    let mut received = 0u32;
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while received < 3_500 && std::time::Instant::now() < deadline {
+        balance
+            .poll(Duration::from_millis(100), &mut |_, _| received += 1)
+            .expect("the streaming mock");
+    }
+    assert!(received >= 3_500, "{received} samples");
+    assert!(
+        served.0.try_wait().unwrap().is_none(),
+        "it quit while streaming"
+    );
+    balance
+        .send(&command(firmware_proto::BalanceCommand::StopStream))
+        .unwrap();
+    assert!(exit_status_of(&mut served).success());
+}

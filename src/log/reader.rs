@@ -616,7 +616,7 @@ impl LogContents {
                             let _ = empties.send(buffer);
                         }
                     }
-                    Err(e) => return (walk.finish(), Err(e)),
+                    Err(e) => return (walk.stopped(), Err(e)),
                 }
             }
             (walk.finish(), Ok(()))
@@ -667,7 +667,7 @@ impl LogContents {
                         Err(e) => (true, batch_tx.send(Err(e))),
                     };
                     if failed || sent.is_err() {
-                        break;
+                        return walk.stopped();
                     }
                 }
                 walk.finish()
@@ -977,6 +977,12 @@ impl<'a> ChunkWalk<'a> {
             });
         }
         self.last_sample = Some(self.last_sample.map_or(last, |l| l.max(last)));
+    }
+
+    /// What a walk stopped before the last chunk found: damaged chunks
+    /// after its last sample keep no range of samples lost.
+    fn stopped(self) -> Salvage {
+        self.found
     }
 
     /// What the walk found, once every chunk was read.
