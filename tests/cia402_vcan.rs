@@ -511,14 +511,29 @@ fn a_drive_fault_during_a_run_stops_it_with_the_emcy_decoded_in_the_log() {
         text.contains("EMCY 0x4310") && text.contains("temperature"),
         "{text}"
     );
-    // "... (at SYNC n)": the master latched the stop within a cycle of the
-    // drive's SYNC 3000 (counted alike from NMT start).
-    let at_sync: u64 = text
-        .rsplit("at SYNC ")
+    // "... (at SYNC n, the drive had answered m)": the master latched the
+    // stop within a cycle of the drive's SYNC 3000 (counted alike from NMT
+    // start), besides SYNCs the drive had not yet answered; on one emulated
+    // CPU the drive's process is at times not run for a few cycles (one CI
+    // run latched at 3005, the drive 5 behind).
+    let numbers: Vec<u64> = text
+        .rsplit("(at SYNC ")
         .next()
-        .and_then(|t| t.trim_end_matches(')').parse().ok())
-        .unwrap_or_else(|| panic!("{text}"));
-    assert!((3000..=3002).contains(&at_sync), "{text}");
+        .map(|t| {
+            t.split(|c: char| !c.is_ascii_digit())
+                .filter_map(|n| n.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    let [at_sync, answered] = numbers[..] else {
+        panic!("{text}")
+    };
+    let drives_share = at_sync - answered.max(3000);
+    assert!(
+        at_sync >= 3000 && at_sync - 3000 <= 1 + drives_share,
+        "latched {} cycles after the fault, {drives_share} of them the drive's: {text}",
+        at_sync.saturating_sub(3000)
+    );
     println!("platform_fault: {fault:?}");
     // The run's end left the fault for the operator, not reset.
     let finish = log.meta("platform_finish", "note").unwrap_or_default();

@@ -1212,9 +1212,12 @@ impl<B: CanBus> Platform for Cia402Platform<B> {
     }
 
     fn fault_text(&self) -> Option<String> {
-        self.stop
-            .as_ref()
-            .map(|(sync, reason)| format!("{reason} (at SYNC {sync})"))
+        // The SYNCs answered tell the drive's lag from the master's: a
+        // drive not run for a few cycles answers its fault's SYNC late.
+        self.stop.as_ref().map(|(sync, reason)| {
+            let answered = sync.saturating_sub(self.unanswered_at_stop);
+            format!("{reason} (at SYNC {sync}, the drive had answered {answered})")
+        })
     }
 
     fn poll(&mut self) -> Result<&PlatformStatus, PlatformError> {
