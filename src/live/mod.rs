@@ -125,7 +125,15 @@ pub fn service_name(rig: &str, which: &str) -> Result<ServiceName, LiveError> {
 }
 
 fn node() -> Result<Node<ipc::Service>, LiveError> {
+    remove_unfinished_segments();
+    // A node that goes cleans up after other, dead nodes by default; a
+    // run's end must not wait on another process's remains (one killed
+    // while this run flew), so only a new node cleans up, after the
+    // sweep above.
+    let mut config = Config::global_config().clone();
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
     NodeBuilder::new()
+        .config(&config)
         // Ctrl-C and SIGTERM are the controller's, for its clean stop.
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
@@ -200,10 +208,58 @@ pub fn rig_in_use(rig: &str) -> Result<bool, LiveError> {
     Ok(service.dynamic_config().number_of_publishers() > 0)
 }
 
+/// How long a segment may stay 0 bytes and write-only while its creator
+/// sizes it: iceoryx2 does so right after creating it, and waits half a
+/// second (its `creation_timeout`) for another process's.
+const UNFINISHED_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Removes the shared-memory segments that a process killed between
+/// creating and sizing them left: 0 bytes and write-only, iceoryx2's mark
+/// of a segment not yet initialised. iceoryx2 0.10 waits on such a
+/// segment without a bound (it retries a mapping of size 0 forever) when
+/// it cleans up after the dead node that made it. One younger than
+/// [`UNFINISHED_AFTER`] may be a live creator's: it is waited on until it
+/// is sized or has aged past that. Returns how many were removed.
+pub fn remove_unfinished_segments() -> usize {
+    use std::os::unix::fs::PermissionsExt;
+    let prefix = Config::global_config().global.prefix.to_string();
+    let unfinished = || -> Vec<(std::path::PathBuf, std::time::Duration)> {
+        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+            return Vec::new();
+        };
+        entries
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .filter_map(|e| {
+                let meta = e.metadata().ok()?;
+                let write_only = meta.permissions().mode() & 0o777 == 0o200;
+                let age = meta.modified().ok()?.elapsed().unwrap_or_default();
+                (meta.is_file() && meta.len() == 0 && write_only).then(|| (e.path(), age))
+            })
+            .collect()
+    };
+    let give_up = std::time::Instant::now() + UNFINISHED_AFTER;
+    let mut removed = 0;
+    loop {
+        let found = unfinished();
+        for (path, age) in &found {
+            if *age >= UNFINISHED_AFTER && std::fs::remove_file(path).is_ok() {
+                removed += 1;
+            }
+        }
+        let young = found.iter().any(|(_, age)| *age < UNFINISHED_AFTER);
+        if !young || std::time::Instant::now() >= give_up {
+            return removed;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
 /// Removes the shared-memory leftovers of dead processes (a run killed
 /// with `kill -9`); returns how many dead nodes were cleaned.
 pub fn remove_dead_nodes() -> usize {
     quiet();
+    remove_unfinished_segments();
     let mut cleaned = 0;
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::<ipc::Service>::Dead(view) = state

@@ -1,0 +1,121 @@
+//! A run killed while it made its live services leaves a shared-memory
+//! segment of 0 bytes, write-only, that iceoryx2 (0.10) waits on forever
+//! when it cleans up after the dead node: CI once hung 17 minutes there.
+//! The next run must start, and end, all the same.
+//!
+//! The remains are made as a kill at that instant leaves them: a real
+//! `tether run` killed with SIGKILL, its services' dynamic segments then
+//! cut to 0 bytes and made write-only, as iceoryx2 leaves them between
+//! creating a segment and sizing it. (Its own binary: it watches every
+//! segment in /dev/shm that appears while it runs.)
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::os::unix::fs::PermissionsExt;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, SystemTime};
+
+const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");
+
+fn dynamic_segments() -> BTreeSet<PathBuf> {
+    std::fs::read_dir("/dev/shm")
+        .map(|entries| {
+            entries
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| {
+                    let name = p.file_name().unwrap_or_default().to_string_lossy();
+                    name.starts_with("iox2_") && name.ends_with(".dynamic")
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// A real run on `rig` killed with SIGKILL once its services exist, its
+/// dynamic segments then left as a kill between creating and sizing them
+/// leaves them.
+fn remains_of_a_killed_run(rig: &str, dir: &std::path::Path) -> BTreeSet<PathBuf> {
+    let before = dynamic_segments();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tether"))
+        .args(["run", "--config", SIM_IDEAL, "--trials", "100000"])
+        .args(["--duration", "60", "--rig", rig, "--name", rig])
+        .arg("--out-dir")
+        .arg(dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The run's services exist once their three dynamic segments are sized.
+    let mut made = BTreeSet::new();
+    for _ in 0..3000 {
+        made = dynamic_segments()
+            .difference(&before)
+            .filter(|p| std::fs::metadata(p).is_ok_and(|m| m.len() > 0))
+            .cloned()
+            .collect();
+        if made.len() >= 3 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(made.len() >= 3, "the run made no live services: {made:?}");
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let long_ago = SystemTime::now() - Duration::from_secs(10);
+    for path in &made {
+        let file = std::fs::OpenOptions::new().write(true).open(path).unwrap();
+        file.set_len(0).unwrap();
+        file.set_modified(long_ago).unwrap();
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o200)).unwrap();
+    }
+    made
+}
+
+fn within_two_minutes<T>(what: &str, finished: &std::sync::mpsc::Receiver<T>) -> T {
+    finished
+        .recv_timeout(Duration::from_secs(120))
+        .unwrap_or_else(|_| panic!("{what} hung on a killed run's remains"))
+}
+
+#[test]
+fn a_run_killed_while_it_made_its_services_hangs_neither_the_next_start_nor_an_end() {
+    let dir = common::fresh_dir("live-remains");
+    let rig = format!("remains-{}", std::process::id());
+    let made = remains_of_a_killed_run(&rig, &dir);
+    // The next run on the rig, on a thread of its own (a hang is a
+    // failure, not a wait): it checks the rig is free and publishes; told
+    // to, it ends.
+    let (started, start_seen) = std::sync::mpsc::channel();
+    let (end, end_told) = std::sync::mpsc::channel::<()>();
+    let (ended, end_seen) = std::sync::mpsc::channel();
+    let next_rig = rig.clone();
+    std::thread::spawn(move || {
+        let in_use = tether_rig::live::rig_in_use(&next_rig).unwrap();
+        let tap = tether_rig::live::LiveTap::new(&next_rig).unwrap();
+        let _ = started.send(in_use);
+        let _ = end_told.recv();
+        drop(tap);
+        let _ = ended.send(());
+    });
+    let in_use = within_two_minutes("the next run's start", &start_seen);
+    assert!(!in_use, "the killed run is taken for a live one");
+    let left: Vec<_> = made.iter().filter(|p| p.exists()).collect();
+    assert!(left.is_empty(), "the remains are still there: {left:?}");
+
+    // While it flies, a run on another rig is killed; then it ends.
+    let other = format!("remains-other-{}", std::process::id());
+    let made = remains_of_a_killed_run(&other, &dir);
+    end.send(()).unwrap();
+    within_two_minutes("a run's end", &end_seen);
+    // The next start removes them.
+    let (swept, sweep_seen) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = swept.send(tether_rig::live::remove_dead_nodes());
+    });
+    within_two_minutes("the sweep", &sweep_seen);
+    let left: Vec<_> = made.iter().filter(|p| p.exists()).collect();
+    assert!(left.is_empty(), "the remains are still there: {left:?}");
+}
