@@ -263,6 +263,71 @@ fn the_mock_balance_process_streams_the_simulated_rig_over_can_fd() {
     );
 }
 
+/// `mock-balance --idle-exit-s` on CAN, as on serial: a mock no host
+/// starts exits 0 after its limit, and so does one that streamed longer
+/// than the limit and was then stopped by the host's StopStream.
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn an_idle_mock_on_can_exits_after_its_idle_limit() {
+    use firmware_proto::{BalanceCommand, Message};
+    let start = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["mock-balance", "--can", INTERFACE, "--rate", "10000"])
+            .args(["--idle-exit-s", "0.3"])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .expect("start tether mock-balance in the VM")
+    };
+    let wait = |child: &mut std::process::Child| {
+        // A bound for a hang only: the limit itself is 0.3 s.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                return status;
+            }
+            assert!(Instant::now() < deadline, "the idle mock never exited");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    let mut never = start();
+    assert!(wait(&mut never).success());
+
+    let fd = BusTiming {
+        nominal_bps: 1_000_000,
+        data_bps: Some(8_000_000),
+    };
+    let mut balance =
+        CanBalance::open(INTERFACE, CanLayout::Fd, fd, 10_000, 0.9).expect("open vcan0");
+    let mut served = start();
+    // The mock listens once it is up: StartStream until samples come.
+    let mut received = 0u32;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while received == 0 && Instant::now() < deadline {
+        balance
+            .send(&Message::BalanceCommand(BalanceCommand::StartStream))
+            .unwrap();
+        balance
+            .poll(Duration::from_millis(100), &mut |_, _| received += 1)
+            .unwrap();
+    }
+    // Half a second of samples: longer than the limit.
+    while received < 5_000 && Instant::now() < deadline {
+        balance
+            .poll(Duration::from_millis(100), &mut |_, _| received += 1)
+            .expect("the streaming mock");
+    }
+    assert!(received >= 5_000, "{received} samples");
+    assert!(
+        served.try_wait().unwrap().is_none(),
+        "streaming held the mock past its limit"
+    );
+    balance
+        .send(&Message::BalanceCommand(BalanceCommand::StopStream))
+        .unwrap();
+    assert!(wait(&mut served).success());
+    println!("idle mock on CAN: exited 0 unstarted, and after {received} samples and a StopStream");
+}
+
 /// `tether run` on the same seeded rig over CAN FD and over the serial
 /// path: the sample stream is the same, so every state and command must
 /// be too, bit for bit.
