@@ -14,7 +14,7 @@ use crate::model::BodyState;
 mod phase;
 mod text;
 pub use phase::{PhaseCurve, PhaseMarker, phase_portrait};
-use text::{draw_centred, draw_text, text_width};
+use text::{draw_centred, draw_text, draw_title, text_width};
 
 #[derive(Debug, thiserror::Error)]
 #[error("cannot draw {path}: {message}")]
@@ -187,6 +187,12 @@ pub enum LineStyle {
     Solid,
     Dashed,
     Dotted,
+    /// Long dashes: a fourth run of one colour.
+    LongDashed,
+    /// A dense measured trace (a wing beat's forces), 1 px: it reverses
+    /// at nearly every point, and a 2 px line's joins spike out of its
+    /// panel.
+    Trace,
     /// Dots: forces against wing-beat phase, as the seed's Figs 2–7
     /// scatter them.
     Dots,
@@ -201,7 +207,7 @@ impl Line<'_> {
             color: self.colour.rgb().to_rgba(),
             filled: true,
             stroke_width: match (self.style, self.colour) {
-                (LineStyle::Dots, _) => 1,
+                (LineStyle::Dots | LineStyle::Trace, _) => 1,
                 (_, LineColour::Reference) => 1,
                 _ => 2,
             },
@@ -234,7 +240,9 @@ fn draw_legend<DB: DrawingBackend>(
         let style = line.shape();
         let x = left;
         match line.style {
-            LineStyle::Solid => area.draw(&PathElement::new(vec![(x, y), (x + 30, y)], style))?,
+            LineStyle::Solid | LineStyle::Trace => {
+                area.draw(&PathElement::new(vec![(x, y), (x + 30, y)], style))?
+            }
             LineStyle::Dashed => {
                 for from in [x, x + 12, x + 24] {
                     area.draw(&PathElement::new(vec![(from, y), (from + 7, y)], style))?;
@@ -243,6 +251,11 @@ fn draw_legend<DB: DrawingBackend>(
             LineStyle::Dotted => {
                 for from in (x..x + 30).step_by(6) {
                     area.draw(&PathElement::new(vec![(from, y), (from + 2, y)], style))?;
+                }
+            }
+            LineStyle::LongDashed => {
+                for from in [x, x + 17] {
+                    area.draw(&PathElement::new(vec![(from, y), (from + 13, y)], style))?;
                 }
             }
             LineStyle::Dots => {
@@ -295,7 +308,13 @@ pub fn panels(
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;
     let (title_area, root) = root.split_vertically(40);
-    draw_centred(&title_area, title, (width as i32 / 2, 10), 22.0).map_err(|e| fail(&e))?;
+    draw_title(
+        &title_area,
+        title,
+        (width as i32 / 2, 10, width as i32),
+        (22.0, 40),
+    )
+    .map_err(|e| fail(&e))?;
     let areas = root.split_evenly((stacked.len().max(1), 1));
     let bounds = |pick: fn(&(f64, f64)) -> f64, lines: &mut dyn Iterator<Item = &Line<'_>>| {
         let (lo, hi) = lines
@@ -365,7 +384,12 @@ pub fn panels(
                 LineStyle::Dots => chart.draw_series(points.map(|p| Circle::new(p, 1, style))),
                 LineStyle::Dashed => chart.draw_series(DashedLineSeries::new(points, 8, 5, style)),
                 LineStyle::Dotted => chart.draw_series(DashedLineSeries::new(points, 2, 4, style)),
-                LineStyle::Solid => chart.draw_series(LineSeries::new(points, style)),
+                LineStyle::LongDashed => {
+                    chart.draw_series(DashedLineSeries::new(points, 16, 5, style))
+                }
+                LineStyle::Solid | LineStyle::Trace => {
+                    chart.draw_series(LineSeries::new(points, style))
+                }
             }
             .map_err(|e| fail(&e))?;
         }

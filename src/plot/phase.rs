@@ -5,11 +5,13 @@
 
 use std::path::Path;
 
+use std::f64::consts::{PI, TAU};
+
 use plotters::prelude::*;
 
 use plotters::coord::CoordTranslate;
 
-use super::text::{draw_centred, draw_text};
+use super::text::{draw_centred, draw_text, draw_title};
 use super::{FONT, PlotError, register_font};
 use crate::model::BodyState;
 
@@ -37,12 +39,42 @@ fn theta_colour(s: f64) -> RGBColor {
     )
 }
 
-/// Theta's colour range, rad: the central 96% of the paths' samples (and
+/// Where theta's colours wrap, rad: mid-way across the widest arc between
+/// the markers' attitudes, so that a path spinning to a fixed point a
+/// turn away arrives in the fixed point's colour, and no fixed point sits
+/// at the wrap.
+fn colour_cut(markers: &[PhaseMarker]) -> f64 {
+    let mut at: Vec<f64> = markers
+        .iter()
+        .map(|m| m.state[3])
+        .filter(|t| t.is_finite())
+        .map(|t| t.rem_euclid(TAU))
+        .collect();
+    at.sort_by(f64::total_cmp);
+    let Some(&first) = at.first() else {
+        return PI;
+    };
+    let mut widest = (first + TAU - at[at.len() - 1], at[at.len() - 1]);
+    for pair in at.windows(2) {
+        if pair[1] - pair[0] > widest.0 {
+            widest = (pair[1] - pair[0], pair[0]);
+        }
+    }
+    widest.1 + widest.0 / 2.0
+}
+
+/// An attitude within the turn that ends at `cut`, [cut − 2π, cut).
+fn attitude(theta: f64, cut: f64) -> f64 {
+    cut - TAU + (theta - cut).rem_euclid(TAU)
+}
+
+/// Theta's colour range, rad, over attitudes within the turn ending at
+/// `cut`: the central 96% of the paths' samples (and
 /// every marker), so a path's final spin does not stretch it.
-fn theta_range(curves: &[PhaseCurve<'_>], markers: &[PhaseMarker]) -> (f64, f64) {
+fn theta_range(curves: &[PhaseCurve<'_>], markers: &[PhaseMarker], cut: f64) -> (f64, f64) {
     let mut thetas: Vec<f64> = curves
         .iter()
-        .flat_map(|c| c.states.iter().map(|s| s[3]))
+        .flat_map(|c| c.states.iter().map(|s| attitude(s[3], cut)))
         .filter(|t| t.is_finite())
         .collect();
     thetas.sort_by(f64::total_cmp);
@@ -55,8 +87,8 @@ fn theta_range(curves: &[PhaseCurve<'_>], markers: &[PhaseMarker]) -> (f64, f64)
         quantile(0.98).unwrap_or(f64::NEG_INFINITY),
     );
     for m in markers.iter().filter(|m| m.state[3].is_finite()) {
-        lo = lo.min(m.state[3]);
-        hi = hi.max(m.state[3]);
+        lo = lo.min(attitude(m.state[3], cut));
+        hi = hi.max(attitude(m.state[3], cut));
     }
     if !lo.is_finite() {
         (0.0, 1.0)
@@ -104,9 +136,10 @@ fn draw_colour_bar<DB: DrawingBackend>(
             false,
         )?;
     }
-    draw_text(area, "theta (deg)", (left - 14, top - 44), 16.0, false)?;
-    draw_text(area, "2-98% of", (left - 10, top - 26), 13.0, false)?;
-    draw_text(area, "samples", (left - 8, top - 12), 13.0, false)?;
+    // Clear of the top tick's value, which sits at `top - 7`.
+    draw_text(area, "theta (deg)", (left - 14, top - 66), 16.0, false)?;
+    draw_text(area, "2-98% of", (left - 10, top - 46), 13.0, false)?;
+    draw_text(area, "samples", (left - 8, top - 32), 13.0, false)?;
     Ok(())
 }
 
@@ -141,14 +174,15 @@ pub fn phase_portrait(
         }
     };
     let (u, w, q) = (range(0), range(1), range(2));
-    let theta = theta_range(curves, markers);
+    let cut = colour_cut(markers);
+    let theta = theta_range(curves, markers, cut);
     let root = BitMapBackend::new(path, (1100, 950)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;
     let (header, body) = root.split_vertically(70);
-    draw_centred(&header, title, (550, 10), 22.0).map_err(|e| fail(&e))?;
+    draw_title(&header, title, (550, 10, 1100), (22.0, 38)).map_err(|e| fail(&e))?;
     draw_centred(
         &header,
-        "body-axis states: u and w velocities, q pitch rate; line colour: theta (bar, right)",
+        "body-axis states: u and w velocities, q pitch rate; line colour: theta, a turn away drawn alike (bar, right)",
         (550, 42),
         15.0,
     )
@@ -193,7 +227,7 @@ pub fn phase_portrait(
         )
         .map_err(|e| fail(&e))?;
     }
-    let shade = |t: f64| theta_colour((t - theta.0) / (theta.1 - theta.0));
+    let shade = |t: f64| theta_colour((attitude(t, cut) - theta.0) / (theta.1 - theta.0));
     for curve in curves {
         let width = if curve.emphasis { 4 } else { 1 };
         let segments = curve
@@ -202,7 +236,8 @@ pub fn phase_portrait(
             .filter(|p| p.iter().all(|s| s.iter().all(|v| v.is_finite())));
         chart
             .draw_series(segments.map(|p| {
-                let colour = shade(0.5 * (p[0][3] + p[1][3]));
+                // The mean of the two ends, across the wrap the short way.
+                let colour = shade(p[0][3] + 0.5 * attitude(p[1][3] - p[0][3], PI));
                 PathElement::new(
                     vec![(p[0][0], p[0][2], p[0][1]), (p[1][0], p[1][2], p[1][1])],
                     ShapeStyle {
@@ -231,4 +266,42 @@ pub fn phase_portrait(
     }
     root.present().map_err(|e| fail(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn marker(theta_deg: f64) -> PhaseMarker {
+        PhaseMarker {
+            label: String::new(),
+            state: [0.0, 0.0, 0.0, theta_deg.to_radians()],
+            stable: false,
+        }
+    }
+
+    /// Locust G's fixed points (F1 at 4.6°, F2 at 163.0°): the colours wrap
+    /// mid-way across the wider arc between them, 263.8°, and a path that
+    /// arrives at F2 a turn below it (−197°) is drawn in F2's colour.
+    #[test]
+    fn a_path_a_turn_from_a_fixed_point_gets_its_colour() {
+        let markers = [marker(4.6), marker(163.0)];
+        let cut = colour_cut(&markers);
+        assert!(
+            (cut.to_degrees() - 263.8).abs() < 1e-9,
+            "{}",
+            cut.to_degrees()
+        );
+        let f2 = attitude(163f64.to_radians(), cut);
+        let arriving = attitude((-197f64).to_radians(), cut);
+        assert!((f2 - arriving).abs() < 1e-12);
+        assert!((attitude(4.6f64.to_radians(), cut) - 4.6f64.to_radians()).abs() < 1e-12);
+        // Every attitude lands in the turn ending at the cut.
+        for k in -20..20 {
+            let a = attitude(f64::from(k) * 0.9, cut);
+            assert!(a >= cut - TAU && a < cut, "{a}");
+        }
+        // No markers: the usual (−180°, 180°) turn.
+        assert_eq!(colour_cut(&[]), PI);
+    }
 }

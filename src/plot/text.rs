@@ -85,3 +85,45 @@ pub fn draw_centred<DB: DrawingBackend>(
 ) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     draw_text(area, text, (x - text_width(text, size) / 2, y), size, false)
 }
+
+/// Draws a title centred on `x` within `width` px, its top at `y`, in at
+/// most `room` px of height: at `size` if it fits, else smaller, else on
+/// two lines split at the space nearest its middle (a log's path makes
+/// titles long).
+pub fn draw_title<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    text: &str,
+    (x, y, width): (i32, i32, i32),
+    (size, room): (f64, i32),
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let usable = width - 24;
+    let smallest = 14.0;
+    let fitting = |line: &str| {
+        let mut s = size;
+        while s > smallest && text_width(line, s) > usable {
+            s -= 1.0;
+        }
+        s
+    };
+    let one = fitting(text);
+    if text_width(text, one) <= usable {
+        return draw_centred(area, text, (x, y), one);
+    }
+    let middle = text.len() / 2;
+    let split = text
+        .char_indices()
+        .filter(|&(_, c)| c == ' ')
+        .map(|(i, _)| i)
+        .min_by_key(|&i| i.abs_diff(middle));
+    let Some(split) = split else {
+        return draw_centred(area, text, (x, y), one);
+    };
+    let (first, second) = (&text[..split], text[split + 1..].trim_start());
+    let two = fitting(first)
+        .min(fitting(second))
+        .min(f64::from(room) / 2.7);
+    let gap = (two * 1.15).round() as i32;
+    let top = y.min(8);
+    draw_centred(area, first, (x, top), two)?;
+    draw_centred(area, second, (x, top + gap), two)
+}

@@ -13,6 +13,12 @@ use crate::model::Envelope;
 use crate::plot::{Curve, Line, LineColour, LineStyle, Panel, panels, ramp_of, time_histories};
 
 /// Every `n`th point is plenty for a 1000-pixel-wide figure.
+/// A log's file name, for a title (its folder is in the figure's own path).
+fn file_name(log: &Path) -> std::borrow::Cow<'_, str> {
+    log.file_name()
+        .map_or_else(|| log.to_string_lossy(), |n| n.to_string_lossy())
+}
+
 fn stride(len: usize, points: usize) -> usize {
     (len / points.max(1)).max(1)
 }
@@ -127,7 +133,7 @@ fn draw_states(contents: &LogContents, log: &Path, png: &Path) -> Result<bool> {
         &format!(
             "{} {}: {} body states by trial; a trial ends where alpha or U leaves the free-flight envelope (dashed)",
             if from_sim { "tether sim" } else { "tether run" },
-            log.display(),
+            file_name(log),
             if from_sim {
                 "simulated"
             } else {
@@ -227,12 +233,63 @@ pub fn flow_figure(log: &Path, png: &Path) -> Result<bool> {
         png,
         &format!(
             "tether run {}: {class}, the flow the platform set and the flight detector",
-            log.display()
+            file_name(log)
         ),
         "time (s)",
         &stacked,
     )?;
     Ok(true)
+}
+
+/// The samples a log recorded for analysis, as [first, one past last)
+/// spans: a class 1 log's complete segments, a class 3 log's trials;
+/// `None` for a log with neither (a class 2 playback).
+fn recorded_spans(events: &[pb::Event]) -> Option<Vec<(u64, u64)>> {
+    use pb::event::Kind;
+    let mut spans = Vec::new();
+    let mut open = None;
+    for e in events {
+        let kind = Kind::try_from(e.kind).unwrap_or(Kind::Unspecified);
+        let word = crate::control::SegmentMark::word_of(&e.text);
+        match (kind, word) {
+            (Kind::Segment, Some("start")) | (Kind::TrialStart, _) => open = Some(e.sample),
+            (Kind::Segment, Some("end")) | (Kind::TrialEnd, _) => {
+                if let Some(from) = open.take() {
+                    spans.push((from, e.sample));
+                }
+            }
+            // A segment lost, or an attempt that flight interrupted.
+            (Kind::Segment, _) => open = None,
+            _ => {}
+        }
+    }
+    (!spans.is_empty()).then_some(spans)
+}
+
+/// At most `columns` pairs of points, each the least and the greatest of
+/// its share of `items`, in time order: a decimated trace that keeps its
+/// peaks (every n-th sample would alias a wing beat into a sawtooth).
+fn envelope_points<T>(
+    items: &[T],
+    columns: usize,
+    point: impl Fn(&T) -> (f64, f64),
+) -> Vec<(f64, f64)> {
+    let per = items.len().div_ceil(columns.max(1)).max(1);
+    if per <= 2 {
+        return items.iter().map(&point).collect();
+    }
+    let mut out = Vec::with_capacity(2 * columns);
+    for share in items.chunks(per) {
+        let points: Vec<(f64, f64)> = share.iter().map(&point).collect();
+        let least = points.iter().copied().min_by(|a, b| a.1.total_cmp(&b.1));
+        let greatest = points.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
+        if let (Some(a), Some(b)) = (least, greatest) {
+            let (first, second) = if a.0 <= b.0 { (a, b) } else { (b, a) };
+            out.push(first);
+            out.push(second);
+        }
+    }
+    out
 }
 
 /// The measured wrench against run time, and against the true wing-beat
@@ -248,13 +305,10 @@ fn draw_forces(contents: &LogContents, by_time: &Path, by_phase: &Path) -> Resul
         .meta("run", "sample_rate_hz")
         .and_then(|r| r.parse().ok())
         .unwrap_or(10_000.0);
-    let step = stride(wrench.len(), 20_000);
     let series = |pick: fn(&pb::Wrench) -> f64, scale: f64| -> Vec<(f64, f64)> {
-        wrench
-            .iter()
-            .step_by(step)
-            .map(|w| (w.sample as f64 / rate, pick(w) * scale))
-            .collect()
+        envelope_points(&wrench, 10_000, |w| {
+            (w.sample as f64 / rate, pick(w) * scale)
+        })
     };
     three_panels(
         by_time,
@@ -265,7 +319,7 @@ fn draw_forces(contents: &LogContents, by_time: &Path, by_phase: &Path) -> Resul
             &series(|w| w.z_n, 1e3),
             &series(|w| w.m_n_m, 1e6),
         ],
-        LineStyle::Solid,
+        LineStyle::Trace,
     )?;
     if truth.is_empty() {
         return Ok(false);
@@ -293,10 +347,31 @@ fn draw_forces(contents: &LogContents, by_time: &Path, by_phase: &Path) -> Resul
         .iter()
         .find(|e| e.text.starts_with("payload calibrat"))
         .map_or(0, |e| e.sample);
+    // Within what was recorded: a class 1 log's complete segments, a
+    // class 3 log's trials. The detector's hold-off after the insect
+    // stops lets a few resting samples through its flag; these lie
+    // outside.
+    let spans = recorded_spans(&events);
+    let recorded = |sample: u64| {
+        spans
+            .as_ref()
+            .is_none_or(|spans| spans.iter().any(|&(from, to)| (from..to).contains(&sample)))
+    };
     let in_flight: Vec<&pb::Wrench> = wrench
         .iter()
-        .filter(|w| w.sample > calibrated_at && !resting.contains(&w.sample))
+        .filter(|w| w.sample > calibrated_at && !resting.contains(&w.sample) && recorded(w.sample))
         .collect();
+    if in_flight.is_empty() {
+        println!(
+            "no sample was taken in flight{}: the force against phase is not drawn",
+            if spans.is_some() {
+                " inside a segment or trial"
+            } else {
+                ""
+            }
+        );
+        return Ok(false);
+    }
     let step = stride(in_flight.len(), 30_000);
     let by = |pick: fn(&pb::Wrench) -> f64, scale: f64| -> Vec<(f64, f64)> {
         in_flight
@@ -373,4 +448,69 @@ pub fn run(args: PlotArgs) -> Result<()> {
         }
     }
     super::report_salvage(&contents, "the figures")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn event(sample: u64, kind: pb::event::Kind, text: &str) -> pb::Event {
+        pb::Event {
+            sample,
+            kind: kind as i32,
+            text: text.into(),
+            ..pb::Event::default()
+        }
+    }
+
+    #[test]
+    fn only_complete_segments_and_trials_are_recorded_spans() {
+        use pb::event::Kind;
+        let class1 = [
+            event(100, Kind::Segment, "segment 0 start: angle 0"),
+            event(200, Kind::Segment, "segment 0 end"),
+            event(300, Kind::Segment, "segment 1 start: reference"),
+            event(350, Kind::Segment, "segment 1 interrupted: flight stopped"),
+            event(400, Kind::Segment, "segment 1 start: reference"),
+            event(500, Kind::Segment, "segment 1 end"),
+            event(600, Kind::Segment, "segment 2 lost: the run ended first"),
+        ];
+        assert_eq!(recorded_spans(&class1), Some(vec![(100, 200), (400, 500)]));
+        let class3 = [
+            event(10, Kind::TrialStart, "trial 1"),
+            event(40, Kind::TrialEnd, "trial 1: envelope exit"),
+            event(45, Kind::Phase, "resting"),
+            event(70, Kind::TrialStart, "trial 2"),
+            event(90, Kind::TrialEnd, "trial 2: time limit"),
+        ];
+        assert_eq!(recorded_spans(&class3), Some(vec![(10, 40), (70, 90)]));
+        assert_eq!(recorded_spans(&[event(5, Kind::Note, "playback")]), None);
+    }
+
+    /// A 20 Hz wing beat at 10 kHz, 5 s of it, in 100 columns: every n-th
+    /// sample would alias it into a slow wave of a fraction of its swing;
+    /// the least and greatest of each column keep its full swing.
+    #[test]
+    fn a_decimated_trace_keeps_its_peaks() {
+        let samples: Vec<f64> = (0..50_000)
+            .map(|k| (std::f64::consts::TAU * 20.0 * f64::from(k) / 1e4 + 0.3).sin())
+            .collect();
+        let points = envelope_points(&samples, 100, |&v| (0.0, v));
+        assert!(points.len() <= 200);
+        let (lo, hi) = points
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p.1), hi.max(p.1))
+            });
+        assert!(hi > 0.999 && lo < -0.999, "{lo} {hi}");
+        // Each column's pair spans the beat: 500 samples hold 10 beats.
+        for pair in points.chunks(2) {
+            assert!(pair[1].1 - pair[0].1 > 1.99 || pair[0].1 - pair[1].1 > 1.99);
+        }
+        // Few samples pass through whole.
+        assert_eq!(
+            envelope_points(&samples[..150], 100, |&v| (0.0, v)).len(),
+            150
+        );
+    }
 }

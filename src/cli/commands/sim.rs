@@ -25,8 +25,14 @@ pub fn run(args: SimArgs) -> Result<()> {
         }
         None => {
             let scenarios = scenarios_from_args(&args)?;
+            // The runs, named: a figure must read without its command.
+            let labels: Vec<&str> = scenarios.iter().map(|s| s.label.as_str()).collect();
+            let named = match labels.len() {
+                0..=4 => labels.join(", "),
+                n => format!("{}, and {} more", labels[..3].join(", "), n - 3),
+            };
             (
-                "tether sim".to_string(),
+                format!("tether sim: {named}; body states from release"),
                 scenarios,
                 None,
                 args.name.clone().unwrap_or_else(|| "sim".into()),
@@ -74,16 +80,17 @@ pub fn run(args: SimArgs) -> Result<()> {
             times,
             states: &run.trajectory.states,
             colour: LineColour::Group(group_of(&locust_names, i)),
-            // A locust's runs after its first: dashed, then dotted.
+            // A locust's runs after its first: dashed, dotted, long dashes.
             style: match locust_names[..i]
                 .iter()
                 .filter(|n| **n == locust_names[i])
                 .count()
-                % 3
+                % 4
             {
                 0 => LineStyle::Solid,
                 1 => LineStyle::Dashed,
-                _ => LineStyle::Dotted,
+                2 => LineStyle::Dotted,
+                _ => LineStyle::LongDashed,
             },
         })
         .collect();
