@@ -3,7 +3,8 @@
 //! the insect's rest bouts as the truth the log is checked against. Every
 //! segment is recorded in flight, one that a rest bout interrupts is
 //! recorded again (or, with no repeats allowed, lost and said), and `fit`
-//! reads every recorded segment.
+//! reads every recorded segment. A class 2 playback waits for flight
+//! the same way.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -49,8 +50,9 @@ fn protocol(max_repeats: u32) -> String {
     text
 }
 
-/// Flies the protocol on sim.toml with [`BOUTS`]; the log's path.
-fn fly(dir: &Path, max_repeats: u32) -> PathBuf {
+/// `tether run` in process on sim.toml with [`BOUTS`] (written into
+/// `dir`), given the experiment's option and file; the log's path.
+fn run_with_bouts(dir: &Path, name: &str, (option, file): (&str, &Path)) -> PathBuf {
     let config =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
             .unwrap();
@@ -59,22 +61,15 @@ fn fly(dir: &Path, max_repeats: u32) -> PathBuf {
     let config = config.replace(bouts, "rest_bouts_s = [[0.0, 8.0], [9.0, 9.5]]");
     let config_path = dir.join("sim.toml");
     std::fs::write(&config_path, config).unwrap();
-    let protocol_path = dir.join("short.toml");
-    std::fs::write(&protocol_path, protocol(max_repeats)).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args([
-            "run",
-            "--as-fast-as-possible",
-            "--rig",
-            &unique_rig(),
-            "--config",
-        ])
+        .args(["run", "--as-fast-as-possible", "--rig", &unique_rig()])
+        .arg("--config")
         .arg(&config_path)
-        .arg("--protocol")
-        .arg(&protocol_path)
+        .arg(option)
+        .arg(file)
         .arg("--out-dir")
         .arg(dir)
-        .args(["--name", "short"])
+        .args(["--name", name])
         .output()
         .unwrap();
     assert!(
@@ -82,7 +77,14 @@ fn fly(dir: &Path, max_repeats: u32) -> PathBuf {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    dir.join("short.mcap")
+    dir.join(format!("{name}.mcap"))
+}
+
+/// Flies the protocol on sim.toml with [`BOUTS`]; the log's path.
+fn fly(dir: &Path, max_repeats: u32) -> PathBuf {
+    let protocol_path = dir.join("short.toml");
+    std::fs::write(&protocol_path, protocol(max_repeats)).unwrap();
+    run_with_bouts(dir, "short", ("--protocol", &protocol_path))
 }
 
 /// A segment event: its sample, segment index and mark word.
@@ -190,4 +192,63 @@ fn a_segment_interrupted_past_its_repeats_is_lost_and_said() {
         "{:?}",
         inputs.skipped
     );
+}
+
+/// Class 2 by the same rule: a 1.5 s playback on sim.toml with
+/// [`BOUTS`] starts once the insect flies steadily after its first rest,
+/// the rest from 9.0 s interrupts it, and it is played again, whole,
+/// after the rest; every sample of the played attempt in flight.
+#[test]
+fn a_playback_waits_for_flight_and_one_a_rest_interrupted_is_played_again() {
+    let dir = temp_dir("playback-flight");
+    let playback = dir.0.join("flow.csv");
+    let mut csv = String::from("t_s,alpha_rad,U_m_per_s\n");
+    for i in 0..=150 {
+        let t = f64::from(i) * 0.01;
+        csv += &format!("{t},{},{}\n", 0.15 + 0.02 * t, 3.0 + 0.2 * t);
+    }
+    std::fs::write(&playback, csv).unwrap();
+    let log_path = run_with_bouts(&dir.0, "played", ("--playback", &playback));
+    let log = read_log(&log_path).unwrap();
+    let marks = segment_events(&log);
+    let words: Vec<&str> = marks.iter().map(|m| m.2.as_str()).collect();
+    assert_eq!(words, ["start", "interrupted", "start", "end"], "{marks:?}");
+    let flight: Vec<pb::Flight> = log.decode_all(topics::FLIGHT).unwrap();
+    let flying: std::collections::HashMap<u64, bool> =
+        flight.iter().map(|f| (f.sample, f.flying)).collect();
+    let (first, stopped, again, end) = (marks[0].0, marks[1].0, marks[2].0, marks[3].0);
+    let (rest_ends, bout) = ((BOUTS[0].1 * RATE) as u64, (BOUTS[1].0 * RATE) as u64);
+    // Not before the first rest ended and 0.5 s of flight was seen.
+    assert!(first >= rest_ends + (0.5 * RATE) as u64, "{marks:?}");
+    assert!(first < bout, "{marks:?}");
+    assert!(
+        stopped > bout && stopped < bout + (0.4 * RATE) as u64,
+        "flight stop seen at sample {stopped}, the rest began at {bout}"
+    );
+    assert!(again >= (BOUTS[1].1 * RATE) as u64 + (0.5 * RATE) as u64);
+    // Played whole: 1.5 s of the trajectory, each sample in flight and,
+    // by the simulated insect's truth, outside its rests.
+    assert_eq!(end - again, (1.5 * RATE) as u64 + 1, "{marks:?}");
+    for k in again..end {
+        assert!(flying[&k], "not flying at sample {k}");
+        assert!(!resting(k), "the insect rested at sample {k}");
+    }
+    // What the platform was commanded in the played attempt is the
+    // trajectory, from its start: sample `again + i` is sent the flow of
+    // time (i + 1) / rate, in force from the next sample.
+    let commands: Vec<pb::PlatformCommand> = log.decode_all(topics::COMMAND).unwrap();
+    let at = |k: u64| commands.iter().find(|c| c.sample == k).unwrap();
+    for i in [0u64, 5_000, 10_000] {
+        let c = at(again + i);
+        let t = (i + 1) as f64 / RATE;
+        assert!(
+            (c.pitch_rad - (0.15 + 0.02 * t)).abs() < 1e-6,
+            "{c:?} at {t} s"
+        );
+        assert!(
+            (c.tunnel_m_per_s - (3.0 + 0.2 * t)).abs() < 1e-6,
+            "{c:?} at {t} s"
+        );
+    }
+    common::replay_report(&log_path);
 }

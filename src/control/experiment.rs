@@ -12,9 +12,9 @@ use serde::{Deserialize, Serialize};
 use super::record::{EventDetail, EventKind, EventRecord, SampleRecord, SegmentMark, StateRecord};
 use super::{
     BiasMonitor, CalibrationProgress, Coupling, FirstTrial, FlightDetector, FlightDetectorConfig,
-    FlightStatus, FlowTrajectory, ForceHold, LoopConfig, LoopCore, PayloadCalibration,
+    FlightRule, FlightStatus, FlowTrajectory, ForceHold, LoopConfig, LoopCore, PayloadCalibration,
     PayloadCalibrationPlan, Phase, PlatformCommand, Protocol, ProtocolRunner, Ramp, SegmentChange,
-    Session, SessionConfig, TrialEnd, step_toward,
+    SegmentLoss, Session, SessionConfig, TrialEnd, step_toward,
 };
 use crate::compensation::PlatformKinematics;
 use crate::cueing::CueingConfig;
@@ -62,6 +62,11 @@ pub struct ExperimentPlan {
     /// the trial before; their replay keeps that.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub clock_per_trial: bool,
+    /// A playback starts on steady flight, and one that flight interrupts
+    /// is played again (the rule of a protocol's segments). Absent (false)
+    /// in logs written before it did, which played on arrival.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub playback_waits_for_flight: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -139,6 +144,7 @@ impl ExperimentPlan {
             first_trial: None,
             segments_wait_for_flight: false,
             clock_per_trial: true,
+            playback_waits_for_flight: false,
         }
     }
 
@@ -384,16 +390,22 @@ pub fn build_experiment(inputs: &ExperimentInputs) -> Result<(Experiment, RunSet
                 .as_deref()
                 .ok_or_else(|| missing("a playback trajectory"))?;
             let trajectory = FlowTrajectory::parse_csv(text, Path::new("playback.csv"))?;
-            let budget = seconds_to_samples(trajectory.duration() + 5.0 + calibration_allowance);
+            // Each attempt: the move, the wait for flight and the playback.
+            let attempt = trajectory.duration() + 5.0;
+            let budget = seconds_to_samples(if plan.playback_waits_for_flight {
+                let rule = FlightRule::default();
+                (attempt + rule.max_wait) * f64::from(rule.max_repeats + 1) + calibration_allowance
+            } else {
+                attempt + calibration_allowance
+            });
             (
-                Experiment::Playback(Playback {
+                Experiment::Playback(Playback::new(
                     trajectory,
                     measure,
-                    started: None,
-                    command: start,
-                    pitch_ramp: Ramp::default(),
-                    rate: f64::from(rate),
-                }),
+                    start,
+                    f64::from(rate),
+                    plan.playback_waits_for_flight.then(FlightRule::default),
+                )),
                 budget,
             )
         }
@@ -1006,12 +1018,24 @@ impl Prescribed {
     }
 }
 
-/// Class 2: a recorded flow played back, open loop.
+/// Class 2: a recorded flow played back, open loop. Like a protocol's
+/// segment, it starts on steady flight, and one that flight interrupts
+/// is played again from its start (a plan from before this waited for
+/// nothing: `wait` is `None`, and its logs replay as they ran).
 pub struct Playback {
     pub trajectory: FlowTrajectory,
     pub measure: OpenLoopMeasure,
-    /// First sample of the playback, once the stage reached its start.
+    /// First sample of the playback, once the stage reached its start
+    /// (and, waiting for flight, the insect flew steadily there).
     pub started: Option<u64>,
+    /// How it ended: played whole, lost, or neither (the run ended first).
+    pub outcome: Option<PlaybackOutcome>,
+    /// Attempts that flight interrupted.
+    pub interrupted: u32,
+    wait: Option<FlightRule>,
+    stage: PlaybackStage,
+    /// The first sample of the flight under way, while waiting.
+    flying_since: Option<u64>,
     command: PlatformCommand,
     /// The approach to the trajectory's start: rate and acceleration
     /// limited.
@@ -1019,7 +1043,53 @@ pub struct Playback {
     rate: f64,
 }
 
+/// How a playback ended.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum PlaybackOutcome {
+    /// Played whole, from `first_sample` for `samples`.
+    Played {
+        first_sample: u64,
+        samples: u64,
+    },
+    Lost(SegmentLoss),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum PlaybackStage {
+    /// To the trajectory's start, at limited rates.
+    Approaching,
+    /// At its start, for steady flight, since this sample.
+    Waiting {
+        since: u64,
+    },
+    Playing {
+        start: u64,
+    },
+}
+
 impl Playback {
+    fn new(
+        trajectory: FlowTrajectory,
+        measure: OpenLoopMeasure,
+        start: PlatformCommand,
+        rate: f64,
+        wait: Option<FlightRule>,
+    ) -> Self {
+        Self {
+            trajectory,
+            measure,
+            started: None,
+            outcome: None,
+            interrupted: 0,
+            wait,
+            stage: PlaybackStage::Approaching,
+            flying_since: None,
+            command: start,
+            pitch_ramp: Ramp::default(),
+            rate,
+        }
+    }
+
     fn on_sample(&mut self, input: &SampleInput<'_>) -> SampleOutcome {
         let k = input.sample;
         if let Some(outcome) = self.measure.while_calibrating(input, &self.command) {
@@ -1035,49 +1105,94 @@ impl Playback {
                 events,
             };
         }
-        let finished = match self.started {
-            None => {
-                // Move to where the trajectory starts, at limited rates.
-                let (alpha, speed) = self
-                    .trajectory
-                    .at(0.0)
-                    .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
+        let flying = record.flight.flying;
+        if flying {
+            self.flying_since.get_or_insert(k);
+        } else {
+            self.flying_since = None;
+        }
+        let (alpha0, speed0) = self
+            .trajectory
+            .at(0.0)
+            .unwrap_or((self.command.pose.pitch, self.command.tunnel_speed));
+        let mark = |sample: u64, mark: SegmentMark| EventRecord {
+            sample,
+            kind: EventKind::Segment,
+            detail: EventDetail::Segment {
+                index: 0,
+                mark,
+                alpha: alpha0,
+                speed: speed0,
+            },
+        };
+        match self.stage {
+            PlaybackStage::Approaching => {
                 let dt = 1.0 / self.rate;
                 self.command.pose.pitch = self.pitch_ramp.step(
                     self.command.pose.pitch,
-                    alpha,
+                    alpha0,
                     20f64.to_radians(),
                     500f64.to_radians(),
                     dt,
                 );
-                self.command.tunnel_speed = step_toward(self.command.tunnel_speed, speed, 0.5, dt);
-                if self.command.pose.pitch == alpha && self.command.tunnel_speed == speed {
-                    self.started = Some(k + 1);
-                    events.push(EventRecord {
-                        sample: k + 1,
-                        kind: EventKind::Segment,
-                        detail: EventDetail::Segment {
-                            index: 0,
-                            mark: SegmentMark::Start,
-                            alpha,
-                            speed,
-                        },
-                    });
+                self.command.tunnel_speed = step_toward(self.command.tunnel_speed, speed0, 0.5, dt);
+                if self.command.pose.pitch == alpha0 && self.command.tunnel_speed == speed0 {
+                    self.stage = PlaybackStage::Waiting { since: k + 1 };
                 }
-                false
             }
-            Some(start) => match self.trajectory.at((k + 1 - start) as f64 / self.rate) {
-                Some((alpha, speed)) => {
-                    self.command.pose.pitch = alpha;
-                    self.command.tunnel_speed = speed;
-                    false
+            PlaybackStage::Waiting { since } => {
+                let steady = self.wait.is_none_or(|rule| {
+                    let needed = (rule.steady_flight * self.rate).round().max(1.0) as u64;
+                    self.flying_since.is_some_and(|f| k + 1 - f >= needed)
+                });
+                if steady {
+                    self.stage = PlaybackStage::Playing { start: k + 1 };
+                    self.started = Some(k + 1);
+                    events.push(mark(k + 1, SegmentMark::Start));
+                } else if let Some(rule) = self.wait
+                    && (k + 1 - since) as f64 >= rule.max_wait * self.rate
+                {
+                    self.outcome = Some(PlaybackOutcome::Lost(SegmentLoss::NoFlight));
+                    events.push(mark(k, SegmentMark::Lost(SegmentLoss::NoFlight)));
                 }
-                None => true,
-            },
-        };
+            }
+            PlaybackStage::Playing { start } => {
+                if self.wait.is_some() && !flying {
+                    // The attempt is void: back to the start, to wait again.
+                    let repeat = self.interrupted;
+                    self.interrupted += 1;
+                    events.push(mark(k, SegmentMark::Interrupted { repeat }));
+                    let rule = self.wait.unwrap_or_default();
+                    if self.interrupted > rule.max_repeats {
+                        self.outcome = Some(PlaybackOutcome::Lost(SegmentLoss::Interrupted));
+                        events.push(mark(k, SegmentMark::Lost(SegmentLoss::Interrupted)));
+                    } else {
+                        self.stage = PlaybackStage::Approaching;
+                    }
+                } else {
+                    match self.trajectory.at((k + 1 - start) as f64 / self.rate) {
+                        Some((alpha, speed)) => {
+                            self.command.pose.pitch = alpha;
+                            self.command.tunnel_speed = speed;
+                        }
+                        None => {
+                            let samples = k + 1 - start;
+                            self.outcome = Some(PlaybackOutcome::Played {
+                                first_sample: start,
+                                samples,
+                            });
+                            // Old plans marked only the start.
+                            if self.wait.is_some() {
+                                events.push(mark(start + samples, SegmentMark::End));
+                            }
+                        }
+                    }
+                }
+            }
+        }
         SampleOutcome {
             command: self.command,
-            done: finished,
+            done: self.outcome.is_some(),
             record: SampleRecord {
                 command: self.command,
                 ..record

@@ -22,8 +22,8 @@ pub use bias::{BiasJump, BiasMonitor};
 pub use calibration::{CalibrationProgress, MAX_HOLDS, PayloadCalibration, PayloadCalibrationPlan};
 pub use experiment::{
     ClosedLoop, Events, Experiment, ExperimentClass, ExperimentInputs, ExperimentPlan,
-    ForceHoldSetting, OpenLoopMeasure, OperatorCommand, Playback, Prescribed, RunSetup,
-    SampleInput, SampleOutcome, SessionEnd, build_experiment,
+    ForceHoldSetting, OpenLoopMeasure, OperatorCommand, Playback, PlaybackOutcome, Prescribed,
+    RunSetup, SampleInput, SampleOutcome, SessionEnd, build_experiment,
 };
 pub use flight::{FlightDetector, FlightDetectorConfig, FlightStatus};
 pub use kinematics::{

@@ -101,7 +101,9 @@ fn to_platform(log: &LogContents, out_dir: &Path, name: &str) -> Result<RunRepor
             s.speed_m_per_s
         ));
     }
+    // A new session: it plays once the insect flies steadily.
     inputs.plan.class = ExperimentClass::Playback;
+    inputs.plan.playback_waits_for_flight = true;
     inputs.playback_text = Some(csv);
     execute(
         &inputs,

@@ -76,6 +76,7 @@ fn inputs_from_args(args: &RunArgs) -> Result<ExperimentInputs> {
         }),
         segments_wait_for_flight: true,
         clock_per_trial: true,
+        playback_waits_for_flight: true,
     };
     plan.validate().map_err(|e| {
         let option = match e.key {

@@ -329,20 +329,39 @@ pub(super) fn print_summary(
             }
         }
         Experiment::Playback(playback) => {
+            use crate::control::{PlaybackOutcome, SegmentLoss};
             say_payload_calibration(&playback.measure);
-            say!(
-                "played {} s from sample {}{}",
-                playback.trajectory.duration(),
-                playback.started.map_or("-".to_string(), |s| s.to_string()),
-                if playback.measure.faulted {
-                    format!(
-                        "; STOPPED ON A FAULT{}",
-                        sensor_fault_text(&playback.measure)
-                    )
-                } else {
-                    String::new()
+            let repeats = match playback.interrupted {
+                0 => String::new(),
+                n => format!(", after {n} attempt(s) that flight interrupted"),
+            };
+            let seconds = |samples: u64| samples as f64 / f64::from(rate);
+            match playback.outcome {
+                Some(PlaybackOutcome::Played {
+                    first_sample,
+                    samples,
+                }) => say!(
+                    "played {:.3} s from sample {first_sample}{repeats}",
+                    seconds(samples)
+                ),
+                Some(PlaybackOutcome::Lost(SegmentLoss::NoFlight)) => say!(
+                    "PLAYBACK LOST: the insect did not fly steadily at its start within the wait{repeats}"
+                ),
+                Some(PlaybackOutcome::Lost(SegmentLoss::Interrupted)) => {
+                    say!("PLAYBACK LOST: flight stopped in every attempt{repeats}")
                 }
-            )
+                None => say!(
+                    "playback NOT FINISHED: the run ended {}{repeats}",
+                    playback
+                        .started
+                        .map_or("before it started".to_string(), |s| {
+                            format!("during the attempt from sample {s}")
+                        })
+                ),
+            }
+            if playback.measure.faulted {
+                say!("STOPPED ON A FAULT{}", sensor_fault_text(&playback.measure));
+            }
         }
     }
     let compute = &report.compute_ns;
