@@ -1140,6 +1140,12 @@ impl Playback {
                     self.stage = PlaybackStage::Waiting { since: k + 1 };
                 }
             }
+            PlaybackStage::Waiting { .. } | PlaybackStage::Playing { .. } => {}
+        }
+        // Arrived at the start: a plan that waits for nothing starts at
+        // the next sample, as it always did.
+        match self.stage {
+            PlaybackStage::Approaching => {}
             PlaybackStage::Waiting { since } => {
                 let steady = self.wait.is_none_or(|rule| {
                     let needed = (rule.steady_flight * self.rate).round().max(1.0) as u64;
