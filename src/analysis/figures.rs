@@ -188,15 +188,32 @@ pub fn write_figures(
             })
             .collect();
         let unit: Vec<(f64, f64)> = [c.from, c.to].iter().map(|&p| (p * scale, 1.0)).collect();
-        let labels: Vec<String> = (0..count).map(|k| format!("|mu_{}|", k + 1)).collect();
-        let mut lines: Vec<Line<'_>> = series
+        // Moduli a line's width apart everywhere (a complex pair's, or two
+        // near zero): one line, labelled for both, since the second would
+        // lie hidden under the first. A width is a 300th of the range.
+        let top = series.iter().flatten().map(|p| p.1).fold(1.0f64, f64::max);
+        let same = |a: &[(f64, f64)], b: &[(f64, f64)]| {
+            a.len() == b.len()
+                && a.iter()
+                    .zip(b)
+                    .all(|(p, q)| (p.1 - q.1).abs() <= top / 300.0)
+        };
+        let mut drawn: Vec<(usize, String)> = Vec::new();
+        for k in 0..count {
+            match drawn.last_mut() {
+                Some((first, label)) if same(&series[*first], &series[k]) => {
+                    *label = format!("{label}, |mu_{}| (one line)", k + 1);
+                }
+                _ => drawn.push((k, format!("|mu_{}|", k + 1))),
+            }
+        }
+        let mut lines: Vec<Line<'_>> = drawn
             .iter()
-            .zip(&labels)
             .enumerate()
-            .map(|(k, (points, label))| Line {
+            .map(|(colour, (k, label))| Line {
                 label,
-                points,
-                colour: LineColour::Group(k),
+                points: &series[*k],
+                colour: LineColour::Group(colour),
                 style: LineStyle::Solid,
             })
             .collect();

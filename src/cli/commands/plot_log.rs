@@ -402,7 +402,7 @@ fn three_panels(
     xzm: [&[(f64, f64)]; 3],
     style: LineStyle,
 ) -> Result<()> {
-    let stacked: Vec<Panel<'_>> = ["X (mN)", "Z (mN)", "M (uN m)"]
+    let stacked: Vec<Panel<'_>> = ["X (mN)", "Z (mN)", "M (µN m)"]
         .into_iter()
         .zip(xzm)
         .map(|(y_label, points)| Panel {
