@@ -319,11 +319,84 @@ enum DriveProcess<'a> {
     SharedStage,
 }
 
-/// `tether run --config rig-config/rig-can.toml` (both buses on vcan0, at
-/// `rate_hz`: the processes share the VM's emulated CPUs) on the angle
-/// series, against a free-running `tether mock-balance --can` and the
-/// drive of `drive_process`. Returns the run's output, its log and the
-/// closing report of a drive process of its own.
+/// rig-config/rig-can.toml with both buses on vcan0 at `rate_hz` (the
+/// processes share the VM's emulated CPUs), a free-running `tether
+/// mock-balance --can` serving it, and the drive of `drive_process`.
+struct RigCan {
+    dir: std::path::PathBuf,
+    config_path: std::path::PathBuf,
+    balance: std::process::Child,
+    drive: Option<DriveChild>,
+}
+
+impl RigCan {
+    fn start(name: &str, drive_process: DriveProcess, rate_hz: u32) -> Self {
+        let dir = common::fresh_dir(&format!("rig-can-{name}"));
+        let rate = format!("sample_rate_hz = {rate_hz}");
+        let rate = rate.as_str();
+        let config = include_str!("../rig-config/rig-can.toml")
+            .replace("sample_rate_hz = 10000", rate)
+            .replace("\"can0\"", "\"vcan0\"")
+            .replace("\"can1\"", "\"vcan0\"")
+            .replace("node = 1", "node = 5")
+            // The VM under TCG stalls for some hundred ms at times.
+            .replace(
+                "heartbeat_consumer_ms = 250",
+                "heartbeat_consumer_ms = 1000",
+            );
+        assert!(config.contains(rate) && config.contains("node = 5"));
+        let config_path = dir.join("rig.toml");
+        std::fs::write(&config_path, config).unwrap();
+        let device = include_str!("../rig-config/sim.toml")
+            .replace("sample_rate_hz = 10000", rate)
+            .replace(
+                "rest_bouts_s = [[0.0, 8.0], [20.0, 22.0]]",
+                "rest_bouts_s = []",
+            );
+        let device_path = dir.join("device.toml");
+        std::fs::write(&device_path, device).unwrap();
+        let trim =
+            tether_rig::model::forward_flight(&tether_rig::model::load_builtin("G").unwrap())
+                .unwrap()
+                .alpha;
+        let initial = ((trim * COUNTS_PER_RAD).round() as i32).to_string();
+        let (drive, shared) = match drive_process {
+            DriveProcess::Own(extra) => {
+                let mut drive_args = vec!["--initial-counts", initial.as_str()];
+                drive_args.extend_from_slice(extra);
+                (Some(drive(&drive_args)), &[][..])
+            }
+            DriveProcess::SharedStage => (None, &["--cia402-node", "5"][..]),
+        };
+        let balance = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["mock-balance", "--can", INTERFACE, "--trim-equilibrium"])
+            .args(shared)
+            .args(["--duration", "120"])
+            .arg("--config")
+            .arg(&device_path)
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("start tether mock-balance in the VM");
+        Self {
+            dir,
+            config_path,
+            balance,
+            drive,
+        }
+    }
+
+    /// Stops the balance; the drive process's closing report, if it has
+    /// one of its own.
+    fn finish(mut self) -> Option<Vec<(String, String)>> {
+        let _ = self.balance.kill();
+        let _ = self.balance.wait();
+        self.drive.take().map(report)
+    }
+}
+
+/// `tether run --config rig-config/rig-can.toml` on the angle series, on
+/// [`RigCan`]. Returns the run's output, its log and the closing report of
+/// a drive process of its own.
 fn run_rig_can(
     name: &str,
     drive_process: DriveProcess,
@@ -333,57 +406,13 @@ fn run_rig_can(
     std::path::PathBuf,
     Option<Vec<(String, String)>>,
 ) {
-    let dir = common::fresh_dir(&format!("rig-can-{name}"));
-    let rate = format!("sample_rate_hz = {rate_hz}");
-    let rate = rate.as_str();
-    let config = include_str!("../rig-config/rig-can.toml")
-        .replace("sample_rate_hz = 10000", rate)
-        .replace("\"can0\"", "\"vcan0\"")
-        .replace("\"can1\"", "\"vcan0\"")
-        .replace("node = 1", "node = 5")
-        // The VM under TCG stalls for some hundred ms at times.
-        .replace(
-            "heartbeat_consumer_ms = 250",
-            "heartbeat_consumer_ms = 1000",
-        );
-    assert!(config.contains(rate) && config.contains("node = 5"));
-    let config_path = dir.join("rig.toml");
-    std::fs::write(&config_path, config).unwrap();
-    let device = include_str!("../rig-config/sim.toml")
-        .replace("sample_rate_hz = 10000", rate)
-        .replace(
-            "rest_bouts_s = [[0.0, 8.0], [20.0, 22.0]]",
-            "rest_bouts_s = []",
-        );
-    let device_path = dir.join("device.toml");
-    std::fs::write(&device_path, device).unwrap();
-    let protocol_path = dir.join("angle-series.toml");
+    let rig = RigCan::start(name, drive_process, rate_hz);
+    let protocol_path = rig.dir.join("angle-series.toml");
     std::fs::write(
         &protocol_path,
         include_str!("../rig-config/protocols/angle-series.toml"),
     )
     .unwrap();
-    let trim = tether_rig::model::forward_flight(&tether_rig::model::load_builtin("G").unwrap())
-        .unwrap()
-        .alpha;
-    let initial = ((trim * COUNTS_PER_RAD).round() as i32).to_string();
-    let (drive, shared) = match drive_process {
-        DriveProcess::Own(extra) => {
-            let mut drive_args = vec!["--initial-counts", initial.as_str()];
-            drive_args.extend_from_slice(extra);
-            (Some(drive(&drive_args)), &[][..])
-        }
-        DriveProcess::SharedStage => (None, &["--cia402-node", "5"][..]),
-    };
-    let mut balance = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .args(["mock-balance", "--can", INTERFACE, "--trim-equilibrium"])
-        .args(shared)
-        .args(["--duration", "120"])
-        .arg("--config")
-        .arg(&device_path)
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start tether mock-balance in the VM");
     let out = Command::new(env!("CARGO_BIN_EXE_tether"))
         .args([
             "run",
@@ -398,15 +427,79 @@ fn run_rig_can(
         .arg("--protocol")
         .arg(&protocol_path)
         .arg("--config")
-        .arg(&config_path)
+        .arg(&rig.config_path)
         .arg("--out-dir")
-        .arg(&dir)
+        .arg(&rig.dir)
         .output()
         .unwrap();
-    let _ = balance.kill();
-    let _ = balance.wait();
     println!("{}", String::from_utf8_lossy(&out.stdout));
-    (out, dir.join("run.mcap"), drive.map(report))
+    let log = rig.dir.join("run.mcap");
+    (out, log, rig.finish())
+}
+
+/// `tether check` brings up a CiA 402 drive (issue 27, item 6): the
+/// balance at rest, then the drive, enabled at start-up, moved 0.05 rad
+/// out in pitch and back on its SYNCs, its reported following error held
+/// to the bound and its position reaching the move's end and coming back;
+/// left disabled. The same rig with a drive whose position loop barely
+/// moves (`--servo-hz 0.05`) fails the platform, exit 12, naming the
+/// drive's object (its following error, position or statusword).
+#[test]
+#[ignore = "needs vcan0 and the tether binary in the VM: run through tests/vcan/run.sh"]
+fn tether_check_brings_up_a_cia402_drive_and_fails_one_that_does_not_follow() {
+    for (name, extra, healthy) in [
+        ("check-cia402", &[][..], true),
+        ("check-cia402-slow", &["--servo-hz", "0.05"][..], false),
+    ] {
+        let rig = RigCan::start(name, DriveProcess::Own(extra), 1000);
+        let out = Command::new(env!("CARGO_BIN_EXE_tether"))
+            .args(["check", "--json", "--move-rad", "0.05", "--config"])
+            .arg(&rig.config_path)
+            .output()
+            .unwrap();
+        let drive = rig.finish().expect("the drive's report");
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+            panic!(
+                "{name}: no JSON report ({e}):\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            )
+        });
+        println!("{name}: {report:#}");
+        let moved = &report["platform"]["moved"];
+        let number = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("{name}: {v}"));
+        assert_eq!(
+            report["platform_left"]
+                .as_str()
+                .map(|t| t.starts_with("the drive is disabled")),
+            Some(true),
+            "{name}: {report:#}"
+        );
+        if healthy {
+            assert_eq!(out.status.code(), Some(0), "{name}: {report:#}");
+            assert!(number(&moved["compared"]) > 100.0, "{name}: {moved}");
+            let from = number(&report["platform"]["pose"][0]);
+            assert!((number(&moved["peak_pitch_rad"]) - (from + 0.05)).abs() < 0.02);
+            assert!((number(&moved["end_pitch_rad"]) - from).abs() < 0.02);
+            assert!(number(&moved["worst_rad"]) < 0.02, "{name}: {moved}");
+            assert_eq!(field(&drive, "faults"), 0, "{drive:?}");
+        } else {
+            assert_eq!(
+                out.status.code(),
+                Some(tether_rig::cli::exit::ExitStatus::PlatformFault as i32),
+                "{name}: {report:#}"
+            );
+            let failure = &report["failures"][0];
+            assert_eq!(failure["device"], "platform", "{name}: {report:#}");
+            let field = failure["field"].as_str().unwrap_or_default();
+            assert!(
+                ["0x60F4", "0x6064", "0x6041"]
+                    .iter()
+                    .any(|object| field.contains(object)),
+                "{name}: {report:#}"
+            );
+        }
+    }
 }
 
 /// The CiA 402 drive selected by a rig config, end to end: class 1, the

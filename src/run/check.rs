@@ -137,10 +137,12 @@ pub struct BalanceCheck {
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct PlatformCheck {
     pub device: String,
-    pub serial_number: u32,
-    pub firmware_version: [u8; 3],
-    pub latch_ticks: u32,
-    pub sample_rate_hz: u32,
+    /// From its PlatformIdentity; `None` for a CiA 402 drive, whose
+    /// identity objects the start-up notes give.
+    pub serial_number: Option<u32>,
+    pub firmware_version: Option<[u8; 3]>,
+    pub latch_ticks: Option<u32>,
+    pub sample_rate_hz: Option<u32>,
     /// Its heartbeat's state when found, and its pose by its feedback
     /// (pitch rad, surge m, heave m).
     pub found_state: String,
@@ -158,6 +160,9 @@ pub struct MoveCheck {
     pub move_rad: f64,
     /// Each way, s.
     pub duration_s: f64,
+    /// What the feedback was held against: the host's stage model, or a
+    /// CiA 402 drive's own following error.
+    pub held_against: &'static str,
     /// Feedback frames held against the model, the largest difference
     /// (rad) and the bound.
     pub compared: u64,
@@ -280,8 +285,13 @@ pub fn check_rig(
         }
     } else {
         report.skipped.push(format!(
-            "the platform on {} walks no firmware-proto lifecycle: its identity, heartbeat and move are not checked, nor the balance's identity",
-            describe_platform(&devices.platform)
+            "the platform on {} walks no firmware-proto lifecycle: the balance's identity is not checked{}",
+            describe_platform(&devices.platform),
+            if platform.reports_on_sample_clock() {
+                ", nor the platform's identity, heartbeat and move"
+            } else {
+                "; the drive's identity is its start-up's (its notes), and its move is held against its own following error"
+            }
         ));
         None
     };
@@ -315,7 +325,25 @@ pub fn check_rig(
         .unwrap_or(balance_check.config_rate_hz);
     report.balance = Some(balance_check);
     let Some(seen) = seen else {
-        // A CiA 402 drive was enabled as it opened: its driver leaves it.
+        // A CiA 402 drive, enabled as it opened: its move, on its SYNCs.
+        if !platform.reports_on_sample_clock() {
+            let check = if report.passed() {
+                synced_move_and_back(
+                    balance.as_mut(),
+                    platform.as_mut(),
+                    (describe_platform(&devices.platform), rate, host),
+                    plan,
+                    &mut report,
+                )
+            } else {
+                report.skipped.push(
+                    "the move: nothing is moved on a rig that failed a check before it".into(),
+                );
+                None
+            };
+            report.platform = check;
+        }
+        // Its driver leaves it disabled.
         report.platform_left = Some(match platform.finish() {
             Ok(done) => done.unwrap_or_else(|| "as its driver leaves it".into()),
             Err(e) => {
@@ -332,10 +360,10 @@ pub fn check_rig(
     };
     let mut platform_check = PlatformCheck {
         device: describe_platform(&devices.platform),
-        serial_number: seen.platform.serial_number,
-        firmware_version: seen.platform.firmware_version,
-        latch_ticks: seen.platform.latch_ticks,
-        sample_rate_hz: seen.platform.sample_rate_hz,
+        serial_number: Some(seen.platform.serial_number),
+        firmware_version: Some(seen.platform.firmware_version),
+        latch_ticks: Some(seen.platform.latch_ticks),
+        sample_rate_hz: Some(seen.platform.sample_rate_hz),
         found_state: format!("{:?}", seen.found),
         pose: [
             seen.start_pose.pitch,
@@ -465,7 +493,7 @@ impl HeartbeatWatch {
 }
 
 /// Streams the balance for [`REST_S`] of its samples, the platform
-/// untouched, and measures each channel; its rate is held against its
+/// untouched (a CiA 402 drive held where it stands), and measures each channel; its rate is held against its
 /// identity's (the config's, for a balance with none). Failures go into
 /// `report`.
 fn rest_stream(
@@ -487,9 +515,28 @@ fn rest_stream(
     let mut sensor_failed = false;
     let stats_before = *balance.stats();
     let lifecycle = platform.has_lifecycle();
+    // A drive on its SYNCs (CiA 402), enabled at start-up, is cycled
+    // meanwhile with its target where it stands: without SYNCs it would
+    // take the master for gone.
+    let hold = (!platform.reports_on_sample_clock())
+        .then(|| platform.poll().ok().and_then(|s| s.feedback))
+        .flatten()
+        .map(|f| PlatformCommand {
+            pose: PlatformPose::from_setpoint(f.position),
+            tunnel_speed: 0.0,
+            horizon_theta: 0.0,
+        });
+    let mut hold_failed = false;
     let mut batch = Vec::with_capacity(4096);
     let result = stream_until(balance, STREAM_SILENCE_S, &mut batch, &mut |batch| {
         for received in batch {
+            if let Some(hold) = &hold
+                && !hold_failed
+                && let Err(e) = platform.command(received.sample.sequence, hold)
+            {
+                hold_failed = true;
+                report.fail(FailureKind::Platform, "platform", "link", e.to_string());
+            }
             let wide = extend_sequence_32(sequence, received.sample.sequence);
             sequence = Some(wide);
             let start = *first.get_or_insert(wide);
@@ -755,6 +802,7 @@ fn move_and_back(
     let mut moved = MoveCheck {
         move_rad: plan.move_rad,
         duration_s: out.duration_s,
+        held_against: "the host's stage model",
         compared: 0,
         worst_rad: 0.0,
         tolerance_rad: DEFAULT_FEEDBACK_TOLERANCE_RAD,
@@ -878,6 +926,195 @@ fn move_and_back(
         );
     }
     Ok(Some(moved))
+}
+
+/// The move for a drive whose feedback counts its SYNCs, not the
+/// balance's samples (a CiA 402 drive, enabled at start-up): the same
+/// quintic out and back on the balance's clock, each sample's target sent
+/// to the drive's next SYNC, with the following error the drive reports
+/// (TPDO2, 0x60F4) held to the feedback bound, and the position it
+/// reports required to reach the move's end and to come back. Failures
+/// go into `report`; the caller leaves the drive disabled.
+fn synced_move_and_back(
+    balance: &mut dyn BalanceSource,
+    platform: &mut dyn Platform,
+    (device, rate, host): (String, u32, &HostRig),
+    plan: CheckPlan,
+    report: &mut CheckReport,
+) -> Option<PlatformCheck> {
+    let tolerance = DEFAULT_FEEDBACK_TOLERANCE_RAD;
+    let first = match platform.poll() {
+        Ok(status) => *status,
+        Err(e) => {
+            report.fail(FailureKind::Platform, "platform", "link", e.to_string());
+            return None;
+        }
+    };
+    let (Some(feedback), Some(heartbeat)) = (first.feedback, first.heartbeat) else {
+        report.fail(
+            FailureKind::Platform,
+            "platform",
+            "TPDO1",
+            "the drive reported neither its statusword nor its position".into(),
+        );
+        return None;
+    };
+    let from = PlatformPose::from_setpoint(feedback.position);
+    let mut check = PlatformCheck {
+        device,
+        serial_number: None,
+        firmware_version: None,
+        latch_ticks: None,
+        sample_rate_hz: None,
+        found_state: format!("{:?}", heartbeat.state),
+        pose: [from.pitch, from.surge, from.heave],
+        heartbeat_hz: None,
+        longest_heartbeat_gap_s: None,
+        moved: None,
+    };
+    if heartbeat.state != DriveState::Enabled {
+        report.fail(
+            FailureKind::Platform,
+            "platform",
+            "statusword (0x6041)",
+            format!(
+                "the drive is {:?} after its start-up, not operation enabled{}",
+                heartbeat.state,
+                platform
+                    .fault_text()
+                    .map_or_else(String::new, |t| format!(": {t}"))
+            ),
+        );
+        return Some(check);
+    }
+    let to = PlatformPose {
+        pitch: from.pitch + plan.move_rad,
+        ..from
+    };
+    let out = TrimMove::within_limits(from, to, host);
+    let back = TrimMove::within_limits(to, from, host);
+    let settle = 0.1;
+    let total = out.duration_s + back.duration_s + settle;
+    let mut moved = MoveCheck {
+        move_rad: plan.move_rad,
+        duration_s: out.duration_s,
+        held_against: "the drive's following error (0x60F4)",
+        compared: 0,
+        worst_rad: 0.0,
+        tolerance_rad: tolerance,
+        peak_pitch_rad: from.pitch,
+        end_pitch_rad: from.pitch,
+        setpoints_sent: 0,
+        setpoints_withheld: 0,
+    };
+    let dt = 1.0 / f64::from(rate);
+    let (mut sequence, mut start) = (None::<u64>, None::<u64>);
+    let mut last_feedback = Some(feedback.sequence);
+    let mut problem = None;
+    let mut batch = Vec::with_capacity(4096);
+    let streamed = stream_until(balance, STREAM_SILENCE_S, &mut batch, &mut |batch| {
+        let mut t = 0.0;
+        for received in batch {
+            let wide = extend_sequence_32(sequence, received.sample.sequence);
+            sequence = Some(wide);
+            t = (wide - *start.get_or_insert(wide)) as f64 * dt;
+            let pose = if t <= out.duration_s {
+                out.at(t)
+            } else {
+                back.at(t - out.duration_s)
+            };
+            let command = PlatformCommand {
+                pose,
+                tunnel_speed: 0.0,
+                horizon_theta: 0.0,
+            };
+            if let Err(e) = platform.command(received.sample.sequence, &command) {
+                problem = Some(("link", e.to_string()));
+                return true;
+            }
+            moved.setpoints_sent += 1;
+        }
+        let status = match platform.poll() {
+            Ok(status) => *status,
+            Err(e) => {
+                problem = Some(("link", e.to_string()));
+                return true;
+            }
+        };
+        if let Some(h) = status.heartbeat
+            && h.state != DriveState::Enabled
+        {
+            problem = Some((
+                "statusword (0x6041)",
+                format!(
+                    "the drive left operation enabled while it moved: {:?}{}",
+                    h.state,
+                    platform
+                        .fault_text()
+                        .map_or_else(String::new, |t| format!(": {t}"))
+                ),
+            ));
+            return true;
+        }
+        if let Some(f) = status.feedback
+            && last_feedback != Some(f.sequence)
+        {
+            last_feedback = Some(f.sequence);
+            moved.compared += 1;
+            let pitch = f64::from(f.position[0]);
+            moved.end_pitch_rad = pitch;
+            if (pitch - from.pitch).abs() > (moved.peak_pitch_rad - from.pitch).abs() {
+                moved.peak_pitch_rad = pitch;
+            }
+            let following = f64::from(f.following_error[0]).abs();
+            moved.worst_rad = moved.worst_rad.max(following);
+            if following > tolerance || following.is_nan() {
+                problem = Some((
+                    "following error (0x60F4)",
+                    format!(
+                        "the drive reports a following error of {following:.5} rad at SYNC {}, beyond the bound of {tolerance} rad",
+                        f.sequence
+                    ),
+                ));
+                return true;
+            }
+        }
+        t > total
+    });
+    if let Some((field, message)) = problem {
+        report.fail(FailureKind::Platform, "platform", field, message);
+    } else if let Err(silence) = streamed {
+        report.fail(FailureKind::Stream, "balance", "BalanceSample", silence);
+    } else if moved.compared == 0 {
+        report.fail(
+            FailureKind::Platform,
+            "platform",
+            "TPDO1",
+            "the drive sent no position while it moved".into(),
+        );
+    } else if (moved.peak_pitch_rad - to.pitch).abs() > tolerance {
+        report.fail(
+            FailureKind::Platform,
+            "platform",
+            "position actual (0x6064)",
+            format!(
+                "the drive reached pitch {:.5} rad at most, where the move went to {:.5} rad",
+                moved.peak_pitch_rad, to.pitch
+            ),
+        );
+    } else if (moved.end_pitch_rad - from.pitch).abs() > tolerance {
+        report.fail(
+            FailureKind::Platform,
+            "platform",
+            "position actual (0x6064)",
+            format!(
+                "the drive ended at pitch {:.5} rad, not back at {:.5} rad",
+                moved.end_pitch_rad, from.pitch
+            ),
+        );
+    }
+    check.moved = Some(moved);
+    Some(check)
 }
 
 #[cfg(test)]

@@ -85,13 +85,17 @@ fn print_report(report: &CheckReport) {
     }
     if let Some(p) = &report.platform {
         say!("platform on {}", p.device);
-        say!(
-            "  identity: serial {:#x}, firmware {:?}, latch {} ticks at {} Hz",
+        match (
             p.serial_number,
             p.firmware_version,
             p.latch_ticks,
-            p.sample_rate_hz
-        );
+            p.sample_rate_hz,
+        ) {
+            (Some(serial), Some(firmware), Some(latch), Some(rate)) => say!(
+                "  identity: serial {serial:#x}, firmware {firmware:?}, latch {latch} ticks at {rate} Hz"
+            ),
+            _ => say!("  identity: see its start-up below"),
+        }
         say!(
             "  found {} at pitch {:.5} rad, surge {:.5} m, heave {:.5} m",
             p.found_state,
@@ -115,7 +119,8 @@ fn print_report(report: &CheckReport) {
                 m.end_pitch_rad
             );
             say!(
-                "  feedback against the model: {} frames, worst {:.2e} rad (bound {} rad); {} setpoints sent, {} withheld as late",
+                "  feedback against {}: {} frames, worst {:.2e} rad (bound {} rad); {} setpoints sent, {} withheld as late",
+                m.held_against,
                 m.compared,
                 m.worst_rad,
                 m.tolerance_rad,
