@@ -5,7 +5,7 @@
 //! wait for the log.
 
 use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
@@ -43,18 +43,59 @@ fn run_over_the_mock(dir: &std::path::Path, extra: &[&str]) -> Command {
     command
 }
 
+/// Waits until the log a running `child` writes at `path` holds at least
+/// `samples` samples on disk (the writer flushes a chunk at least every
+/// 0.5 s), reading it as a reader after a crash would. Panics if the run
+/// ends first, or after `limit`.
+fn wait_for_samples_on_disk(
+    child: &mut std::process::Child,
+    path: &std::path::Path,
+    samples: usize,
+    limit: Duration,
+) {
+    let deadline = Instant::now() + limit;
+    loop {
+        let on_disk = read_log(path)
+            .ok()
+            .and_then(|log| log.decode_all::<pb::RawSample>(topics::RAW).ok())
+            .map_or(0, |raw| raw.len());
+        if on_disk >= samples {
+            return;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended with {on_disk} samples on disk"
+        );
+        assert!(
+            Instant::now() < deadline,
+            "{on_disk} samples on disk after {limit:?}"
+        );
+        // A poll's interval, not a wait for the run: the condition is
+        // the file's.
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
 #[test]
 fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
     let dir = common::fresh_dir("kill9");
-    let mut child = run_over_the_mock(&dir, &["--duration", "120"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_secs(20));
-    child.kill().unwrap(); // SIGKILL: no handler, no flush
+    let mut child = common::KilledOnDrop(
+        run_over_the_mock(&dir, &["--duration", "120"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // Killed once the run is well under way: 30,000 samples on disk.
+    wait_for_samples_on_disk(
+        &mut child.0,
+        &dir.join("run.mcap"),
+        30_000,
+        Duration::from_secs(100),
+    );
+    child.0.kill().unwrap(); // SIGKILL: no handler, no flush
     let killed_ns = tether_rig::clock::monotonic_ns();
-    child.wait().unwrap();
+    child.0.wait().unwrap();
 
     let log = read_log(&dir.join("run.mcap")).unwrap();
     let truncation = log
@@ -67,14 +108,13 @@ fn kill_9_loses_at_most_a_second_and_inspect_says_where_the_file_ends() {
     // its last sample's arrival to the kill.
     let lost_s = (killed_ns - last.host_receive_ns) as f64 / 1e9;
     println!(
-        "kill -9 after 20 s: {} samples read, the last {lost_s:.3} s before the kill lost ({} trailing bytes)",
+        "kill -9 with 30,000 samples on disk: {} samples read, the last {lost_s:.3} s before the kill lost ({} trailing bytes)",
         raw.len(),
         truncation.trailing_bytes
     );
-    // Lockstep runs as fast as the machine lets it: under a loaded suite
-    // 20 s have given 93,194 samples. Enough that the loss window is
+    // Killed once 30,000 samples were on disk: the loss window is
     // measured on a run well under way.
-    assert!(raw.len() > 20_000, "{} samples", raw.len());
+    assert!(raw.len() >= 30_000, "{} samples", raw.len());
     assert!(lost_s <= 1.0, "{lost_s} s lost");
     assert!(raw.iter().enumerate().all(|(k, r)| r.sample == k as u64));
 
@@ -127,21 +167,22 @@ fn a_writer_that_cannot_keep_up_is_counted_logged_and_stops_the_experiment() {
     )
     .output()
     .unwrap();
+    // Stopped for its log: the status says the log lost data, and the log
+    // (complete: no write failed) says it was the queue, refused records.
     let stdout = common::exited(&out, ExitStatus::LogLost);
-    assert!(
-        stdout.contains("LOG LOST after") && stdout.contains("STOPPED for its log"),
-        "{stdout}"
-    );
     let (refused, missing, events) = losses(&dir.join("stop.mcap"));
-    assert!(refused > 0, "no overflow event: {events:?}");
-    // The queue filled within a second, and the run stopped there.
-    let stopped_at: u64 = stdout
-        .split("LOG LOST after ")
-        .nth(1)
-        .and_then(|s| s.split(' ').next())
-        .and_then(|n| n.parse().ok())
+    assert!(refused > 0, "no overflow event: {events:?}\n{stdout}");
+    // The queue filled within a second, and the run stopped there: every
+    // sample the loop stepped is in the log or among those refused.
+    let raw: Vec<pb::RawSample> = read_log(&dir.join("stop.mcap"))
+        .unwrap()
+        .decode_all(topics::RAW)
         .unwrap();
-    assert!(stopped_at < 10_000, "stopped after {stopped_at} samples");
+    let stopped_at = raw.last().map_or(0, |r| r.sample + 1) + refused as u64;
+    assert!(
+        stopped_at < 10_000,
+        "stopped after at most {stopped_at} samples\n{stdout}"
+    );
     println!(
         "policy stop: {refused} records refused, stopped after {stopped_at} samples, {missing} samples missing"
     );
@@ -165,10 +206,15 @@ fn a_writer_that_cannot_keep_up_is_counted_logged_and_stops_the_experiment() {
     )
     .output()
     .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(!stdout.contains("STOPPED for its log"), "{stdout}");
+    // Not stopped for its log: a stop would exit LogLost.
+    let stdout = common::exited(&out, ExitStatus::Success);
     let (refused, missing, events) = losses(&dir.join("go-on.mcap"));
+    assert!(
+        !events
+            .iter()
+            .any(|e| e.kind == pb::event::Kind::Fault as i32),
+        "{stdout}"
+    );
     println!("policy continue: {refused} records refused, {missing} samples missing from the log");
     assert!(
         missing > 0 && missing <= refused as u64,

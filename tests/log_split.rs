@@ -63,7 +63,7 @@ fn samples_by_the_mcap_crate(path: &Path) -> (Vec<u64>, usize) {
 fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
     let dir = common::fresh_dir("log-split");
     // 3 s at 10 kHz in parts of 0.5 s: six files.
-    let stdout = run(
+    run(
         &dir,
         &[
             "--duration",
@@ -78,10 +78,8 @@ fn a_split_log_is_whole_files_that_read_and_replay_as_one() {
     let parts: Vec<_> = std::iter::once(first.clone())
         .chain((2..=6).map(|n| dir.join(format!("run.{n:03}.mcap"))))
         .collect();
-    assert!(
-        stdout.contains(&format!("in 6 parts to {}", parts[5].display())),
-        "{stdout}"
-    );
+    // Six and no more (our reader, below, follows exactly these).
+    assert!(parts.iter().all(|p| p.exists()));
     assert!(!dir.join("run.007.mcap").exists());
 
     // Each part alone: a complete file with its own chunk index, holding

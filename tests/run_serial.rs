@@ -12,8 +12,43 @@ use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
 mod common;
-use common::{STARVED_MOCK_WATCHDOG, one_mock_at_a_time, unique_rig};
+use common::{STARVED_MOCK_WATCHDOG, lost_or_rejected, one_mock_at_a_time, unique_rig};
 use tether_rig::cli::exit::ExitStatus;
+use tether_rig::control::TrialEnd;
+
+/// A run's fault events, from its log, in order: the sample each came at
+/// and the cause its code names.
+fn faults(log: &std::path::Path) -> Vec<(u64, Option<TrialEnd>)> {
+    let events: Vec<pb::Event> = read_log(log).unwrap().decode_all(topics::EVENTS).unwrap();
+    events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::Fault as i32)
+        .map(|e| {
+            (
+                e.sample,
+                tether_rig::log::writer::trial_end_from_code(e.code),
+            )
+        })
+        .collect()
+}
+
+/// What a run's summary prints as "saturated samples in trials N", from
+/// its log: the samples with a state (in a trial) whose raw status marks
+/// a saturated channel (bits 0 to 5).
+fn saturated_in_trials(log: &std::path::Path) -> usize {
+    let log = read_log(log).unwrap();
+    let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let saturated: std::collections::HashSet<u64> = raw
+        .iter()
+        .filter(|r| r.status & 0x3f != 0)
+        .map(|r| r.sample)
+        .collect();
+    states
+        .iter()
+        .filter(|s| saturated.contains(&s.sample))
+        .count()
+}
 
 fn sim_ideal() -> String {
     std::fs::read_to_string(concat!(
@@ -129,7 +164,7 @@ fn closed_loop_over_the_serial_path_flies_the_nltp_solution() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(stdout.contains("lost or rejected 0"), "{stdout}");
+    assert_eq!(lost_or_rejected(&dir.join("run.mcap")), 0, "{stdout}");
     let log = read_log(&dir.join("run.mcap")).unwrap();
     let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
     // Trial 1 starts at sample 0, so model time is time since release.
@@ -211,14 +246,19 @@ fn a_stalled_stream_stops_motion() {
         &["--trials", "1", "--stream-watchdog-ms", "500"],
     );
     let stdout = common::exited(&out, ExitStatus::StreamFault);
-    assert!(
-        stdout.contains("STREAM STALL: no balance sample for 500 ms after 2000 samples"),
+    // Motion stopped on the stall, and on nothing else: one fault, after
+    // the 2000 samples the log holds.
+    let log = dir.join("run.mcap");
+    assert_eq!(
+        faults(&log),
+        [(2000, Some(TrialEnd::StreamStall))],
         "{stdout}"
     );
-    assert!(stdout.contains("STOPPED ON A FAULT"), "{stdout}");
+    let raw: Vec<pb::RawSample> = read_log(&log).unwrap().decode_all(topics::RAW).unwrap();
+    assert!(raw.iter().map(|r| r.sample).eq(0..2000), "{stdout}");
     // The last sample before the stall is 1999: the watchdog's 500 ms,
     // and not much more, pass before motion stops.
-    let (sample, wall_ms) = common::reaction(&dir.join("run.mcap"), 1999);
+    let (sample, wall_ms) = common::reaction(&log, 1999);
     assert_eq!(sample, 2000);
     assert!((500.0..1500.0).contains(&wall_ms), "{wall_ms} ms");
     let _ = std::fs::remove_dir_all(&dir);
@@ -281,7 +321,7 @@ fn an_angle_series_protocol_is_recorded_segment_by_segment() {
             "segment {expected_index}: not flying"
         );
     }
-    assert!(stdout.contains("lost or rejected 0"), "{stdout}");
+    assert_eq!(lost_or_rejected(&dir.join("run.mcap")), 0, "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -295,31 +335,54 @@ fn a_lost_heartbeat_or_a_drive_fault_stops_motion() {
         "/rig-config/sim-ideal.toml"
     ))
     .unwrap();
-    for (fault, expected) in [
+    // The drive's fault code, when the fault is the drive's.
+    for (n, (fault, drive_code)) in [
         (
             "kind = \"lost_heartbeat\"\nduration_s = 0.4\nat_s = 0.2",
-            "PLATFORM HEARTBEAT LOST",
+            None,
         ),
         (
             "kind = \"drive_fault\"\ncode = 8976\nat_s = 0.2",
-            "PLATFORM FAULT (code 0x2310)",
+            Some("0x2310"),
         ),
-    ] {
-        let dir = common::fresh_dir(&format!("run-platform-{}", expected.len()));
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let dir = common::fresh_dir(&format!("run-platform-{n}"));
         let out = one_trial_over_the_mock(&dir, &format!("{ideal}\n[[sim.faults]]\n{fault}\n"));
         let stdout = common::exited(&out, ExitStatus::PlatformFault);
-        assert!(
-            stdout.contains(expected) && stdout.contains("STOPPED ON A FAULT"),
-            "{stdout}"
-        );
+        let log = dir.join("run.mcap");
+        // One fault stopped motion, the platform's.
+        let stops = faults(&log);
+        let [(after, Some(TrialEnd::PlatformFault))] = stops[..] else {
+            panic!("{stops:?}\n{stdout}")
+        };
+        let contents = read_log(&log).unwrap();
+        match drive_code {
+            // The drive's fault code, decoded beside its event.
+            Some(code) => {
+                assert_eq!(
+                    contents.meta("platform_fault", "code"),
+                    Some(code),
+                    "{stdout}"
+                );
+                assert_eq!(
+                    contents.meta("platform_fault", "sample"),
+                    Some(after.to_string().as_str())
+                );
+            }
+            // No drive fault: the heartbeat's loss. The log does not tell
+            // it from the platform's other stops (a drive not enabled, a
+            // stage off its model), which it records alike; the line
+            // that stopped motion does.
+            None => {
+                assert_eq!(contents.meta("platform_fault", "code"), None);
+                assert!(stdout.contains("PLATFORM HEARTBEAT LOST"), "{stdout}");
+            }
+        }
         // Stopped within the watchdog (0.25 s, 2500 samples) of the fault
         // at sample 2000.
-        let after: u64 = stdout
-            .split(" after ")
-            .nth(1)
-            .and_then(|rest| rest.split(' ').next())
-            .and_then(|n| n.parse().ok())
-            .unwrap_or_else(|| panic!("{stdout}"));
         assert!(
             (2000..2000 + 2500 + 100).contains(&after),
             "stopped after {after} samples"
@@ -354,7 +417,11 @@ fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
         let dir = dir(name);
         let out = one_trial_over_the_mock(&dir, &format!("{ideal}\n[[sim.faults]]\n{fault}\n"));
         let stdout = common::exited(&out, ExitStatus::SensorFault);
-        assert!(stdout.contains("SENSOR FAULT"), "{stdout}");
+        assert_eq!(
+            faults(&dir.join("run.mcap")),
+            [(2000, Some(TrialEnd::SensorFault))],
+            "{name}: {stdout}"
+        );
         let (sample, wall_ms) = common::reaction(&dir.join("run.mcap"), 2000);
         assert_eq!(sample, 2000, "{name}");
         assert!(wall_ms < 100.0, "{name}: {wall_ms} ms");
@@ -364,9 +431,10 @@ fn sample_driven_faults_are_met_within_their_samples_in_wall_time_too() {
     // The envelope: the first logged state outside it is the onset.
     let envelope = dir("envelope");
     let out = one_trial_over_the_mock(&envelope, &ideal);
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success() && stdout.contains("envelope exit"),
+    let stdout = common::exited(&out, ExitStatus::Success);
+    assert_eq!(
+        common::trial_ends(&envelope.join("run.mcap")),
+        [TrialEnd::LeftEnvelope],
         "{stdout}"
     );
     let log = read_log(&envelope.join("run.mcap")).unwrap();
@@ -405,10 +473,18 @@ fn a_protocol_stopped_by_a_saturated_channel_names_the_sample_and_channel() {
     .unwrap();
     let out = angle_series_over_the_mock(&dir, &config);
     let stdout = common::exited(&out, ExitStatus::SensorFault);
-    assert!(
-        stdout.contains("STOPPED ON A FAULT: SENSOR FAULT at sample 2000 (saturated My)"),
+    let log = dir.join("run.mcap");
+    assert_eq!(
+        faults(&log),
+        [(2000, Some(TrialEnd::SensorFault))],
         "{stdout}"
     );
+    // The sample it stopped at is the first saturated, on My (channel 4)
+    // alone: no other channel, no ADC fault.
+    let raw: Vec<pb::RawSample> = read_log(&log).unwrap().decode_all(topics::RAW).unwrap();
+    let stopped_at = raw.iter().find(|r| r.sample == 2000).expect("sample 2000");
+    assert_eq!(stopped_at.status, 1 << 4, "{stdout}");
+    assert!(raw.iter().all(|r| r.sample >= 2000 || r.status == 0));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -464,11 +540,8 @@ fn a_recorded_flow_is_played_back_sample_by_sample() {
         .arg(&dir)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success() && stdout.contains("lost or rejected 0"),
-        "{stdout}"
-    );
+    let stdout = common::exited(&out, ExitStatus::Success);
+    assert_eq!(lost_or_rejected(&dir.join("run.mcap")), 0, "{stdout}");
     let trajectory = tether_rig::control::FlowTrajectory::load_csv(&recorded).unwrap();
     let log = read_log(&dir.join("run.mcap")).unwrap();
     let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
@@ -524,7 +597,8 @@ fn sim_serial_runs_over_the_pty_and_a_closed_stdout_does_not_stop_it() {
         .read_line(&mut first)
         .unwrap();
     // The reader is dropped here: every later print hits a closed pipe.
-    assert!(first.contains("mock process over ptys"), "{first}");
+    // (What the run is over, the log's metadata says below.)
+    assert!(!first.is_empty(), "the run printed nothing before its end");
     assert!(child.wait().unwrap().success());
     let log = read_log(&dir.join("run.mcap")).unwrap();
     assert!(log.is_complete());
@@ -549,17 +623,12 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     assert!(sim.contains("clock_ppm = 20.0"));
     let config = sim.replace("clock_ppm = 20.0", "clock_ppm = 0.0");
     let over_serial = one_trial_over_the_mock(&dir, &config);
-    let stdout = String::from_utf8_lossy(&over_serial.stdout);
-    assert!(
-        over_serial.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&over_serial.stderr)
-    );
-    assert!(stdout.contains("saturated samples in trials 0"), "{stdout}");
+    let stdout = common::succeeded(&over_serial);
+    assert_eq!(saturated_in_trials(&dir.join("run.mcap")), 0, "{stdout}");
     // The host's model of the realistic stages is the plant, and in
     // lockstep every setpoint takes effect as modelled: the platform's own
     // feedback (1 kHz) agrees with it to the wire's f32 throughout.
-    let (frames, _, beyond) = common::stage_model_against_feedback(&stdout);
+    let (frames, _, beyond) = common::stage_model_in_log(&dir.join("run.mcap"));
     assert!(frames > 100.0 && beyond == 0.0, "{stdout}");
     let serial_log = read_log(&dir.join("run.mcap")).unwrap();
     let in_process_dir = dir.join("in-process");
@@ -624,12 +693,17 @@ fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
     let stdout = common::exited(&out, ExitStatus::StreamFault);
     // Silence past the watchdog, or (when the lockstep mock, behind its
     // pace, makes the unplugged second in less than that) the gap in the
-    // sequence when it comes back: either stops motion.
-    assert!(
-        (stdout.contains("STREAM STALL") || stdout.contains("STREAM GAP: 10000 samples lost"))
-            && stdout.contains("STOPPED ON A FAULT"),
-        "{stdout}"
-    );
+    // sequence when it comes back: either stops motion, at the first
+    // sample not received. The gap's size is not in the log (the sample
+    // after it is never logged): the line that stopped motion says it.
+    match faults(&dir.join("run.mcap"))[..] {
+        [(3000, Some(TrialEnd::StreamStall))] => {}
+        [(3000, Some(TrialEnd::StreamGap))] => assert!(
+            stdout.contains("STREAM GAP: 10000 samples lost"),
+            "{stdout}"
+        ),
+        ref other => panic!("{other:?}\n{stdout}"),
+    }
     assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
     let log = read_log(&dir.join("run.mcap")).unwrap();
     assert!(log.is_complete());
@@ -642,11 +716,12 @@ fn an_unplugged_device_stops_motion_and_the_next_run_starts_cleanly() {
         std::fs::rename(dir.join(file), dir.join(format!("unplugged-{file}"))).unwrap();
     }
     let again = one_trial_over_the_mock(&dir, &ideal);
-    let stdout = String::from_utf8_lossy(&again.stdout);
-    assert!(again.status.success(), "{stdout}");
-    assert!(
-        stdout.contains("envelope exit") && !stdout.contains("FAULT"),
+    let stdout = common::exited(&again, ExitStatus::Success);
+    assert_eq!(
+        common::trial_ends(&dir.join("run.mcap")),
+        [TrialEnd::LeftEnvelope],
         "{stdout}"
     );
+    assert_eq!(faults(&dir.join("run.mcap")), [], "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -146,6 +146,14 @@ impl Run {
             .map(|e| e.code)
             .collect()
     }
+
+    fn fault_samples(&self) -> Vec<u64> {
+        self.events
+            .iter()
+            .filter(|e| e.kind == pb::event::Kind::Fault as i32)
+            .map(|e| e.sample)
+            .collect()
+    }
 }
 
 /// A burst of 20 dropped frames (2 ms at 10 kHz, under the 5 ms default):
@@ -177,17 +185,14 @@ fn a_burst_of_dropped_frames_is_held_counted_and_flown_through() {
         assert_eq!(f.sample, start + i as u64);
         assert_eq!(f.counts(), before.counts());
     }
+    // Nothing stopped motion (`fly` has checked the exit status says so
+    // too), and the 20 lost are the 20 filled: the sequence has no gap.
     assert!(run.fault_codes().is_empty(), "{}", run.stdout);
-    assert!(
-        run.stdout.contains("lost or rejected 20 (filled 20)"),
-        "{}",
-        run.stdout
-    );
-    assert!(!run.stdout.contains("STOPPED ON A FAULT"), "{}", run.stdout);
+    assert_eq!(common::lost_or_rejected(&run.log), 20, "{}", run.stdout);
     // Through the gap the stages moved as the host modelled them: the
     // missed tick continued the line. (A mock that held the last
     // setpoint there was 0.029 mrad from the model, 5 frames beyond.)
-    let (frames, _, beyond) = common::stage_model_against_feedback(&run.stdout);
+    let (frames, _, beyond) = common::stage_model_in_log(&run.log);
     assert!(frames > 1000.0 && beyond == 0.0, "{}", run.stdout);
     run.check_replay();
     let _ = std::fs::remove_dir_all(&dir);
@@ -206,14 +211,20 @@ fn a_gap_past_the_threshold_stops_motion() {
     );
     run.check_every_sample_is_true_or_filled();
     assert!(run.filled().is_empty());
+    // Motion stopped on the gap (`fly` has checked the exit status says
+    // so too), at the first sample after it, the last logged being the
+    // device's sequence 4999. The gap's size is not in the log (the
+    // sample after it is never logged): the line that stopped motion
+    // says it.
+    assert_eq!(run.fault_codes(), [STREAM_GAP]);
+    assert_eq!(run.fault_samples(), [5000]);
+    assert_eq!(run.raw.last().map(|r| r.sequence), Some(4999));
     assert!(
         run.stdout
             .contains("STREAM GAP: 200 samples lost after sequence 4999"),
         "{}",
         run.stdout
     );
-    assert!(run.stdout.contains("STOPPED ON A FAULT"), "{}", run.stdout);
-    assert_eq!(run.fault_codes(), [STREAM_GAP]);
     run.check_replay();
     // Detected on the first sample after the gap: the log holds exactly
     // the 5000 samples before it; in wall time, once the next sample came.
@@ -275,10 +286,15 @@ fn a_crc_storm_is_flown_through_above_the_good_rate_and_stops_below_it() {
     // sample was lost) both continue the line, as the firmware's latch
     // does. (A lockstep mock that held the last setpoint there was 22 mrad
     // from the model, and the run stopped on SENSOR FAULT.)
-    let (frames, _, beyond) = common::stage_model_against_feedback(&run.stdout);
+    let (frames, _, beyond) = common::stage_model_in_log(&run.log);
     assert!(frames > 1000.0 && beyond == 0.0, "{}", run.stdout);
-    let reported = format!("(filled {})", filled.len());
-    assert!(run.stdout.contains(&reported), "{}", run.stdout);
+    // Every sample lost or rejected was filled: the sequence has no gap.
+    assert_eq!(
+        common::lost_or_rejected(&run.log),
+        filled.len() as u64,
+        "{}",
+        run.stdout
+    );
     run.check_replay();
     let _ = std::fs::remove_dir_all(&dir);
 
@@ -289,8 +305,10 @@ fn a_crc_storm_is_flown_through_above_the_good_rate_and_stops_below_it() {
         1.6,
     );
     run.check_every_sample_is_true_or_filled();
-    assert!(run.stdout.contains("STREAM DEGRADED"), "{}", run.stdout);
+    // Motion stopped on the degraded stream (`fly` has checked the exit
+    // status says so too), at the sample after the last logged.
     assert_eq!(run.fault_codes(), [STREAM_DEGRADED]);
+    assert_eq!(run.fault_samples(), [run.raw.len() as u64]);
     // The first 0.1 s window inside the storm ends it.
     assert!(
         (3000..4200).contains(&run.raw.len()),

@@ -309,3 +309,48 @@ pub fn trial_ends(log: &std::path::Path) -> Vec<tether_rig::control::TrialEnd> {
         .filter_map(|e| tether_rig::log::writer::trial_end_from_code(e.code))
         .collect()
 }
+
+/// What a run's summary prints as "lost or rejected N", read from its
+/// log: the samples the wire lost or rejected (missing from the sequence,
+/// or filled by the gap policy), as the loop's per-second statistics
+/// count them so far, in the window of the run's last samples (the file
+/// need not hold the windows in order: the last, written at the log's
+/// end, can come first).
+#[allow(dead_code)]
+pub fn lost_or_rejected(log: &std::path::Path) -> u64 {
+    use tether_rig::log::schema as pb;
+    let contents = tether_rig::log::read_log(log).unwrap();
+    let stats: Vec<pb::LoopStats> = contents.decode_all(tether_rig::log::topics::STATS).unwrap();
+    stats
+        .iter()
+        .max_by_key(|s| s.first_sample)
+        .unwrap_or_else(|| panic!("{}: no loop statistics", log.display()))
+        .wire_lost
+}
+
+/// As [`stage_model_against_feedback`], from the log's `stage_model`
+/// metadata instead of the run's output: the frames compared, the worst
+/// divergence (mrad) and the count beyond the threshold.
+#[allow(dead_code)]
+pub fn stage_model_in_log(log: &std::path::Path) -> (f64, f64, f64) {
+    let contents = tether_rig::log::read_log(log).unwrap();
+    let value = |key: &str| -> f64 {
+        contents
+            .meta("stage_model", key)
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("{}: no stage_model.{key}", log.display()))
+    };
+    let figures = (
+        value("feedback_frames"),
+        1e3 * value("worst_pitch_rad"),
+        value("beyond_threshold"),
+    );
+    println!(
+        "{}: stage model against the platform's feedback: {} frames, worst {:.3} mrad, {} beyond the threshold",
+        log.display(),
+        figures.0,
+        figures.1,
+        figures.2
+    );
+    figures
+}
