@@ -60,25 +60,27 @@ fn columns(message: &prost_reflect::MessageDescriptor) -> Vec<Column> {
         .collect()
 }
 
-fn cell(field: &FieldDescriptor, value: &Value) -> String {
+/// Writes one cell's text.
+fn cell(out: &mut impl Write, field: &FieldDescriptor, value: &Value) -> std::io::Result<()> {
     match value {
-        Value::U32(trial) if field.name() == "trial" => (u64::from(*trial) + 1).to_string(),
+        Value::U32(trial) if field.name() == "trial" => write!(out, "{}", u64::from(*trial) + 1),
         Value::EnumNumber(n) => match field.kind() {
-            Kind::Enum(e) => e
-                .get_value(*n)
-                .map_or_else(|| n.to_string(), |v| v.name().to_string()),
-            _ => n.to_string(),
+            Kind::Enum(e) => match e.get_value(*n) {
+                Some(v) => out.write_all(v.name().as_bytes()),
+                None => write!(out, "{n}"),
+            },
+            _ => write!(out, "{n}"),
         },
-        Value::Bool(b) => u8::from(*b).to_string(),
-        Value::I32(v) => v.to_string(),
-        Value::I64(v) => v.to_string(),
-        Value::U32(v) => v.to_string(),
-        Value::U64(v) => v.to_string(),
+        Value::Bool(b) => write!(out, "{}", u8::from(*b)),
+        Value::I32(v) => write!(out, "{v}"),
+        Value::I64(v) => write!(out, "{v}"),
+        Value::U32(v) => write!(out, "{v}"),
+        Value::U64(v) => write!(out, "{v}"),
         // Shortest text that reads back to the same bits.
-        Value::F64(v) => format!("{v:?}"),
-        Value::F32(v) => format!("{v:?}"),
-        Value::String(s) => format!("\"{}\"", s.replace('"', "\"\"")),
-        other => format!("{other:?}"),
+        Value::F64(v) => write!(out, "{v:?}"),
+        Value::F32(v) => write!(out, "{v:?}"),
+        Value::String(s) => write!(out, "\"{}\"", s.replace('"', "\"\"")),
+        other => write!(out, "{other:?}"),
     }
 }
 
@@ -135,13 +137,10 @@ pub fn run(args: ExportArgs) -> Result<()> {
         })?;
         write!(out, "{}", m.log_time)?;
         for column in cols.iter() {
-            write!(
-                out,
-                ",{}",
-                cell(&column.field, &message.get_field(&column.field))
-            )?;
+            out.write_all(b",")?;
+            cell(out, &column.field, &message.get_field(&column.field))?;
         }
-        writeln!(out)?;
+        out.write_all(b"\n")?;
         *rows += 1;
         Ok(())
     })?;
