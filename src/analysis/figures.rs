@@ -235,6 +235,7 @@ pub fn write_figures(
                 y_label: "|multiplier|",
                 lines,
                 legend: true,
+                y_range: None,
             }],
         )?;
         written.push(path);

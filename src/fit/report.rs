@@ -371,6 +371,7 @@ pub fn figures(
                 .map(|(k, (p, label))| line(p, k, n, label))
                 .collect(),
             legend: true,
+            y_range: None,
         };
         let bottom = Panel {
             y_label: &y_label,
@@ -380,6 +381,7 @@ pub fn figures(
                 .map(|(k, p)| line(p, k, n, ""))
                 .collect(),
             legend: false,
+            y_range: None,
         };
         let range = match (labels.first(), labels.last()) {
             (Some(a), Some(b)) => format!("{a} to {b}"),

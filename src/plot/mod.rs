@@ -166,6 +166,7 @@ pub fn time_histories(
                     style: c.style,
                 })
                 .collect(),
+            y_range: None,
         })
         .collect();
     stacked.extend(more);
@@ -284,6 +285,9 @@ pub struct Panel<'a> {
     pub y_label: &'a str,
     pub lines: Vec<Line<'a>>,
     pub legend: bool,
+    /// The y axis's range, where its lines' own would mislead (a flag
+    /// that stays 0 drawn on −1…1); `None`: the lines' range.
+    pub y_range: Option<(f64, f64)>,
 }
 
 /// Panels stacked over one shared x axis.
@@ -340,7 +344,9 @@ pub fn panels(
         } else {
             (area.clone(), None)
         };
-        let y_range = bounds(|p| p.1, &mut panel.lines.iter());
+        let y_range = panel
+            .y_range
+            .unwrap_or_else(|| bounds(|p| p.1, &mut panel.lines.iter()));
         let (margin, x_area, y_area) = (12, 48, 90);
         let mut chart = ChartBuilder::on(&area)
             .margin(margin)

@@ -124,6 +124,7 @@ fn draw_states(contents: &LogContents, log: &Path, png: &Path) -> Result<bool> {
                 y_label,
                 lines,
                 legend: k == 0,
+                y_range: None,
             }
         })
         .collect();
@@ -213,6 +214,7 @@ pub fn flow_figure(log: &Path, png: &Path) -> Result<bool> {
                 },
             ],
             legend: k == 0,
+            y_range: None,
         })
         .collect();
     stacked.push(Panel {
@@ -224,6 +226,8 @@ pub fn flow_figure(log: &Path, png: &Path) -> Result<bool> {
             style: LineStyle::Solid,
         }],
         legend: true,
+        // A flag: its two values, whether or not both occur.
+        y_range: Some((-0.1, 1.1)),
     });
     let class = match contents.attachment("protocol.toml") {
         Some(_) => "class 1 protocol",
@@ -414,6 +418,7 @@ fn three_panels(
                 colour: LineColour::Group(2),
                 style,
             }],
+            y_range: None,
         })
         .collect();
     panels(path, title, x_label, &stacked)?;
