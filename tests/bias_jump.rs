@@ -45,9 +45,10 @@ fn warnings(dir: &Path, rest_bouts: &str, extra: &str) -> (Vec<pb::Event>, Strin
         .arg(dir)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(out.status.success(), "{stdout}");
-    assert!(!stdout.contains("FAULT"), "{stdout}");
+    let stdout = common::exited(&out, tether_rig::cli::exit::ExitStatus::Success);
+    // Motion went on: no fault, and no trial a fault ended.
+    let faults = common::faults_in_log(&dir.join("run.mcap"));
+    assert!(faults.is_empty(), "{faults:?}\n{stdout}");
     let log = read_log(&dir.join("run.mcap")).unwrap();
     let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
     let warnings = events

@@ -63,14 +63,16 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
     lines.extend(lines_rx.try_iter());
     let stdout = lines.join("\n");
     assert!(status.success(), "{stdout}");
-    assert!(stdout.contains("stopped by the operator"), "{stdout}");
-    assert!(
-        stdout.contains("cueing error") && stdout.contains("wrote"),
-        "{stdout}"
-    );
-    // The log is complete (the writer finished it) and says who stopped.
+    // The log is complete (the writer finished it) and says who stopped:
+    // the operator, once.
     let log = tether_rig::log::read_log(&dir.join("run.mcap")).unwrap();
-    assert!(log.is_complete());
+    assert!(log.is_complete(), "{stdout}");
+    let stops = common::operator_stops(&dir.join("run.mcap"));
+    assert_eq!(stops.len(), 1, "{stops:?}\n{stdout}");
+    // The cueing error the summary gives is the log's.
+    let cueing: Vec<tether_rig::log::schema::CueingError> =
+        log.decode_all(tether_rig::log::topics::CUEING).unwrap();
+    assert!(!cueing.is_empty(), "no cueing error logged\n{stdout}");
     let events: Vec<tether_rig::log::schema::Event> =
         log.decode_all(tether_rig::log::topics::EVENTS).unwrap();
     assert!(
@@ -82,18 +84,11 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
     let raw: Vec<tether_rig::log::schema::RawSample> =
         log.decode_all(tether_rig::log::topics::RAW).unwrap();
     assert!(raw.len() > 100, "the log was not flushed");
-    // Replay re-applies the operator's stop at the sample it struck.
-    let replay = Command::new(env!("CARGO_BIN_EXE_tether"))
-        .arg("replay")
-        .arg(dir.join("run.mcap"))
-        .output()
-        .unwrap();
-    let report = String::from_utf8_lossy(&replay.stdout);
-    assert!(replay.status.success(), "{report}");
-    assert!(
-        report.contains("1 external events re-applied; 0 mismatches"),
-        "{report}"
-    );
+    // Replay re-applies the operator's stop at the sample it struck, and
+    // nothing else from outside the samples.
+    let report = common::replay_report(&dir.join("run.mcap"));
+    let replayed = common::replayed(&dir.join("run.mcap"));
+    assert_eq!(replayed.external_events, 1, "{replayed:?}\n{report}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -101,6 +96,8 @@ fn a_signal_ends_the_run_with_its_summary_and_log(signal: Signal) {
 /// still armed is waiting for flight, still calibrating is not.
 #[test]
 fn a_run_with_no_trial_says_what_it_was_waiting_for() {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::schema::event::Kind;
     let run = |config: &str, seconds: &str| {
         let rig = common::unique_rig();
         let dir = common::fresh_dir(&format!("no-trial-{rig}"));
@@ -121,33 +118,57 @@ fn a_run_with_no_trial_says_what_it_was_waiting_for() {
             .arg(&dir)
             .output()
             .unwrap();
-        let _ = std::fs::remove_dir_all(&dir);
         let stdout = common::succeeded(&out);
-        assert!(!stdout.contains("trial 1 began"), "{stdout}");
-        stdout
+        // No trial began or ended, and nothing else ended the session (a
+        // fault, a hold, an operator's stop): its samples ran out.
+        let log = tether_rig::log::read_log(&dir.join("run.mcap")).unwrap();
+        let events: Vec<pb::Event> = log.decode_all(tether_rig::log::topics::EVENTS).unwrap();
+        let other: Vec<&pb::Event> = events
+            .iter()
+            .filter(|e| {
+                [
+                    Kind::TrialStart,
+                    Kind::TrialEnd,
+                    Kind::Fault,
+                    Kind::LinkHold,
+                    Kind::Operator,
+                ]
+                .iter()
+                .any(|k| e.kind == *k as i32)
+            })
+            .collect();
+        assert!(other.is_empty(), "{other:?}\n{stdout}");
+        // The phase the session was in when its samples ran out: the
+        // last change of phase the log marks, or, with none, the phase the
+        // session starts in, as the experiment rebuilt from the log's
+        // inputs (what replay builds) starts.
+        let inputs = tether_rig::run::replay::inputs_from_log(&log).unwrap();
+        let (experiment, _) = tether_rig::control::build_experiment(&inputs).unwrap();
+        let starting = experiment.starting_phase().expect("a closed loop's phase");
+        let last = events
+            .iter()
+            .rfind(|e| e.kind == Kind::Phase as i32)
+            .map_or_else(|| format!("{starting:?}"), |e| e.text.clone());
+        let _ = std::fs::remove_dir_all(&dir);
+        (last, stdout)
     };
     // Flight is first seen after the detector's hold-off and must then be
-    // steady for 0.5 s: 0.3 s is too short.
-    let armed = run(
+    // steady for 0.5 s: 0.3 s is too short. Still armed (waiting for
+    // steady flight) when the samples ran out.
+    let (armed, stdout) = run(
         concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml"),
         "0.3",
     );
-    assert!(
-        armed.contains("ran out (its budget spent) while waiting for steady flight")
-            && armed.contains("no trial began: the session was still waiting for steady flight"),
-        "{armed}"
-    );
-    // sim.toml weighs the payload first, on a locust resting for 8 s.
-    let calibrating = run(
+    assert_eq!(armed, "Armed", "{stdout}");
+    // sim.toml weighs the payload first, on a locust resting for 8 s:
+    // still calibrating.
+    let (calibrating, stdout) = run(
         concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"),
         "3",
     );
     assert!(
-        calibrating.contains("ran out (its budget spent) while calibrating the payload (hold ")
-            && calibrating.contains("no trial began")
-            && !calibrating.contains("waiting for steady flight")
-            && !calibrating.contains("ended by"),
-        "{calibrating}"
+        calibrating.starts_with("Calibrating { hold: "),
+        "{calibrating:?}\n{stdout}"
     );
 }
 

@@ -134,14 +134,22 @@ fn a_saturated_channel_exits_with_the_sensor_fault_status() {
         ],
     );
     let stdout = exited(&out, ExitStatus::SensorFault);
-    assert!(stdout.contains("STOPPED ON A FAULT"), "{stdout}");
     let log = read_log(&dir.0.join("saturated.mcap")).unwrap();
     let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
-    let fault = events
+    // Stopped on the fault: the log's one fault, a sensor fault.
+    let faults: Vec<&pb::Event> = events
         .iter()
-        .find(|e| e.kind == pb::event::Kind::Fault as i32)
-        .expect("a fault in the log");
+        .filter(|e| e.kind == pb::event::Kind::Fault as i32)
+        .collect();
+    let [fault] = faults[..] else {
+        panic!("{faults:?}\n{stdout}")
+    };
     assert!(fault.text.contains("SensorFault"), "{fault:?}");
+    assert_eq!(
+        tether_rig::log::writer::trial_end_from_code(fault.code),
+        Some(tether_rig::control::TrialEnd::SensorFault),
+        "{fault:?}"
+    );
     // Channel 2 saturates at 0.3 s, sample 3000.
     assert_eq!(fault.sample, 3000, "{fault:?}");
 }
@@ -512,15 +520,10 @@ fn an_operator_stop_exits_0() {
     let mut stdout = String::new();
     std::io::Read::read_to_string(&mut rest, &mut stdout).unwrap();
     let status = child.wait().unwrap();
-    assert_eq!(status.code(), Some(0), "{stdout}");
-    assert!(stdout.contains("stopped by the operator"), "{stdout}");
-    let log = read_log(&dir.0.join("stopped.mcap")).unwrap();
-    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
-    assert!(
-        events
-            .iter()
-            .any(|e| e.kind == pb::event::Kind::Operator as i32)
-    );
+    assert_eq!(status.code(), Some(ExitStatus::Success as i32), "{stdout}");
+    // The log says the operator stopped it, once.
+    let stops = common::operator_stops(&dir.0.join("stopped.mcap"));
+    assert_eq!(stops.len(), 1, "{stops:?}\n{stdout}");
 }
 
 #[test]
@@ -704,16 +707,17 @@ fn a_failed_payload_calibration_exits_with_its_status() {
         &["--config", config.to_str().unwrap(), "--name", "cal"],
     );
     let stdout = exited(&out, ExitStatus::CalibrationFailed);
-    assert!(stdout.contains("no trial began"), "{stdout}");
     let log = read_log(&dir.0.join("cal.mcap")).unwrap();
     let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
     assert!(
         events.iter().any(|e| e.text.contains("non-positive mass")),
         "{events:#?}"
     );
+    // No trial began.
     assert!(
         !events
             .iter()
-            .any(|e| e.kind == pb::event::Kind::TrialStart as i32)
+            .any(|e| e.kind == pb::event::Kind::TrialStart as i32),
+        "{events:#?}\n{stdout}"
     );
 }

@@ -157,16 +157,13 @@ fn replay_reproduces_a_noisy_faulty_minute_bit_for_bit_and_catches_one_changed_c
         "the saturation ended the session"
     );
 
-    let out = tether(&["replay", log.to_str().unwrap()]);
-    let report = text(&out);
-    assert!(out.status.success(), "{report}");
-    assert!(
-        report.contains(&format!(
-            "replay: {} samples, {} states",
-            raw.len(),
-            states.len()
-        )) && report.contains("0 mismatches"),
-        "{report}"
+    // Every sample and state of the log re-run, and identical.
+    let report = common::replay_report(&log);
+    let replayed = common::replayed(&log);
+    assert_eq!(
+        (replayed.samples, replayed.states),
+        (raw.len() as u64, states.len() as u64),
+        "{replayed:?}\n{report}"
     );
 
     // One count changed, inside a trial after the bias jump: replay names
@@ -181,9 +178,13 @@ fn replay_reproduces_a_noisy_faulty_minute_bit_for_bit_and_catches_one_changed_c
     let out = tether(&["replay", copy.to_str().unwrap()]);
     let report = text(&out);
     assert!(!out.status.success(), "{report}");
+    let changed = tether_rig::run::replay::verify(&read_log(&copy).unwrap(), |_| {});
     assert!(
-        report.contains(&format!("MISMATCH at sample {target}:")),
-        "{report}"
+        matches!(
+            changed,
+            Err(tether_rig::run::replay::ReplayError::Mismatch { sample, .. }) if sample == target
+        ),
+        "{changed:?}\n{report}"
     );
     // What-if: the same samples through locust R's model, to a new log
     // that itself replays bit for bit.
@@ -209,12 +210,8 @@ fn replay_reproduces_a_noisy_faulty_minute_bit_for_bit_and_catches_one_changed_c
         states.len(),
         "another model flies other trials from the same samples"
     );
-    let out = tether(&["replay", whatif.to_str().unwrap()]);
-    assert!(
-        out.status.success() && text(&out).contains("0 mismatches"),
-        "{}",
-        text(&out)
-    );
+    common::replay_report(&whatif);
+    common::replayed(&whatif);
 
     // Class 2 from the log: the first trial's flow played to the platform.
     let out = tether(&["replay", log.to_str().unwrap(), "--to-platform"]);

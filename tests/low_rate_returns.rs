@@ -10,9 +10,10 @@ use common::{succeeded, unique_rig};
 use tether_rig::control::TrialEnd;
 
 /// Four trials on the realistic rig of sim.toml at `rate_hz`, in process
-/// on the sample clock (deterministic): the summary, once the run has
-/// passed without a fault, every trial ended by the envelope or its time.
-fn four_trials_at(rate_hz: u32) -> String {
+/// on the sample clock (deterministic): once the run has passed without a
+/// fault, every trial ended by the envelope or its time and no sample of
+/// them saturated, its RMS flow-angle cueing error, degrees, from its log.
+fn four_trials_at(rate_hz: u32) -> f64 {
     let dir = common::fresh_dir(&format!("run-{rate_hz}hz"));
     let config = dir.join("sim.toml");
     let text = include_str!("../rig-config/sim.toml").replace(
@@ -38,28 +39,33 @@ fn four_trials_at(rate_hz: u32) -> String {
         .unwrap();
     let stdout = succeeded(&out);
     println!("{stdout}");
-    assert!(!stdout.contains("FAULT"), "{stdout}");
-    let trials = common::trial_ends(&dir.join("run.mcap"))
+    let log = dir.join("run.mcap");
+    let faults = common::faults_in_log(&log);
+    assert!(faults.is_empty(), "{faults:?}\n{stdout}");
+    let trials = common::trial_ends(&log)
         .into_iter()
         .filter(|end| matches!(end, TrialEnd::LeftEnvelope | TrialEnd::TimeLimit))
         .count();
     assert_eq!(trials, 4, "{stdout}");
-    assert!(stdout.contains("saturated samples in trials 0"), "{stdout}");
+    assert_eq!(common::saturated_samples_in_trials(&log), 0, "{stdout}");
+    let error = alpha_cueing_error_deg(&log);
     let _ = std::fs::remove_dir_all(&dir);
-    stdout
+    error
 }
 
-/// The summary's RMS flow-angle cueing error, degrees.
-fn alpha_cueing_error_deg(stdout: &str) -> f64 {
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with("cueing error: alpha RMS "))
-        .unwrap_or_else(|| panic!("no cueing error in\n{stdout}"));
-    line["cueing error: alpha RMS ".len()..]
-        .split_whitespace()
-        .next()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("{line}"))
+/// The RMS flow-angle cueing error, degrees, as the summary gives it:
+/// over the log's cueing-error records.
+fn alpha_cueing_error_deg(log: &std::path::Path) -> f64 {
+    use tether_rig::log::schema as pb;
+    let cueing: Vec<pb::CueingError> = tether_rig::log::read_log(log)
+        .unwrap()
+        .decode_all(tether_rig::log::topics::CUEING)
+        .unwrap();
+    assert!(!cueing.is_empty(), "{}: no cueing error", log.display());
+    let squares: f64 = cueing.iter().map(|c| c.alpha_rad * c.alpha_rad).sum();
+    let rms = (squares / cueing.len() as f64).sqrt().to_degrees();
+    println!("cueing error: alpha RMS {rms:.3} deg, from the log");
+    rms
 }
 
 /// At 5 kHz the cueing's lead asks for twice the command step per sample
@@ -69,7 +75,7 @@ fn alpha_cueing_error_deg(stdout: &str) -> f64 {
 /// within five samples: a sensor fault in the first return, every run).
 #[test]
 fn at_5_khz_the_returns_keep_the_step_limit_and_every_trial_flies() {
-    let error = alpha_cueing_error_deg(&four_trials_at(5_000));
+    let error = four_trials_at(5_000);
     // 0.06° measured; 0.75° while each setpoint was held as a step.
     assert!(error < 0.3, "{error} deg");
 }
@@ -82,6 +88,6 @@ fn at_5_khz_the_returns_keep_the_step_limit_and_every_trial_flies() {
 /// the motion (5.7° RMS, trials of 46 ms).
 #[test]
 fn at_1_khz_the_stage_ramps_each_setpoint_and_the_cueing_follows() {
-    let error = alpha_cueing_error_deg(&four_trials_at(1_000));
+    let error = four_trials_at(1_000);
     assert!(error < 0.3, "{error} deg");
 }

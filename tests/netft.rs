@@ -391,14 +391,29 @@ fn a_closed_loop_on_the_simulated_netft_flies_and_its_log_replays() {
         .unwrap();
     drop(device);
     let stdout = common::ended_as_planned_or_on_a_link_event(&out, &dir.join("run.mcap"));
-    assert!(
-        stdout.contains("closed loop released at sample"),
-        "{stdout}"
+    // Held by the link from the start, then released, once.
+    let (hold, resume) = (
+        i64::from(tether_rig::control::OperatorCommand::Hold.code()),
+        i64::from(tether_rig::control::OperatorCommand::Resume.code()),
     );
+    let holds = common::link_holds(&dir.join("run.mcap"));
     assert!(
-        stdout.contains("Net F/T at 127.0.0.1") && stdout.contains("bytes granted by the kernel"),
-        "{stdout}"
+        matches!(holds[..], [(0, h, true), (_, r, true)] if h == hold && r == resume),
+        "{holds:?}\n{stdout}"
     );
+    // The balance was the Net F/T at the config's address.
+    let log = tether_rig::log::read_log(&dir.join("run.mcap")).unwrap();
+    let transport = log.meta("tether", "transport").unwrap_or_default();
+    assert!(
+        address.starts_with("127.0.0.1:")
+            && transport.starts_with(&format!(
+                "balance on a Net F/T at {address} (RDT over UDP), "
+            )),
+        "{transport:?}\n{stdout}"
+    );
+    // Not in the log: the receive buffer the kernel granted is a note of
+    // the balance's start-up, printed only.
+    assert!(stdout.contains("bytes granted by the kernel"), "{stdout}");
     let flown = common::trial_ends(&dir.join("run.mcap"))
         .into_iter()
         .filter(|end| {

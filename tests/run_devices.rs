@@ -140,19 +140,26 @@ fn the_real_rig_config_runs_the_angle_series_on_a_free_running_device() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(
-        stdout.contains("on the rig's devices")
-            && stdout.contains(&format!("balance on {balance}"))
-            && stdout.contains("free-running"),
-        "{stdout}"
-    );
-    assert!(!stdout.contains("FAULT"), "{stdout}");
-    assert!(stdout.contains("lost or rejected 0 (filled 0)"), "{stdout}");
     drop(device);
 
     let log_path = dir.join("run.mcap");
     let log = read_log(&log_path).unwrap();
+    // On the rig's devices, as the config names them, free-running: the
+    // route the log records (a mock's or the in-process rig's reads
+    // otherwise).
+    let transport = log.meta("tether", "transport").unwrap_or_default();
+    assert!(
+        transport.starts_with(&format!("balance on {balance} at "))
+            && transport.contains(&format!(", platform on {platform} at "))
+            && transport.ends_with(", free-running"),
+        "{transport:?}\n{stdout}"
+    );
+    // No fault, and not a sample lost, rejected or filled.
+    let faults = common::faults_in_log(&log_path);
+    assert!(faults.is_empty(), "{faults:?}\n{stdout}");
+    assert_eq!(common::lost_or_rejected(&log_path), 0, "{stdout}");
     let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    assert!(raw.iter().all(|r| !r.filled), "{stdout}");
     let truth: std::collections::HashMap<u32, [i32; 6]> =
         parse_truth(&std::fs::read(dir.join("truth.bin")).unwrap())
             .into_iter()
@@ -229,18 +236,14 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
     );
     drop(device);
     let stdout = common::ended_as_planned_or_on_a_link_event(&out, &dir.join("run.mcap"));
-    assert!(
-        stdout.contains("closed loop released at sample"),
-        "{stdout}"
-    );
     // The link's own hold and its release are logged as the link's, not
-    // as an operator's, at the samples the run said; replay re-applies
-    // them (a trial flew in the replay too, so the release was applied).
-    let released: u64 = stdout
-        .split("closed loop released at sample ")
-        .nth(1)
-        .and_then(|rest| rest.split_whitespace().next()?.parse().ok())
-        .expect("the release's sample");
+    // as an operator's; replay re-applies them (a trial flew in the
+    // replay too, so the release was applied).
+    let holds = common::link_holds(&dir.join("run.mcap"));
+    let released = match holds[..] {
+        [_, (sample, _, _)] => sample,
+        _ => panic!("the closed loop was not held and released once: {holds:?}\n{stdout}"),
+    };
     let events: Vec<pb::Event> = read_log(&dir.join("run.mcap"))
         .unwrap()
         .decode_all(topics::EVENTS)
@@ -287,7 +290,8 @@ fn a_closed_loop_on_a_free_running_device_flies_and_its_log_replays() {
     );
     assert!(warned <= withheld, "{warned} warnings, {withheld} withheld");
     let report = common::replay_report(&dir.join("run.mcap"));
-    assert!(!report.contains(" 0 external events"), "{report}");
+    let replayed = common::replayed(&dir.join("run.mcap"));
+    assert!(replayed.external_events > 0, "{replayed:?}\n{report}");
     println!("{flown} trials flown; {report}");
 }
 

@@ -354,3 +354,100 @@ pub fn stage_model_in_log(log: &std::path::Path) -> (f64, f64, f64) {
     );
     figures
 }
+
+/// What `tether replay` reports of `log`, as its typed report: the loop
+/// re-run on the log's samples, every state and command compared bit for
+/// bit (a mismatch, or any other failure, panics with its error).
+#[allow(dead_code)]
+pub fn replayed(log: &std::path::Path) -> tether_rig::run::replay::ReplayReport {
+    let contents = tether_rig::log::read_log(log).unwrap();
+    tether_rig::run::replay::verify(&contents, |_| {})
+        .unwrap_or_else(|e| panic!("{}: replay failed: {e}", log.display()))
+}
+
+/// Whatever a run's summary would print as a FAULT, from its log: its
+/// fault events, and the trials it says a fault ended (a sensor, stream,
+/// platform or log fault).
+#[allow(dead_code)]
+pub fn faults_in_log(log: &std::path::Path) -> Vec<tether_rig::log::schema::Event> {
+    use tether_rig::control::TrialEnd;
+    use tether_rig::log::schema as pb;
+    let contents = tether_rig::log::read_log(log).unwrap();
+    let events: Vec<pb::Event> = contents
+        .decode_all(tether_rig::log::topics::EVENTS)
+        .unwrap();
+    events
+        .into_iter()
+        .filter(|e| {
+            e.kind == pb::event::Kind::Fault as i32
+                || (e.kind == pb::event::Kind::TrialEnd as i32
+                    && matches!(
+                        tether_rig::log::writer::trial_end_from_code(e.code),
+                        Some(
+                            TrialEnd::SensorFault
+                                | TrialEnd::StreamStall
+                                | TrialEnd::StreamGap
+                                | TrialEnd::StreamDegraded
+                                | TrialEnd::PlatformFault
+                                | TrialEnd::LogLost
+                        )
+                    ))
+        })
+        .collect()
+}
+
+/// What a run's summary prints as "saturated samples in trials N", from
+/// its log: the samples with a state (in a trial) whose raw status marks
+/// a saturated channel (bits 0 to 5).
+#[allow(dead_code)]
+pub fn saturated_samples_in_trials(log: &std::path::Path) -> usize {
+    use tether_rig::log::schema as pb;
+    use tether_rig::log::topics;
+    let log = tether_rig::log::read_log(log).unwrap();
+    let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
+    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
+    let saturated: std::collections::HashSet<u64> = raw
+        .iter()
+        .filter(|r| r.status & 0x3f != 0)
+        .map(|r| r.sample)
+        .collect();
+    states
+        .iter()
+        .filter(|s| saturated.contains(&s.sample))
+        .count()
+}
+
+/// What a run's summary prints as "closed loop released at sample N",
+/// from its log: the samples of the link's own holds and releases, with
+/// each one's operator command code and whether replay re-applies it.
+#[allow(dead_code)]
+pub fn link_holds(log: &std::path::Path) -> Vec<(u64, i64, bool)> {
+    use tether_rig::log::schema as pb;
+    let contents = tether_rig::log::read_log(log).unwrap();
+    let events: Vec<pb::Event> = contents
+        .decode_all(tether_rig::log::topics::EVENTS)
+        .unwrap();
+    events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::LinkHold as i32)
+        .map(|e| (e.sample, e.code, e.external))
+        .collect()
+}
+
+/// What a run's summary prints as "stopped by the operator", from its
+/// log: the samples of its external operator events whose code is the
+/// operator's stop.
+#[allow(dead_code)]
+pub fn operator_stops(log: &std::path::Path) -> Vec<u64> {
+    use tether_rig::log::schema as pb;
+    let stop = i64::from(tether_rig::control::OperatorCommand::Stop.code());
+    let contents = tether_rig::log::read_log(log).unwrap();
+    let events: Vec<pb::Event> = contents
+        .decode_all(tether_rig::log::topics::EVENTS)
+        .unwrap();
+    events
+        .iter()
+        .filter(|e| e.kind == pb::event::Kind::Operator as i32 && e.external && e.code == stop)
+        .map(|e| e.sample)
+        .collect()
+}
