@@ -32,24 +32,6 @@ fn faults(log: &std::path::Path) -> Vec<(u64, Option<TrialEnd>)> {
         .collect()
 }
 
-/// What a run's summary prints as "saturated samples in trials N", from
-/// its log: the samples with a state (in a trial) whose raw status marks
-/// a saturated channel (bits 0 to 5).
-fn saturated_in_trials(log: &std::path::Path) -> usize {
-    let log = read_log(log).unwrap();
-    let states: Vec<pb::State> = log.decode_all(topics::STATE).unwrap();
-    let raw: Vec<pb::RawSample> = log.decode_all(topics::RAW).unwrap();
-    let saturated: std::collections::HashSet<u64> = raw
-        .iter()
-        .filter(|r| r.status & 0x3f != 0)
-        .map(|r| r.sample)
-        .collect();
-    states
-        .iter()
-        .filter(|s| saturated.contains(&s.sample))
-        .count()
-}
-
 fn sim_ideal() -> String {
     std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -624,7 +606,11 @@ fn realistic_stages_over_the_serial_path_fly_the_in_process_trial() {
     let config = sim.replace("clock_ppm = 20.0", "clock_ppm = 0.0");
     let over_serial = one_trial_over_the_mock(&dir, &config);
     let stdout = common::succeeded(&over_serial);
-    assert_eq!(saturated_in_trials(&dir.join("run.mcap")), 0, "{stdout}");
+    assert_eq!(
+        common::saturated_samples_in_trials(&dir.join("run.mcap")),
+        0,
+        "{stdout}"
+    );
     // The host's model of the realistic stages is the plant, and in
     // lockstep every setpoint takes effect as modelled: the platform's own
     // feedback (1 kHz) agrees with it to the wire's f32 throughout.

@@ -256,8 +256,11 @@ pub fn phase_portrait(
             filled: m.stable,
             stroke_width: 2,
         };
-        // The label sits beside the marker, in pixels, not on it.
+        // The label sits beside the marker, in pixels, not on it, on a
+        // white box so that the paths crossing it do not hide it.
+        let width = super::text::text_width(&m.label, 18.0);
         let marker = EmptyElement::at(at)
+            + Rectangle::new([(7, -25), (13 + width, -3)], WHITE.filled())
             + Circle::new((0, 0), 7, style)
             + Text::new(m.label.clone(), (10, -22), (FONT, 18).into_font());
         chart
