@@ -125,7 +125,7 @@ pub fn service_name(rig: &str, which: &str) -> Result<ServiceName, LiveError> {
 }
 
 fn node() -> Result<Node<ipc::Service>, LiveError> {
-    remove_unfinished_segments();
+    remove_half_made_services();
     // A node that goes cleans up after other, dead nodes by default; a
     // run's end must not wait on another process's remains (one killed
     // while this run flew), so only a new node cleans up, after the
@@ -208,35 +208,61 @@ pub fn rig_in_use(rig: &str) -> Result<bool, LiveError> {
     Ok(service.dynamic_config().number_of_publishers() > 0)
 }
 
-/// How long a segment may stay 0 bytes and write-only while its creator
-/// sizes it: iceoryx2 does so right after creating it, and waits half a
-/// second (its `creation_timeout`) for another process's.
+/// How long a segment may stay 0 bytes and write-only, or a static config
+/// read-write, while its creator finishes it: iceoryx2 does so right after
+/// creating it, and waits half a second (its `creation_timeout`) for
+/// another process's.
 const UNFINISHED_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
 
-/// Removes the shared-memory segments that a process killed between
-/// creating and sizing them left: 0 bytes and write-only, iceoryx2's mark
-/// of a segment not yet initialised. iceoryx2 0.10 waits on such a
-/// segment without a bound (it retries a mapping of size 0 forever) when
-/// it cleans up after the dead node that made it. One younger than
-/// [`UNFINISHED_AFTER`] may be a live creator's: it is waited on until it
-/// is sized or has aged past that. Returns how many were removed.
-pub fn remove_unfinished_segments() -> usize {
+/// Where iceoryx2 keeps each service's static config, a file per service.
+pub fn static_config_dir() -> std::path::PathBuf {
+    std::path::PathBuf::from(Config::global_config().global.service_dir().to_string())
+}
+
+/// Removes what a process killed while it made a live service left
+/// half-made, which iceoryx2 (0.10) would otherwise wait on:
+/// - a shared-memory segment of 0 bytes, write-only (its mark of a
+///   segment not yet sized): cleaning up after the dead node that made
+///   it, iceoryx2 retries a mapping of size 0 forever;
+/// - a service's static config still read-write (its lock until the
+///   creator unlocks it, read-only, once the service is made): every
+///   later open of that service name fails, `HangsInCreation`, for as
+///   long as the file stays. A rig's services are named by the rig, and
+///   the tests' rigs by their process's pid, so a pid used again found
+///   the remains of a run long gone (found in 22 such files here).
+///
+/// One younger than [`UNFINISHED_AFTER`] may be a live creator's: it is
+/// waited on until it is finished or has aged past that. Returns how many
+/// were removed.
+pub fn remove_half_made_services() -> usize {
     use std::os::unix::fs::PermissionsExt;
-    let prefix = Config::global_config().global.prefix.to_string();
+    let global = &Config::global_config().global;
+    let prefix = global.prefix.to_string();
+    let service_dir = static_config_dir();
     let unfinished = || -> Vec<(std::path::PathBuf, std::time::Duration)> {
-        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-            return Vec::new();
+        let in_dir = |dir: &std::path::Path,
+                      half_made: &dyn Fn(&std::fs::Metadata, &str) -> bool| {
+            std::fs::read_dir(dir)
+                .into_iter()
+                .flatten()
+                .flatten()
+                .filter_map(|e| {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    let meta = e.metadata().ok()?;
+                    let age = meta.modified().ok()?.elapsed().unwrap_or_default();
+                    (name.starts_with(&prefix) && meta.is_file() && half_made(&meta, &name))
+                        .then(|| (e.path(), age))
+                })
+                .collect::<Vec<_>>()
         };
-        entries
-            .flatten()
-            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-            .filter_map(|e| {
-                let meta = e.metadata().ok()?;
-                let write_only = meta.permissions().mode() & 0o777 == 0o200;
-                let age = meta.modified().ok()?.elapsed().unwrap_or_default();
-                (meta.is_file() && meta.len() == 0 && write_only).then(|| (e.path(), age))
-            })
-            .collect()
+        let mode = |meta: &std::fs::Metadata| meta.permissions().mode() & 0o777;
+        let mut found = in_dir(std::path::Path::new("/dev/shm"), &|meta, _| {
+            meta.len() == 0 && mode(meta) == 0o200
+        });
+        found.extend(in_dir(&service_dir, &|meta, name| {
+            name.ends_with(".service") && mode(meta) == 0o600
+        }));
+        found
     };
     let give_up = std::time::Instant::now() + UNFINISHED_AFTER;
     let mut removed = 0;
@@ -259,7 +285,7 @@ pub fn remove_unfinished_segments() -> usize {
 /// with `kill -9`); returns how many dead nodes were cleaned.
 pub fn remove_dead_nodes() -> usize {
     quiet();
-    remove_unfinished_segments();
+    remove_half_made_services();
     let mut cleaned = 0;
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::<ipc::Service>::Dead(view) = state
