@@ -1,7 +1,7 @@
 //! `tether analyze`: the seed's fixed points (§5.3) from the model files,
 //! and the command as a user runs it.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -10,7 +10,7 @@ use std::process::Command;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 /// 12 s of trials held at the reference flow (coupling 0: the flow and the

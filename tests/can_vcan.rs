@@ -278,16 +278,9 @@ fn an_idle_mock_on_can_exits_after_its_idle_limit() {
             .spawn()
             .expect("start tether mock-balance in the VM")
     };
+    // The limit itself is 0.3 s.
     let wait = |child: &mut std::process::Child| {
-        // A bound for a hang only: the limit itself is 0.3 s.
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            if let Some(status) = child.try_wait().unwrap() {
-                return status;
-            }
-            assert!(Instant::now() < deadline, "the idle mock never exited");
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        common::exit_status_within(child, Duration::from_secs(60))
     };
     let mut never = start();
     assert!(wait(&mut never).success());

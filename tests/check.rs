@@ -15,7 +15,7 @@ use tether_rig::rig::RigSpec;
 use tether_rig::run::check::MIN_REST_MARGIN;
 use tether_rig::simulated_rig::SimulatedRig;
 
-mod common;
+use crate::common;
 use common::{KilledOnDrop as Mock, announced, fresh_dir, one_mock_at_a_time};
 
 const RIG_SERIAL: &str = include_str!("../rig-config/rig-serial.toml");

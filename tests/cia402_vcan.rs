@@ -651,20 +651,24 @@ fn the_host_models_the_stage_of_a_drive_that_carries_the_balance() {
     // milliseconds of SYNCs on one sample: the stage jumped, its inertial
     // load saturated My, and 4 runs in 10 on two emulated CPUs stopped on
     // that sensor fault in their first seconds.)
-    let (out, _, _) = run_rig_can("cia402-shared", DriveProcess::SharedStage, 1000);
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success() && !stdout.contains("FAULT"),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (out, log, _) = run_rig_can("cia402-shared", DriveProcess::SharedStage, 1000);
+    let stdout = common::succeeded(&out);
+    let faults = common::faults_in_log(&log);
+    assert!(faults.is_empty(), "{faults:?}\n{stdout}");
     // A mock that cannot keep its rate (one emulated CPU at 2 kHz) leaves
-    // the host's clock of it ahead, and no model of the SYNCs holds.
+    // the host's clock of it ahead, and no model of the SYNCs holds. The
+    // log's measured arrival rate, within the 1 % the summary allows
+    // before it says BALANCE OFF ITS RATE.
+    let arrivals_hz: f64 = tether_rig::log::read_log(&log)
+        .unwrap()
+        .meta("balance_rate", "arrival_rate_hz")
+        .and_then(|v| v.parse().ok())
+        .expect("the log's balance_rate.arrival_rate_hz");
     assert!(
-        !stdout.contains("BALANCE OFF ITS RATE"),
-        "the VM did not keep the balance's rate: give it two CPUs (TETHER_VCAN_SMP=2)\n{stdout}"
+        (arrivals_hz / 1000.0 - 1.0).abs() <= 0.01,
+        "the VM did not keep the balance's rate ({arrivals_hz} Hz): give it two CPUs (TETHER_VCAN_SMP=2)\n{stdout}"
     );
-    let (frames, worst_mrad, beyond) = common::stage_model_against_feedback(&stdout);
+    let (frames, worst_mrad, beyond) = common::stage_model_in_log(&log);
     // The model is the stage to the encoder's count wherever the host
     // placed the SYNC on the sample the drive applied it at; a sample off
     // (a SYNC that reached the drive just after the host's estimate of

@@ -1,7 +1,7 @@
 //! `tether run` as an operator uses it: Ctrl-C (SIGINT) or a service
 //! manager's SIGTERM ends a run cleanly.
 
-mod common;
+use crate::common;
 
 use std::process::{Command, Stdio};
 use std::time::Duration;

@@ -13,7 +13,7 @@ use tether_rig::cli::exit::ExitStatus;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{LogContents, read_log, topics};
 
-mod common;
+use crate::common;
 use common::{exited, unique_rig};
 
 const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");

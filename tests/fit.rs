@@ -26,7 +26,7 @@ use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 use tether_rig::model::{LocustModel, SERIES_NAMES, forward_flight, load_builtin};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 const TIME_SCALE: &str = "0.2";

@@ -13,7 +13,7 @@
 //! against is the simulated balance's own saturation flags and the
 //! stages' simulated motion.
 
-mod common;
+use crate::common;
 
 use std::cell::Cell;
 use std::collections::VecDeque;

@@ -5,7 +5,7 @@
 //! the platform's record of what it was sent, and the log. No sleeps, no
 //! wall-clock bounds: the clock only moves when the test moves it.
 
-mod common;
+use crate::common;
 
 use std::cell::Cell;
 use std::time::Duration;

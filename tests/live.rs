@@ -3,7 +3,7 @@
 //! holds, resumes and stops it, and a run killed with `kill -9` leaves
 //! nothing that blocks the next.
 
-mod common;
+use crate::common;
 
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;

@@ -10,7 +10,7 @@
 //! than passing them unrun; `-- --include-ignored` runs them (as `.ci/run`
 //! does), and then a missing client or namespace is a failure.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader};
 use std::net::{Ipv4Addr, SocketAddr, SocketAddrV4, TcpStream};

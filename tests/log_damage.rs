@@ -18,7 +18,7 @@ use tether_rig::fit::series::{FitOptions, fit_series};
 use tether_rig::log::schema as pb;
 use tether_rig::log::{LogReadError, read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 const CASES: usize = 1000;

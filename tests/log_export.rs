@@ -1,7 +1,7 @@
 //! `tether export LOG --csv DIR`: one CSV per channel, units in the
 //! headers, and every value reads back to the bits the log holds.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 use tether_rig::cli::exit::ExitStatus;
 

@@ -9,7 +9,7 @@ use std::process::Command;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 fn tether(args: &[&str]) -> std::process::Output {

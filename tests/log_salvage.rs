@@ -13,7 +13,7 @@ use tether_rig::log::recover::{RecoverError, recover};
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 const SIM_IDEAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim-ideal.toml");

@@ -3,7 +3,7 @@
 //! crate's own reader opens alone, the parts together every sample once,
 //! in order, and the tools reading the parts as one log.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

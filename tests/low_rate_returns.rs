@@ -2,7 +2,7 @@
 //! take a core whole, and beside the signal tests of `cli_run.rs` they
 //! starved those runs of the samples they count on.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -2,7 +2,7 @@
 //! transport faults (a stall, an unplug) as the host sees them, and the
 //! lockstep clock.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
@@ -194,17 +194,8 @@ fn the_balance_answers_set_rate_and_identity() {
 /// exit 0, having served what was asked in between.
 #[test]
 fn an_idle_mock_exits_after_its_idle_limit() {
-    let wait = |child: &mut Child| {
-        // A bound for a hang only: the limit itself is 0.3 s.
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            if let Some(status) = child.try_wait().unwrap() {
-                return status;
-            }
-            assert!(Instant::now() < deadline, "the idle mock never exited");
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    };
+    // The limit itself is 0.3 s.
+    let wait = |child: &mut Child| common::exit_status_within(child, Duration::from_secs(60));
     let (mut never, _, _) = start(&["--idle-exit-s", "0.3"]);
     assert!(wait(&mut never).success());
 

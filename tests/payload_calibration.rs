@@ -4,7 +4,7 @@
 //! a hold the insect flaps through is started again; then the session
 //! arms and flies.
 
-mod common;
+use crate::common;
 
 use nalgebra::Vector6;
 use tether_rig::control::{

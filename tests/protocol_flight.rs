@@ -14,7 +14,7 @@ use tether_rig::fit::logs::recordings_from_logs;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 const RATE: f64 = 10_000.0;

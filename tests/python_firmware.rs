@@ -5,7 +5,7 @@
 //! platform's lifecycle and latch as the spec states them. The host's own
 //! lifecycle then flies it end to end.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

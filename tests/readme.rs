@@ -11,7 +11,7 @@
 //! is run as the `tether` it builds, and `cargo test` (this suite) is not
 //! run from inside itself.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

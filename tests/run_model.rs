@@ -13,7 +13,7 @@ use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 use tether_rig::model::{forward_flight, load_builtin};
 
-mod common;
+use crate::common;
 use common::{replay_report, unique_rig};
 
 struct TempDir(PathBuf);

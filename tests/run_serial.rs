@@ -11,7 +11,7 @@ use tether_rig::model::{Dynamics, Envelope, load_builtin};
 use tether_rig::ode::{AdaptiveOptions, Method, Output};
 use tether_rig::offline::{Scenario, simulate};
 
-mod common;
+use crate::common;
 use common::{STARVED_MOCK_WATCHDOG, lost_or_rejected, one_mock_at_a_time, unique_rig};
 use tether_rig::cli::exit::ExitStatus;
 use tether_rig::control::TrialEnd;
@@ -19,8 +19,7 @@ use tether_rig::control::TrialEnd;
 /// A run's fault events, from its log, in order: the sample each came at
 /// and the cause its code names.
 fn faults(log: &std::path::Path) -> Vec<(u64, Option<TrialEnd>)> {
-    let events: Vec<pb::Event> = read_log(log).unwrap().decode_all(topics::EVENTS).unwrap();
-    events
+    common::events(log)
         .iter()
         .filter(|e| e.kind == pb::event::Kind::Fault as i32)
         .map(|e| {

@@ -10,7 +10,7 @@ use std::process::Command;
 use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 
-mod common;
+use crate::common;
 use common::unique_rig;
 
 const LATENCY: usize = 7;

@@ -9,7 +9,7 @@ use tether_rig::cueing::CueingConfig;
 use tether_rig::rig::{Hardware, RigSpec};
 use tether_rig::stages::{StageDynamics, Stages};
 
-mod common;
+use crate::common;
 use common::{documented_stages_table, third_party_stages_table, with_stages_table};
 
 const RIG_SERIAL: &str = include_str!("../rig-config/rig-serial.toml");

@@ -13,7 +13,7 @@ use tether_rig::log::schema as pb;
 use tether_rig::log::{read_log, topics};
 use tether_rig::simulated_rig::parse_truth;
 
-mod common;
+use crate::common;
 use common::{one_mock_at_a_time, unique_rig};
 use tether_rig::cli::exit::ExitStatus;
 

@@ -830,7 +830,7 @@ fn move_and_back(
                 against.modelled(s, kinematics.pitch);
             }
             modelled = Some(wide);
-            t = (wide - start) as f64 * dt;
+            t = wide.saturating_sub(start) as f64 * dt;
             let pose = if t <= out.duration_s {
                 out.at(t)
             } else {
@@ -1017,7 +1017,7 @@ fn synced_move_and_back(
         for received in batch {
             let wide = extend_sequence_32(sequence, received.sample.sequence);
             sequence = Some(wide);
-            t = (wide - *start.get_or_insert(wide)) as f64 * dt;
+            t = wide.saturating_sub(*start.get_or_insert(wide)) as f64 * dt;
             let pose = if t <= out.duration_s {
                 out.at(t)
             } else {

@@ -64,13 +64,65 @@ impl Drop for TempDir {
     }
 }
 
-/// An empty directory of this test's own under the system's temp dir.
+/// How a child process ended by itself; a child still running after
+/// `hang` fails the test (the bound only catches a hang: it is never what
+/// a test measures).
+#[allow(dead_code)]
+pub fn exit_status_within(
+    child: &mut std::process::Child,
+    hang: std::time::Duration,
+) -> std::process::ExitStatus {
+    let deadline = std::time::Instant::now() + hang;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the child (pid {}) did not exit within {hang:?}",
+            child.id()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// An empty directory of this test's own, under this process's scratch
+/// root (see `scratch_root`).
 #[allow(dead_code)]
 pub fn fresh_dir(label: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("tether-{label}-{}", std::process::id()));
+    let dir = scratch_root().join(label);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
+}
+
+/// Where this test process keeps its files: a folder named for its pid in
+/// cargo's scratch space for tests (inside `target/`), not the system's
+/// temp dir. The folders of processes that have ended are removed the first
+/// time a test asks, so however a run ended (a panic, a fit's logs held in
+/// a static for the whole binary), what it left is bounded by one run.
+/// A fit test alone flies 0.8 GB of logs; left in /tmp run after run,
+/// such files filled a shared disk and CI's linker died of SIGBUS.
+#[allow(dead_code)]
+pub fn scratch_root() -> &'static std::path::Path {
+    static ROOT: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+    ROOT.get_or_init(|| {
+        let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("tether-tests");
+        for entry in std::fs::read_dir(&base).into_iter().flatten().flatten() {
+            let owner = entry
+                .file_name()
+                .to_str()
+                .and_then(|n| n.parse::<u32>().ok());
+            if let Some(pid) = owner
+                && !std::path::Path::new(&format!("/proc/{pid}")).exists()
+            {
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+        let root = base.join(std::process::id().to_string());
+        std::fs::create_dir_all(&root).unwrap();
+        root
+    })
 }
 
 /// One lockstep pair (host and mock balance) at a time within a test
@@ -208,31 +260,6 @@ pub fn reaction_of(
     (reaction.sample, wall_ms)
 }
 
-/// The run's line "stage model against the platform's feedback: N
-/// frames, worst X mrad at sequence S, K beyond 0.01 mrad": N, X and K.
-#[allow(dead_code)]
-pub fn stage_model_against_feedback(stdout: &str) -> (f64, f64, f64) {
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with("stage model against the platform's feedback"))
-        .unwrap_or_else(|| panic!("{stdout}"));
-    println!("{line}");
-    let number = |after: &str| -> f64 {
-        line.split(after)
-            .nth(1)
-            .and_then(|t| t.split_whitespace().next())
-            .and_then(|t| t.trim_end_matches(',').parse().ok())
-            .unwrap_or_else(|| panic!("{after:?} in {line}"))
-    };
-    let beyond: f64 = line
-        .split(", ")
-        .find(|part| part.contains(" beyond "))
-        .and_then(|part| part.split_whitespace().next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no count beyond in {line}"));
-    (number("feedback: "), number("worst "), beyond)
-}
-
 /// A run's standard output, once its exit status is `status` (else a
 /// panic with both of its outputs): the exit status contract
 /// (docs/exit-codes.md).
@@ -294,15 +321,21 @@ pub fn third_party_stages_table(section: &str) -> String {
     table
 }
 
+/// A run's events from its log, in the order written (a log that cannot
+/// be read panics with its error).
+#[allow(dead_code)]
+pub fn events(log: &std::path::Path) -> Vec<tether_rig::log::schema::Event> {
+    tether_rig::log::read_log(log)
+        .and_then(|contents| contents.decode_all(tether_rig::log::topics::EVENTS))
+        .unwrap_or_else(|e| panic!("{}: {e}", log.display()))
+}
+
 /// How each trial of a run's log ended, in order, from its TRIAL_END
 /// events: what the summary's table prints, read from the log.
 #[allow(dead_code)]
 pub fn trial_ends(log: &std::path::Path) -> Vec<tether_rig::control::TrialEnd> {
     use tether_rig::log::schema as pb;
-    let contents = tether_rig::log::read_log(log).unwrap();
-    let events: Vec<pb::Event> = contents
-        .decode_all(tether_rig::log::topics::EVENTS)
-        .unwrap();
+    let events = events(log);
     events
         .iter()
         .filter(|e| e.kind == pb::event::Kind::TrialEnd as i32)
@@ -328,8 +361,9 @@ pub fn lost_or_rejected(log: &std::path::Path) -> u64 {
         .wire_lost
 }
 
-/// As [`stage_model_against_feedback`], from the log's `stage_model`
-/// metadata instead of the run's output: the frames compared, the worst
+/// The host's stage model held against the platform's feedback, from the
+/// log's `stage_model` metadata (what the summary prints as "stage model
+/// against the platform's feedback"): the frames compared, the worst
 /// divergence (mrad) and the count beyond the threshold.
 #[allow(dead_code)]
 pub fn stage_model_in_log(log: &std::path::Path) -> (f64, f64, f64) {
@@ -372,10 +406,7 @@ pub fn replayed(log: &std::path::Path) -> tether_rig::run::replay::ReplayReport 
 pub fn faults_in_log(log: &std::path::Path) -> Vec<tether_rig::log::schema::Event> {
     use tether_rig::control::TrialEnd;
     use tether_rig::log::schema as pb;
-    let contents = tether_rig::log::read_log(log).unwrap();
-    let events: Vec<pb::Event> = contents
-        .decode_all(tether_rig::log::topics::EVENTS)
-        .unwrap();
+    let events = events(log);
     events
         .into_iter()
         .filter(|e| {
@@ -423,10 +454,7 @@ pub fn saturated_samples_in_trials(log: &std::path::Path) -> usize {
 #[allow(dead_code)]
 pub fn link_holds(log: &std::path::Path) -> Vec<(u64, i64, bool)> {
     use tether_rig::log::schema as pb;
-    let contents = tether_rig::log::read_log(log).unwrap();
-    let events: Vec<pb::Event> = contents
-        .decode_all(tether_rig::log::topics::EVENTS)
-        .unwrap();
+    let events = events(log);
     events
         .iter()
         .filter(|e| e.kind == pb::event::Kind::LinkHold as i32)
@@ -441,10 +469,7 @@ pub fn link_holds(log: &std::path::Path) -> Vec<(u64, i64, bool)> {
 pub fn operator_stops(log: &std::path::Path) -> Vec<u64> {
     use tether_rig::log::schema as pb;
     let stop = i64::from(tether_rig::control::OperatorCommand::Stop.code());
-    let contents = tether_rig::log::read_log(log).unwrap();
-    let events: Vec<pb::Event> = contents
-        .decode_all(tether_rig::log::topics::EVENTS)
-        .unwrap();
+    let events = events(log);
     events
         .iter()
         .filter(|e| e.kind == pb::event::Kind::Operator as i32 && e.external && e.code == stop)
