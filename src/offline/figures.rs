@@ -98,7 +98,7 @@ pub fn seed_figure(number: u32) -> Result<FigureSpec, SimError> {
     let title;
     match number {
         8 => {
-            title = "Fig. 8: NLTI, u0 = u_e ± 0.001 m/s, fitted envelope".to_string();
+            title = "Fig. 8: NLTI, u0 = u_e ± 0.001 m/s (du), fitted envelope".to_string();
             for m in &locusts {
                 for du in [-0.001, 0.001] {
                     scenarios.push(scenario(
@@ -154,7 +154,7 @@ pub fn seed_figure(number: u32) -> Result<FigureSpec, SimError> {
         }
         12 => {
             let t0 = most_persistent_t0(g)?;
-            title = "Fig. 12: locust G NLTP at the most persistent t0, u0 = u_e and u_e ± 0.01"
+            title = "Fig. 12: locust G NLTP at the most persistent t0, u0 = u_e and u_e ± 0.01 m/s (du)"
                 .to_string();
             note = Some(format!(
                 "t0 = {t0:.5} s, the most persistent release phase at f = {} Hz (the seed's -0.003 s was tuned to its own f)",

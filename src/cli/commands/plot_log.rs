@@ -38,6 +38,22 @@ pub fn state_figure(log: &Path, png: &Path) -> Result<bool> {
     Ok(drawn)
 }
 
+/// Which of a panel's two limits to draw beside its values: a limit no
+/// farther from the values' range than that range is wide (so the values
+/// fill at least a third of the axis); with no values, both.
+fn limits_in_view(values: impl Iterator<Item = f64>, limits: [f64; 2]) -> [bool; 2] {
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
+    if !lo.is_finite() {
+        return [true; 2];
+    }
+    let span = hi - lo;
+    limits.map(|limit| (lo - limit).max(limit - hi) <= span)
+}
+
 fn draw_states(contents: &LogContents, log: &Path, png: &Path) -> Result<bool> {
     let states: Vec<pb::State> = contents.decode_all(topics::STATE)?;
     if states.is_empty() {
@@ -100,9 +116,35 @@ fn draw_states(contents: &LogContents, log: &Path, png: &Path) -> Result<bool> {
         ],
         [limit(envelope.speed_min), limit(envelope.speed_max)],
     ];
-    let more: Vec<Panel<'_>> = [("alpha (deg)", 0), ("U (m/s)", 1)]
-        .into_iter()
-        .map(|(y_label, k)| {
+    // A limit far from what was flown would squash the traces into a
+    // line (U between 2.0 and 5.5 m/s, flown within 0.1 of 2.93): such a
+    // limit is named in the axis's label instead of drawn.
+    let in_view: Vec<[bool; 2]> = (0..2)
+        .map(|k| {
+            let flown_values = flown
+                .iter()
+                .flat_map(|&i| trials[i].2[k].iter().map(|p| p.1));
+            limits_in_view(flown_values, [limits[k][0][0].1, limits[k][1][0].1])
+        })
+        .collect();
+    let y_labels: Vec<String> = [("alpha", "deg"), ("U", "m/s")]
+        .iter()
+        .enumerate()
+        .map(|(k, (name, unit))| {
+            let off: Vec<String> = (0..2)
+                .filter(|&j| !in_view[k][j])
+                .map(|j| format!("{:.1}", limits[k][j][0].1))
+                .collect();
+            if off.is_empty() {
+                format!("{name} ({unit})")
+            } else {
+                format!("{name} ({unit}; limit {} off scale)", off.join(", "))
+            }
+        })
+        .collect();
+    let more: Vec<Panel<'_>> = (0..2)
+        .map(|k| {
+            let y_label = y_labels[k].as_str();
             let mut lines: Vec<Line<'_>> = flown
                 .iter()
                 .map(|&i| Line {
@@ -112,7 +154,10 @@ fn draw_states(contents: &LogContents, log: &Path, png: &Path) -> Result<bool> {
                     style: LineStyle::Solid,
                 })
                 .collect();
-            for points in &limits[k] {
+            for (j, points) in limits[k].iter().enumerate() {
+                if !in_view[k][j] {
+                    continue;
+                }
                 lines.push(Line {
                     label: "envelope limit",
                     points,
@@ -466,6 +511,23 @@ mod tests {
             text: text.into(),
             ..pb::Event::default()
         }
+    }
+
+    /// The run figure's U panel: flown within 2.85..2.95 m/s, the
+    /// envelope's 2.0 and 5.5 m/s are off the scale; a flight that reached
+    /// 2.1 m/s shows the lower limit, 0.1 beyond a span of 0.85.
+    #[test]
+    fn a_limit_is_drawn_only_near_what_was_flown() {
+        let near = [2.95, 2.9, 2.85];
+        assert_eq!(limits_in_view(near.into_iter(), [2.0, 5.5]), [false, false]);
+        let down = [2.95, 2.5, 2.1];
+        assert_eq!(limits_in_view(down.into_iter(), [2.0, 5.5]), [true, false]);
+        // A limit inside the values (a trial that crossed it) is drawn.
+        assert_eq!(
+            limits_in_view([1.0, 3.0].into_iter(), [2.0, 9.0]),
+            [true, false]
+        );
+        assert_eq!(limits_in_view(std::iter::empty(), [2.0, 5.5]), [true, true]);
     }
 
     #[test]

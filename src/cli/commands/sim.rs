@@ -32,7 +32,7 @@ pub fn run(args: SimArgs) -> Result<()> {
                 n => format!("{}, and {} more", labels[..3].join(", "), n - 3),
             };
             (
-                format!("tether sim: {named}; body states from release"),
+                format!("tether sim: {named} (du in m/s, t0 in s); body states from release"),
                 scenarios,
                 None,
                 args.name.clone().unwrap_or_else(|| "sim".into()),
