@@ -721,3 +721,41 @@ fn a_failed_payload_calibration_exits_with_its_status() {
         "{events:#?}\n{stdout}"
     );
 }
+
+/// Hold angles too close together (5 ± 8°, which flew 1.7 mm off in x and
+/// saturated the balance once the stage swung) leave the centre of mass
+/// uncertain beyond the flight's need: the calibration is refused before
+/// any trial, with the calibration status, and the log gives the
+/// uncertainty. sim.toml's own −20, 5 and 30° are accepted (every run of
+/// it in this suite).
+#[test]
+fn hold_angles_too_close_together_are_refused_by_the_calibration() {
+    let dir = TempDir::new("calibration-spread");
+    let sim = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-config/sim.toml"))
+        .unwrap();
+    let close = sim.replace(
+        "angles_deg = [-20.0, 5.0, 30.0]",
+        "angles_deg = [-3.0, 5.0, 13.0]",
+    );
+    assert_ne!(close, sim, "sim.toml's angles moved");
+    let config = dir.0.join("close.toml");
+    std::fs::write(&config, close).unwrap();
+    let out = run(
+        &dir.0,
+        &["--config", config.to_str().unwrap(), "--name", "close"],
+    );
+    let stdout = exited(&out, ExitStatus::CalibrationFailed);
+    let log = read_log(&dir.0.join("close.mcap")).unwrap();
+    let events: Vec<pb::Event> = log.decode_all(topics::EVENTS).unwrap();
+    let refusal = events
+        .iter()
+        .find(|e| e.text.contains("cannot place the centre of mass"))
+        .unwrap_or_else(|| panic!("{events:#?}\n{stdout}"));
+    println!("{}", refusal.text);
+    assert!(
+        !events
+            .iter()
+            .any(|e| e.kind == pb::event::Kind::TrialStart as i32),
+        "{events:#?}\n{stdout}"
+    );
+}

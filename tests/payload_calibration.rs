@@ -218,14 +218,24 @@ fn protocols_and_playbacks_start_with_the_payload_calibration() {
             fit.sample < first_segment.sample,
             "{name}: recorded before the calibration"
         );
-        // "mass 2.0335 g, centre of mass (14.83, -0.00, 4.97) mm, bias force
-        // (fx, fy, fz) N, moment (mx, my, mz) N m; ..."
+        // "mass 2.0335 g, centre of mass (14.83, -0.00, 4.97) mm (x ± 0.031,
+        // z ± 0.005 mm), bias force (fx, fy, fz) N, moment (mx, my, mz) N m; ..."
         let numbers: Vec<f64> = fit
             .text
             .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e'))
             .filter_map(|w| w.parse().ok())
             .collect();
-        let (mass_g, com_mm, bias_force) = (numbers[0], &numbers[1..4], &numbers[4..7]);
+        let (mass_g, com_mm, uncertainty_mm, bias_force) =
+            (numbers[0], &numbers[1..4], &numbers[4..6], &numbers[6..9]);
+        // The holds' spread places the centre of mass well within the
+        // flight's need.
+        for u in uncertainty_mm {
+            assert!(
+                *u > 0.0 && *u < 1e3 * tether_rig::compensation::CENTRE_OF_MASS_UNCERTAINTY_LIMIT_M,
+                "{name}: {}",
+                fit.text
+            );
+        }
         // sim.toml: 2.032 g at (15, 0, 5) mm; bias (2, -1, 3) mN. The tare
         // is taken in the flow, so the resting body's drag reads as bias.
         assert!((mass_g - 2.032).abs() < 0.02, "{name}: {}", fit.text);

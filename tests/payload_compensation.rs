@@ -98,6 +98,7 @@ fn identified() -> (PayloadFit, Calibration, Wrench) {
                     &true_bias,
                     &newton_euler_sensor_wrench(m, c, 0.0, &k),
                 ),
+                moment_error: 0.0,
             }
         })
         .collect();

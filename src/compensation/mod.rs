@@ -127,6 +127,10 @@ impl PayloadModel {
 pub struct StaticHold {
     pub pitch: f64,
     pub wrench: Wrench,
+    /// The standard error of the hold's mean pitching moment, N m (from
+    /// the spread of its batch means): what the centre of mass's
+    /// uncertainty is scaled by.
+    pub moment_error: f64,
 }
 
 /// What the static fit finds: the payload and the sensor bias together.
@@ -139,6 +143,11 @@ pub struct PayloadFit {
     /// RMS of the fit residuals: force (N) and moment (N m).
     pub rms_force_residual: f64,
     pub rms_moment_residual: f64,
+    /// One standard deviation of the centre of mass along x and z, m: the
+    /// holds' moment error through the design of their angles. Three holds
+    /// fix x, z and the moment's bias exactly, so the residuals cannot
+    /// show it; angles close together leave it large.
+    pub centre_of_mass_uncertainty: [f64; 2],
 }
 
 #[derive(Clone, Copy, Debug, thiserror::Error, PartialEq)]
@@ -153,7 +162,28 @@ pub enum PayloadFitError {
         "payload identification gave a non-positive mass ({0} kg): check the holds and the sign of gravity"
     )]
     NonPositiveMass(f64),
+    #[error(
+        "payload identification cannot place the centre of mass: it is known to ±{:.2} mm along x and ±{:.2} mm along z (1 sigma, from the holds' moment error of {:.3} µN m), and the flight needs ±{:.2} mm; hold angles farther apart ([payload_calibration] angles_deg)",
+        uncertainty_m[0] * 1e3,
+        uncertainty_m[1] * 1e3,
+        moment_error_n_m * 1e6,
+        CENTRE_OF_MASS_UNCERTAINTY_LIMIT_M * 1e3
+    )]
+    Uncertain {
+        uncertainty_m: [f64; 2],
+        moment_error_n_m: f64,
+    },
 }
+
+/// The most the centre of mass may be uncertain along x or z (1 sigma),
+/// m. Measured on `rig-config/sim.toml` with its hold angles narrowed
+/// (docs/2026-12-25-calibration-spread.md): 5 ± 8° was found 1.7 mm off
+/// in x, which compensated the stage's swing wrongly enough to saturate
+/// the balance, and is given ±2.1 mm; sim.toml's own −20, 5 and 30° are
+/// given ±0.34 mm (0.17 mm off). 5 ± 12° flew (0.46 mm off) and is
+/// refused all the same, at ±1.15 mm: the rule errs on the side of a
+/// calibration done again with its angles farther apart.
+pub const CENTRE_OF_MASS_UNCERTAINTY_LIMIT_M: f64 = 1.0e-3;
 
 /// Pitches closer than this, rad, are one angle to the payload's fit.
 pub const DISTINCT_PITCH_RAD: f64 = 1e-3;
@@ -226,6 +256,24 @@ pub fn identify_payload(holds: &[StaticHold], gravity: f64) -> Result<PayloadFit
     if mass.is_nan() || mass <= 0.0 {
         return Err(PayloadFitError::NonPositiveMass(mass));
     }
+    // Force and moment rows share no unknown, so the moment part of the
+    // normal matrix's inverse is the moment rows' alone: per unit moment
+    // error, the variances of p = m c along x and z.
+    let inverse = svd
+        .pseudo_inverse(0.0)
+        .map_err(|_| PayloadFitError::IllConditioned)?;
+    let moment_error_n_m = holds.iter().map(|h| h.moment_error).fold(0.0, f64::max);
+    let uncertainty_m = [inverse[(1, 1)], inverse[(3, 3)]]
+        .map(|variance| moment_error_n_m * variance.max(0.0).sqrt() / mass);
+    if uncertainty_m
+        .iter()
+        .any(|u| u.is_nan() || *u > CENTRE_OF_MASS_UNCERTAINTY_LIMIT_M)
+    {
+        return Err(PayloadFitError::Uncertain {
+            uncertainty_m,
+            moment_error_n_m,
+        });
+    }
     let (mut force_sq, mut moment_sq) = (0.0, 0.0);
     for hold in holds {
         let (a, b) = rows(hold);
@@ -245,6 +293,7 @@ pub fn identify_payload(holds: &[StaticHold], gravity: f64) -> Result<PayloadFit
         },
         rms_force_residual: (force_sq / n).sqrt(),
         rms_moment_residual: (moment_sq / n).sqrt(),
+        centre_of_mass_uncertainty: uncertainty_m,
     })
 }
 
@@ -315,11 +364,66 @@ mod tests {
         assert!((a - 1e-4 / (2.032e-3 * 0.015)).abs() < 1e-9 * a, "{a}");
     }
 
+    /// The centre of mass's uncertainty is the holds' moment error
+    /// through the design of their angles: against NumPy's
+    /// `sqrt(inv(AᵀA)[k, k]) / m` for the pitching-moment rows
+    /// `[-g cos θ, -g sin θ, 1]` (x, z, bias). At 0.2 µN m, angles 5 ± 8°
+    /// leave x to ±1.26 mm, beyond the limit; −20, 5 and 30° to ±0.13 mm.
+    #[test]
+    fn close_angles_leave_the_centre_of_mass_uncertain_and_are_refused() {
+        let payload = PayloadModel {
+            mass: 2.032e-3,
+            centre_of_mass: Vector3::new(0.015, 0.0, 0.005),
+            pitch_inertia: 5.48e-7,
+            gravity: G,
+        };
+        let holds = |degrees: [f64; 3]| {
+            degrees.map(|deg| {
+                let pitch = f64::to_radians(deg);
+                let at_rest = PlatformKinematics {
+                    pitch,
+                    ..Default::default()
+                };
+                StaticHold {
+                    pitch,
+                    wrench: payload.sensor_load(&at_rest),
+                    moment_error: 2e-7,
+                }
+            })
+        };
+        let close = identify_payload(&holds([-3.0, 5.0, 13.0]), G);
+        let Err(PayloadFitError::Uncertain {
+            uncertainty_m,
+            moment_error_n_m,
+        }) = close
+        else {
+            panic!("{close:?}");
+        };
+        assert_eq!(moment_error_n_m, 2e-7);
+        let numpy = [2.0 * 0.0006291458947058099, 2.0 * 6.0620647727996604e-05];
+        for (ours, theirs) in uncertainty_m.iter().zip(numpy) {
+            assert!(
+                (ours - theirs).abs() < 1e-9 * theirs,
+                "{ours} against {theirs}"
+            );
+        }
+        let spread = identify_payload(&holds([-20.0, 5.0, 30.0]), G).unwrap();
+        let numpy = [2.0 * 6.535388687235238e-05, 2.0 * 1.0131769377146006e-05];
+        for (ours, theirs) in spread.centre_of_mass_uncertainty.iter().zip(numpy) {
+            assert!(
+                (ours - theirs).abs() < 1e-9 * theirs,
+                "{ours} against {theirs}"
+            );
+        }
+        assert!((spread.centre_of_mass - payload.centre_of_mass).norm() < 1e-12);
+    }
+
     #[test]
     fn too_few_angles_are_refused() {
         let hold = StaticHold {
             pitch: 0.1,
             wrench: Wrench::zero(),
+            moment_error: 0.0,
         };
         assert_eq!(
             identify_payload(&[hold, hold, hold], G),

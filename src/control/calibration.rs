@@ -133,6 +133,33 @@ pub enum CalibrationProgress {
     Done(Result<PayloadFit, PayloadFitError>),
 }
 
+/// How many runs of consecutive samples a hold's moment is split into:
+/// their means scatter by the moment's noise however it is correlated,
+/// as long as a run outlasts the correlation (a tenth of a second-long
+/// hold is 100 ms, against turbulence cut off at 50 Hz).
+const MOMENT_BATCHES: usize = 10;
+
+/// The standard error of the mean of a hold's `samples` samples whose
+/// moment sums by batch are `batches` (the sample `i` of `n` fell in
+/// batch `i * B / n`).
+fn batch_mean_error(batches: &[f64; MOMENT_BATCHES], samples: u64) -> f64 {
+    let b = (MOMENT_BATCHES as u64).min(samples) as usize;
+    if b < 2 {
+        return 0.0;
+    }
+    // Batch j holds the samples i with floor(i b / n) = j.
+    let size = |j: usize| {
+        let first = (j as u64 * samples).div_ceil(b as u64);
+        let end = ((j as u64 + 1) * samples).div_ceil(b as u64);
+        (end - first) as f64
+    };
+    let means: [f64; MOMENT_BATCHES] =
+        std::array::from_fn(|j| if j < b { batches[j] / size(j) } else { 0.0 });
+    let mean = means[..b].iter().sum::<f64>() / b as f64;
+    let variance = means[..b].iter().map(|m| (m - mean).powi(2)).sum::<f64>() / (b - 1) as f64;
+    (variance / b as f64).sqrt()
+}
+
 #[derive(Clone, Debug)]
 pub struct PayloadCalibration {
     angles: [f64; MAX_HOLDS],
@@ -151,6 +178,9 @@ pub struct PayloadCalibration {
     pitch: f64,
     sum: Vector6<f64>,
     pitch_sum: f64,
+    /// The hold's pitching moment summed in [`MOMENT_BATCHES`] runs of
+    /// consecutive samples, for the standard error of its mean.
+    moment_batches: [f64; MOMENT_BATCHES],
     holds: [StaticHold; MAX_HOLDS],
     fit: Option<Result<PayloadFit, PayloadFitError>>,
 }
@@ -175,6 +205,7 @@ impl PayloadCalibration {
         let still = StaticHold {
             pitch: 0.0,
             wrench: Wrench::zero(),
+            moment_error: 0.0,
         };
         Self {
             angles,
@@ -193,6 +224,7 @@ impl PayloadCalibration {
             pitch: rest_pitch,
             sum: Vector6::zeros(),
             pitch_sum: 0.0,
+            moment_batches: [0.0; MOMENT_BATCHES],
             holds: [still; MAX_HOLDS],
             fit: None,
         }
@@ -244,6 +276,7 @@ impl PayloadCalibration {
                     self.stage = Stage::Holding { samples: 0 };
                     self.sum = Vector6::zeros();
                     self.pitch_sum = 0.0;
+                    self.moment_batches = [0.0; MOMENT_BATCHES];
                 }
             }
             Stage::Holding { samples } => {
@@ -251,9 +284,12 @@ impl PayloadCalibration {
                     self.stage = Stage::Holding { samples: 0 };
                     self.sum = Vector6::zeros();
                     self.pitch_sum = 0.0;
+                    self.moment_batches = [0.0; MOMENT_BATCHES];
                 } else {
                     self.sum += raw;
                     self.pitch_sum += kinematics.pitch;
+                    let b = (MOMENT_BATCHES as u64).min(self.hold_samples);
+                    self.moment_batches[(samples * b / self.hold_samples) as usize] += raw[4];
                     let samples = samples + 1;
                     self.stage = Stage::Holding { samples };
                     if samples >= self.hold_samples {
@@ -261,6 +297,7 @@ impl PayloadCalibration {
                         self.holds[self.index] = StaticHold {
                             pitch: self.pitch_sum / n,
                             wrench: Wrench::from_vector(&(self.sum / n)),
+                            moment_error: batch_mean_error(&self.moment_batches, samples),
                         };
                         self.index += 1;
                         self.stage = if self.index == self.count {
@@ -277,5 +314,45 @@ impl PayloadCalibration {
             velocity: self.ramp.velocity,
             acceleration: (self.ramp.velocity - velocity_before) / self.dt,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The batch-mean error against the batches formed by hand: 25
+    /// samples in 10 runs of 3, 2, 3, 2, ... (sample i in run ⌊10 i / 25⌋),
+    /// each run's mean, their sample deviation over √10.
+    #[test]
+    fn a_holds_moment_error_is_the_spread_of_its_batch_means() {
+        let samples: Vec<f64> = (0..25).map(|i| ((i * 7919) % 13) as f64 * 1e-7).collect();
+        let mut batches = [0.0; MOMENT_BATCHES];
+        for (i, m) in samples.iter().enumerate() {
+            batches[i * 10 / 25] += m;
+        }
+        let mut runs: Vec<Vec<f64>> = vec![Vec::new(); 10];
+        for (i, m) in samples.iter().enumerate() {
+            runs[(i * 10).div_euclid(25)].push(*m);
+        }
+        let means: Vec<f64> = runs
+            .iter()
+            .map(|r| r.iter().sum::<f64>() / r.len() as f64)
+            .collect();
+        let mean = means.iter().sum::<f64>() / 10.0;
+        let deviation = (means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / 9.0).sqrt();
+        let expected = deviation / 10f64.sqrt();
+        let ours = batch_mean_error(&batches, 25);
+        assert!(
+            (ours - expected).abs() < 1e-12 * expected,
+            "{ours} against {expected}"
+        );
+        // A constant moment has no error; one sample gives none to measure.
+        let mut constant = [0.0; MOMENT_BATCHES];
+        for i in 0..25 {
+            constant[i * 10 / 25] += 0.5;
+        }
+        assert_eq!(batch_mean_error(&constant, 25), 0.0);
+        assert_eq!(batch_mean_error(&batches, 1), 0.0);
     }
 }

@@ -482,11 +482,13 @@ fn say_payload_fit(
 ) {
     match calibration {
         Some(Ok(fit)) => say!(
-            "payload calibration: mass {:.4} g, centre of mass ({:.2}, {:.2}, {:.2}) mm; bias and payload applied before the first sample recorded",
+            "payload calibration: mass {:.4} g, centre of mass ({:.2}, {:.2}, {:.2}) mm (x ± {:.3}, z ± {:.3} mm); bias and payload applied before the first sample recorded",
             fit.mass * 1e3,
             fit.centre_of_mass.x * 1e3,
             fit.centre_of_mass.y * 1e3,
-            fit.centre_of_mass.z * 1e3
+            fit.centre_of_mass.z * 1e3,
+            fit.centre_of_mass_uncertainty[0] * 1e3,
+            fit.centre_of_mass_uncertainty[1] * 1e3
         ),
         Some(Err(e)) => say!("PAYLOAD CALIBRATION FAILED: {e}; nothing was recorded"),
         None => {}
