@@ -101,6 +101,14 @@ fn remains_of_a_killed_run(rig: &str, dir: &std::path::Path) -> BTreeSet<PathBuf
     made
 }
 
+/// One test at a time: each takes every segment and static config that
+/// appears while its run starts for that run's, so another test's
+/// services made meanwhile would be taken, and damaged, too.
+fn alone() -> std::sync::MutexGuard<'static, ()> {
+    static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    TURN.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn within_two_minutes<T>(what: &str, finished: &std::sync::mpsc::Receiver<T>) -> T {
     finished
         .recv_timeout(Duration::from_secs(120))
@@ -109,6 +117,7 @@ fn within_two_minutes<T>(what: &str, finished: &std::sync::mpsc::Receiver<T>) ->
 
 #[test]
 fn a_run_killed_while_it_made_its_services_hangs_neither_the_next_start_nor_an_end() {
+    let _turn = alone();
     let dir = common::fresh_dir("live-remains");
     let rig = format!("remains-{}", std::process::id());
     let made = remains_of_a_killed_run(&rig, &dir);
@@ -154,6 +163,7 @@ fn a_run_killed_while_it_made_its_services_hangs_neither_the_next_start_nor_an_e
 /// the rig starts and publishes, and the locked files are gone.
 #[test]
 fn a_service_left_locked_by_a_killed_run_does_not_refuse_the_next_run_on_its_rig() {
+    let _turn = alone();
     let dir = common::fresh_dir("live-locked");
     let rig = format!("locked-{}", std::process::id());
     let (_, configs) = killed_run(&rig, &dir);
